@@ -1,0 +1,104 @@
+"""`o2recon` command line: parses arguments, builds configs, calls the stages. No logic of its own.
+
+Every command takes `--progress bar|json|quiet`; with `json`, stdout carries one JSON object per
+line (see `progress.py`), which is how the Blender add-on follows a run. Errors the user can act
+on (`O2ReconError`) end the run with one readable line and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Callable, Sequence
+
+from o2recon_core.errors import O2ReconError
+from o2recon_core.progress import Reporter
+
+Handler = Callable[[argparse.Namespace, Reporter], int]
+
+
+def _print_json(obj: object) -> None:
+    sys.stdout.write(json.dumps(obj, indent=2) + "\n")
+
+
+# --- foundation -------------------------------------------------------------------------------
+
+def _add_synth(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("synth", help="generate a ScanNet-format scene with ground truth")
+    p.add_argument("out", type=Path, help="folder to write the scene into")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--small", action="store_true", help="smaller images and fewer frames (seconds)")
+    p.add_argument("--no-noise", action="store_true", help="perfect depth (no sensor-noise model)")
+    p.set_defaults(handler=_run_synth)
+
+
+def _run_synth(args: argparse.Namespace, reporter: Reporter) -> int:
+    raise NotImplementedError("synth")
+
+
+def _add_objects(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("objects", help="list a scan's objects (label, frames, visible pixels, occlusion)")
+    p.add_argument("scene", type=Path, help="ScanNet export folder or .sens file")
+    p.add_argument("--json", action="store_true", help="print a JSON list")
+    p.set_defaults(handler=_run_objects)
+
+
+def _run_objects(args: argparse.Namespace, reporter: Reporter) -> int:
+    raise NotImplementedError("objects")
+
+
+def _add_evaluate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("evaluate", help="score a mesh or point cloud against ground truth")
+    p.add_argument("pred", type=Path)
+    p.add_argument("gt", type=Path)
+    p.add_argument("--threshold-cm", type=float, default=5.0)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(handler=_run_evaluate)
+
+
+def _run_evaluate(args: argparse.Namespace, reporter: Reporter) -> int:
+    raise NotImplementedError("evaluate")
+
+
+def _add_baseline_tsdf(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("baseline-tsdf", help="visible-only TSDF fusion of one object")
+    p.add_argument("scene", type=Path)
+    p.add_argument("--object", type=int, required=True)
+    p.add_argument("--out", type=Path, required=True)
+    p.set_defaults(handler=_run_baseline_tsdf)
+
+
+def _run_baseline_tsdf(args: argparse.Namespace, reporter: Reporter) -> int:
+    raise NotImplementedError("baseline-tsdf")
+
+
+COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
+    _add_synth, _add_objects, _add_evaluate, _add_baseline_tsdf,
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="o2recon", description=__doc__.splitlines()[0])
+    parser.add_argument("--progress", choices=["bar", "json", "quiet"], default="bar",
+                        help="progress as a terminal bar, JSON lines on stdout, or nothing")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for add in COMMANDS:
+        add(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    reporter = Reporter(args.progress)
+    try:
+        return int(args.handler(args, reporter) or 0)
+    except O2ReconError as exc:
+        reporter.error(str(exc))
+        return 2
+    except KeyboardInterrupt:
+        reporter.error("interrupted")
+        return 130
+    finally:
+        reporter.close()

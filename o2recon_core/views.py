@@ -1,0 +1,80 @@
+"""`ObjectViews`: one object's training views, the hand-off between the pipeline's stages.
+
+`objects.py` builds them from a scene (updated masks = visible masks, colours as captured), the
+in-painting stage returns a copy with in-painted colours and updated masks, and the trainer
+reads them. Everything lives on the depth camera's pixel grid. Normalisation maps world points
+into the unit sphere: ``x_norm = (x_world - center) / scale``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from o2recon_core.camera import Intrinsics
+from o2recon_core.errors import O2ReconError
+from o2recon_core.fileio import save_npz, write_json
+
+VIEWS_NPZ = "views.npz"
+VIEWS_JSON = "views.json"
+
+
+@dataclass
+class ObjectViews:
+    object_id: int
+    label: str
+    scene_path: str
+    frame_ids: list[int]
+    intrinsics: Intrinsics
+    poses: np.ndarray  # (N, 4, 4) camera-to-world
+    colors: np.ndarray  # (N, H, W, 3) uint8
+    depths: np.ndarray  # (N, H, W) float32 metres, 0 = invalid
+    visible_masks: np.ndarray  # (N, H, W) bool: the original, incomplete object mask
+    updated_masks: np.ndarray  # (N, H, W) bool: after in-painting and refinement
+    center: np.ndarray  # (3,)
+    scale: float
+    info: dict = field(default_factory=dict)  # provenance: stage, backend, settings
+
+    def __len__(self) -> int:
+        return len(self.frame_ids)
+
+    def to_normalized(self, points_world: np.ndarray) -> np.ndarray:
+        return (np.asarray(points_world) - self.center) / self.scale
+
+    def to_world(self, points_norm: np.ndarray) -> np.ndarray:
+        return np.asarray(points_norm) * self.scale + self.center
+
+    def save(self, folder: str | Path) -> None:
+        folder = Path(folder)
+        save_npz(folder / VIEWS_NPZ, poses=self.poses, colors=self.colors, depths=self.depths,
+                 visible_masks=self.visible_masks, updated_masks=self.updated_masks)
+        meta = {
+            "object_id": self.object_id, "label": self.label, "scene_path": self.scene_path,
+            "frame_ids": [int(f) for f in self.frame_ids], "intrinsics": asdict(self.intrinsics),
+            "center": [float(c) for c in self.center], "scale": float(self.scale), "info": self.info,
+        }
+        write_json(folder / VIEWS_JSON, meta)
+
+    @classmethod
+    def load(cls, folder: str | Path) -> "ObjectViews":
+        folder = Path(folder)
+        meta_path, npz_path = folder / VIEWS_JSON, folder / VIEWS_NPZ
+        for p in (meta_path, npz_path):
+            if not p.is_file():
+                raise O2ReconError(f"{p}: missing; run `o2recon inpaint` (or `o2recon run`) for this work folder first")
+        try:
+            meta = json.loads(meta_path.read_text())
+            with np.load(npz_path) as data:
+                arrays = {k: data[k] for k in data.files}
+        except (OSError, ValueError, json.JSONDecodeError) as exc:
+            raise O2ReconError(f"{folder}: unreadable object views ({exc})") from exc
+        return cls(object_id=int(meta["object_id"]), label=meta["label"], scene_path=meta["scene_path"],
+                   frame_ids=[int(f) for f in meta["frame_ids"]], intrinsics=Intrinsics(**meta["intrinsics"]),
+                   poses=arrays["poses"], colors=arrays["colors"], depths=arrays["depths"],
+                   visible_masks=arrays["visible_masks"].astype(bool),
+                   updated_masks=arrays["updated_masks"].astype(bool),
+                   center=np.asarray(meta["center"], dtype=np.float64), scale=float(meta["scale"]),
+                   info=meta.get("info", {}))
