@@ -172,18 +172,19 @@ def blender_camera_params(K: Intrinsics, sensor_width: float = 36.0) -> dict[str
     """Blender camera settings (horizontal sensor fit) that reproduce `K`'s projection.
 
     lens = fx * sensor_width / W, shift_x = -(cx - (W - 1) / 2) / W,
-    shift_y = (cy - (H - 1) / 2) / W; fx != fy is expressed as pixel aspect (x / y).
+    shift_y = (cy - (H - 1) / 2) / W * fx / fy; fx != fy is expressed as pixel aspect: Blender
+    scales the frame's height by pixel_aspect_y / pixel_aspect_x, which must equal fx / fy.
     """
     W = K.width
     return {
         "lens": K.fx * sensor_width / W,
         "sensor_width": sensor_width,
         "shift_x": -(K.cx - (W - 1) / 2.0) / W,
-        "shift_y": (K.cy - (K.height - 1) / 2.0) / W * (K.fy / K.fx),
+        "shift_y": (K.cy - (K.height - 1) / 2.0) / W * (K.fx / K.fy),
         "resolution_x": W,
         "resolution_y": K.height,
-        "pixel_aspect_x": 1.0 if K.fy >= K.fx else K.fx / K.fy,
-        "pixel_aspect_y": K.fy / K.fx if K.fy > K.fx else 1.0,
+        "pixel_aspect_x": K.fy / K.fx if K.fy > K.fx else 1.0,
+        "pixel_aspect_y": K.fx / K.fy if K.fx > K.fy else 1.0,
     }
 
 
