@@ -46,7 +46,21 @@ def _add_objects(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_objects(args: argparse.Namespace, reporter: Reporter) -> int:
-    raise NotImplementedError("objects")
+    from o2recon_core.objects import list_objects, objects_table
+    from o2recon_core.scan import open_scene
+
+    scene = open_scene(args.scene)
+    if scene.skipped:
+        reporter.log(f"{len(scene.skipped)} frame(s) skipped, e.g. frame {min(scene.skipped)}: "
+                     f"{scene.skipped[min(scene.skipped)]}")
+    summaries = list_objects(scene, on_progress=lambda step, total: reporter.progress("objects", step, total))
+    if reporter.mode == "json":  # stdout carries only JSON lines then
+        reporter.result(objects=[s.to_json() for s in summaries])
+    elif args.json:
+        _print_json([s.to_json() for s in summaries])
+    else:
+        sys.stdout.write(objects_table(summaries) + "\n")
+    return 0
 
 
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:

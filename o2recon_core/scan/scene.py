@@ -92,10 +92,14 @@ class Scene:
     def label(self, frame_id: int) -> np.ndarray:
         return self.source.read_label(frame_id).astype(np.int32)
 
+    def to_depth_grid(self, label_image: np.ndarray) -> np.ndarray:
+        """An image at instance/label resolution (ids, masks) moved onto the depth grid, values kept."""
+        return resample_to_camera(label_image, self.label_intrinsics, self.depth_intrinsics, nearest=True)
+
     def rgbd(self, frame_id: int) -> RGBDFrame:
         """Colour, instance and label images registered onto the depth camera's grid."""
         K = self.depth_intrinsics
         color = resample_to_camera(self.color(frame_id), self.color_intrinsics, K)
-        instance = resample_to_camera(self.instance(frame_id), self.label_intrinsics, K, nearest=True)
-        label = resample_to_camera(self.label(frame_id), self.label_intrinsics, K, nearest=True)
+        instance = self.to_depth_grid(self.instance(frame_id))
+        label = self.to_depth_grid(self.label(frame_id))
         return RGBDFrame(frame_id, color, self.depth(frame_id), instance, label, K, self.poses[frame_id])

@@ -1,0 +1,142 @@
+"""Reader for ScanNet export folders (what ScanNet's SensReader writes, plus unzipped labels).
+
+    color/N.jpg (or .png)      depth/N.png (uint16, mm)      pose/N.txt (4x4 camera-to-world)
+    intrinsic/intrinsic_color.txt, intrinsic/intrinsic_depth.txt (4x4)
+    instance-filt/N.png, label-filt/N.png                   (optional: extrinsic_*.txt, must be identity)
+
+Frames missing one of colour, depth, pose (or instance, when the folder has instance images)
+are skipped with a reason. Image sizes are taken from the first usable frame; every later read
+checks against them, so a stray image of another size is reported rather than misregistered.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from o2recon_core.errors import ScanError
+from o2recon_core.scan.calibration import intrinsics_from_matrix, require_identity_extrinsic, sort_poses
+from o2recon_core.scan.images import (decode_color, decode_depth, decode_index_image, image_size,
+                                      read_bytes)
+from o2recon_core.scan.labels import label_names_for
+from o2recon_core.scan.scene import Scene
+
+COLOR_SUFFIXES = (".jpg", ".jpeg", ".png")
+
+
+def _numbered_files(folder: Path, suffixes: tuple[str, ...]) -> dict[int, Path]:
+    """Files named `<int><suffix>`; earlier suffixes win when a frame has several."""
+    found: dict[int, Path] = {}
+    if not folder.is_dir():
+        return found
+    rank = {s: i for i, s in enumerate(suffixes)}
+    for p in folder.iterdir():
+        suffix = p.suffix.lower()
+        if suffix in rank and p.stem.isdigit():
+            fid = int(p.stem)
+            if fid not in found or rank[suffix] < rank[found[fid].suffix.lower()]:
+                found[fid] = p
+    return found
+
+
+def read_matrix(path: Path) -> np.ndarray:
+    """A whitespace-separated matrix text file (ScanNet poses and intrinsics)."""
+    text = read_bytes(path).decode("utf-8", errors="replace")
+    try:
+        values = np.array([float(tok) for tok in text.split()], dtype=np.float64)
+    except ValueError:
+        raise ScanError(path, "not a matrix of numbers") from None
+    n = int(round(np.sqrt(values.size)))
+    if n * n != values.size or n not in (3, 4):
+        raise ScanError(path, f"has {values.size} numbers, expected a 4x4 (or 3x3) matrix")
+    return values.reshape(n, n)
+
+
+class ExportSource:
+    """Per-frame reads from an export folder; sizes are (width, height)."""
+
+    def __init__(self, root: Path, color_files: dict[int, Path], color_size: tuple[int, int],
+                 depth_size: tuple[int, int], label_size: tuple[int, int]) -> None:
+        self.root = root
+        self.color_files = color_files
+        self.color_size, self.depth_size, self.label_size = color_size, depth_size, label_size
+        self.instance_dir = root / "instance-filt"
+        self.label_dir = root / "label-filt"
+        self.has_labels = self.label_dir.is_dir()
+
+    def read_color(self, frame_id: int) -> np.ndarray:
+        path = self.color_files.get(frame_id, self.root / "color" / f"{frame_id}.jpg")
+        return decode_color(read_bytes(path), self.color_size, path)
+
+    def read_depth(self, frame_id: int) -> np.ndarray:
+        path = self.root / "depth" / f"{frame_id}.png"
+        return decode_depth(read_bytes(path), self.depth_size, path)
+
+    def read_instance(self, frame_id: int) -> np.ndarray:
+        if not self.instance_dir.is_dir():
+            raise ScanError(self.instance_dir, "missing; unzip ScanNet's <scene>_2d-instance-filt.zip here")
+        path = self.instance_dir / f"{frame_id}.png"
+        return decode_index_image(read_bytes(path), self.label_size, path, "instance")
+
+    def read_label(self, frame_id: int) -> np.ndarray:
+        """Label ids; a scan without `label-filt/` reads as unlabelled (0) everywhere."""
+        if not self.has_labels:
+            return np.zeros(self.label_size[::-1], dtype=np.int32)
+        path = self.label_dir / f"{frame_id}.png"
+        return decode_index_image(read_bytes(path), self.label_size, path, "label")
+
+
+def open_export(root: str | Path) -> Scene:
+    root = Path(root)
+    if not root.is_dir():
+        raise ScanError(root, "not a folder")
+    K_color = read_matrix(root / "intrinsic" / "intrinsic_color.txt")
+    K_depth = read_matrix(root / "intrinsic" / "intrinsic_depth.txt")
+    for which in ("color", "depth"):
+        ext = root / "intrinsic" / f"extrinsic_{which}.txt"
+        if ext.is_file():
+            require_identity_extrinsic(read_matrix(ext), ext, which)
+
+    files = {
+        "colour image": _numbered_files(root / "color", COLOR_SUFFIXES),
+        "depth image": _numbered_files(root / "depth", (".png",)),
+        "pose": _numbered_files(root / "pose", (".txt",)),
+    }
+    instance_files = _numbered_files(root / "instance-filt", (".png",))
+    if instance_files:
+        files["instance image"] = instance_files
+    all_ids = set().union(*(f.keys() for f in files.values()))
+    if not all_ids:
+        raise ScanError(root, "no frames: expected color/N.jpg, depth/N.png and pose/N.txt")
+
+    skipped: dict[int, str] = {}
+    raw_poses: dict[int, np.ndarray] = {}
+    for fid in sorted(all_ids):
+        missing = [what for what, f in files.items() if fid not in f]
+        if missing:
+            skipped[fid] = "no " + " or ".join(missing)
+            continue
+        try:
+            raw_poses[fid] = read_matrix(files["pose"][fid])
+        except ScanError as exc:
+            skipped[fid] = f"unreadable pose ({exc.problem})"
+    frame_ids, poses = sort_poses(raw_poses, skipped)
+    if not frame_ids:
+        first = min(skipped)
+        raise ScanError(root, f"no usable frames: all {len(skipped)} skipped (frame {first}: {skipped[first]})")
+
+    first = frame_ids[0]
+    color_path, depth_path = files["colour image"][first], files["depth image"][first]
+    color_size = image_size(read_bytes(color_path), color_path)
+    depth_size = image_size(read_bytes(depth_path), depth_path)
+    label_size = (image_size(read_bytes(instance_files[first]), instance_files[first])
+                  if instance_files else color_size)
+    source = ExportSource(root, files["colour image"], color_size, depth_size, label_size)
+    return Scene(
+        name=root.name, path=root, source=source,
+        color_intrinsics=intrinsics_from_matrix(K_color, color_size, root / "intrinsic" / "intrinsic_color.txt"),
+        depth_intrinsics=intrinsics_from_matrix(K_depth, depth_size, root / "intrinsic" / "intrinsic_depth.txt"),
+        label_size=label_size, frame_ids=frame_ids, poses=poses,
+        label_names=label_names_for(root), skipped=skipped,
+    )

@@ -1,0 +1,133 @@
+"""Per-object selection: thresholds, mask cleaning, pose k-means, normalisation, summaries, CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from o2recon_core.cli import main
+from o2recon_core.errors import ConfigError
+from o2recon_core.objects import (ObjectSelection, clean_mask, list_objects, load_object_views,
+                                  normalisation, select_views)
+from o2recon_core.scan import open_scene
+from o2recon_core.scan.groundtruth import amodal_masks, complete_mesh_path, visible_mesh_path
+from scan_fixture import DEPTH_K, SPHERES, render, ring_poses, write_export_scene
+
+
+@pytest.fixture(scope="module")
+def gt_scene_dir(tmp_path_factory) -> Path:
+    return write_export_scene(tmp_path_factory.mktemp("objects") / "s", n_frames=24, with_gt=True, tsv=True)
+
+
+def test_thresholds_follow_the_release_and_scale():
+    sel = ObjectSelection()
+    assert sel.min_pixels(1296, 968) == 40_000
+    assert sel.min_pixels(640, 480) == 9_795  # same fraction of the image
+    assert sel.min_frames_for(2000) == 20 and sel.min_frames_for(24) == 5 and sel.min_frames_for(1) == 1
+    assert [sel.num_views(n) for n in (8, 25, 100, 300, 1000)] == [8, 20, 20, 30, 40]
+
+
+def test_clean_mask_removes_slivers_keeps_blobs():
+    mask = np.zeros((20, 20), bool)
+    mask[2:10, 2:10] = True
+    mask[15, :] = True  # a one-pixel line, as instance masks leave at depth edges
+    cleaned = clean_mask(mask)
+    assert cleaned[2:10, 2:10].all() and not cleaned[15].any()
+
+
+def test_select_views_is_deterministic_and_spread():
+    poses = np.stack(ring_poses(120))
+    picked = select_views(poses, 20, seed=0)
+    assert picked == select_views(poses, 20, seed=0)
+    assert len(picked) == 20
+    angles = np.sort(np.arctan2(poses[picked, 1, 3], poses[picked, 0, 3]))
+    gaps = np.diff(np.concatenate([angles, angles[:1] + 2 * np.pi]))
+    assert gaps.max() < 2 * np.pi / 20 * 2.5  # no big hole in the ring
+    assert select_views(poses[:5], 20) == [0, 1, 2, 3, 4]
+
+
+def test_normalisation_ignores_flying_pixels():
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-1, 1, (20000, 3)) * [0.5, 0.2, 0.1] + [2.0, 1.0, 0.5]
+    noisy = np.concatenate([points, rng.uniform(-50, 50, (50, 3))])
+    center, scale = normalisation(noisy, 1.0)
+    np.testing.assert_allclose(center, [2.0, 1.0, 0.5], atol=0.02)
+    assert scale == pytest.approx(np.linalg.norm([0.5, 0.2, 0.1]), rel=0.05)
+
+
+def test_list_objects_labels_frames_and_occlusion(gt_scene_dir):
+    scene = open_scene(gt_scene_dir)
+    summaries = list_objects(scene)
+    assert [(s.id, s.label) for s in summaries] == [(1, "office chair"), (2, "coffee table")]
+    # occlusion computed independently on the depth grid from exact renders
+    for s, sphere in zip(summaries, SPHERES):
+        hidden = amodal = 0
+        for pose in ring_poses(24):
+            _, ids = render(DEPTH_K, pose)
+            _, alone = render(DEPTH_K, pose, [sphere])
+            a = alone > 0
+            amodal += a.sum()
+            hidden += (a & (ids != sphere.instance)).sum()
+        assert s.occlusion == pytest.approx(hidden / amodal, abs=0.02)
+    assert summaries[1].occlusion > 0.02  # object 2 is behind object 1 in part of the ring
+    assert summaries[0].frames == 24 and summaries[0].usable
+    assert 0 < summaries[1].frames < 24
+    views = load_object_views(scene, 1, ObjectSelection(min_views=24))
+    assert summaries[0].visible_px == int(views.visible_masks.sum())
+
+
+def test_occlusion_is_none_without_ground_truth(tmp_path):
+    scene = open_scene(write_export_scene(tmp_path / "s", n_frames=6))
+    assert all(s.occlusion is None for s in list_objects(scene))
+    assert amodal_masks(scene, 1, [0]) is None and complete_mesh_path(scene, 1) is None
+
+
+def test_groundtruth_paths_and_amodal_masks(gt_scene_dir, tmp_path):
+    scene = open_scene(gt_scene_dir)
+    masks = amodal_masks(scene, 2, [0, 12])
+    assert masks.shape == (2, DEPTH_K.height, DEPTH_K.width) and masks.dtype == bool
+    _, alone = render(DEPTH_K, scene.poses[12], [SPHERES[1]])
+    assert np.mean(masks[1] == (alone > 0)) > 0.97
+    assert visible_mesh_path(scene, 1) is None
+    (gt_scene_dir / "gt" / "complete").mkdir(exist_ok=True)
+    (gt_scene_dir / "gt" / "complete" / "1.ply").write_text("ply\n")
+    assert complete_mesh_path(scene, 1) == gt_scene_dir / "gt" / "complete" / "1.ply"
+
+
+def test_load_object_views(gt_scene_dir):
+    scene = open_scene(gt_scene_dir)
+    views = load_object_views(scene, 1)
+    n = len(views)
+    assert n == 20 and views.label == "office chair" and views.info["stage"] == "objects"
+    assert views.colors.shape == (n, DEPTH_K.height, DEPTH_K.width, 3) and views.colors.dtype == np.uint8
+    assert views.depths.dtype == np.float32 and views.intrinsics == DEPTH_K
+    assert views.updated_masks is not views.visible_masks
+    np.testing.assert_array_equal(views.updated_masks, views.visible_masks)
+    i = views.frame_ids.index(views.frame_ids[3])
+    np.testing.assert_allclose(views.poses[i], scene.poses[views.frame_ids[3]])
+    assert (views.depths[views.visible_masks] > 0).all()
+    # the sphere of radius 0.3 at the origin lands inside the unit sphere
+    np.testing.assert_allclose(views.center, [0, 0, 0], atol=0.06)
+    assert 0.3 < views.scale < 0.3 * np.sqrt(3) + 0.02
+    assert views.frame_ids == load_object_views(scene, 1).frame_ids  # deterministic
+
+
+def test_load_object_views_errors(gt_scene_dir):
+    scene = open_scene(gt_scene_dir)
+    with pytest.raises(ConfigError, match=r"no object 9 .*objects: 1, 2"):
+        load_object_views(scene, 9)
+    with pytest.raises(ConfigError, match="object 2 covers .* in only"):
+        load_object_views(scene, 2, ObjectSelection(small_scan_fraction=1.0))
+
+
+def test_cli_objects_json_and_table(gt_scene_dir, capsys):
+    assert main(["--progress", "quiet", "objects", str(gt_scene_dir), "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [r["id"] for r in rows] == [1, 2] and set(rows[0]) >= {"id", "label", "frames", "visible_px", "occlusion"}
+    assert main(["--progress", "quiet", "objects", str(gt_scene_dir)]) == 0
+    table = capsys.readouterr().out
+    assert "office chair" in table and "coffee table" in table
+    assert main(["--progress", "quiet", "objects", str(gt_scene_dir / "missing")]) == 2
