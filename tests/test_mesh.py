@@ -1,0 +1,137 @@
+"""mesh.py: marching cubes geometry, transforms, cleaning, unseen-face removal, export round trips."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial import cKDTree
+
+from o2recon_core.camera import Intrinsics, look_at
+from o2recon_core.errors import O2ReconError
+from o2recon_core.mesh import (color_vertices, export_mesh, grid_points, keep_largest_components, make_grid,
+                               marching_cubes_volume, remove_unseen_faces, sdf_to_mesh, to_world)
+
+
+def sphere_sdf(radius: float, center=(0.0, 0.0, 0.0)):
+    c = np.asarray(center)
+    return lambda p: np.linalg.norm(p - c, axis=1) - radius
+
+
+def test_grid_has_cubic_voxels_and_covers_the_box():
+    grid = make_grid([0, 0, 0], [1.0, 0.5, 0.25], 11)
+    assert grid.voxel_size == pytest.approx(0.1)
+    assert grid.shape == (11, 6, 4)
+    pts = grid_points([0, 0, 0], [1.0, 0.5, 0.25], 11)
+    assert pts.shape == (11 * 6 * 4, 3)
+    np.testing.assert_allclose(pts.min(0), [0, 0, 0])
+    assert np.all(pts.max(0) >= [1.0, 0.5, 0.25 - 1e-12])
+    np.testing.assert_allclose(grid.points(5, 7), pts[5:7])
+
+
+def test_sphere_sdf_mesh_lies_on_the_sphere_and_faces_outwards():
+    r, c = 0.3, np.array([0.1, -0.2, 0.05])
+    calls = []
+
+    def fn(p):
+        calls.append(len(p))
+        return sphere_sdf(r, c)(p)
+
+    mesh = sdf_to_mesh(fn, c - 0.5, c + 0.5, 41, chunk=10_000)
+    voxel = 1.0 / 40
+    radii = np.linalg.norm(mesh.vertices - c, axis=1)
+    assert np.abs(radii - r).max() < voxel / 2
+    assert max(calls) <= 10_000 and sum(calls) == 41 ** 3
+    assert mesh.volume == pytest.approx(4 / 3 * np.pi * r ** 3, rel=0.05)  # positive: outward normals
+
+
+def test_no_zero_crossing_is_a_clear_error():
+    with pytest.raises(O2ReconError, match="no crossing"):
+        sdf_to_mesh(sphere_sdf(0.1, (5, 5, 5)), [-1, -1, -1], [1, 1, 1], 9)
+
+
+def test_mask_drops_faces_touching_unobserved_samples():
+    grid = make_grid([-1, -1, -1], [1, 1, 1], 41)
+    vol = sphere_sdf(0.5)(grid.points()).reshape(grid.shape)
+    mask = np.ones(grid.shape, dtype=bool)
+    mask[:, :, :20] = False  # the lower half was never observed: keep only the upper cap
+    mesh = marching_cubes_volume(vol, grid.origin, grid.voxel_size, mask=mask)
+    assert mesh.vertices[:, 2].min() >= -1e-9
+    assert not mesh.is_watertight
+
+
+def test_to_world_scales_then_shifts():
+    mesh = trimesh.creation.box(extents=(2, 2, 2))
+    world = to_world(mesh, center=[1, 2, 3], scale=0.5)
+    np.testing.assert_allclose(world.bounds, [[0.5, 1.5, 2.5], [1.5, 2.5, 3.5]])
+    np.testing.assert_allclose(mesh.bounds, [[-1, -1, -1], [1, 1, 1]])  # input untouched
+
+
+def test_keep_largest_components_drops_fragments_and_keeps_colours():
+    big = trimesh.creation.icosphere(subdivisions=3)
+    small = trimesh.creation.icosphere(subdivisions=1, radius=0.1)
+    small.apply_translation([3, 0, 0])
+    both = trimesh.util.concatenate([big, small])
+    colours = np.zeros((len(both.vertices), 3))
+    colours[: len(big.vertices), 0] = 1.0
+    both = color_vertices(both, colours)
+    kept = keep_largest_components(both, min_fraction=0.5)
+    assert len(kept.faces) == len(big.faces)
+    assert np.all(kept.visual.vertex_colors[:, 0] == 255)
+    assert len(keep_largest_components(both, min_fraction=0.01).faces) == len(both.faces)
+
+
+K = Intrinsics(100.0, 100.0, 31.5, 23.5, 64, 48)
+
+
+def test_cube_seen_from_one_side_loses_its_far_faces():
+    cube = trimesh.creation.box(extents=(1, 1, 1)).subdivide().subdivide()
+    pose = look_at(np.array([0.0, -4.0, 0.0]), np.zeros(3))
+    kept = remove_unseen_faces(cube, pose[None], K, stride=1)
+    normals = kept.face_normals
+    assert len(kept.faces) > 0
+    assert np.all(normals[:, 1] < -0.99)  # only the face towards the camera (-y) survives
+    assert len(kept.faces) == np.sum(cube.face_normals[:, 1] < -0.99)
+    # two cameras on opposite sides see two faces; the sides are grazing and are not hit
+    back = look_at(np.array([0.0, 4.0, 0.0]), np.zeros(3))
+    kept2 = remove_unseen_faces(cube, np.stack([pose, back]), K, stride=2)
+    assert len(kept2.faces) == 2 * len(kept.faces)
+
+
+def test_small_faces_between_rays_are_kept_and_occluded_ones_go():
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=0.5)  # faces well under the ray spacing
+    pose = look_at(np.array([0.0, -3.0, 0.0]), np.zeros(3))
+    kept = remove_unseen_faces(sphere, pose[None], K, stride=2)
+    centres = kept.triangles_center
+    assert np.all(centres[:, 1] < 0.05)  # nothing of the far half
+    cap = sphere.triangles_center[sphere.triangles_center[:, 1] < -0.3]  # facing the camera, off the rim
+    dist, _ = cKDTree(centres).query(cap)
+    assert np.all(dist < 1e-9)
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".obj", ".glb"])
+def test_export_round_trip_keeps_geometry_and_colours(tmp_path, suffix):
+    mesh = trimesh.creation.icosphere(subdivisions=2)
+    rng = np.random.default_rng(0)
+    colours = rng.integers(0, 256, (len(mesh.vertices), 3), dtype=np.uint8)
+    path = export_mesh(color_vertices(mesh, colours), tmp_path / f"m{suffix}")
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"m{suffix}"]  # no temporaries left behind
+    loaded = trimesh.load(path, process=False, force="mesh")
+    assert len(loaded.faces) == len(mesh.faces)
+    order = np.lexsort(np.round(loaded.vertices, 5).T)
+    ref = np.lexsort(np.round(mesh.vertices, 5).T)
+    np.testing.assert_allclose(loaded.vertices[order], mesh.vertices[ref], atol=1e-5)
+    np.testing.assert_array_equal(loaded.visual.vertex_colors[order, :3], colours[ref])
+
+
+def test_export_rejects_unknown_suffix(tmp_path):
+    with pytest.raises(O2ReconError, match="unknown mesh format"):
+        export_mesh(trimesh.creation.box(), tmp_path / "m.stl")
+
+
+def test_color_vertices_checks_count_and_converts_floats():
+    mesh = trimesh.creation.box()
+    coloured = color_vertices(mesh, np.full((len(mesh.vertices), 3), 0.5))
+    assert np.all(coloured.visual.vertex_colors == [128, 128, 128, 255])
+    with pytest.raises(ValueError):
+        color_vertices(mesh, np.zeros((3, 3)))
