@@ -1,0 +1,67 @@
+"""`InpaintConfig`: every setting of the in-painting stage, with the paper's and release's defaults."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+from o2recon_core.errors import ConfigError
+
+Backend = Literal["classical", "diffusers"]
+
+
+@dataclass
+class InpaintConfig:
+    """Settings of `run_inpaint_stage`.
+
+    Ablations of the paper's Table 3: `project_masks=False` is 'v1' (no in-painting: updated
+    masks = visible masks); `project_masks=True, inpaint_color=False` is 'v2' (updated masks =
+    visible masks OR cleaned projected masks, colours unchanged); both True is the full stage.
+
+    Kernel sizes are the release's, for a 640 px wide depth grid; `kernel_reference_width` scales
+    them to the views' grid (None: use them as given).
+    """
+
+    backend: Backend = "classical"
+    model_path: Path | None = None  # diffusers: a StableDiffusionInpaintPipeline folder
+    seed: int = 0
+    device: str | None = None  # diffusers: 'cuda', 'cpu', ...; None picks CUDA when available
+    sketch_views: int = 2  # K frames sketched by --simulate-sketch
+    depth_samples: int = 8  # repeat-and-select: depth in-paintings per sketched frame
+    project_masks: bool = True
+    inpaint_color: bool = True
+    free_space_check: bool = True
+    free_space_margin_m: float = 0.05  # plus 3 sigma of the depth sensor's noise at that depth
+    depth_fill_dilations: tuple[int, ...] = (3, 3)
+    majority_min_count: int = 5  # of 9 in a 3x3 window
+    clean_dilations: tuple[int, ...] = (5, 5, 3)  # before subtracting the visible mask
+    context_dilations: tuple[int, ...] = (5, 5, 3)  # after subtracting it
+    kernel_reference_width: int | None = 640
+    max_splat: int = 7  # largest splat footprint (px) when the target camera is closer
+    dark_threshold: int = 10  # in-painted pixels darker than this (grey) leave the mask
+    # diffusers backend
+    diffusion_size: int = 512
+    diffusion_steps: int = 50
+    guidance_scale: float = 7.5
+    crop_enlarge: float = 1.2
+
+    def validate(self) -> None:
+        """Raise ConfigError for settings that cannot work, before any work starts."""
+        if self.backend not in ("classical", "diffusers"):
+            raise ConfigError(f"unknown in-painting backend {self.backend!r} (classical or diffusers)")
+        if self.backend == "diffusers" and self.model_path is None:
+            raise ConfigError("the diffusers backend needs --model PATH (a Stable Diffusion in-painting folder)")
+        if self.depth_samples < 1:
+            raise ConfigError(f"depth_samples must be at least 1, not {self.depth_samples}")
+        if self.sketch_views < 1:
+            raise ConfigError(f"sketch views must be at least 1, not {self.sketch_views}")
+        if not 0 <= self.dark_threshold <= 255:
+            raise ConfigError(f"dark_threshold must be in 0..255, not {self.dark_threshold}")
+        if self.diffusion_size % 8:
+            raise ConfigError(f"diffusion_size must be a multiple of 8, not {self.diffusion_size}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["model_path"] = None if self.model_path is None else str(self.model_path)
+        return d

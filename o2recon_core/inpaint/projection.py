@@ -1,0 +1,112 @@
+"""Mask projection from the sketched frames into every other frame, with depth tests.
+
+Each sketched frame's (sketch OR visible) pixels are back-projected with the in-painted depth
+and splatted into the other frames (all camera maths through `camera.py`). Unlike the release:
+- points behind a target camera (z <= 0) are dropped;
+- free-space check: the target's own sensor depth d says its ray is empty up to d, so a point
+  that lands at z < d - tol sits in observed free space and cannot be part of the object; it is
+  dropped. Points behind the observed surface (z > d) are hidden in that frame, which is exactly
+  what in-painting must recover: they stay. tol = margin + 3 sigma of a Kinect-like sensor;
+- each point covers the footprint its source pixel has in the target (up to `max_splat` px), so
+  a closer target camera gets no holes;
+- after the release's clean-up (majority, dilate, subtract visible, dilate), the dilated pixels
+  inherit the nearest projected depth and pass the free-space check again, so dilation cannot
+  spill onto background that the target camera sees behind the object.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from o2recon_core import camera
+from o2recon_core.camera import Intrinsics
+from o2recon_core.inpaint.morphology import dilate, majority, min_filter
+
+NO_DEPTH = np.float32(1e6)  # 'nothing projected here' in a z-buffer
+
+
+def sensor_tolerance(d: np.ndarray, margin: float) -> np.ndarray:
+    """Depth tolerance at sensor depth d: margin plus 3 sigma of structured-light noise."""
+    sigma = 0.0012 + 0.0019 * (np.asarray(d, dtype=np.float64) - 0.4) ** 2
+    return margin + 3.0 * sigma
+
+
+def in_free_space(z: np.ndarray, sensor_depth: np.ndarray, margin: float) -> np.ndarray:
+    """True where a point at depth z lies clearly in front of the measured surface (d > 0)."""
+    d = np.asarray(sensor_depth, dtype=np.float64)
+    return (d > 0) & (np.asarray(z, dtype=np.float64) < d - sensor_tolerance(d, margin))
+
+
+@dataclass
+class Splat:
+    hit: np.ndarray  # (H, W) bool: pixels some kept point covers
+    zbuf: np.ndarray  # (H, W) float32: nearest kept depth, NO_DEPTH elsewhere
+    behind: int  # points dropped for z <= 0
+    outside: int  # points that land outside the image
+    free_space: int  # footprint pixels dropped by the free-space check
+
+
+def splat_points(points: np.ndarray, pixel_size_m: np.ndarray, K: Intrinsics, pose: np.ndarray,
+                 sensor_depth: np.ndarray | None, margin: float = 0.05, max_splat: int = 7) -> Splat:
+    """Splat world points into a camera; `pixel_size_m` is each point's source-pixel size in metres.
+
+    `sensor_depth=None` disables the free-space check (the release's behaviour, for comparison).
+    """
+    H, W = K.height, K.width
+    hit = np.zeros(H * W, bool)
+    zbuf = np.full(H * W, NO_DEPTH, np.float32)
+    uv, z = camera.project(points, K, pose)
+    front = np.isfinite(z) & (z > 1e-6)
+    behind = int(np.count_nonzero(~front))
+    uv, z, size_m = uv[front], z[front], np.asarray(pixel_size_m, dtype=np.float64)[front]
+    ui, vi = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
+    side = np.clip(np.ceil(size_m * K.fx / z - 1e-6), 1, max(1, max_splat)).astype(np.int64)
+    margin_px = (side - 1) // 2 + 1
+    inside = (ui >= -margin_px) & (ui < W + margin_px) & (vi >= -margin_px) & (vi < H + margin_px)
+    outside = int(np.count_nonzero(~inside))
+    ui, vi, z, side = ui[inside], vi[inside], z[inside], side[inside]
+    dropped = 0
+    for s in np.unique(side):
+        sel = side == s
+        us, vs, zs = ui[sel], vi[sel], z[sel].astype(np.float32)
+        for dy in range(-((s - 1) // 2), s // 2 + 1):
+            for dx in range(-((s - 1) // 2), s // 2 + 1):
+                u, v = us + dx, vs + dy
+                ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+                u, v, zz = u[ok], v[ok], zs[ok]
+                if sensor_depth is not None:
+                    free = in_free_space(zz, sensor_depth[v, u], margin)
+                    dropped += int(np.count_nonzero(free))
+                    u, v, zz = u[~free], v[~free], zz[~free]
+                idx = v * W + u
+                hit[idx] = True
+                np.minimum.at(zbuf, idx, zz)
+    return Splat(hit.reshape(H, W), zbuf.reshape(H, W), behind, outside, dropped)
+
+
+def source_points(depth: np.ndarray, region: np.ndarray, K: Intrinsics, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World points of `region`'s pixels with depth, and each pixel's size on the surface (m)."""
+    points, pix = camera.backproject_depth(depth, K, pose, mask=region)
+    z = depth[pix[:, 0], pix[:, 1]].astype(np.float64)
+    return points, z / K.fx
+
+
+def clean_projected(hit: np.ndarray, zbuf: np.ndarray, visible: np.ndarray, sensor_depth: np.ndarray | None,
+                    min_count: int, clean_sizes: tuple[int, ...], context_sizes: tuple[int, ...],
+                    margin: float = 0.05) -> np.ndarray:
+    """The release's clean-up (majority, dilate, minus visible, dilate) plus the depth trim.
+
+    With `sensor_depth` given, every pixel the clean-up added takes the nearest projected depth
+    (a min-filter over the same windows) and leaves the mask if that depth lies in observed free
+    space; None skips the trim.
+    """
+    mask = majority(hit, min_count)
+    mask = dilate(mask, clean_sizes)
+    mask &= ~visible
+    mask = dilate(mask, context_sizes)
+    if sensor_depth is not None:
+        zprop = min_filter(zbuf, (3,) + tuple(clean_sizes) + tuple(context_sizes))
+        mask &= ~((zprop < NO_DEPTH) & in_free_space(zprop, sensor_depth, margin))
+    return mask

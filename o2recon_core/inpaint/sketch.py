@@ -1,0 +1,145 @@
+"""User sketches: reading them from PNG files, and simulating them from amodal ground truth.
+
+File format: one PNG per sketched frame, named `<frame id>.png`, on the depth grid (the views'
+size) or at colour resolution. A pixel is sketched when any colour channel is non-zero and, for
+images with an alpha channel, it is not fully transparent: white strokes on black, or any colour
+on a transparent layer, both work.
+
+Simulated sketches (for benchmarks and tests) model a person with a brush: they pick the frames
+where most of the object is hidden and paint the hidden part loosely (see `sketch_from_amodal`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+from PIL import Image, UnidentifiedImageError
+
+from o2recon_core.camera import Intrinsics, resample_to_camera
+from o2recon_core.errors import O2ReconError
+from o2recon_core.views import ObjectViews
+
+
+def _read_sketch_png(path: Path) -> np.ndarray:
+    try:
+        with Image.open(path) as im:
+            im.load()
+            arr = np.asarray(im.convert("RGBA") if im.mode in ("P", "PA", "LA", "RGBA") else im.convert("RGB"))
+    except (OSError, UnidentifiedImageError) as exc:
+        raise O2ReconError(f"{path}: unreadable sketch image ({exc})") from exc
+    painted = arr[..., :3].max(axis=2) > 0
+    if arr.shape[2] == 4:
+        painted &= arr[..., 3] > 0
+    return painted
+
+
+def load_sketches(folder: str | Path, frame_ids: list[int], grid: Intrinsics,
+                  color_intrinsics: Intrinsics | None = None) -> dict[int, np.ndarray]:
+    """Sketch masks by frame id from `folder/<frame>.png` (bool, on the depth grid `grid`).
+
+    Colour-resolution sketches are resampled through the intrinsics when `color_intrinsics` is
+    given. A PNG named after a frame the object does not use, a wrong size, or no sketch at all
+    is an error naming the file: a silently ignored sketch would be worse.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise O2ReconError(f"{folder}: sketch folder does not exist")
+    wanted = {int(f) for f in frame_ids}
+    sketches: dict[int, np.ndarray] = {}
+    for path in sorted(folder.glob("*.png")):
+        if not path.stem.isdigit():
+            raise O2ReconError(f"{path}: sketch files are named by frame id, e.g. 120.png")
+        frame = int(path.stem)
+        if frame not in wanted:
+            raise O2ReconError(f"{path}: frame {frame} is not one of this object's views "
+                               f"({', '.join(map(str, sorted(wanted)))})")
+        mask = _read_sketch_png(path)
+        if mask.shape == (grid.height, grid.width):
+            pass
+        elif color_intrinsics is not None and mask.shape == (color_intrinsics.height, color_intrinsics.width):
+            mask = resample_to_camera(mask.astype(np.uint8), color_intrinsics, grid, nearest=True) > 0
+        else:
+            sizes = f"{grid.width}x{grid.height}"
+            if color_intrinsics is not None:
+                sizes += f" or {color_intrinsics.width}x{color_intrinsics.height}"
+            raise O2ReconError(f"{path}: sketch is {mask.shape[1]}x{mask.shape[0]}, expected {sizes}")
+        if not mask.any():
+            raise O2ReconError(f"{path}: the sketch is empty (paint the hidden part in any non-black colour)")
+        sketches[frame] = mask
+    if not sketches:
+        raise O2ReconError(f"{folder}: no sketch PNGs (<frame id>.png) found")
+    return sketches
+
+
+def hidden_masks(visible: np.ndarray, amodal: np.ndarray) -> np.ndarray:
+    """Per frame: the amodal mask's pixels the visible mask lacks."""
+    return amodal.astype(bool) & ~visible.astype(bool)
+
+
+def pick_sketch_frames(views: ObjectViews, amodal: np.ndarray, k: int,
+                       min_angle_deg: float = 15.0, min_hidden_fraction: float = 0.02) -> list[int]:
+    """Indices of up to k frames with the most hidden pixels, preferring different viewpoints.
+
+    A frame whose viewing direction is within `min_angle_deg` of a chosen one is passed over while
+    other candidates remain (a person picks views that show the hole from different sides).
+    Frames hiding less than `min_hidden_fraction` of the amodal mask are never picked.
+    """
+    hidden = hidden_masks(views.visible_masks, amodal).reshape(len(views), -1).sum(axis=1)
+    area = amodal.reshape(len(views), -1).sum(axis=1)
+    candidates = [i for i in np.argsort(-hidden, kind="stable")
+                  if hidden[i] > 0 and hidden[i] >= min_hidden_fraction * max(area[i], 1)]
+    forward = views.poses[:, :3, 2]
+    chosen: list[int] = []
+    passed: list[int] = []
+    cos_min = np.cos(np.radians(min_angle_deg))
+    for i in candidates:
+        if len(chosen) == k:
+            break
+        if any(forward[i] @ forward[j] > cos_min for j in chosen):
+            passed.append(int(i))
+        else:
+            chosen.append(int(i))
+    chosen += passed[: k - len(chosen)]
+    return chosen
+
+
+def _ellipse(mask: np.ndarray, center: tuple[int, int], axes: tuple[int, int], angle: float, value: int) -> None:
+    cv2.ellipse(mask, center, axes, angle, 0, 360, value, thickness=-1)
+
+
+def sketch_from_amodal(visible: np.ndarray, amodal: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A loose, imprecise human sketch of the hidden part.
+
+    Model: the hidden region (amodal minus visible) grown by a random 0.5-2 % of the image
+    width (people paint over the edges), with brush dabs (ellipses 1-3 % of the width) added at
+    random points of its outline (a wobbly boundary that spills onto occluder and background) and
+    a few smaller dabs removed near the outline (small misses).
+    """
+    H, W = visible.shape
+    hidden = hidden_masks(visible, amodal)
+    if not hidden.any():
+        return hidden
+    grow = max(1, int(round(rng.uniform(0.005, 0.02) * W)))
+    sketch = cv2.dilate(hidden.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1,) * 2))
+    contours, _ = cv2.findContours(sketch, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    outline = np.concatenate([c.reshape(-1, 2) for c in contours], axis=0)
+    n_add = int(rng.integers(4, 10))
+    n_miss = int(rng.integers(1, 4))
+    for value, count, scale in ((1, n_add, 1.0), (0, n_miss, 0.6)):
+        for _ in range(count):
+            x, y = outline[rng.integers(len(outline))]
+            axes = tuple(max(1, int(round(a))) for a in rng.uniform(0.01, 0.03, 2) * W * scale)
+            _ellipse(sketch, (int(x), int(y)), axes, float(rng.uniform(0, 180)), value)
+    return sketch.astype(bool)
+
+
+def simulate_sketches(views: ObjectViews, amodal: np.ndarray, k: int, seed: int) -> dict[int, np.ndarray]:
+    """Simulated sketches by frame id for the k frames where the object is most hidden."""
+    amodal = np.asarray(amodal, dtype=bool)
+    if amodal.shape != views.visible_masks.shape:
+        raise ValueError(f"amodal masks of shape {amodal.shape} do not match the views {views.visible_masks.shape}")
+    rng = np.random.default_rng(seed)
+    return {views.frame_ids[i]: sketch_from_amodal(views.visible_masks[i], amodal[i], rng)
+            for i in pick_sketch_frames(views, amodal, k)}

@@ -1,0 +1,243 @@
+"""The in-painting stage for one object: sketches -> depth -> projected masks -> colour -> masks.
+
+`run_inpaint_stage` takes the object's `ObjectViews` and the sketches (by frame id), returns a
+copy with in-painted colours and updated masks, saves it into the work folder and writes
+`work/inpaint/`: the sketches, in-painted depths (uint16 mm), in-painting masks (sketch or
+projected), in-painted colour images and updated masks (one PNG per frame, named by frame id),
+`report.json` and `contact_sheet.png`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+
+from o2recon_core.fileio import write_image, write_json
+from o2recon_core.inpaint.backends import Inpainter, make_inpainter
+from o2recon_core.inpaint.config import InpaintConfig
+from o2recon_core.inpaint.contact_sheet import (AMODAL_COLOR, PROJECTED_COLOR, SKETCH_COLOR, VISIBLE_COLOR,
+                                                FrameTiles, outline, render_contact_sheet, tint)
+from o2recon_core.inpaint.depth import inpaint_depth
+from o2recon_core.inpaint.morphology import mask_iou, scaled_kernel
+from o2recon_core.inpaint.projection import (NO_DEPTH, clean_projected, in_free_space, source_points,
+                                             splat_points)
+from o2recon_core.inpaint.prompts import color_prompt, depth_prompt
+from o2recon_core.progress import QUIET, Reporter
+from o2recon_core.views import ObjectViews
+
+STAGE = "inpaint"
+SUBFOLDERS = ("sketches", "depth", "masks", "inpainted", "updated")
+
+
+def variant_name(config: InpaintConfig) -> str:
+    """The paper's ablation rows: v1 no in-painting, v2 projected masks, v3 + colour in-painting."""
+    if not config.project_masks:
+        return "v1"
+    return "v3" if config.inpaint_color else "v2"
+
+
+def _sizes(sizes: tuple[int, ...], width: int, reference: int | None) -> tuple[int, ...]:
+    return tuple(scaled_kernel(s, width, reference) for s in sizes)
+
+
+def _check_sketches(views: ObjectViews, sketches: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+    shape = views.visible_masks.shape[1:]
+    out = {}
+    for frame, mask in sketches.items():
+        if int(frame) not in views.frame_ids:
+            raise ValueError(f"sketch for frame {frame}, which is not one of the object's views")
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != shape:
+            raise ValueError(f"sketch for frame {frame} has shape {mask.shape}, the views {shape}")
+        out[int(frame)] = mask
+    return out
+
+
+class _Timer:
+    """Wall time per named step, for the report."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self._start = time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.seconds[name] = round(self.seconds.get(name, 0.0) + now - self._start, 4)
+        self._start = now
+
+
+def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend: Inpainter,
+                   config: InpaintConfig, reporter: Reporter, timer: _Timer) -> tuple[np.ndarray, dict]:
+    """Per frame the region to in-paint: the (depth-checked) sketch, or the cleaned projected mask."""
+    K, W = views.intrinsics, views.intrinsics.width
+    ref = config.kernel_reference_width
+    margin = config.free_space_margin_m
+    index = {f: i for i, f in enumerate(views.frame_ids)}
+    masks = np.zeros_like(views.visible_masks)
+    details: dict = {"depth": {}, "projection": {}}
+    sources = []
+    prompt = depth_prompt(views.label)
+    for n, (frame, sketch) in enumerate(sorted(sketches.items())):
+        i = index[frame]
+        result = inpaint_depth(views.depths[i], views.visible_masks[i], sketch, backend, prompt,
+                               config.depth_samples, config.seed + 1000 * n,
+                               _sizes(config.depth_fill_dilations, W, ref))
+        own = sketch.copy()
+        if config.free_space_check:  # sketched pixels whose own sensor sees background behind them
+            own &= ~((result.depth > 0) & in_free_space(result.depth, views.depths[i], margin))
+        masks[i] = own
+        points, size_m = source_points(result.depth, own | views.visible_masks[i], K, views.poses[i])
+        sources.append((points, size_m))
+        details["depth"][frame] = {"depth": result.depth, "valid_counts": result.valid_counts,
+                                   "chosen": result.chosen, "sketch_kept": int(own.sum()),
+                                   "sketch_pixels": int(sketch.sum())}
+        reporter.progress(STAGE, n + 1, len(sketches), message=f"depth in-painting, frame {frame}")
+    timer.lap("depth_inpainting")
+    clean = _sizes(config.clean_dilations, W, ref)
+    context = _sizes(config.context_dilations, W, ref)
+    targets = [i for i, f in enumerate(views.frame_ids) if f not in sketches]
+    for step, i in enumerate(targets):
+        hit = np.zeros(views.visible_masks.shape[1:], bool)
+        zbuf = np.full(hit.shape, NO_DEPTH, np.float32)
+        sensor = views.depths[i] if config.free_space_check else None
+        stats = {"behind": 0, "free_space": 0}
+        for points, size_m in sources:
+            splat = splat_points(points, size_m, K, views.poses[i], sensor, margin, config.max_splat)
+            hit |= splat.hit
+            zbuf = np.minimum(zbuf, splat.zbuf)
+            stats["behind"] += splat.behind
+            stats["free_space"] += splat.free_space
+        masks[i] = clean_projected(hit, zbuf, views.visible_masks[i], sensor, config.majority_min_count,
+                                   clean, context, margin)
+        details["projection"][views.frame_ids[i]] = stats
+        reporter.progress(STAGE, step + 1, len(targets), message="mask projection")
+    timer.lap("mask_projection")
+    return masks, details
+
+
+def _inpaint_colors(views: ObjectViews, masks: np.ndarray, backend: Inpainter, config: InpaintConfig,
+                    reporter: Reporter) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """In-painted colour images and the kept in-painted pixels (not dark, outside the visible mask)."""
+    prompt = color_prompt(views.label)
+    images = views.colors.copy()
+    kept = np.zeros_like(masks)
+    frames = [i for i in range(len(views)) if masks[i].any()]
+    for step, i in enumerate(frames):
+        visible = views.visible_masks[i]
+        masked = np.where(visible[..., None], views.colors[i], 0).astype(np.uint8)
+        painted = backend.inpaint(masked, masks[i], prompt, config.seed + i)
+        grey = painted.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
+        kept[i] = masks[i] & ~visible & (grey >= config.dark_threshold)
+        images[i][kept[i]] = painted[kept[i]]  # real observations are never overwritten
+        reporter.progress(STAGE, step + 1, len(frames), message="colour in-painting")
+    return images, kept, frames
+
+
+def _frame_tiles(views: ObjectViews, i: int, sketched: bool, mask: np.ndarray, colors: np.ndarray,
+                 updated: np.ndarray, amodal: np.ndarray | None, ious: dict | None) -> FrameTiles:
+    original = views.colors[i]
+    overlay = outline(tint(original, mask, SKETCH_COLOR if sketched else PROJECTED_COLOR),
+                      views.visible_masks[i], VISIBLE_COLOR)
+    mask_img = np.repeat((updated[i].astype(np.uint8) * 255)[..., None], 3, axis=2)
+    if amodal is not None:
+        mask_img = outline(mask_img, amodal[i], AMODAL_COLOR)
+    title = f"frame {views.frame_ids[i]}" + (" (sketched)" if sketched else "")
+    if ious is not None:
+        title += f"  IoU {ious['visible']:.2f} -> {ious['updated']:.2f}"
+    return FrameTiles(title, [("original", original), ("sketch" if sketched else "projected mask", overlay),
+                              ("in-painted", colors[i]), ("updated mask", mask_img)])
+
+
+def _clear_outputs(out: Path) -> None:
+    """Remove a previous run's per-frame PNGs so the folder shows only this run."""
+    for sub in SUBFOLDERS:
+        for png in (out / sub).glob("*.png"):
+            png.unlink()
+
+
+def run_inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work: Path, config: InpaintConfig,
+                      reporter: Reporter = QUIET, amodal: np.ndarray | None = None) -> ObjectViews:
+    """In-paint one object's views; see the module docstring for what is written under `work`."""
+    config.validate()
+    work = Path(work)
+    out = work / "inpaint"
+    sketches = _check_sketches(views, sketches)
+    if amodal is not None:
+        amodal = np.asarray(amodal, dtype=bool)
+        if amodal.shape != views.visible_masks.shape:
+            raise ValueError(f"amodal masks {amodal.shape} do not match the views {views.visible_masks.shape}")
+    timer = _Timer()
+    variant = variant_name(config)
+    masks = np.zeros_like(views.visible_masks)
+    colors, kept = views.colors, np.zeros_like(masks)
+    details: dict = {"depth": {}, "projection": {}}
+    backend_name = "none"
+    if config.project_masks and sketches:
+        backend = make_inpainter(config)
+        backend_name = backend.name
+        timer.lap("load_backend")
+        reporter.log(f"in-painting {views.label!r} (object {views.object_id}) with the {backend.name} backend, "
+                     f"{len(sketches)} sketched frame(s), variant {variant}")
+        masks, details = _inpaint_masks(views, sketches, backend, config, reporter, timer)
+        if config.inpaint_color:
+            colors, kept, _ = _inpaint_colors(views, masks, backend, config, reporter)
+            timer.lap("color_inpainting")
+            updated = views.visible_masks | kept
+        else:
+            updated = views.visible_masks | masks
+    else:
+        reporter.log(f"variant {variant}: no in-painting" if sketches else "no sketches: masks stay as seen")
+        updated = views.visible_masks.copy()
+
+    frame_ious: dict[int, dict] = {}
+    if amodal is not None:
+        for i, f in enumerate(views.frame_ids):
+            frame_ious[f] = {"visible": mask_iou(views.visible_masks[i], amodal[i]),
+                             "updated": mask_iou(updated[i], amodal[i]), "sketched": f in sketches}
+    unsketched = [v for v in frame_ious.values() if not v["sketched"]]
+    summary = None
+    if unsketched:
+        summary = {key: float(np.mean([v[key] for v in unsketched])) for key in ("visible", "updated")}
+
+    _clear_outputs(out)
+    for i, f in enumerate(views.frame_ids):
+        if f in sketches:
+            write_image(out / "sketches" / f"{f}.png", sketches[f])
+            if f in details["depth"]:
+                mm = np.clip(np.round(details["depth"][f]["depth"] * 1000.0), 0, 65535).astype(np.uint16)
+                write_image(out / "depth" / f"{f}.png", mm)
+        if masks[i].any():
+            write_image(out / "masks" / f"{f}.png", masks[i])
+        if kept[i].any():
+            write_image(out / "inpainted" / f"{f}.png", colors[i])
+        write_image(out / "updated" / f"{f}.png", updated[i])
+    sheet = render_contact_sheet([
+        _frame_tiles(views, i, f in sketches, masks[i], colors, updated, amodal, frame_ious.get(f))
+        for i, f in enumerate(views.frame_ids)])
+    write_image(out / "contact_sheet.png", sheet)
+    timer.lap("write_outputs")
+
+    info = {**views.info, "stage": STAGE,
+            "inpaint": {"variant": variant, "backend": backend_name, "sketched_frames": sorted(sketches),
+                        "settings": config.to_dict()}}
+    result = dataclasses.replace(views, colors=colors, updated_masks=updated, info=info)
+    result.save(work)
+    timer.lap("save_views")
+    report = {
+        "object_id": views.object_id, "label": views.label, "variant": variant, "backend": backend_name,
+        "sketched_frames": sorted(sketches), "timings_s": timer.seconds,
+        "total_s": round(sum(timer.seconds.values()), 3),
+        "depth_inpainting": {f: {k: v for k, v in d.items() if k != "depth"} for f, d in details["depth"].items()},
+        "projection": details["projection"],
+        "pixels": {"visible": int(views.visible_masks.sum()), "updated": int(updated.sum())},
+        "iou": {"frames": frame_ious, "mean_unsketched": summary},
+        "settings": config.to_dict(),
+    }
+    write_json(out / "report.json", report)
+    reporter.result(stage=STAGE, work=str(work), report=str(out / "report.json"),
+                    contact_sheet=str(out / "contact_sheet.png"), variant=variant, backend=backend_name,
+                    mean_iou_unsketched=summary)
+    return result
