@@ -1,0 +1,87 @@
+"""Ground truth that needs the whole sequence: which surface the depth camera saw, how hidden objects are.
+
+- Visible surface: the complete mesh is subdivided to `face_size`; a face counts as seen when its
+  centroid, in some valid-pose frame, lies inside the depth image, within the sensor's range,
+  on a side facing the camera, and nothing hides it (exact ray test against the primitives).
+  `gt/visible/<id>.ply` is the mesh of the seen faces.
+- Occlusion: per object, 1 - (instance pixels) / (amodal pixels) summed over valid frames, on
+  the instance-image grid. Frame-border truncation is not counted (the amodal mask is clipped
+  to the image too).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import trimesh
+
+from o2recon_core.camera import Intrinsics, project
+from o2recon_core.synth.render import Renderer
+
+
+@dataclass
+class _Surface:
+    mesh: trimesh.Trimesh
+    centroids: np.ndarray
+    normals: np.ndarray
+    seen: np.ndarray
+
+
+class VisibleSurface:
+    """Accumulates, frame by frame, which faces of each object's complete surface were observed."""
+
+    def __init__(self, complete: dict[int, trimesh.Trimesh], face_size: float) -> None:
+        self.surfaces: dict[int, _Surface] = {}
+        for obj_id, mesh in complete.items():
+            v, f = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=face_size, max_iter=12)
+            fine = trimesh.Trimesh(v, f, process=False)
+            self.surfaces[obj_id] = _Surface(fine, fine.triangles_center, fine.face_normals,
+                                             np.zeros(len(fine.faces), bool))
+
+    def observe(self, renderer: Renderer, K: Intrinsics, pose: np.ndarray, depth_range: tuple[float, float]) -> None:
+        ids = list(self.surfaces)
+        pts = np.concatenate([self.surfaces[i].centroids for i in ids])
+        nrm = np.concatenate([self.surfaces[i].normals for i in ids])
+        uv, z = project(pts, K, pose)
+        facing = np.sum(nrm * (pose[:3, 3] - pts), axis=1) > 0
+        inside = (uv[:, 0] > -0.5) & (uv[:, 0] < K.width - 0.5) & (uv[:, 1] > -0.5) & (uv[:, 1] < K.height - 0.5)
+        cand = np.nonzero(facing & inside & (z >= depth_range[0]) & (z <= depth_range[1]))[0]
+        seen = np.zeros(len(pts), bool)
+        seen[cand] = renderer.unoccluded(K, pose, pts[cand])
+        start = 0
+        for i in ids:
+            s = self.surfaces[i]
+            s.seen |= seen[start:start + len(s.seen)]
+            start += len(s.seen)
+
+    def visible_mesh(self, obj_id: int) -> trimesh.Trimesh:
+        s = self.surfaces[obj_id]
+        return s.mesh.submesh([np.nonzero(s.seen)[0]], append=True) if s.seen.any() else trimesh.Trimesh()
+
+    def seen_fraction(self, obj_id: int) -> float:
+        """Share of the complete surface area that was observed."""
+        s = self.surfaces[obj_id]
+        area = s.mesh.area_faces
+        return float(area[s.seen].sum() / area.sum())
+
+
+@dataclass
+class Occlusion:
+    """Visible vs amodal pixel counts per object over the valid frames."""
+
+    visible_px: dict[int, int] = field(default_factory=dict)
+    amodal_px: dict[int, int] = field(default_factory=dict)
+    frames: dict[int, int] = field(default_factory=dict)  # frames where the object is visible at all
+
+    def observe(self, instance: np.ndarray, amodal: dict[int, np.ndarray]) -> None:
+        for obj_id, mask in amodal.items():
+            vis = int(np.count_nonzero(instance == obj_id))
+            self.visible_px[obj_id] = self.visible_px.get(obj_id, 0) + vis
+            self.amodal_px[obj_id] = self.amodal_px.get(obj_id, 0) + int(np.count_nonzero(mask))
+            self.frames[obj_id] = self.frames.get(obj_id, 0) + int(vis > 0)
+
+    def ratio(self, obj_id: int) -> float:
+        """Fraction of the object's in-image silhouette that other things hide (0 = never hidden)."""
+        amodal = self.amodal_px.get(obj_id, 0)
+        return 0.0 if amodal == 0 else 1.0 - self.visible_px[obj_id] / amodal

@@ -1,0 +1,317 @@
+"""Analytic primitives (z-rotated boxes, vertical cylinders) and procedural furniture built from them.
+
+Each primitive answers what the ray caster needs (ray hits, normals, texture coordinates, a
+screen-space bound) and what the ground truth needs (a closed triangle mesh). Furniture is
+built in an object frame (origin on the floor at the footprint centre, front facing -y) and
+placed with `place`; the object's complete surface is the union of its parts' meshes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Callable
+
+import numpy as np
+import trimesh
+
+from o2recon_core.synth.texture import Material
+
+_EPS = 1e-6
+CYLINDER_SECTIONS = 96  # facets of a cylinder's mesh: chord error r * (1 - cos(pi / 96)) < 0.1 mm at r = 0.25 m
+
+
+def _rot_z(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class Box:
+    """A box with half extents `half`, centred at `center`, rotated by `yaw` about world z."""
+
+    center: np.ndarray
+    half: np.ndarray
+    yaw: float
+    material: Material
+
+    def placed(self, offset: np.ndarray, yaw: float) -> "Box":
+        return replace(self, center=_rot_z(yaw) @ self.center + offset, yaw=self.yaw + yaw)
+
+    def _local(self, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        R = _rot_z(self.yaw)
+        return R.T @ (origin - self.center), dirs @ R  # dirs @ R == (R.T @ d.T).T
+
+    def intersect(self, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        """Distance along each unit ray to the first hit in front of `origin`, inf where none."""
+        o, d = self._local(origin, dirs)
+        d = np.where(np.abs(d) < 1e-12, 1e-12, d)
+        inv = 1.0 / d
+        t1 = (-self.half - o) * inv
+        t2 = (self.half - o) * inv
+        t_near = np.minimum(t1, t2).max(axis=1)
+        t_far = np.maximum(t1, t2).min(axis=1)
+        hit = (t_far >= t_near) & (t_near > _EPS)
+        return np.where(hit, t_near, np.inf)
+
+    def local_coords(self, points: np.ndarray) -> np.ndarray:
+        """Box-frame coordinates from the min corner (metres): the texture space."""
+        return (points - self.center) @ _rot_z(self.yaw) + self.half
+
+    def normals(self, points: np.ndarray) -> np.ndarray:
+        local = (points - self.center) @ _rot_z(self.yaw)
+        rel = np.abs(local) / self.half
+        axis = rel.argmax(axis=1)
+        n_local = np.zeros_like(points)
+        n_local[np.arange(len(points)), axis] = np.sign(local[np.arange(len(points)), axis])
+        return n_local @ _rot_z(self.yaw).T
+
+    def corners(self) -> np.ndarray:
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+        return (signs * self.half) @ _rot_z(self.yaw).T + self.center
+
+    def mesh(self) -> trimesh.Trimesh:
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = _rot_z(self.yaw), self.center
+        return trimesh.creation.box(extents=2.0 * self.half, transform=T)
+
+
+@dataclass(frozen=True)
+class Cylinder:
+    """A vertical cylinder: axis through (x, y) = center[:2], radius, from z0 to z1."""
+
+    center: np.ndarray  # (x, y, ignored z)
+    radius: float
+    z0: float
+    z1: float
+    material: Material
+
+    def placed(self, offset: np.ndarray, yaw: float) -> "Cylinder":
+        c = _rot_z(yaw) @ self.center + offset
+        return replace(self, center=np.array([c[0], c[1], 0.0]))
+
+    def intersect(self, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        ox, oy, oz = origin[0] - self.center[0], origin[1] - self.center[1], origin[2]
+        dx, dy, dz = dirs[:, 0], dirs[:, 1], dirs[:, 2]
+        a = dx * dx + dy * dy
+        b = 2.0 * (ox * dx + oy * dy)
+        c = ox * ox + oy * oy - self.radius ** 2
+        disc = b * b - 4.0 * a * c
+        with np.errstate(invalid="ignore", divide="ignore"):
+            sq = np.sqrt(np.maximum(disc, 0.0))
+            t_side = (-b - sq) / (2.0 * np.maximum(a, 1e-18))
+            z_side = oz + t_side * dz
+            side_ok = (disc >= 0) & (a > 1e-12) & (t_side > _EPS) & (z_side >= self.z0) & (z_side <= self.z1)
+            best = np.where(side_ok, t_side, np.inf)
+            dz_safe = np.where(np.abs(dz) < 1e-12, 1e-12, dz)
+            for zc in (self.z0, self.z1):
+                t_cap = (zc - oz) / dz_safe
+                px, py = ox + t_cap * dx, oy + t_cap * dy
+                cap_ok = (t_cap > _EPS) & (px * px + py * py <= self.radius ** 2)
+                best = np.where(cap_ok & (t_cap < best), t_cap, best)
+        return best
+
+    def local_coords(self, points: np.ndarray) -> np.ndarray:
+        """(arc length around the axis, height above z0, radial distance), metres."""
+        rel = points[:, :2] - self.center[:2]
+        ang = np.arctan2(rel[:, 1], rel[:, 0])
+        return np.stack([ang * self.radius, points[:, 2] - self.z0, np.linalg.norm(rel, axis=1)], axis=1)
+
+    def normals(self, points: np.ndarray) -> np.ndarray:
+        rel = points[:, :2] - self.center[:2]
+        r = np.linalg.norm(rel, axis=1)
+        n = np.zeros_like(points)
+        dist_side = np.abs(r - self.radius)
+        dist_cap = np.minimum(np.abs(points[:, 2] - self.z0), np.abs(points[:, 2] - self.z1))
+        side = dist_side < dist_cap
+        n[side, :2] = rel[side] / np.maximum(r[side, None], 1e-12)
+        cap = ~side
+        n[cap, 2] = np.where(np.abs(points[cap, 2] - self.z1) < np.abs(points[cap, 2] - self.z0), 1.0, -1.0)
+        return n
+
+    def corners(self) -> np.ndarray:
+        r = self.radius
+        xy = np.array([[sx * r, sy * r] for sx in (-1, 1) for sy in (-1, 1)]) + self.center[:2]
+        return np.array([[x, y, z] for x, y in xy for z in (self.z0, self.z1)])
+
+    def mesh(self) -> trimesh.Trimesh:
+        T = np.eye(4)
+        T[:3, 3] = [self.center[0], self.center[1], 0.5 * (self.z0 + self.z1)]
+        return trimesh.creation.cylinder(radius=self.radius, height=self.z1 - self.z0,
+                                         sections=CYLINDER_SECTIONS, transform=T)
+
+
+Primitive = Box | Cylinder
+
+
+@dataclass
+class Furniture:
+    """One object instance: its category and parts in world coordinates."""
+
+    category: str
+    parts: list[Primitive]
+    position: np.ndarray  # (x, y) of the footprint centre
+    yaw: float
+    instance_id: int = 0
+    info: dict = field(default_factory=dict)
+
+    def mesh(self) -> trimesh.Trimesh:
+        """Closed surface of the union of the parts (internal faces removed)."""
+        meshes = [p.mesh() for p in self.parts]
+        return meshes[0] if len(meshes) == 1 else trimesh.boolean.union(meshes, engine="manifold")
+
+    def bounds(self) -> np.ndarray:
+        """World axis-aligned box (2, 3) of the parts."""
+        pts = np.concatenate([p.corners() for p in self.parts])
+        return np.stack([pts.min(axis=0), pts.max(axis=0)])
+
+    def footprint(self) -> np.ndarray:
+        """Corners (4, 2) of the object's oriented floor footprint, for placement checks."""
+        local = np.concatenate([p.corners() for p in self.parts])[:, :2] - self.position
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        R = np.array([[c, -s], [s, c]])
+        aligned = local @ R  # back into the object frame
+        lo, hi = aligned.min(axis=0), aligned.max(axis=0)
+        box = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
+        return box @ R.T + self.position
+
+
+# --- furniture builders (object frame: floor at z = 0, front towards -y) ------------------------
+
+def _box(x: float, y: float, z: float, sx: float, sy: float, sz: float, mat: Material) -> Box:
+    """Box from its centre (x, y) and bottom z, with full sizes."""
+    return Box(np.array([x, y, z + sz / 2.0]), np.array([sx, sy, sz]) / 2.0, 0.0, mat)
+
+
+def _cyl(x: float, y: float, z0: float, z1: float, r: float, mat: Material) -> Cylinder:
+    return Cylinder(np.array([x, y, 0.0]), r, z0, z1, mat)
+
+
+def _legs(w: float, d: float, inset: float, h: float, size: float, mat: Material, round_: bool) -> list[Primitive]:
+    xs, ys = (-w / 2 + inset, w / 2 - inset), (-d / 2 + inset, d / 2 - inset)
+    if round_:
+        return [_cyl(x, y, 0.0, h + 0.002, size / 2, mat) for x in xs for y in ys]
+    return [_box(x, y, 0.0, size, size, h + 0.002, mat) for x in xs for y in ys]
+
+
+def chair(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
+    w, d, seat_h = rng.uniform(0.42, 0.5), rng.uniform(0.42, 0.5), rng.uniform(0.43, 0.48)
+    back_h = rng.uniform(0.4, 0.5)
+    t = 0.05
+    parts = _legs(w, d, 0.03, seat_h - t, 0.04, m["frame"], round_=bool(rng.random() < 0.5))
+    parts.append(_box(0, 0, seat_h - t, w, d, t, m["seat"]))
+    parts.append(_box(0, d / 2 - 0.025, seat_h - 0.001, w, 0.05, back_h, m["seat"]))
+    return parts
+
+
+def armchair(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
+    w, d = rng.uniform(0.78, 0.9), rng.uniform(0.78, 0.88)
+    arm_w, back_t, base_z, seat_h = 0.13, 0.16, 0.08, rng.uniform(0.42, 0.46)
+    parts = _legs(w, d, 0.05, base_z, 0.05, m["frame"], round_=True)
+    parts.append(_box(0, 0, base_z, w, d, seat_h - base_z - 0.08, m["body"]))
+    parts.append(_box(0, -back_t / 2, seat_h - 0.081, w - 2 * arm_w, d - back_t, 0.08, m["cushion"]))
+    for sx in (-1, 1):
+        parts.append(_box(sx * (w - arm_w) / 2, 0, base_z, arm_w, d, rng.uniform(0.58, 0.65) - base_z, m["body"]))
+    parts.append(_box(0, d / 2 - back_t / 2, base_z, w, back_t, rng.uniform(0.85, 0.95) - base_z, m["body"]))
+    return parts
+
+
+def sofa(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
+    w, d = rng.uniform(1.8, 2.1), rng.uniform(0.85, 0.95)
+    arm_w, back_t, base_z, seat_h = 0.2, 0.22, 0.08, rng.uniform(0.42, 0.46)
+    parts = _legs(w, d, 0.06, base_z, 0.05, m["frame"], round_=False)
+    parts.append(_box(0, 0, base_z, w, d, seat_h - base_z - 0.1, m["body"]))
+    inner = w - 2 * arm_w
+    n = 3 if w > 1.95 else 2
+    for i in range(n):
+        cx = -inner / 2 + inner * (i + 0.5) / n
+        parts.append(_box(cx, -back_t / 2, seat_h - 0.101, inner / n - 0.01, d - back_t, 0.1, m["cushion"]))
+    for sx in (-1, 1):
+        parts.append(_box(sx * (w - arm_w) / 2, 0, base_z, arm_w, d, rng.uniform(0.6, 0.66) - base_z, m["body"]))
+    parts.append(_box(0, d / 2 - back_t / 2, base_z, w, back_t, rng.uniform(0.82, 0.9) - base_z, m["body"]))
+    return parts
+
+
+def table(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
+    h = rng.uniform(0.72, 0.76)
+    if rng.random() < 0.35:  # round pedestal table
+        r = rng.uniform(0.45, 0.55)
+        return [_cyl(0, 0, 0.0, 0.03, 0.28, m["frame"]), _cyl(0, 0, 0.029, h - 0.035, 0.05, m["frame"]),
+                _cyl(0, 0, h - 0.036, h, r, m["top"])]
+    w, d = rng.uniform(1.1, 1.4), rng.uniform(0.7, 0.85)
+    parts = _legs(w, d, 0.06, h - 0.04, 0.06, m["frame"], round_=False)
+    parts.append(_box(0, 0, h - 0.04, w, d, 0.04, m["top"]))
+    return parts
+
+
+def desk(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
+    w, d, h = rng.uniform(1.2, 1.45), rng.uniform(0.6, 0.7), rng.uniform(0.72, 0.76)
+    t = 0.03
+    drawer_w = rng.uniform(0.38, 0.45)
+    parts = [_box(0, 0, h - t, w, d, t, m["top"]),
+             _box(-w / 2 + t / 2 + 0.01, 0, 0.0, t, d - 0.02, h - t + 0.001, m["frame"]),
+             _box(0, d / 2 - 0.03, h - 0.35, w - 0.04, 0.02, 0.35 - t + 0.001, m["frame"])]
+    parts.append(_box(w / 2 - drawer_w / 2 - 0.01, 0, 0.0, drawer_w, d - 0.02, h - t + 0.001, m["body"]))
+    for i in range(3):  # drawer fronts on the drawer unit
+        z = 0.05 + i * (h - t - 0.08) / 3
+        parts.append(_box(w / 2 - drawer_w / 2 - 0.01, -d / 2 + 0.005, z, drawer_w - 0.04, 0.012,
+                          (h - t - 0.08) / 3 - 0.02, m["accent"]))
+    return parts
+
+
+def cabinet(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
+    w, d, h = rng.uniform(0.8, 1.0), rng.uniform(0.42, 0.5), rng.uniform(0.95, 1.2)
+    parts = [_box(0, 0.005, 0.0, w - 0.04, d - 0.03, 0.08, m["frame"]),
+             _box(0, 0, 0.079, w, d - 0.02, h - 0.079, m["body"])]
+    for sx in (-1, 1):  # two doors with handles
+        parts.append(_box(sx * w / 4, -d / 2 + 0.006, 0.1, w / 2 - 0.02, 0.015, h - 0.13, m["accent"]))
+        parts.append(_box(sx * 0.05, -d / 2 - 0.014, h * 0.55, 0.02, 0.03, 0.14, m["frame"]))
+    return parts
+
+
+def bookshelf(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
+    w, d, h = rng.uniform(0.8, 1.0), rng.uniform(0.3, 0.36), rng.uniform(1.7, 1.95)
+    t = 0.025
+    parts = [_box(sx * (w - t) / 2, 0, 0.0, t, d, h, m["frame"]) for sx in (-1, 1)]
+    parts.append(_box(0, d / 2 - 0.005, 0.0, w - 2 * t + 0.002, 0.01, h, m["frame"]))
+    n_shelves = 5
+    pitch = (h - t) / n_shelves
+    for i in range(n_shelves + 1):
+        parts.append(_box(0, 0, i * pitch, w - 2 * t + 0.002, d - 0.01, t, m["frame"]))
+    for i in range(n_shelves):  # a row of books on most shelves
+        if rng.random() < 0.8:
+            bw = rng.uniform(0.4, 0.85) * (w - 2 * t)
+            bh = rng.uniform(0.55, 0.85) * (pitch - t)
+            x0 = -w / 2 + t + rng.uniform(0, (w - 2 * t) - bw)
+            parts.append(_box(x0 + bw / 2, 0.0, i * pitch + t - 0.001, bw, d * 0.75, bh + 0.001, m["books"]))
+    return parts
+
+
+def lamp(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
+    h = rng.uniform(1.45, 1.65)
+    shade_r, shade_h = rng.uniform(0.17, 0.22), rng.uniform(0.24, 0.3)
+    return [_cyl(0, 0, 0.0, 0.03, rng.uniform(0.14, 0.17), m["frame"]),
+            _cyl(0, 0, 0.029, h - shade_h + 0.02, 0.016, m["frame"]),
+            _cyl(0, 0, h - shade_h, h, shade_r, m["shade"])]
+
+
+def ottoman(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
+    h = rng.uniform(0.38, 0.45)
+    if rng.random() < 0.5:
+        return [_cyl(0, 0, 0.0, h, rng.uniform(0.27, 0.33), m["cushion"])]
+    s = rng.uniform(0.5, 0.65)
+    return _legs(s, s, 0.04, 0.05, 0.04, m["frame"], round_=True) + [_box(0, 0, 0.049, s, s, h - 0.049, m["cushion"])]
+
+
+Builder = Callable[[np.random.Generator, dict[str, Material]], list[Primitive]]
+
+BUILDERS: dict[str, Builder] = {
+    "chair": chair, "armchair": armchair, "sofa": sofa, "table": table, "desk": desk,
+    "cabinet": cabinet, "bookshelf": bookshelf, "lamp": lamp, "ottoman": ottoman,
+}
+
+
+def place(parts: list[Primitive], x: float, y: float, yaw: float) -> list[Primitive]:
+    """Object-frame parts moved to floor position (x, y) and turned by `yaw` (0: front towards -y)."""
+    offset = np.array([x, y, 0.0])
+    return [p.placed(offset, yaw) for p in parts]
