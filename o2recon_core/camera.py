@@ -14,6 +14,7 @@ Conventions (ScanNet's):
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -157,15 +158,24 @@ def resample_to_camera(image: np.ndarray, src: Intrinsics, dst: Intrinsics, near
     """
     if image.shape[:2] != (src.height, src.width):
         raise ValueError(f"image of shape {image.shape[:2]} does not match intrinsics {src.width}x{src.height}")
-    H = camera_to_camera_homography(src, dst)
-    u, v = pixel_grid(dst.width, dst.height)
-    su = H[0, 0] * u + H[0, 1] * v + H[0, 2]
-    sv = H[1, 0] * u + H[1, 1] * v + H[1, 2]
+    su, sv = _resample_maps(src, dst)
     interp = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
     work = image if image.dtype in (np.uint8, np.uint16, np.float32) else image.astype(np.float32)
-    out = cv2.remap(work, su.astype(np.float32), sv.astype(np.float32), interp,
-                    borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    out = cv2.remap(work, su, sv, interp, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     return out.astype(image.dtype, copy=False)
+
+
+@functools.lru_cache(maxsize=16)
+def _resample_maps(src: Intrinsics, dst: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """`dst`-grid maps of `src` pixel coordinates (float32, read-only); cached because a scan
+    moves every frame between the same pair of cameras."""
+    H = camera_to_camera_homography(src, dst)
+    u, v = pixel_grid(dst.width, dst.height)
+    su = (H[0, 0] * u + H[0, 1] * v + H[0, 2]).astype(np.float32)
+    sv = (H[1, 0] * u + H[1, 1] * v + H[1, 2]).astype(np.float32)
+    su.setflags(write=False)
+    sv.setflags(write=False)
+    return su, sv
 
 
 def blender_camera_params(K: Intrinsics, sensor_width: float = 36.0) -> dict[str, float]:
