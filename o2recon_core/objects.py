@@ -13,7 +13,9 @@ Only numpy and OpenCV are imported: the Blender add-on lists objects in its own 
 from __future__ import annotations
 
 import math
+import os
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from typing import Callable
 
@@ -81,6 +83,49 @@ def clean_mask(mask: np.ndarray, kernel: int = 3) -> np.ndarray:
 
 
 @dataclass
+class _FrameStats:
+    """What one frame shows, on the depth grid."""
+
+    raw_px: dict[int, int]  # instance id -> pixels of (instance == id)
+    clean_px: dict[int, int]  # instance id -> cleaned-mask pixels, only where >= the threshold
+    label_votes: dict[int, dict[int, int]]  # instance id -> label id -> pixels
+    amodal: dict[int, tuple[int, int]]  # instance id -> (amodal px, amodal px not visible)
+
+
+def _frame_stats(scene: Scene, fid: int, selection: ObjectSelection, min_px: int, only: int | None,
+                 amodal_folders: dict) -> _FrameStats:
+    inst = scene.to_depth_grid(scene.instance(fid)).ravel()
+    label = scene.to_depth_grid(scene.label(fid)).ravel()
+    counts = np.bincount(np.maximum(inst, 0))
+    ids = np.flatnonzero(counts)
+    raw_px = {int(i): int(counts[i]) for i in ids if i > 0}
+    fg = inst > 0 if only is None else inst == only
+    votes: dict[int, dict[int, int]] = {}
+    if fg.any():
+        n_labels = int(label.max()) + 1
+        keys, n = np.unique(inst[fg].astype(np.int64) * n_labels + label[fg], return_counts=True)
+        for key, c in zip(keys.tolist(), n.tolist()):
+            oid, lid = divmod(key, n_labels)
+            if lid > 0:
+                votes.setdefault(oid, {})[lid] = c
+    shape = (scene.depth_intrinsics.height, scene.depth_intrinsics.width)
+    inst = inst.reshape(shape)
+    clean_px = {}
+    for oid, n in raw_px.items():
+        if n >= min_px and (only is None or oid == only):  # cleaning only removes pixels
+            px = int(clean_mask(inst == oid, selection.kernel).sum())
+            if px >= min_px:
+                clean_px[oid] = px
+    amodal = {}
+    for oid, folder in amodal_folders.items():
+        a_mask = amodal_mask(scene, oid, fid, folder)
+        a = int(a_mask.sum())
+        if a:
+            amodal[oid] = (a, a - int((a_mask & (inst == oid)).sum()))
+    return _FrameStats(raw_px, clean_px, votes, amodal)
+
+
+@dataclass
 class _Survey:
     """What one pass over the frames found."""
 
@@ -93,41 +138,26 @@ class _Survey:
 
 def _survey(scene: Scene, selection: ObjectSelection, only: int | None = None,
             with_occlusion: bool = False, on_progress: ProgressFn | None = None) -> _Survey:
-    """One pass over the frames on the depth grid: passing frames, label votes, occlusion."""
+    """One pass over the frames (decoding in threads: OpenCV releases the GIL), merged in order."""
     K = scene.depth_intrinsics
     min_px = selection.min_pixels(K.width, K.height)
-    out = _Survey()
     amodal_folders = {oid: amodal_dir(scene, oid) for oid in amodal_object_ids(scene)} if with_occlusion else {}
+    out = _Survey()
     total = len(scene.frame_ids)
-    for step, fid in enumerate(scene.frame_ids, start=1):
-        inst = scene.to_depth_grid(scene.instance(fid))
-        label = scene.to_depth_grid(scene.label(fid))
-        fg = inst > 0 if only is None else inst == only
-        keys, counts = np.unique(inst[fg].astype(np.int64) << 32 | label[fg].astype(np.int64), return_counts=True)
-        raw_px: Counter = Counter()
-        for key, n in zip(keys.tolist(), counts.tolist()):
-            oid, lid = key >> 32, key & 0xFFFFFFFF
-            raw_px[oid] += n
-            if lid > 0:
-                out.label_votes.setdefault(oid, Counter())[lid] += n
-        if only is None:
-            out.seen.update(raw_px)
-        else:
-            out.seen.update(np.unique(inst[inst > 0]).tolist())
-        for oid, n in raw_px.items():
-            if n < min_px:  # cleaning only removes pixels
-                continue
-            px = int(clean_mask(inst == oid, selection.kernel).sum())
-            if px >= min_px:
+    with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as pool:
+        stats = pool.map(lambda fid: _frame_stats(scene, fid, selection, min_px, only, amodal_folders),
+                         scene.frame_ids)
+        for step, (fid, st) in enumerate(zip(scene.frame_ids, stats), start=1):
+            out.seen.update(st.raw_px)
+            for oid, px in st.clean_px.items():
                 out.frame_pixels.setdefault(oid, {})[fid] = px
-        for oid, folder in amodal_folders.items():
-            amodal = amodal_mask(scene, oid, fid, folder)
-            a = int(amodal.sum())
-            if a:
+            for oid, votes in st.label_votes.items():
+                out.label_votes.setdefault(oid, Counter()).update(votes)
+            for oid, (a, hidden) in st.amodal.items():
                 out.amodal_px[oid] += a
-                out.hidden_px[oid] += a - int((amodal & (inst == oid)).sum())
-        if on_progress is not None and (step % max(1, total // 100) == 0 or step == total):
-            on_progress(step, total)
+                out.hidden_px[oid] += hidden
+            if on_progress is not None and (step % max(1, total // 100) == 0 or step == total):
+                on_progress(step, total)
     return out
 
 
