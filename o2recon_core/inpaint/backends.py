@@ -150,7 +150,7 @@ class DiffusersInpainter(Inpainter):
         try:
             pipe = StableDiffusionInpaintPipeline.from_pretrained(
                 path, local_files_only=True, safety_checker=None, requires_safety_checker=False,
-                torch_dtype=dtype)
+                dtype=dtype)
         except (OSError, ValueError, KeyError) as exc:
             raise ModelError(f"{path}: cannot load the in-painting pipeline ({exc})") from exc
         pipe.set_progress_bar_config(disable=True)

@@ -1,0 +1,161 @@
+"""The in-painting stage end to end on an analytic scene of boxes (ray-cast through camera.py).
+
+A box object stands behind a low wall; cameras circle in front, so the wall hides the object's
+lower part in most frames. The scene is small (80x60 px, 14 frames) to keep the test fast.
+"""
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from o2recon_core import camera
+from o2recon_core.camera import Intrinsics
+from o2recon_core.inpaint import InpaintConfig, load_sketches, run_inpaint_stage, simulate_sketches
+from o2recon_core.errors import O2ReconError
+from o2recon_core.views import ObjectViews
+
+K = Intrinsics(70.0, 70.0, 39.5, 29.5, 80, 60)
+# (min corner, max corner, colour): object first
+BOXES = [
+    (np.array([-0.3, -0.3, 0.0]), np.array([0.3, 0.3, 0.8]), (180, 60, 40)),  # the object
+    (np.array([-0.9, -1.0, 0.0]), np.array([0.9, -0.8, 0.45]), (60, 120, 200)),  # low wall in front
+    (np.array([-4.0, -4.0, -0.1]), np.array([4.0, 4.0, 0.0]), (120, 120, 110)),  # floor
+    (np.array([-4.0, 1.6, 0.0]), np.array([4.0, 1.8, 3.0]), (200, 200, 190)),  # back wall
+]
+
+
+def _ray_box(o: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (lo - o) / d, (hi - o) / d
+    tn = np.nanmax(np.minimum(t1, t2), axis=1)
+    tf = np.nanmin(np.maximum(t1, t2), axis=1)
+    return np.where((tf >= tn) & (tf > 0), np.maximum(tn, 0), np.inf)
+
+
+def render(pose: np.ndarray):
+    u, v = camera.pixel_grid(K.width, K.height)
+    o, d = camera.camera_rays(K, pose, u.ravel(), v.ravel())
+    t = np.stack([_ray_box(o, d, lo, hi) for lo, hi, _ in BOXES])
+    nearest = np.argmin(t, axis=0)
+    tmin = t[nearest, np.arange(t.shape[1])]
+    depth = np.where(np.isfinite(tmin), tmin * camera.ray_z_scale(d, pose), 0).reshape(K.height, K.width)
+    hit = np.isfinite(tmin)  # rays that miss everything: black, no depth, like a real sensor
+    color = np.where(hit[:, None], np.array([c for _, _, c in BOXES], np.uint8)[nearest], 0)
+    color = color.astype(np.uint8).reshape(K.height, K.width, 3)
+    visible = (hit & (nearest == 0)).reshape(K.height, K.width)
+    amodal = np.isfinite(t[0]).reshape(K.height, K.width)
+    return color, depth.astype(np.float32), visible, amodal
+
+
+def make_views(n: int = 14):
+    poses, colors, depths, visible, amodal = [], [], [], [], []
+    for a in np.linspace(-75, 75, n):
+        r = np.radians(a)
+        eye = np.array([3.2 * np.sin(r), -3.2 * np.cos(r), 1.0])
+        pose = camera.look_at(eye, [0.0, 0.0, 0.45])
+        c, d, vm, am = render(pose)
+        poses.append(pose), colors.append(c), depths.append(d), visible.append(vm), amodal.append(am)
+    vis = np.array(visible)
+    views = ObjectViews(object_id=1, label="armchair", scene_path="analytic", frame_ids=list(range(0, 10 * n, 10)),
+                        intrinsics=K, poses=np.array(poses), colors=np.array(colors), depths=np.array(depths),
+                        visible_masks=vis, updated_masks=vis.copy(), center=np.array([0, 0, 0.4]), scale=0.6)
+    return views, np.array(amodal)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return make_views()
+
+
+def test_simulated_sketches_pick_the_most_hidden_frames_and_cover_the_hidden_part(scene):
+    views, amodal = scene
+    sketches = simulate_sketches(views, amodal, k=2, seed=0)
+    assert len(sketches) == 2
+    hidden = (amodal & ~views.visible_masks).reshape(len(views), -1).sum(axis=1)
+    for frame, sketch in sketches.items():
+        i = views.frame_ids.index(frame)
+        assert hidden[i] >= np.sort(hidden)[-4]  # among the most hidden
+        h = amodal[i] & ~views.visible_masks[i]
+        assert (sketch & h).sum() >= 0.8 * h.sum()  # loose but mostly covering
+        assert (sketch & ~amodal[i]).any()  # and imprecise: it spills over the edges
+    assert simulate_sketches(views, amodal, 2, 0).keys() == sketches.keys()
+    for a, b in zip(simulate_sketches(views, amodal, 2, 0).values(), sketches.values()):
+        np.testing.assert_array_equal(a, b)  # seeded
+
+
+def test_full_stage_improves_unsketched_masks_and_writes_the_work_folder(scene, tmp_path):
+    views, amodal = scene
+    sketches = simulate_sketches(views, amodal, 2, seed=0)
+    out = run_inpaint_stage(views, sketches, tmp_path, InpaintConfig(), amodal=amodal)
+    report = json.loads((tmp_path / "inpaint" / "report.json").read_text())
+    mean = report["iou"]["mean_unsketched"]
+    assert mean["updated"] > mean["visible"] + 0.02, mean
+    occluded = [v for v in report["iou"]["frames"].values() if not v["sketched"] and v["visible"] < 0.9]
+    assert len(occluded) >= 4
+    gain = np.mean([v["updated"] - v["visible"] for v in occluded])
+    assert gain > 0.1, occluded  # where the wall hides the object, projection recovers most of it
+    assert report["backend"] == "classical" and report["variant"] == "v3"
+    assert set(report["timings_s"]) >= {"depth_inpainting", "mask_projection", "color_inpainting"}
+    assert (out.updated_masks >= views.visible_masks).all()
+    assert out.info["stage"] == "inpaint" and out.info["inpaint"]["backend"] == "classical"
+    changed = (out.colors != views.colors).any(axis=3)
+    assert not changed[views.visible_masks].any()  # observed colours are never overwritten
+    assert changed.any() and (changed <= out.updated_masks).all()
+    loaded = ObjectViews.load(tmp_path)
+    np.testing.assert_array_equal(loaded.updated_masks, out.updated_masks)
+    for sub in ("sketches", "depth"):
+        assert sorted(int(p.stem) for p in (tmp_path / "inpaint" / sub).glob("*.png")) == sorted(sketches)
+    assert len(list((tmp_path / "inpaint" / "updated").glob("*.png"))) == len(views)
+    depth_mm = np.asarray(Image.open(tmp_path / "inpaint" / "depth" / f"{min(sketches)}.png"))
+    assert depth_mm.dtype == np.uint16 and depth_mm.max() > 2000
+    sheet = Image.open(tmp_path / "inpaint" / "contact_sheet.png")
+    assert sheet.width >= 4 * 160
+
+
+def test_ablation_variants(scene, tmp_path):
+    views, amodal = scene
+    sketches = simulate_sketches(views, amodal, 2, seed=0)
+    v1 = run_inpaint_stage(views, sketches, tmp_path / "v1", InpaintConfig(project_masks=False), amodal=amodal)
+    np.testing.assert_array_equal(v1.updated_masks, views.visible_masks)
+    np.testing.assert_array_equal(v1.colors, views.colors)
+    assert v1.info["inpaint"]["variant"] == "v1"
+    v2 = run_inpaint_stage(views, sketches, tmp_path / "v2", InpaintConfig(inpaint_color=False), amodal=amodal)
+    np.testing.assert_array_equal(v2.colors, views.colors)
+    i = next(i for i, f in enumerate(views.frame_ids) if f not in sketches and v2.updated_masks[i].sum()
+             > views.visible_masks[i].sum())
+    projected = np.asarray(Image.open(tmp_path / "v2" / "inpaint" / "masks" / f"{views.frame_ids[i]}.png")) > 0
+    np.testing.assert_array_equal(v2.updated_masks[i], views.visible_masks[i] | projected)
+
+
+def test_free_space_check_helps(scene, tmp_path):
+    views, amodal = scene
+    sketches = simulate_sketches(views, amodal, 2, seed=1)
+    means = {}
+    for check in (True, False):
+        run_inpaint_stage(views, sketches, tmp_path / str(check), InpaintConfig(free_space_check=check), amodal=amodal)
+        report = json.loads((tmp_path / str(check) / "inpaint" / "report.json").read_text())
+        means[check] = report["iou"]["mean_unsketched"]["updated"]
+    assert means[True] > means[False], means
+
+
+def test_load_sketches_reads_pngs_and_names_bad_files(scene, tmp_path):
+    views, _ = scene
+    grid = views.intrinsics
+    painted = np.zeros((grid.height, grid.width, 4), np.uint8)
+    painted[10:20, 30:40] = (255, 255, 255, 255)
+    Image.fromarray(painted).save(tmp_path / "10.png")
+    colour_k = grid.scaled(160, 120)
+    big = np.zeros((120, 160), np.uint8)
+    big[40:60, 60:80] = 255
+    Image.fromarray(big).save(tmp_path / "20.png")
+    sketches = load_sketches(tmp_path, views.frame_ids, grid, colour_k)
+    assert sorted(sketches) == [10, 20]
+    assert sketches[10].sum() == 100 and sketches[10][15, 35]
+    assert sketches[20][25, 35] and sketches[20].sum() == 100
+    with pytest.raises(O2ReconError, match="20.png.*expected 80x60"):
+        load_sketches(tmp_path, views.frame_ids, grid)
+    Image.fromarray(big).save(tmp_path / "7.png")
+    with pytest.raises(O2ReconError, match="7.png: frame 7 is not one of"):
+        load_sketches(tmp_path, views.frame_ids, grid, colour_k)
