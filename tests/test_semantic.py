@@ -116,6 +116,7 @@ def test_reference_view_is_the_best_masked_crop():
     masks[1, 20:40, 30:50] = True
     colors[2] = red  # all red but no mask: never chosen
     assert select_reference_view(RednessClip(), make_views(colors, masks), "a red thing") == 0
+    assert select_reference_view(RednessClip(), make_views(colors, masks)) == 0  # prompt from the label
 
 
 def test_reference_images_and_targets_with_tiny_clip(clip: ClipBackend):
@@ -134,6 +135,11 @@ def test_reference_images_and_targets_with_tiny_clip(clip: ClipBackend):
     torch.testing.assert_close(normal[0, :, 24, 24], torch.tensor([0.5, 0.5, 0.0]), atol=1e-5, rtol=0)
     src = torch.from_numpy(colors[0, 30, 40].astype(np.float32) / 255)
     assert (color[0, :, 24, 24] - src).abs().max() < 0.35  # the object's pixels, not background
+    holes = normals.copy()
+    holes[0, 10:20] = 0  # no normal known (e.g. in-painted): background, validity taken from the norm
+    _, patchy = reference_images(views, 0, holes, size=48)  # crop rows map to image rows 6 + r
+    torch.testing.assert_close(patchy[0, :, 8, 24], torch.ones(3))
+    torch.testing.assert_close(patchy[0, :, 24, 24], normal[0, :, 24, 24])
 
     targets = SemanticTargets.build(clip, views, normals, valid)
     assert targets.prompt == "an armchair" and targets.reference_index in (0, 1)

@@ -161,10 +161,12 @@ def _object_crop(color: np.ndarray, mask: np.ndarray, box: tuple[float, float, f
 
 
 @torch.no_grad()
-def select_reference_view(clip: ClipBackend, views: ObjectViews, prompt: str, batch_size: int = 8) -> int:
+def select_reference_view(clip: ClipBackend, views: ObjectViews, prompt: str | None = None,
+                          batch_size: int = 8) -> int:
     """Index of the frame whose object crop (updated mask, square x1.2, white background) best
-    matches `prompt` by image-text cosine. Frames with an empty mask are never chosen."""
-    text = clip.encode_text([prompt])[0]
+    matches `prompt` (default: `class_prompt(views.label)`) by image-text cosine. Frames with an
+    empty mask are never chosen."""
+    text = clip.encode_text([prompt or class_prompt(views.label)])[0]
     scores = np.full(len(views), -np.inf)
     crops, indices = [], []
     for i, (color, mask) in enumerate(zip(views.colors, views.updated_masks)):
@@ -180,18 +182,20 @@ def select_reference_view(clip: ClipBackend, views: ObjectViews, prompt: str, ba
     return int(np.argmax(scores))
 
 
-def reference_images(views: ObjectViews, index: int, normals_world: np.ndarray, normals_valid: np.ndarray,
-                     size: int = 224) -> tuple[torch.Tensor, torch.Tensor]:
+def reference_images(views: ObjectViews, index: int, normals_world: np.ndarray,
+                     normals_valid: np.ndarray | None = None, size: int = 224) -> tuple[torch.Tensor, torch.Tensor]:
     """Colour and normal images (1, 3, size, size) of training frame `index`, cropped like the
     novel views: the updated mask's square x1.2, white outside the mask. Normals (a prior's
-    (N, H, W, 3) world normals and validity) are turned into that camera's space; masked
-    pixels without a valid normal (e.g. in-painted, with a depth prior) are background."""
+    (N, H, W, 3) world normals and validity; without validity, the non-zero normals count) are
+    turned into that camera's space; masked pixels without a valid normal (e.g. in-painted,
+    with a depth prior) are background."""
     mask = views.updated_masks[index]
     box = _mask_square(mask)
     if box is None:
         raise O2ReconError(f"object {views.object_id} ({views.label}): frame {index} has an empty mask")
     color = _object_crop(views.colors[index], mask, box, size)
-    weight = torch.from_numpy((mask & normals_valid[index]).astype(np.float32))
+    valid = np.linalg.norm(normals_world[index], axis=-1) > 0.5 if normals_valid is None else normals_valid[index]
+    weight = torch.from_numpy((mask & valid).astype(np.float32))
     n_cam = torch.from_numpy((normals_world[index] @ views.poses[index][:3, :3]).astype(np.float32))
     normal = normal_image(n_cam * weight.unsqueeze(-1), weight).permute(2, 0, 1).unsqueeze(0)
     return color, square_crop(normal, box, size)
