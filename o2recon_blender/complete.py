@@ -1,0 +1,299 @@
+"""Complete objects: a queue of core runs, their progress on the panel, cancel, placement.
+
+Each object runs `python -m o2recon_core --progress json run ...` in a subprocess of the
+configured interpreter, into a fresh staging folder `<object>/.run-*`. Only when the core exits
+cleanly *and* reported its result is the staging folder renamed to `<object>/result` and the
+mesh placed; a cancel or an error deletes the staging folder, so earlier results and the scene
+stay as they were. In the UI a `bpy.app.timers` callback drains the job's events; in background
+mode (where timers never fire) `run_blocking` follows the same path synchronously.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import bpy
+
+from .jobs import CoreJob, JobEvent
+from .place import place_result, ResultError
+from .preferences import Settings, interpreter_status, settings
+
+POLL_S = 0.25
+
+
+@dataclass
+class Request:
+    scene_name: str  # the bpy scene to update (looked up again on every tick: data may be replaced)
+    scan_path: str
+    object_id: int
+    label: str
+    object_dir: Path
+    sketch_dir: Path | None  # None: simulate sketches from ground truth
+    preset: str = "fast"
+    iters: int = 0
+
+
+def core_argv(python: str, request: Request, work: Path, s: Settings) -> list[str]:
+    argv = [python, "-m", "o2recon_core", "--progress", "json", "run", request.scan_path,
+            "--object", str(request.object_id), "--work", str(work), "--preset", request.preset,
+            "--device", s.device]
+    argv += ["--sketch", str(request.sketch_dir)] if request.sketch_dir is not None else ["--simulate-sketch"]
+    if request.iters > 0:
+        argv += ["--iters", str(request.iters)]
+    if s.inpaint_model:
+        argv += ["--inpaint-model", s.inpaint_model]
+    if s.clip_model:
+        argv += ["--clip", s.clip_model]
+    return argv
+
+
+def promote(staging: Path, result: Path) -> None:
+    """Replace `result` by `staging` with renames only, so a reader never sees a mixture."""
+    old = result.with_name(f".old-{result.name}-{time.time_ns()}")
+    if result.exists():
+        result.rename(old)
+    staging.rename(result)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _percent(data: dict) -> float:
+    total = data.get("total") or 0
+    return 100.0 * float(data.get("step", 0)) / float(total) if total else 0.0
+
+
+def _eta_text(eta: float | None) -> str:
+    if eta is None:
+        return ""
+    eta = int(round(eta))
+    return f"{eta // 60} min {eta % 60:02d} s" if eta >= 60 else f"{eta} s"
+
+
+class CompletionQueue:
+    """Runs requests one after another; the state on the bpy scene mirrors the running one."""
+
+    def __init__(self) -> None:
+        self.pending: list[Request] = []
+        self.current: Request | None = None
+        self.job: CoreJob | None = None
+        self.staging: Path | None = None
+        self.settings: Settings | None = None
+        self.on_placed: Callable[[Request, bpy.types.Object], None] | None = None
+
+    @property
+    def busy(self) -> bool:
+        return self.current is not None or bool(self.pending)
+
+    def submit(self, requests: list[Request], s: Settings) -> None:
+        self.settings = s
+        for r in requests:
+            state = self._state(r)
+            item = state.item(r.object_id) if state is not None else None
+            if item is not None:
+                item.status = "queued"
+        self.pending.extend(requests)
+        if self.current is None:
+            self._start_next()
+
+    def _state(self, request: Request):
+        scene = bpy.data.scenes.get(request.scene_name)
+        return scene.o2recon if scene is not None else None
+
+    def _start_next(self) -> None:
+        if not self.pending:
+            self.current = self.job = self.staging = None
+            return
+        request = self.current = self.pending.pop(0)
+        s = self.settings
+        request.object_dir.mkdir(parents=True, exist_ok=True)
+        self.staging = request.object_dir / f".run-{time.time_ns()}"
+        self.job = CoreJob(core_argv(s.python, request, self.staging, s)).start()
+        state = self._state(request)
+        if state is not None:
+            state.job_running, state.job_object_id = True, request.object_id
+            state.job_stage, state.job_percent, state.job_loss, state.job_eta = "starting", 0.0, "", ""
+            state.job_message = f"{request.label} {request.object_id}"
+            item = state.item(request.object_id)
+            if item is not None:
+                item.status = "running"
+
+    def handle(self, event: JobEvent) -> None:
+        if event.kind == "exit":
+            self._finish()
+            return
+        state = self._state(self.current) if self.current is not None else None
+        if state is None:
+            return
+        if event.kind == "progress":
+            state.job_stage = str(event.data.get("stage", ""))
+            state.job_percent = _percent(event.data)
+            losses = event.data.get("losses") or {}
+            state.job_loss = f"{losses['total']:.4g}" if "total" in losses else \
+                ", ".join(f"{k} {v:.3g}" for k, v in list(losses.items())[:2])
+            state.job_eta = _eta_text(event.data.get("eta_s"))
+        elif event.kind == "log":
+            state.job_message = str(event.data.get("message", ""))[:200]
+
+    def _finish(self) -> None:
+        request, job, staging = self.current, self.job, self.staging
+        state = self._state(request)
+        item = state.item(request.object_id) if state is not None else None
+        ok = job.returncode == 0 and not job.cancelled and job.result is not None and (staging / "mesh.ply").is_file()
+        status, error = "done", ""
+        if ok:
+            result_dir = request.object_dir / "result"
+            promote(staging, result_dir)
+            scene = bpy.data.scenes.get(request.scene_name)
+            try:
+                obj = place_result(scene, request.object_id, request.label, result_dir)
+                if self.on_placed is not None:
+                    self.on_placed(request, obj)
+            except (ResultError, ValueError, OSError) as exc:
+                status, error = "failed", str(exc)
+        else:
+            shutil.rmtree(staging, ignore_errors=True)
+            status = "cancelled" if job.cancelled else "failed"
+            if not job.cancelled:
+                error = job.error or f"object {request.object_id}: the core finished without a result"
+        if state is not None:
+            if item is not None:
+                item.status = status
+            if error:
+                state.last_error = f"{request.label} {request.object_id}: {error}"
+            state.job_running = False
+            state.job_stage = status
+            state.job_percent = 100.0 if status == "done" else state.job_percent
+        self._start_next()
+
+    def drain(self) -> bool:
+        """Handle what arrived; True while there is more to do (the timer's path)."""
+        if self.job is not None:
+            for event in self.job.events():
+                self.handle(event)
+        return self.busy
+
+    def run_blocking(self) -> None:
+        """Run the whole queue synchronously (background mode, headless scripts)."""
+        while self.job is not None:
+            self.job.wait(on_event=self.handle)  # its exit event finishes it and starts the next
+
+    def cancel(self) -> None:
+        """Stop the running job, drop the queue; the staging folder is removed on its exit event."""
+        for r in self.pending:
+            state = self._state(r)
+            item = state.item(r.object_id) if state is not None else None
+            if item is not None:
+                item.status = "cancelled"
+        self.pending.clear()
+        if self.job is not None:
+            self.job.cancel()
+            if not bpy.app.timers.is_registered(_tick):
+                self.run_blocking()
+
+
+QUEUE = CompletionQueue()
+
+
+def _tag_redraw() -> None:
+    wm = bpy.context.window_manager
+    for window in wm.windows if wm is not None else ():
+        for area in window.screen.areas:
+            if area.type == "VIEW_3D":
+                area.tag_redraw()
+
+
+def _tick() -> float | None:
+    more = QUEUE.drain()
+    _tag_redraw()
+    return POLL_S if more else None
+
+
+def requests_for(context: bpy.types.Context, object_ids: list[int], s: Settings,
+                 sketch_root: Path | None = None) -> list[Request]:
+    """One request per object; sketches from `s`'s work folder unless `sketch_root` is given
+    (`<root>/<object>/` when it exists, else `<root>` itself for a single object)."""
+    state = context.scene.o2recon
+    out = []
+    for oid in object_ids:
+        item = state.item(oid)
+        if state.simulate_sketch:
+            sketch_dir = None
+        elif sketch_root is not None:
+            sketch_dir = sketch_root / str(oid) if (sketch_root / str(oid)).is_dir() else sketch_root
+        else:
+            sketch_dir = s.sketch_dir(state.scan_name, oid)
+        out.append(Request(context.scene.name, state.scan_path, oid, item.label if item else "object",
+                           s.object_dir(state.scan_name, oid), sketch_dir, state.preset, state.iters))
+    return out
+
+
+def check_ready(requests: list[Request], s: Settings) -> str | None:
+    """Why these requests cannot run now (a sentence for the user), or None."""
+    if not requests:
+        return "Tick the objects to complete (or choose one)"
+    if not requests[0].scan_path:
+        return "Import a scan first"
+    for r in requests:
+        if r.sketch_dir is not None and not any(r.sketch_dir.glob("*.png")):
+            return (f"Object {r.object_id} has no sketches in {r.sketch_dir}: sketch 1-3 frames, "
+                    "or enable Simulate Sketches")
+    ok, message = interpreter_status(s.python)
+    return None if ok else f"Core interpreter not usable: {message} (set it in the add-on preferences)"
+
+
+class O2RECON_OT_complete(bpy.types.Operator):
+    """Complete the ticked objects (or the active one) with the core, in the background"""
+
+    bl_idname = "o2recon.complete"
+    bl_label = "Complete Objects"
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        state = context.scene.o2recon
+        ids = [o.object_id for o in state.objects if o.selected and not (QUEUE.busy and o.status in ("queued", "running"))]
+        if not ids and state.active_item() is not None:
+            ids = [state.active_item().object_id]
+        s = settings(context)
+        requests = requests_for(context, ids, s)
+        problem = check_ready(requests, s)
+        if problem:
+            self.report({"ERROR"}, problem)
+            return {"CANCELLED"}
+        state.last_error = ""
+        QUEUE.submit(requests, s)
+        if bpy.app.background:
+            QUEUE.run_blocking()
+            if state.last_error:
+                self.report({"ERROR"}, state.last_error)
+                return {"CANCELLED"}
+            self.report({"INFO"}, f"Completed {len(ids)} object(s)")
+        elif not bpy.app.timers.is_registered(_tick):
+            bpy.app.timers.register(_tick, first_interval=POLL_S)
+        return {"FINISHED"}
+
+
+class O2RECON_OT_cancel(bpy.types.Operator):
+    """Stop the running completion and drop the queue; the scene and earlier results stay as they were"""
+
+    bl_idname = "o2recon.cancel"
+    bl_label = "Cancel"
+
+    @classmethod
+    def poll(cls, context: bpy.types.Context) -> bool:
+        return QUEUE.busy
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        QUEUE.cancel()
+        self.report({"INFO"}, "Completion cancelled")
+        return {"FINISHED"}
+
+
+CLASSES = (O2RECON_OT_complete, O2RECON_OT_cancel)
+
+
+def unregister() -> None:
+    QUEUE.cancel()
+    if bpy.app.timers.is_registered(_tick):
+        bpy.app.timers.unregister(_tick)

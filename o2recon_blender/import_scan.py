@@ -1,0 +1,301 @@
+"""Import a ScanNet scan: one camera per chosen frame, the colour frame behind it, a point cloud.
+
+Cameras reproduce the scan's colour-camera projection (tested against `camera.project`); the
+point cloud carries a colour attribute and the instance id of every point, and a Geometry Nodes
+modifier turns it into renderable points, leaving out those flagged `o2r_hidden` (see
+`set_points_hidden`) so a completed object can be moved away from its original points.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import bpy
+import numpy as np
+from bpy_extras.io_utils import ImportHelper
+
+from o2recon_core.errors import O2ReconError
+from o2recon_core.objects import list_objects, load_object_views
+from o2recon_core.scan import Scene, open_scene
+from o2recon_core.views import ObjectViews
+
+from . import convert
+from .preferences import settings
+from .survey import context_cloud, object_frames, spread
+
+HIDDEN_ATTR = "o2r_hidden"
+INSTANCE_ATTR = "instance"
+COLOR_ATTR = "Col"
+POINT_RADIUS = 0.008
+
+_scenes: dict[str, Scene] = {}
+_views: dict[tuple[str, int], ObjectViews] = {}
+
+
+def cached_scene(path: str | Path) -> Scene:
+    """Scans are opened once per session (opening lists files and reads calibration)."""
+    key = str(Path(path).resolve())
+    if key not in _scenes:
+        _scenes[key] = open_scene(key)
+    return _scenes[key]
+
+
+def cached_views(path: str | Path, object_id: int) -> ObjectViews:
+    """The object's training views as the core selects them (sketches must use these frames)."""
+    key = (str(Path(path).resolve()), int(object_id))
+    if key not in _views:
+        _views[key] = load_object_views(cached_scene(path), int(object_id))
+    return _views[key]
+
+
+def scan_root(path: str | Path) -> Path:
+    """The export folder (or .sens file) for a path the file browser gave: a file inside counts."""
+    p = Path(path)
+    if p.suffix.lower() == ".sens" or p.is_dir():
+        return p
+    for parent in p.parents:
+        if (parent / "intrinsic").is_dir():
+            return parent
+    return p.parent
+
+
+def _frame_image(scene: Scene, frame_id: int) -> bpy.types.Image:
+    files = getattr(scene.source, "color_files", {})
+    path = files.get(frame_id)
+    if path is not None and Path(path).is_file():
+        return bpy.data.images.load(str(path), check_existing=True)
+    rgb = scene.color(frame_id)
+    return image_from_rgb(f"{scene.name} colour {frame_id}", rgb)
+
+
+def image_from_rgb(name: str, rgb: np.ndarray, alpha: np.ndarray | None = None) -> bpy.types.Image:
+    """A packed Blender image from a top-to-bottom uint8 or [0, 1] float RGB array."""
+    h, w = rgb.shape[:2]
+    image = bpy.data.images.get(name)
+    if image is None or tuple(image.size) != (w, h):
+        if image is not None:
+            bpy.data.images.remove(image)
+        image = bpy.data.images.new(name, w, h, alpha=True)
+    rgba = np.ones((h, w, 4), np.float32)
+    rgba[..., :3] = rgb / 255.0 if rgb.dtype == np.uint8 else rgb
+    if alpha is not None:
+        rgba[..., 3] = alpha
+    image.pixels.foreach_set(rgba[::-1].ravel())
+    image.update()
+    image.pack()
+    return image
+
+
+def _collection(name: str, parent: bpy.types.Collection) -> bpy.types.Collection:
+    coll = bpy.data.collections.new(name)
+    parent.children.link(coll)
+    return coll
+
+
+def add_cameras(scene: Scene, frame_ids: list[int], coll: bpy.types.Collection,
+                render: bpy.types.RenderSettings) -> list[bpy.types.Object]:
+    cams = []
+    for fid in frame_ids:
+        data = bpy.data.cameras.new(f"{scene.name} frame {fid}")
+        convert.apply_intrinsics(data, render, scene.color_intrinsics)
+        data.clip_start, data.clip_end = 0.05, 50.0
+        data.show_background_images = True
+        bg = data.background_images.new()
+        bg.image = _frame_image(scene, fid)
+        obj = bpy.data.objects.new(f"Frame {fid}", data)
+        obj["o2r_frame"] = int(fid)
+        convert.apply_pose(obj, scene.poses[fid])
+        coll.objects.link(obj)
+        cams.append(obj)
+    return cams
+
+
+def _points_node_group() -> bpy.types.NodeTree:
+    """Mesh vertices -> points, minus those flagged hidden, with the colour material."""
+    name = "O2-Recon points"
+    group = bpy.data.node_groups.get(name)
+    if group is not None:
+        return group
+    group = bpy.data.node_groups.new(name, "GeometryNodeTree")
+    group.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
+    group.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
+    nodes, links = group.nodes, group.links
+    inp, out = nodes.new("NodeGroupInput"), nodes.new("NodeGroupOutput")
+    hidden = nodes.new("GeometryNodeInputNamedAttribute")
+    hidden.data_type = "BOOLEAN"
+    hidden.inputs["Name"].default_value = HIDDEN_ATTR
+    delete = nodes.new("GeometryNodeDeleteGeometry")
+    delete.domain = "POINT"
+    to_points = nodes.new("GeometryNodeMeshToPoints")
+    to_points.inputs["Radius"].default_value = POINT_RADIUS
+    material = nodes.new("GeometryNodeSetMaterial")
+    material.inputs["Material"].default_value = color_attribute_material("O2-Recon point colours")
+    links.new(inp.outputs[0], delete.inputs["Geometry"])
+    links.new(hidden.outputs["Attribute"], delete.inputs["Selection"])
+    links.new(delete.outputs["Geometry"], to_points.inputs["Mesh"])
+    links.new(to_points.outputs["Points"], material.inputs["Geometry"])
+    links.new(material.outputs["Geometry"], out.inputs[0])
+    return group
+
+
+def color_attribute_material(name: str, attribute: str = COLOR_ATTR) -> bpy.types.Material:
+    """A material whose base colour is the mesh's colour attribute (shared by points and results)."""
+    mat = bpy.data.materials.get(name)
+    if mat is not None:
+        return mat
+    mat = bpy.data.materials.new(name)
+    mat.use_nodes = True
+    nodes = mat.node_tree.nodes
+    bsdf = next(n for n in nodes if n.type == "BSDF_PRINCIPLED")
+    attr = nodes.new("ShaderNodeVertexColor")
+    attr.layer_name = attribute
+    mat.node_tree.links.new(attr.outputs["Color"], bsdf.inputs["Base Color"])
+    bsdf.inputs["Roughness"].default_value = 0.8
+    return mat
+
+
+def add_points(name: str, points: np.ndarray, colors: np.ndarray, ids: np.ndarray,
+               coll: bpy.types.Collection) -> bpy.types.Object:
+    mesh = bpy.data.meshes.new(name)
+    mesh.vertices.add(len(points))
+    mesh.vertices.foreach_set("co", points.astype(np.float32).ravel())
+    rgba = np.ones((len(points), 4), np.float32)
+    rgba[:, :3] = colors
+    mesh.color_attributes.new(COLOR_ATTR, "FLOAT_COLOR", "POINT").data.foreach_set("color", rgba.ravel())
+    mesh.attributes.new(INSTANCE_ATTR, "INT", "POINT").data.foreach_set("value", ids.astype(np.int32))
+    mesh.attributes.new(HIDDEN_ATTR, "BOOLEAN", "POINT")
+    mesh.update()
+    obj = bpy.data.objects.new(name, mesh)
+    obj.modifiers.new("O2-Recon points", "NODES").node_group = _points_node_group()
+    coll.objects.link(obj)
+    return obj
+
+
+def hidden_instances(points: bpy.types.Object) -> set[int]:
+    mesh = points.data
+    ids = np.zeros(len(mesh.vertices), np.int32)
+    hidden = np.zeros(len(mesh.vertices), bool)
+    mesh.attributes[INSTANCE_ATTR].data.foreach_get("value", ids)
+    mesh.attributes[HIDDEN_ATTR].data.foreach_get("value", hidden)
+    return set(np.unique(ids[hidden]).tolist())
+
+
+def set_points_hidden(points: bpy.types.Object, object_id: int, hidden: bool) -> int:
+    """Hide or show one instance's points; returns how many points it has."""
+    mesh = points.data
+    ids = np.zeros(len(mesh.vertices), np.int32)
+    flags = np.zeros(len(mesh.vertices), bool)
+    mesh.attributes[INSTANCE_ATTR].data.foreach_get("value", ids)
+    mesh.attributes[HIDDEN_ATTR].data.foreach_get("value", flags)
+    mine = ids == int(object_id)
+    flags[mine] = hidden
+    mesh.attributes[HIDDEN_ATTR].data.foreach_set("value", flags)
+    mesh.update()
+    points.update_tag()
+    return int(mine.sum())
+
+
+def import_scan(context: bpy.types.Context, path: str | Path, frame_step: int = 10, cloud_frames: int = 6,
+                cloud_stride: int = 4) -> bpy.types.Collection:
+    """Open the scan and build its collection; fills the scene's object list. Raises O2ReconError."""
+    root = scan_root(path)
+    scene = cached_scene(root)
+    if not scene.frame_ids:
+        raise O2ReconError(f"{root}: no usable frames ({len(scene.skipped)} skipped)")
+    coll = _collection(f"O2-Recon scan {scene.name}", context.scene.collection)
+    cams = add_cameras(scene, scene.frame_ids[::max(1, frame_step)], _collection(f"{scene.name} cameras", coll),
+                       context.scene.render)
+    context.scene.camera = cams[0]
+    pts, cols, ids = context_cloud(scene, spread(scene.frame_ids, cloud_frames), cloud_stride)
+    state = context.scene.o2recon
+    state.points = add_points(f"{scene.name} points", pts, cols, ids, coll)
+    state.scan_path, state.scan_name = str(root), scene.name
+    state.objects.clear()
+    state.frames.clear()
+    state.frames_object_id = -1
+    for summary in list_objects(scene):
+        item = state.objects.add()
+        item.object_id, item.label, item.frames = summary.id, summary.label, summary.frames
+        item.visible_px, item.usable = summary.visible_px, summary.usable
+        item.occlusion = -1.0 if summary.occlusion is None else summary.occlusion
+    usable = [i for i, o in enumerate(state.objects) if o.usable]
+    state.active_object = usable[0] if usable else 0
+    return coll
+
+
+def refresh_frames(context: bpy.types.Context, sketch_dir: Path | None) -> None:
+    """Fill the frame list for the active object (most hidden first) and mark sketched frames."""
+    state = context.scene.o2recon
+    item = state.active_item()
+    state.frames.clear()
+    state.frames_object_id = -1
+    if item is None or not item.usable:
+        return
+    views = cached_views(state.scan_path, item.object_id)
+    for info in object_frames(cached_scene(state.scan_path), views):
+        f = state.frames.add()
+        f.frame_id, f.visible_px, f.hidden, f.exact = info.frame_id, info.visible_px, info.hidden, info.exact
+        f.sketched = sketch_dir is not None and (sketch_dir / f"{info.frame_id}.png").is_file()
+    state.frames_object_id = item.object_id
+    state.active_frame = 0
+
+
+class IMPORT_SCENE_OT_o2recon_scan(bpy.types.Operator, ImportHelper):
+    """Import a ScanNet scene folder or .sens file with cameras and a point cloud"""
+
+    bl_idname = "import_scene.o2recon_scan"
+    bl_label = "Import ScanNet Scan"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filter_glob: bpy.props.StringProperty(default="*.sens;*.txt;*.jpg;*.png", options={"HIDDEN"})
+    frame_step: bpy.props.IntProperty(name="Camera Every", default=10, min=1,
+                                      description="One camera every k-th valid frame")
+    cloud_frames: bpy.props.IntProperty(name="Cloud Frames", default=6, min=1,
+                                        description="Frames back-projected into the context point cloud")
+    cloud_stride: bpy.props.IntProperty(name="Cloud Stride", default=4, min=1,
+                                        description="Keep every n-th depth pixel in each direction")
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        try:
+            coll = import_scan(context, self.filepath, self.frame_step, self.cloud_frames, self.cloud_stride)
+        except O2ReconError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        state = context.scene.o2recon
+        self.report({"INFO"}, f"Imported {coll.name}: {len(state.objects)} objects")
+        return {"FINISHED"}
+
+
+class O2RECON_OT_list_frames(bpy.types.Operator):
+    """List the chosen object's training views, most hidden first (sketch those)"""
+
+    bl_idname = "o2recon.list_frames"
+    bl_label = "List Frames"
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        state = context.scene.o2recon
+        item = state.active_item()
+        if item is None or not item.usable:
+            self.report({"ERROR"}, "Choose an object seen in enough frames")
+            return {"CANCELLED"}
+        try:
+            refresh_frames(context, settings(context).sketch_dir(state.scan_name, item.object_id))
+        except O2ReconError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        return {"FINISHED"}
+
+
+def menu_import(self: bpy.types.Menu, context: bpy.types.Context) -> None:
+    self.layout.operator(IMPORT_SCENE_OT_o2recon_scan.bl_idname, text="ScanNet Scan (O2-Recon)")
+
+
+CLASSES = (IMPORT_SCENE_OT_o2recon_scan, O2RECON_OT_list_frames)
+
+
+def register() -> None:
+    bpy.types.TOPBAR_MT_file_import.append(menu_import)
+
+
+def unregister() -> None:
+    bpy.types.TOPBAR_MT_file_import.remove(menu_import)

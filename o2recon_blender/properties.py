@@ -1,0 +1,68 @@
+"""Per-scene state kept in the .blend: the imported scan, its objects and frames, job progress."""
+
+from __future__ import annotations
+
+import bpy
+from bpy.props import (BoolProperty, CollectionProperty, FloatProperty, IntProperty, PointerProperty,
+                       StringProperty)
+
+
+class O2ReconObjectItem(bpy.types.PropertyGroup):
+    object_id: IntProperty(name="ID")
+    label: StringProperty(name="Label")
+    frames: IntProperty(name="Frames", description="Frames where the object is big enough to use")
+    visible_px: IntProperty(name="Visible Pixels")
+    occlusion: FloatProperty(name="Hidden", description="Fraction hidden (ground truth); -1 when unknown",
+                             default=-1.0)
+    usable: BoolProperty(name="Usable", description="Seen in enough frames to be reconstructed")
+    selected: BoolProperty(name="Complete", description="Queue this object when completing")
+    status: StringProperty(name="Status", description="queued, running, done, failed or cancelled")
+
+
+class O2ReconFrameItem(bpy.types.PropertyGroup):
+    frame_id: IntProperty(name="Frame")
+    visible_px: IntProperty(name="Visible Pixels")
+    hidden: FloatProperty(name="Hidden", description="Fraction of the object hidden in this frame")
+    exact: BoolProperty(name="Exact", description="Hidden fraction from ground truth rather than estimated")
+    sketched: BoolProperty(name="Sketched", description="A sketch is saved for this frame")
+
+
+class O2ReconSceneState(bpy.types.PropertyGroup):
+    scan_path: StringProperty(name="Scan", subtype="FILE_PATH")
+    scan_name: StringProperty(name="Scan Name")
+    objects: CollectionProperty(type=O2ReconObjectItem)
+    active_object: IntProperty(name="Object", default=0)
+    frames: CollectionProperty(type=O2ReconFrameItem)
+    frames_object_id: IntProperty(name="Frames Of", default=-1, description="Object the frame list belongs to")
+    active_frame: IntProperty(name="Frame", default=0)
+    points: PointerProperty(name="Points", type=bpy.types.Object)
+    preset: bpy.props.EnumProperty(name="Preset", items=[("fast", "Fast", "Minutes on a CPU"),
+                                                         ("paper", "Paper", "The paper's schedule (hours, GPU)")])
+    iters: IntProperty(name="Iterations", default=0, min=0, description="Override the preset's iterations (0: keep)")
+    simulate_sketch: BoolProperty(name="Simulate Sketches",
+                                  description="Draw sketches from ground truth (generated scenes only)")
+    job_running: BoolProperty(name="Running")
+    job_object_id: IntProperty(name="Running Object", default=-1)
+    job_stage: StringProperty(name="Stage")
+    job_percent: FloatProperty(name="Progress", subtype="PERCENTAGE", min=0.0, max=100.0)
+    job_loss: StringProperty(name="Loss")
+    job_eta: StringProperty(name="Time Left")
+    job_message: StringProperty(name="Message")
+    last_error: StringProperty(name="Last Error")
+
+    def active_item(self) -> O2ReconObjectItem | None:
+        return self.objects[self.active_object] if 0 <= self.active_object < len(self.objects) else None
+
+    def item(self, object_id: int) -> O2ReconObjectItem | None:
+        return next((o for o in self.objects if o.object_id == object_id), None)
+
+
+CLASSES = (O2ReconObjectItem, O2ReconFrameItem, O2ReconSceneState)
+
+
+def register() -> None:
+    bpy.types.Scene.o2recon = PointerProperty(type=O2ReconSceneState)
+
+
+def unregister() -> None:
+    del bpy.types.Scene.o2recon

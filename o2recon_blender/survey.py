@@ -1,0 +1,88 @@
+"""What the panel shows about a scan, computed with numpy only (no bpy, no torch).
+
+- `object_frames`: an object's training views, most hidden first, so the artist sketches where
+  the paper's in-painting helps most. With amodal ground truth (generated scenes) the hidden
+  fraction is exact; on real scans it is estimated from the mask outline: the share of outline
+  pixels where something nearer borders the object, or where the image border cuts it.
+- `context_cloud`: a subsampled, coloured point cloud of a few frames, with instance ids.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from o2recon_core.camera import backproject_depth
+from o2recon_core.scan.groundtruth import amodal_dir, amodal_mask
+from o2recon_core.scan.scene import Scene
+from o2recon_core.views import ObjectViews
+
+#: Something this much nearer than the object next to its outline is taken to hide it (metres).
+OCCLUDER_MARGIN_M = 0.03
+
+
+@dataclass(frozen=True)
+class FrameInfo:
+    frame_id: int
+    visible_px: int
+    hidden: float  # fraction of the object hidden in this frame (exact or estimated)
+    exact: bool  # True when computed from amodal ground truth
+
+
+def outline_occlusion(mask: np.ndarray, depth: np.ndarray) -> float:
+    """Share of the mask's outline where a nearer surface or the image border meets it."""
+    kernel = np.ones((3, 3), np.uint8)
+    m = mask.astype(np.uint8)
+    ring = (cv2.dilate(m, kernel) > 0) & ~mask
+    border = np.zeros_like(mask)
+    border[[0, -1], :] = mask[[0, -1], :]
+    border[:, [0, -1]] |= mask[:, [0, -1]]
+    object_depth = cv2.dilate(np.where(mask, depth, 0).astype(np.float32), kernel)
+    nearer = ring & (depth > 0) & (object_depth > 0) & (depth < object_depth - OCCLUDER_MARGIN_M)
+    total = int(ring.sum() + border.sum())
+    return float((nearer.sum() + border.sum()) / total) if total else 0.0
+
+
+def object_frames(scene: Scene, views: ObjectViews) -> list[FrameInfo]:
+    """The object's training views (the only frames the core accepts sketches for), most hidden first."""
+    folder = amodal_dir(scene, views.object_id)
+    out = []
+    for i, fid in enumerate(views.frame_ids):
+        mask = views.visible_masks[i]
+        px = int(mask.sum())
+        if folder is not None:
+            amodal = amodal_mask(scene, views.object_id, fid, folder) | mask
+            out.append(FrameInfo(fid, px, 1.0 - px / max(1, int(amodal.sum())), True))
+        else:
+            out.append(FrameInfo(fid, px, outline_occlusion(mask, views.depths[i]), False))
+    out.sort(key=lambda f: (-f.hidden, f.frame_id))
+    return out
+
+
+def spread(items: list[int], count: int) -> list[int]:
+    """`count` items evenly spread over `items` (all of them when there are fewer)."""
+    if count >= len(items):
+        return list(items)
+    idx = np.linspace(0, len(items) - 1, count).round().astype(int)
+    return [items[i] for i in sorted(set(idx.tolist()))]
+
+
+def context_cloud(scene: Scene, frame_ids: list[int], stride: int = 4,
+                  max_depth_m: float = 8.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World points (N, 3) float32, RGB colours in [0, 1] (N, 3) float32, instance ids (N,) int32."""
+    K = scene.depth_intrinsics
+    grid = np.zeros((K.height, K.width), bool)
+    grid[::stride, ::stride] = True
+    pts, cols, ids = [], [], []
+    for fid in frame_ids:
+        frame = scene.rgbd(fid)
+        keep = grid & (frame.depth < max_depth_m)
+        p, vu = backproject_depth(frame.depth, K, frame.pose, keep)
+        pts.append(p.astype(np.float32))
+        cols.append(frame.color[vu[:, 0], vu[:, 1]].astype(np.float32) / 255.0)
+        ids.append(frame.instance[vu[:, 0], vu[:, 1]].astype(np.int32))
+    if not pts:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32), np.zeros(0, np.int32)
+    return np.concatenate(pts), np.concatenate(cols), np.concatenate(ids)
