@@ -13,6 +13,7 @@ of the normalised object frame), oriented towards the camera that saw them.
 
 from __future__ import annotations
 
+from functools import lru_cache
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
@@ -21,7 +22,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from o2recon_core.camera import Intrinsics, camera_rays, pixel_grid, unproject
+from o2recon_core.camera import Intrinsics, pixel_grid, unproject
 from o2recon_core.errors import ModelError
 from o2recon_core.views import ObjectViews
 
@@ -42,11 +43,18 @@ def _to_world(normals_cam: np.ndarray, cam_to_world: np.ndarray) -> np.ndarray:
     return (normals_cam @ cam_to_world[:3, :3].T).astype(np.float32)
 
 
+@lru_cache(maxsize=4)
+def _unit_depth_points(K: Intrinsics) -> np.ndarray:
+    """Camera-space points (H, W, 3) at z = 1 for every pixel: rays, and points once scaled by depth."""
+    u, v = pixel_grid(K.width, K.height)
+    points = unproject(u, v, np.ones_like(u), K, np.eye(4)).reshape(K.height, K.width, 3).astype(np.float32)
+    points.setflags(write=False)
+    return points
+
+
 def _face_camera(normals_cam: np.ndarray, K: Intrinsics) -> np.ndarray:
     """Flip camera-space normals that point away from the camera (n . ray > 0)."""
-    u, v = pixel_grid(K.width, K.height)
-    _, rays = camera_rays(K, np.eye(4), u, v)
-    facing = np.sum(normals_cam * rays.reshape(K.height, K.width, 3), axis=-1, keepdims=True)
+    facing = np.sum(normals_cam * _unit_depth_points(K), axis=-1, keepdims=True)
     return np.where(facing > 0, -normals_cam, normals_cam)
 
 
@@ -93,8 +101,7 @@ class DepthNormalPrior:
         bad = cv2.dilate(bad.astype(np.uint8), np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)) > 0
         bad[:reach], bad[-reach:], bad[:, :reach], bad[:, -reach:] = True, True, True, True
 
-        u, v = pixel_grid(K.width, K.height)
-        points = unproject(u, v, d.astype(np.float64), K, np.eye(4)).reshape(K.height, K.width, 3)
+        points = _unit_depth_points(K) * d[..., None]
         du = np.zeros_like(points)
         dv = np.zeros_like(points)
         du[:, 1:-1] = points[:, 2:] - points[:, :-2]
