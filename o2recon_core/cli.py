@@ -73,7 +73,15 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_evaluate(args: argparse.Namespace, reporter: Reporter) -> int:
-    raise NotImplementedError("evaluate")
+    from o2recon_core.evaluate import evaluate_paths, summary_line
+
+    metrics = evaluate_paths(args.pred, args.gt, threshold_cm=args.threshold_cm)
+    if args.json:
+        _print_json(metrics)
+    else:
+        sys.stdout.write(summary_line(metrics) + "\n")
+    reporter.result(command="evaluate", pred=str(args.pred), gt=str(args.gt), metrics=metrics)
+    return 0
 
 
 def _add_baseline_tsdf(sub: argparse._SubParsersAction) -> None:
