@@ -96,8 +96,60 @@ def _run_baseline_tsdf(args: argparse.Namespace, reporter: Reporter) -> int:
     raise NotImplementedError("baseline-tsdf")
 
 
+# --- inpaint -----------------------------------------------------------------------------------
+
+def _add_inpaint(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("inpaint", help="in-paint one object's hidden parts: sketches, depth, projected masks, "
+                                       "colour; writes WORK/views.npz and WORK/inpaint/")
+    p.add_argument("scene", type=Path, help="ScanNet export folder or .sens file")
+    p.add_argument("--object", type=int, required=True, help="instance id (see `o2recon objects`)")
+    p.add_argument("--work", type=Path, required=True, help="the object's work folder")
+    how = p.add_mutually_exclusive_group(required=True)
+    how.add_argument("--sketch", type=Path, help="folder of sketch PNGs named <frame id>.png")
+    how.add_argument("--simulate-sketch", action="store_true",
+                     help="simulate a user's sketches from amodal ground truth (generated scenes)")
+    p.add_argument("--views", type=int, default=2, help="frames to simulate sketches for (default 2)")
+    p.add_argument("--backend", choices=["classical", "diffusers"], default="classical")
+    p.add_argument("--model", type=Path, default=None, help="Stable Diffusion in-painting folder (diffusers)")
+    p.add_argument("--device", default=None, help="torch device for diffusers (default: CUDA when available)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--depth-samples", type=int, default=8, help="repeat-and-select samples per sketched frame")
+    p.add_argument("--variant", choices=["v1", "v2", "v3"], default="v3",
+                   help="v1: no in-painting, v2: + projected masks, v3: + colour in-painting (default)")
+    p.set_defaults(handler=_run_inpaint)
+
+
+def _run_inpaint(args: argparse.Namespace, reporter: Reporter) -> int:
+    from o2recon_core.inpaint import InpaintConfig, run_inpaint_stage
+    from o2recon_core.inpaint.sketch import sketches_for
+    from o2recon_core.objects import load_object_views
+    from o2recon_core.scan import open_scene
+    from o2recon_core.scan.groundtruth import amodal_masks
+
+    config = InpaintConfig(backend=args.backend, model_path=args.model, seed=args.seed, device=args.device,
+                           sketch_views=args.views, depth_samples=args.depth_samples,
+                           project_masks=args.variant != "v1", inpaint_color=args.variant == "v3")
+    config.validate()
+    scene = open_scene(args.scene)
+    views = load_object_views(scene, args.object, on_progress=lambda s, t: reporter.progress("views", s, t))
+    amodal = amodal_masks(scene, args.object, views.frame_ids)
+    sketches = sketches_for(views, amodal, args.sketch, args.views if args.simulate_sketch else None, args.seed,
+                            scene.color_intrinsics)
+    run_inpaint_stage(views, sketches, args.work, config, reporter, amodal)
+    report = json.loads((args.work / "inpaint" / "report.json").read_text())
+    line = f"wrote {args.work / 'inpaint'} (report.json, contact_sheet.png) and {args.work / 'views.npz'}"
+    mean = report["iou"]["mean_unsketched"]
+    if mean:
+        line += f"; mean IoU vs amodal, non-sketched frames: visible {mean['visible']:.3f} -> {mean['updated']:.3f}"
+    if reporter.mode == "json":
+        reporter.log(line)
+    else:
+        sys.stdout.write(line + "\n")
+    return 0
+
 COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_synth, _add_objects, _add_evaluate, _add_baseline_tsdf,
+    _add_inpaint,
 ]
 
 

@@ -143,3 +143,20 @@ def simulate_sketches(views: ObjectViews, amodal: np.ndarray, k: int, seed: int)
     rng = np.random.default_rng(seed)
     return {views.frame_ids[i]: sketch_from_amodal(views.visible_masks[i], amodal[i], rng)
             for i in pick_sketch_frames(views, amodal, k)}
+
+
+def sketches_for(views: ObjectViews, amodal: np.ndarray | None, sketch_dir: str | Path | None,
+                 simulate_views: int | None, seed: int, color_intrinsics: Intrinsics | None = None
+                 ) -> dict[int, np.ndarray]:
+    """The sketches a run uses: read from `sketch_dir`, or simulated for `simulate_views` frames."""
+    if (sketch_dir is None) == (simulate_views is None):
+        raise O2ReconError("give either a sketch folder or a number of views to simulate sketches for")
+    if sketch_dir is not None:
+        return load_sketches(sketch_dir, views.frame_ids, views.intrinsics, color_intrinsics)
+    if amodal is None:
+        raise O2ReconError(f"{views.scene_path}: simulated sketches need amodal ground truth (a generated "
+                           "scene with gt/amodal); sketch the hidden parts and pass --sketch DIR instead")
+    sketches = simulate_sketches(views, amodal, simulate_views, seed)
+    if not sketches:
+        raise O2ReconError(f"object {views.object_id} is not hidden in any of its views: nothing to sketch")
+    return sketches

@@ -28,7 +28,7 @@ from o2recon_core.inpaint.prompts import color_prompt, depth_prompt
 from o2recon_core.progress import QUIET, Reporter
 from o2recon_core.views import ObjectViews
 
-STAGE = "inpaint"
+STAGE = "inpaint"  # progress stages: "inpaint depth", "inpaint masks", "inpaint colour"
 SUBFOLDERS = ("sketches", "depth", "masks", "inpainted", "updated")
 
 
@@ -94,7 +94,7 @@ def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend:
         details["depth"][frame] = {"depth": result.depth, "valid_counts": result.valid_counts,
                                    "chosen": result.chosen, "sketch_kept": int(own.sum()),
                                    "sketch_pixels": int(sketch.sum())}
-        reporter.progress(STAGE, n + 1, len(sketches), message=f"depth in-painting, frame {frame}")
+        reporter.progress(f"{STAGE} depth", n + 1, len(sketches), message=f"frame {frame}")
     timer.lap("depth_inpainting")
     clean = _sizes(config.clean_dilations, W, ref)
     context = _sizes(config.context_dilations, W, ref)
@@ -113,7 +113,7 @@ def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend:
         masks[i] = clean_projected(hit, zbuf, views.visible_masks[i], sensor, config.majority_min_count,
                                    clean, context, margin)
         details["projection"][views.frame_ids[i]] = stats
-        reporter.progress(STAGE, step + 1, len(targets), message="mask projection")
+        reporter.progress(f"{STAGE} masks", step + 1, len(targets), message=f"frame {views.frame_ids[i]}")
     timer.lap("mask_projection")
     return masks, details
 
@@ -132,7 +132,7 @@ def _inpaint_colors(views: ObjectViews, masks: np.ndarray, backend: Inpainter, c
         grey = painted.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
         kept[i] = masks[i] & ~visible & (grey >= config.dark_threshold)
         images[i][kept[i]] = painted[kept[i]]  # real observations are never overwritten
-        reporter.progress(STAGE, step + 1, len(frames), message="colour in-painting")
+        reporter.progress(f"{STAGE} colour", step + 1, len(frames), message=f"frame {views.frame_ids[i]}")
     return images, kept, frames
 
 
