@@ -35,7 +35,18 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_synth(args: argparse.Namespace, reporter: Reporter) -> int:
-    raise NotImplementedError("synth")
+    import time
+
+    from o2recon_core.synth import describe_scene, generate_scene
+
+    start = time.monotonic()
+    out = generate_scene(args.out, seed=args.seed, small=args.small, noise=not args.no_noise, reporter=reporter)
+    text = describe_scene(out, seconds=time.monotonic() - start)
+    if reporter.mode == "json":
+        reporter.log(text)
+    else:
+        sys.stdout.write(text + "\n")
+    return 0
 
 
 def _add_objects(sub: argparse._SubParsersAction) -> None:
@@ -76,11 +87,12 @@ def _run_evaluate(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.evaluate import evaluate_paths, summary_line
 
     metrics = evaluate_paths(args.pred, args.gt, threshold_cm=args.threshold_cm)
-    if args.json:
+    if reporter.mode == "json":  # stdout carries only JSON lines then
+        reporter.result(pred=str(args.pred), gt=str(args.gt), metrics=metrics)
+    elif args.json:
         _print_json(metrics)
     else:
         sys.stdout.write(summary_line(metrics) + "\n")
-    reporter.result(command="evaluate", pred=str(args.pred), gt=str(args.gt), metrics=metrics)
     return 0
 
 
@@ -88,12 +100,61 @@ def _add_baseline_tsdf(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("baseline-tsdf", help="visible-only TSDF fusion of one object")
     p.add_argument("scene", type=Path)
     p.add_argument("--object", type=int, required=True)
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True, help="mesh to write (.ply, .obj or .glb), world coordinates")
+    p.add_argument("--voxel-size", type=float, default=0.01, help="metres (default 0.01)")
     p.set_defaults(handler=_run_baseline_tsdf)
 
 
 def _run_baseline_tsdf(args: argparse.Namespace, reporter: Reporter) -> int:
-    raise NotImplementedError("baseline-tsdf")
+    import time
+
+    from o2recon_core.baselines.tsdf import fuse_object
+    from o2recon_core.mesh import export_mesh
+    from o2recon_core.objects import load_object_views
+    from o2recon_core.scan import open_scene
+
+    start = time.monotonic()
+    views = load_object_views(open_scene(args.scene), args.object,
+                              on_progress=lambda step, total: reporter.progress("frames", step, total))
+    mesh = fuse_object(views, voxel_size=args.voxel_size)
+    path = export_mesh(mesh, args.out)
+    seconds = time.monotonic() - start
+    reporter.log(f"wrote {path}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces from "
+                 f"{len(views)} frames in {seconds:.1f} s")
+    reporter.result(mesh=str(path), vertices=len(mesh.vertices), faces=len(mesh.faces), frames=len(views),
+                    seconds=round(seconds, 2))
+    return 0
+
+
+# --- benchmark ---------------------------------------------------------------------------------
+
+def _add_benchmark(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("benchmark", help="run a fixed suite of generated scenes through every method; "
+                                         "results.json, results.md, results.png")
+    p.add_argument("--suite", choices=["small", "full"], default="small")
+    p.add_argument("--out", type=Path, required=True, help="results folder; re-running resumes it")
+    p.add_argument("--methods", nargs="+", default=None,
+                   help="subset of: tsdf v1 v2 v3 v4 full (default: all)")
+    p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
+    p.add_argument("--preset", choices=["fast", "paper"], default="fast")
+    p.add_argument("--iterations", type=int, default=None,
+                   help="training iterations per object (default: the suite's budget)")
+    p.add_argument("--clip", type=Path, default=None,
+                   help="CLIP model folder; without it `full` is reported as not run")
+    p.add_argument("--force", action="store_true", help="re-run units that already finished")
+    p.set_defaults(handler=_run_benchmark)
+
+
+def _run_benchmark(args: argparse.Namespace, reporter: Reporter) -> int:
+    from o2recon_core.benchmark import run_benchmark
+    from o2recon_core.benchmark.methods import DEFAULT_METHODS, RunSettings
+
+    settings = RunSettings(preset=args.preset, iterations=args.iterations, device=args.device,
+                           clip_path=args.clip)
+    results = run_benchmark(args.suite, args.out, list(args.methods or DEFAULT_METHODS), settings, reporter,
+                            force=args.force)
+    reporter.result(results=str(args.out / "results.json"), run=results["run"])
+    return 1 if results["run"]["failed"] else 0
 
 
 # --- inpaint -----------------------------------------------------------------------------------
@@ -147,8 +208,10 @@ def _run_inpaint(args: argparse.Namespace, reporter: Reporter) -> int:
         sys.stdout.write(line + "\n")
     return 0
 
+
 COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_synth, _add_objects, _add_evaluate, _add_baseline_tsdf,
+    _add_benchmark,
     _add_inpaint,
 ]
 
