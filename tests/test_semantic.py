@@ -143,7 +143,7 @@ def test_reference_images_and_targets_with_tiny_clip(clip: ClipBackend):
 
     targets = SemanticTargets.build(clip, views, normals, valid)
     assert targets.prompt == "an armchair" and targets.reference_index in (0, 1)
-    novel = torch.rand(2, 3, 64, 64, requires_grad=True)
+    novel = torch.rand(2, 3, 64, 64, generator=torch.Generator().manual_seed(0)).requires_grad_(True)
     opt = torch.optim.Adam([novel], lr=0.05)
     losses = []
     for _ in range(6):

@@ -52,8 +52,10 @@ def build_tiny_clip(folder: Path, image_size: int = 32, patch_size: int = 8, see
         vision_config=dict(common, image_size=image_size, patch_size=patch_size),
         projection_dim=16,
     )
-    torch.manual_seed(seed)
-    CLIPModel(config).save_pretrained(folder)
+    with torch.random.fork_rng():  # seeded weights without touching the caller's random state
+        torch.manual_seed(seed)
+        model = CLIPModel(config)
+    model.save_pretrained(folder)
     tokenizer.save_pretrained(folder)
     preprocessor = {
         "image_processor_type": "CLIPImageProcessor", "do_resize": True, "size": {"shortest_edge": image_size},
