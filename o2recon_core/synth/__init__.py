@@ -7,6 +7,7 @@ path (trajectory.py), an exact ray caster (render.py), a structured-light noise 
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -21,9 +22,9 @@ from o2recon_core.synth.layout import Layout, make_layout
 from o2recon_core.synth.noise import ColorNoise, DepthNoise, depth_to_millimetres
 from o2recon_core.synth.render import Renderer
 from o2recon_core.synth.trajectory import camera_path, invalid_frames
-from o2recon_core.synth.writer import SceneWriter
+from o2recon_core.synth.writer import META, SceneWriter
 
-__all__ = ["generate_scene", "SynthSettings", "settings_for"]
+__all__ = ["generate_scene", "describe_scene", "SynthSettings", "settings_for"]
 
 COLOR_K = Intrinsics(1170.19, 1170.19, 647.75, 483.75, 1296, 968)
 DEPTH_K = Intrinsics(577.870605, 577.870605, 319.5, 239.5, 640, 480)
@@ -41,7 +42,7 @@ class SynthSettings:
 def settings_for(small: bool) -> SynthSettings:
     """ScanNet resolutions by default; --small: 1/4 colour, 1/4 depth, ~1/3 of the frames."""
     if small:
-        return SynthSettings(COLOR_K.scaled(324, 242), DEPTH_K.scaled(160, 120), 26, 2, 0.04)
+        return SynthSettings(COLOR_K.scaled(324, 242), DEPTH_K.scaled(160, 120), 26, 2, 0.05)
     return SynthSettings(COLOR_K, DEPTH_K, 80, 4, 0.015)
 
 
@@ -135,3 +136,18 @@ def _meta(seed: int, small: bool, noise: bool, cfg: SynthSettings, layout: Layou
             "amodal": "gt/amodal/<id>/<frame>.png: uint8 0/255 full silhouette on the instance-image grid, frames where non-empty",
         },
     }
+
+
+def describe_scene(scene: Path, seconds: float | None = None) -> str:
+    """One paragraph for people: frames, resolutions, noise, and each object with how hidden it is."""
+    meta = json.loads((Path(scene) / META).read_text())
+    st = meta["settings"]
+    c, d = st["color_intrinsics"], st["depth_intrinsics"]
+    took = f" in {seconds:.1f} s" if seconds is not None else ""
+    objs = "; ".join(f"{o['id']} {o['label']} (hidden {100 * o['occlusion']:.0f}% of its in-view silhouette, "
+                     f"{100 * o['seen_surface']:.0f}% of its surface seen, in {o['frames_visible']} frames)"
+                     for o in meta["objects"])
+    return (f"Wrote {scene}{took}: seed {meta['seed']}, {st['n_frames']} frames "
+            f"({len(st['invalid_pose_frames'])} with invalid poses), colour {c['width']}x{c['height']}, "
+            f"depth {d['width']}x{d['height']}, sensor noise {'on' if st['noise'] else 'off'}. "
+            f"{len(meta['objects'])} objects: {objs}. Ground truth in {Path(scene) / 'gt'}.")

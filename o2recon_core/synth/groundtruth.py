@@ -1,6 +1,7 @@
 """Ground truth that needs the whole sequence: which surface the depth camera saw, how hidden objects are.
 
-- Visible surface: the complete mesh is subdivided to `face_size`; a face counts as seen when its
+- Visible surface: the complete mesh is cut into faces no longer than `face_size` (longest-edge
+  bisection, so thin cylinder facets are not over-refined); a face counts as seen when its
   centroid, in some valid-pose frame, lies inside the depth image, within the sensor's range,
   on a side facing the camera, and nothing hides it (exact ray test against the primitives).
   `gt/visible/<id>.ply` is the mesh of the seen faces.
@@ -20,6 +21,28 @@ from o2recon_core.camera import Intrinsics, project
 from o2recon_core.synth.render import Renderer
 
 
+def bisect_to_size(triangles: np.ndarray, size: float) -> np.ndarray:
+    """Split triangles (N, 3, 3) at the midpoint of their longest edge until no edge exceeds `size`.
+
+    The result covers exactly the same surface; it may have T-junctions, which sampling and
+    distance queries do not mind.
+    """
+    done = []
+    tri = np.asarray(triangles, dtype=np.float64)
+    while len(tri):
+        edges = np.stack([tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 1], tri[:, 0] - tri[:, 2]], axis=1)
+        length = np.linalg.norm(edges, axis=2)
+        long = length.max(axis=1) > size
+        done.append(tri[~long])
+        tri, k = tri[long], length[long].argmax(axis=1)
+        # rotate each triangle so its longest edge is (a, b), then split at the midpoint m of ab
+        idx = (k[:, None] + np.arange(3)) % 3
+        a, b, c = (tri[np.arange(len(tri)), idx[:, j]] for j in range(3))
+        m = 0.5 * (a + b)
+        tri = np.concatenate([np.stack([a, m, c], axis=1), np.stack([m, b, c], axis=1)])
+    return np.concatenate(done) if done else np.zeros((0, 3, 3))
+
+
 @dataclass
 class _Surface:
     mesh: trimesh.Trimesh
@@ -34,8 +57,8 @@ class VisibleSurface:
     def __init__(self, complete: dict[int, trimesh.Trimesh], face_size: float) -> None:
         self.surfaces: dict[int, _Surface] = {}
         for obj_id, mesh in complete.items():
-            v, f = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=face_size, max_iter=12)
-            fine = trimesh.Trimesh(v, f, process=False)
+            tri = bisect_to_size(mesh.triangles, face_size)
+            fine = trimesh.Trimesh(tri.reshape(-1, 3), np.arange(3 * len(tri)).reshape(-1, 3))
             self.surfaces[obj_id] = _Surface(fine, fine.triangles_center, fine.face_normals,
                                              np.zeros(len(fine.faces), bool))
 

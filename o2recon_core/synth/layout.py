@@ -3,7 +3,7 @@
 The layout is a seeded template built for occlusion, the way real rooms hide things: a
 bookshelf or cabinet against the back wall behind a sofa, a chair behind a table or desk, an
 armchair in a corner behind an ottoman, optionally a lamp beside the sofa and a cabinet by the
-side wall near the camera (cut by the frame border). The camera path (trajectory.py) stays near
+right wall (cut by the frame border). The camera path (trajectory.py) stays near
 the front wall, so the backs of objects are never seen.
 """
 
@@ -210,9 +210,9 @@ def _template(rng: np.random.Generator, room: Room) -> list[Furniture]:
     if rng.random() < 0.7:  # floor lamp at the sofa's end
         lamp = _make(rng, "lamp", 0.0, 0.0, 0.0)
         objs.append(_moved(lamp, sofa_x + _half_width(sofa) + 0.3, D - 0.4))
-    if rng.random() < 0.5:  # cabinet by the side wall near the camera, cut by the frame border
-        side = _make(rng, "cabinet", 0.0, 0.0, math.pi / 2 + float(rng.normal(0, 0.02)))
-        objs.append(_moved(side, _half_depth(side) + 0.02, D * float(rng.uniform(0.28, 0.38))))
+    if rng.random() < 0.5:  # cabinet by the right wall, mostly cut by the frame border
+        side = _make(rng, "cabinet", 0.0, 0.0, -math.pi / 2 + float(rng.normal(0, 0.02)))
+        objs.append(_moved(side, W - _half_depth(side) - 0.02, D * float(rng.uniform(0.42, 0.52))))
     return objs
 
 

@@ -53,19 +53,26 @@ class Renderer:
         self.prim_instance = np.array([obj.instance_id for obj in layout.objects for _ in obj.parts], dtype=np.int32)
         self.prim_label = np.array([LABEL_ID[obj.category] for obj in layout.objects for _ in obj.parts], dtype=np.int32)
         room = layout.room
+        self.corners = np.stack([p.corners() for p in self.prims])  # (P, 8, 3) bounds for screen culling
         self.light = np.array([room.width * 0.5, room.depth * 0.55, room.height - 0.1])
 
-    def _screen_rect(self, corners: np.ndarray, K: Intrinsics, pose: np.ndarray) -> tuple[int, int, int, int] | None:
-        """Pixel rectangle (u0, u1, v0, v1) that holds a primitive's projection, None if off-screen."""
-        uv, z = project(corners, K, pose)
-        if np.all(z <= 0):
-            return None
-        if np.any(z <= 1e-3):  # straddles the camera plane: test every pixel
-            return 0, K.width, 0, K.height
-        u0, v0 = np.floor(uv.min(axis=0)).astype(int) - 1
-        u1, v1 = np.ceil(uv.max(axis=0)).astype(int) + 2
-        u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, K.width), min(v1, K.height)
-        return None if u0 >= u1 or v0 >= v1 else (u0, u1, v0, v1)
+    def _screen_rects(self, K: Intrinsics, pose: np.ndarray) -> list[tuple[int, int, int, int] | None]:
+        """Per primitive, the pixel rectangle (u0, u1, v0, v1) that holds its projection, None if off-screen."""
+        uv, z = project(self.corners.reshape(-1, 3), K, pose)
+        uv, z = uv.reshape(-1, 8, 2), z.reshape(-1, 8)
+        rects: list[tuple[int, int, int, int] | None] = []
+        for puv, pz in zip(uv, z):
+            if np.all(pz <= 0):
+                rects.append(None)
+                continue
+            if np.any(pz <= 1e-3):  # straddles the camera plane: test every pixel
+                rects.append((0, K.width, 0, K.height))
+                continue
+            u0, v0 = np.floor(puv.min(axis=0)).astype(int) - 1
+            u1, v1 = np.ceil(puv.max(axis=0)).astype(int) + 2
+            u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, K.width), min(v1, K.height)
+            rects.append(None if u0 >= u1 or v0 >= v1 else (int(u0), int(u1), int(v0), int(v1)))
+        return rects
 
     def cast(self, K: Intrinsics, pose: np.ndarray, amodal: bool = False) -> Hits:
         u, v = pixel_grid(K.width, K.height)
@@ -77,8 +84,7 @@ class Renderer:
         best_t = t_room.reshape(H, W).copy()
         prim = np.full((H, W), ROOM, dtype=np.int32)
         masks = {obj.instance_id: np.zeros((H, W), bool) for obj in self.layout.objects} if amodal else None
-        for i, p in enumerate(self.prims):
-            rect = self._screen_rect(p.corners(), K, pose)
+        for i, (p, rect) in enumerate(zip(self.prims, self._screen_rects(K, pose))):
             if rect is None:
                 continue
             u0, u1, v0, v1 = rect
@@ -140,25 +146,28 @@ class Renderer:
         return np.round(img).astype(np.uint8).reshape(hits.depth.shape + (3,))
 
     def unoccluded(self, K: Intrinsics, pose: np.ndarray, points: np.ndarray, tol: float = 0.003) -> np.ndarray:
-        """True for surface points (N, 3) that no primitive hides from the camera at `pose`.
+        """True for surface points (N, 3) inside the image that no primitive hides from the camera at `pose`.
 
-        A point is hidden when a ray from the camera centre hits something more than `tol` before
+        A point is hidden when the ray from the camera centre hits something more than `tol` before
         reaching it; a point on the far side of its own part is hidden by that part's near side.
-        Only points projecting into a primitive's screen rectangle are tested against it.
+        Points are sorted by image row so each primitive is tested only against those in its
+        screen rectangle.
         """
         origin = pose[:3, 3]
         vec = points - origin
         dist = np.linalg.norm(vec, axis=1)
         dirs = vec / np.maximum(dist[:, None], 1e-12)
-        uv, z = project(points, K, pose)
-        front = z > 0
+        uv, _ = project(points, K, pose)
+        order = np.argsort(uv[:, 1], kind="stable")
+        rows = uv[order, 1]
         hidden = np.zeros(len(points), bool)
-        for p in self.prims:
-            rect = self._screen_rect(p.corners(), K, pose)
+        for p, rect in zip(self.prims, self._screen_rects(K, pose)):
             if rect is None:
                 continue
             u0, u1, v0, v1 = rect
-            sel = np.nonzero(front & (uv[:, 0] >= u0 - 1) & (uv[:, 0] <= u1) & (uv[:, 1] >= v0 - 1) & (uv[:, 1] <= v1))[0]
+            lo, hi = np.searchsorted(rows, [v0 - 1.0, v1], side="left")
+            sel = order[lo:hi]
+            sel = sel[(uv[sel, 0] >= u0 - 1.0) & (uv[sel, 0] <= u1)]
             if len(sel):
                 hidden[sel] |= p.intersect(origin, dirs[sel]) < dist[sel] - tol
         return ~hidden

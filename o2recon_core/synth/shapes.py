@@ -18,7 +18,7 @@ import trimesh
 from o2recon_core.synth.texture import Material
 
 _EPS = 1e-6
-CYLINDER_SECTIONS = 96  # facets of a cylinder's mesh: chord error r * (1 - cos(pi / 96)) < 0.1 mm at r = 0.25 m
+MESH_CHORD_ERROR = 3e-4  # metres: how far a cylinder's facets may lie inside the true surface
 
 
 def _rot_z(yaw: float) -> np.ndarray:
@@ -49,8 +49,9 @@ class Box:
         inv = 1.0 / d
         t1 = (-self.half - o) * inv
         t2 = (self.half - o) * inv
-        t_near = np.minimum(t1, t2).max(axis=1)
-        t_far = np.maximum(t1, t2).min(axis=1)
+        lo, hi = np.minimum(t1, t2), np.maximum(t1, t2)
+        t_near = np.maximum(np.maximum(lo[:, 0], lo[:, 1]), lo[:, 2])
+        t_far = np.minimum(np.minimum(hi[:, 0], hi[:, 1]), hi[:, 2])
         hit = (t_far >= t_near) & (t_near > _EPS)
         return np.where(hit, t_near, np.inf)
 
@@ -137,8 +138,8 @@ class Cylinder:
     def mesh(self) -> trimesh.Trimesh:
         T = np.eye(4)
         T[:3, 3] = [self.center[0], self.center[1], 0.5 * (self.z0 + self.z1)]
-        return trimesh.creation.cylinder(radius=self.radius, height=self.z1 - self.z0,
-                                         sections=CYLINDER_SECTIONS, transform=T)
+        sections = max(8, math.ceil(math.pi / math.acos(1.0 - min(MESH_CHORD_ERROR / self.radius, 1.0))))
+        return trimesh.creation.cylinder(radius=self.radius, height=self.z1 - self.z0, sections=sections, transform=T)
 
 
 Primitive = Box | Cylinder

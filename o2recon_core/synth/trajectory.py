@@ -29,11 +29,11 @@ def camera_path(rng: np.random.Generator, room: Room, n_frames: int) -> np.ndarr
     """(n_frames, 4, 4) camera-to-world poses along the front of `room`."""
     s = np.linspace(0.0, 1.0, n_frames)
     W, D = room.width, room.depth
-    start, end = (0.22, 0.8) if rng.random() < 0.5 else (0.8, 0.22)
+    start, end = (0.2, 0.82) if rng.random() < 0.5 else (0.82, 0.2)
     x = W * (start + (end - start) * s) + _wobble(rng, s, 0.08)
     y = 0.3 + 0.2 * np.sin(np.pi * s) + _wobble(rng, s, 0.05)  # a shallow arc into the room
     z = rng.uniform(1.35, 1.5) + _wobble(rng, s, 0.08)
-    gaze_x = W * (0.5 + 0.35 * (x / W - 0.5)) + _wobble(rng, s, 0.35)
+    gaze_x = W * (0.5 + 0.75 * (x / W - 0.5)) + _wobble(rng, s, 0.35)  # mostly straight ahead
     gaze_y = D * rng.uniform(0.62, 0.72) + _wobble(rng, s, 0.2)
     gaze_z = rng.uniform(0.45, 0.65) + _wobble(rng, s, 0.12)
     roll = _wobble(rng, s, math.radians(2.5))
