@@ -47,7 +47,9 @@ class ObjectSelection:
     max_views: int = 40
     frames_per_cluster: int = 10
     kernel: int = 3
-    #: Fused points outside these per-axis percentiles (and 100 - it) are flying pixels.
+    #: Mask pixels this fraction of their depth behind a neighbour are left out of the fused
+    #: points (flying pixels), then points outside these per-axis percentiles (and 100 - it).
+    edge_jump: float = 0.04
     outlier_percentile: float = 1.0
     seed: int = 0
 
@@ -209,6 +211,19 @@ def select_views(poses: np.ndarray, count: int, seed: int = 0) -> list[int]:
     return sorted(set(chosen))
 
 
+def behind_depth_edge(depth: np.ndarray, relative_jump: float) -> np.ndarray:
+    """Pixels lying more than `relative_jump` of their depth behind a 3x3 neighbour.
+
+    At depth jumps sensors return flying pixels (mixtures of the near and the far surface), and
+    a label image registered from the colour camera puts a pixel or two of background inside
+    the object mask; both would stretch the object's box far behind it. The near side of a jump
+    (the object's own silhouette) is kept. Holes (0) are ignored.
+    """
+    z = depth.astype(np.float32)
+    z_min = cv2.erode(np.where(z > 0, z, np.float32(np.inf)), np.ones((3, 3), np.uint8))
+    return (z - z_min) > relative_jump * z
+
+
 def normalisation(points: np.ndarray, outlier_percentile: float) -> tuple[np.ndarray, float]:
     """Centre and scale putting the points' robust AABB in the unit sphere (centre of the box,
     half its diagonal); points beyond the per-axis percentiles are dropped first."""
@@ -248,7 +263,8 @@ def load_object_views(scene: Scene, object_id: int, selection: ObjectSelection |
         frame = scene.rgbd(fid)
         colors[i], depths[i] = frame.color, frame.depth
         masks[i] = clean_mask(frame.instance == object_id, selection.kernel)
-        points.append(backproject_depth(frame.depth, K, frame.pose, masks[i])[0])
+        steady = masks[i] & ~behind_depth_edge(frame.depth, selection.edge_jump)
+        points.append(backproject_depth(frame.depth, K, frame.pose, steady)[0])
     cloud = np.concatenate(points)
     if len(cloud) < 8:
         raise O2ReconError(f"{scene.path}: object {object_id} has almost no valid depth inside its masks "

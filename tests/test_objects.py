@@ -10,8 +10,8 @@ import pytest
 
 from o2recon_core.cli import main
 from o2recon_core.errors import ConfigError
-from o2recon_core.objects import (ObjectSelection, clean_mask, list_objects, load_object_views,
-                                  normalisation, select_views)
+from o2recon_core.objects import (ObjectSelection, behind_depth_edge, clean_mask, list_objects,
+                                  load_object_views, normalisation, select_views)
 from o2recon_core.scan import open_scene
 from o2recon_core.scan.groundtruth import amodal_masks, complete_mesh_path, visible_mesh_path
 from scan_fixture import DEPTH_K, SPHERES, render, ring_poses, write_export_scene
@@ -47,6 +47,17 @@ def test_select_views_is_deterministic_and_spread():
     gaps = np.diff(np.concatenate([angles, angles[:1] + 2 * np.pi]))
     assert gaps.max() < 2 * np.pi / 20 * 2.5  # no big hole in the ring
     assert select_views(poses[:5], 20) == [0, 1, 2, 3, 4]
+
+
+def test_behind_depth_edge_drops_the_far_side_and_flying_pixels():
+    depth = np.full((6, 8), 3.0, np.float32)
+    depth[:, :4] = 1.0  # a near object on the left
+    depth[2, 4] = 2.0  # a flying pixel between the two surfaces
+    depth[4, 1] = 0.0  # a hole
+    flagged = behind_depth_edge(depth, 0.04)
+    assert flagged[:, 4].all() and flagged[2, 5]  # background beside the object, flying pixel's neighbour
+    assert not flagged[:, :4].any()  # the near side (the object's silhouette) and the hole's neighbours stay
+    assert not flagged[:, 6:].any()
 
 
 def test_normalisation_ignores_flying_pixels():
@@ -131,3 +142,12 @@ def test_cli_objects_json_and_table(gt_scene_dir, capsys):
     table = capsys.readouterr().out
     assert "office chair" in table and "coffee table" in table
     assert main(["--progress", "quiet", "objects", str(gt_scene_dir / "missing")]) == 2
+
+
+def test_readers_and_selection_import_without_torch():
+    """Blender's Python imports these modules: they must not pull in torch (or tqdm)."""
+    import subprocess
+    import sys
+    code = ("import sys, o2recon_core.scan, o2recon_core.objects, o2recon_core.scan.groundtruth; "
+            "bad = {'torch', 'tqdm', 'scipy'} & set(sys.modules); assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], check=True)
