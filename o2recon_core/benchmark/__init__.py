@@ -1,0 +1,35 @@
+"""Benchmark: fixed suites of generated scenes, every method on the same objects, tables and a figure.
+
+`run_benchmark` is what `o2recon benchmark` calls: run (or resume) the suite's units, then write
+results.json, results.md and results.png from whatever has finished.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+from o2recon_core.benchmark.methods import RunSettings
+from o2recon_core.benchmark.suites import get_suite
+from o2recon_core.progress import Reporter
+
+
+def run_benchmark(suite_name: str, out: Path, methods: list[str], settings: RunSettings, reporter: Reporter,
+                  force: bool = False, isolate: bool = True) -> dict:
+    """Run the suite's unfinished units and write the reports; returns results.json's content."""
+    from o2recon_core.benchmark.figures import write_figure
+    from o2recon_core.benchmark.report import collect, write_reports
+    from o2recon_core.benchmark.runner import run_suite
+
+    suite = get_suite(suite_name)
+    if settings.iterations is None:
+        settings = replace(settings, iterations=suite.iterations)
+    out = Path(out).resolve()
+    summary = run_suite(suite, methods, settings, out, reporter, force=force, isolate=isolate)
+    results = collect(out, suite, summary.records, summary.methods, summary.not_run, settings)
+    results["run"] = {"ran": summary.ran, "skipped": summary.skipped, "failed": summary.failed}
+    write_reports(out, results)
+    write_figure(out, results, out / "results.png")
+    reporter.log(f"{summary.ran} unit(s) run, {summary.skipped} reused, {summary.failed} failed; "
+                 f"results in {out / 'results.md'}")
+    return results

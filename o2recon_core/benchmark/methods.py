@@ -1,0 +1,145 @@
+"""The benchmark's method registry: each method turns one prepared object into a world-space mesh.
+
+Methods are the paper's ablation ladder (Table 3) plus the visible-only baseline:
+
+    tsdf  visible-only TSDF fusion of the object's masked depth
+    v1    the trainer on the original (incomplete) masks: no projection, no in-painting
+    v2    + projected masks (in-painted depth re-projected from the sketched views)
+    v3    + colour in-painting and mask refinement, single-MLP SDF
+    v4    + cascaded SDF
+    full  + semantic (CLIP) consistency loss; needs a CLIP model folder (--clip PATH)
+
+Every method of a run gets the same `UnitInputs`: the same views, the same simulated sketches
+(drawn once per object with a fixed seed), the same settings. `register` adds a method (the
+tests use it for a fake one).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from o2recon_core.errors import ConfigError
+from o2recon_core.progress import Reporter
+from o2recon_core.views import ObjectViews
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """What the command line chose for every learned method of a run."""
+
+    preset: str = "fast"  # TrainConfig preset
+    iterations: int | None = None  # overrides the preset's iteration count (the suite's budget)
+    device: str = "cpu"
+    clip_path: Path | None = None
+    seed: int = 0
+
+    def to_json(self) -> dict:
+        return {"preset": self.preset, "iterations": self.iterations, "device": self.device,
+                "clip_path": None if self.clip_path is None else str(self.clip_path), "seed": self.seed}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "RunSettings":
+        clip = d.get("clip_path")
+        return cls(preset=d["preset"], iterations=d.get("iterations"), device=d["device"],
+                   clip_path=None if clip is None else Path(clip), seed=int(d.get("seed", 0)))
+
+
+@dataclass
+class UnitInputs:
+    """One object as every method sees it."""
+
+    views: ObjectViews
+    sketches: dict[int, np.ndarray]  # view index -> sketched (hidden-part) mask, shared by all methods
+    amodal: np.ndarray | None  # (N, H, W) ground-truth amodal masks, only for sketch simulation
+    work: Path  # the method's own folder for this object
+    settings: RunSettings
+    reporter: Reporter
+
+
+MethodFn = Callable[[UnitInputs], Path]
+
+
+@dataclass(frozen=True)
+class Method:
+    name: str
+    summary: str
+    run: MethodFn  # returns the path of the world-space mesh it wrote
+    needs_clip: bool = False
+    details: dict = field(default_factory=dict)  # the switches, for results.json
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One rung of the ablation ladder: which stage switches are on."""
+
+    project_masks: bool
+    inpaint_color: bool
+    cascade: bool
+    semantic: bool
+
+    @property
+    def inpaints(self) -> bool:
+        return self.project_masks or self.inpaint_color
+
+
+def _run_tsdf(inputs: UnitInputs) -> Path:
+    from o2recon_core.baselines.tsdf import fuse_object
+    from o2recon_core.mesh import export_mesh
+
+    path = inputs.work / "mesh.ply"
+    export_mesh(fuse_object(inputs.views), path)
+    return path
+
+
+def _learned(variant: Variant) -> MethodFn:
+    def run(inputs: UnitInputs) -> Path:
+        from o2recon_core.benchmark.learned import reconstruct
+
+        return reconstruct(inputs, variant)
+    return run
+
+
+METHODS: dict[str, Method] = {}
+
+
+def register(method: Method) -> None:
+    METHODS[method.name] = method
+
+
+def _register_defaults() -> None:
+    register(Method("tsdf", "visible-only TSDF fusion", _run_tsdf))
+    ladder = [
+        ("v1", "original masks only (no projection, no in-painting)", Variant(False, False, False, False)),
+        ("v2", "+ projected masks", Variant(True, False, False, False)),
+        ("v3", "+ colour in-painting (single-MLP SDF)", Variant(True, True, False, False)),
+        ("v4", "+ cascaded SDF", Variant(True, True, True, False)),
+        ("full", "+ semantic loss (CLIP)", Variant(True, True, True, True)),
+    ]
+    for name, summary, variant in ladder:
+        register(Method(name, summary, _learned(variant), needs_clip=variant.semantic,
+                        details={"project_masks": variant.project_masks, "inpaint_color": variant.inpaint_color,
+                                 "cascade": variant.cascade, "semantic": variant.semantic}))
+
+
+_register_defaults()
+
+DEFAULT_METHODS = ("tsdf", "v1", "v2", "v3", "v4", "full")
+
+
+def get_methods(names: list[str] | tuple[str, ...]) -> list[Method]:
+    unknown = [n for n in names if n not in METHODS]
+    if unknown:
+        raise ConfigError(f"unknown method(s) {', '.join(unknown)}; choose from: {', '.join(METHODS)}")
+    return [METHODS[n] for n in dict.fromkeys(names)]
+
+
+def not_run_reason(method: Method, settings: RunSettings) -> str | None:
+    """Why a method cannot run with these settings (None: it can)."""
+    if method.needs_clip and settings.clip_path is None:
+        return "not run (no CLIP model)"
+    return None
+

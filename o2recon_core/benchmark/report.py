@@ -1,0 +1,181 @@
+"""results.json and results.md from the finished units of a run.
+
+results.json holds every figure (per object, per method, both ground truths), the averages, the
+machine, the versions, the settings and the date. results.md lays the averages out like the
+paper's Table 1 (methods x {complete GT, visible GT} x {F@5cm, Acc, Comp, CD}) and its ablation
+table (v1..v4, full against complete GT, with the paper's numbers beside them), then time and
+memory and the per-object figures.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+import platform
+import subprocess
+import sys
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+from o2recon_core.benchmark.methods import METHODS, RunSettings
+from o2recon_core.benchmark.runner import ObjectRecord, read_unit
+from o2recon_core.benchmark.suites import Suite
+from o2recon_core.fileio import write_json, write_text
+
+GROUND_TRUTHS = ("complete", "visible")
+METRICS = ("fscore", "accuracy_cm", "completion_cm", "chamfer_cm")
+METRIC_TITLES = {"fscore": "F@5cm ↑", "accuracy_cm": "Acc ↓", "completion_cm": "Comp ↓", "chamfer_cm": "CD ↓"}
+ABLATION = ("v1", "v2", "v3", "v4", "full")
+#: The paper's ablation (Table 3) against complete (Scan2CAD) ground truth, 77 ScanNet objects.
+PAPER_ABLATION = {"v1": (0.502, 9.73), "v2": (0.511, 8.72), "v3": (0.553, 6.80), "v4": (0.560, 6.51),
+                  "full": (0.568, 6.15)}
+
+
+def machine_info() -> dict:
+    """CPU model, core count and RAM, read from /proc where it exists."""
+    cpu = platform.processor() or platform.machine()
+    ram_gb = None
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemTotal"):
+                ram_gb = round(int(line.split()[1]) / 1024 ** 2, 1)
+                break
+    except OSError:
+        pass
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return {"cpu": cpu, "cores": cores, "ram_gb": ram_gb, "os": platform.platform()}
+
+
+def versions() -> dict:
+    import torch
+
+    try:
+        o2recon = metadata.version("o2recon")
+    except metadata.PackageNotFoundError:
+        o2recon = "not installed"
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent,
+                                capture_output=True, text=True, timeout=10).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        commit = None
+    return {"python": sys.version.split()[0], "torch": torch.__version__, "numpy": np.__version__,
+            "o2recon": o2recon, "git_commit": commit}
+
+
+def _mean(values: list[float]) -> float | None:
+    vals = [float(v) for v in values if v is not None and np.isfinite(v)]
+    return float(np.mean(vals)) if vals else None
+
+
+def collect(out: Path, suite: Suite, records: list[ObjectRecord], methods: list[str],
+            not_run: dict[str, str], settings: RunSettings) -> dict:
+    """Everything results.json holds, from the unit files on disk."""
+    objects, finished = [], {m: [] for m in methods}
+    for record in records:
+        units = {}
+        for m in methods:
+            if m in not_run:
+                continue
+            unit = read_unit(out, record, m)
+            if unit is not None:
+                units[m] = unit
+                if unit.get("status") == "ok":
+                    finished[m].append(unit)
+        objects.append({**record.to_json(), "key": record.key, "units": units})
+    averages = {}
+    for m in methods:
+        if m in not_run:
+            averages[m] = {"status": not_run[m]}
+            continue
+        done = finished[m]
+        averages[m] = {
+            "status": "ok" if len(done) == len(records) else f"{len(done)} of {len(records)} objects",
+            "n": len(done),
+            **{gt: {k: _mean([u[gt][k] for u in done]) for k in METRICS} for gt in GROUND_TRUTHS},
+            "time_s": _mean([u["time_s"] for u in done]),
+            "peak_rss_mb": max((u["peak_rss_mb"] for u in done if u.get("peak_rss_mb") is not None), default=None),
+        }
+    return {
+        "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "suite": suite.to_json(), "settings": settings.to_json(), "machine": machine_info(),
+        "versions": versions(), "command": " ".join(["o2recon", *sys.argv[1:]]) if sys.argv else None,
+        "methods": {m: {"summary": METHODS[m].summary, **METHODS[m].details} for m in methods if m in METHODS},
+        "not_run": not_run, "objects": objects, "averages": averages,
+    }
+
+
+def _fmt(value: float | None, metric: str) -> str:
+    if value is None:
+        return "–"
+    return f"{value:.3f}" if metric == "fscore" else f"{value:.2f}"
+
+
+def _row(cells: list[str]) -> str:
+    return "| " + " | ".join(cells) + " |"
+
+
+def markdown(results: dict) -> str:
+    avg, suite, m = results["averages"], results["suite"], results["machine"]
+    methods = list(avg)
+    lines = [f"# o2recon benchmark: suite `{suite['name']}`", "",
+             f"{results['date']} · {m['cpu']}, {m['cores']} cores, {m['ram_gb']} GB RAM · "
+             f"python {results['versions']['python']}, torch {results['versions']['torch']} · "
+             f"preset `{results['settings']['preset']}`, {suite['iterations'] or 'preset'} iterations, "
+             f"device `{results['settings']['device']}`", "",
+             f"{suite['description']}. Objects with occlusion >= {suite['min_occlusion']}; "
+             f"{len(results['objects'])} objects. Distances in cm, F-score at 5 cm.", "",
+             "## Reconstruction (layout of the paper's Table 1)", "",
+             _row(["Method", *[f"{gt} {METRIC_TITLES[k]}" for gt in GROUND_TRUTHS for k in METRICS], "n"]),
+             _row(["---"] * (2 + len(GROUND_TRUTHS) * len(METRICS)))]
+    for name in methods:
+        a = avg[name]
+        if "n" not in a:
+            lines.append(_row([name, *([a["status"]] + ["–"] * (len(GROUND_TRUTHS) * len(METRICS) - 1)), "0"]))
+            continue
+        lines.append(_row([name, *[_fmt(a[gt][k], k) for gt in GROUND_TRUTHS for k in METRICS], str(a["n"])]))
+
+    ladder = [v for v in ABLATION if v in avg]
+    if ladder:
+        lines += ["", "## Ablation against complete ground truth (paper's Table 3 beside it)", "",
+                  _row(["", *ladder]), _row(["---"] * (1 + len(ladder)))]
+        for key, title in (("fscore", "F@5cm ↑"), ("chamfer_cm", "CD ↓")):
+            cells = [avg[v]["status"] if "n" not in avg[v] else _fmt(avg[v]["complete"][key], key) for v in ladder]
+            lines.append(_row([f"ours {title}", *cells]))
+        for i, (key, title) in enumerate((("fscore", "F@5cm"), ("chamfer_cm", "CD"))):
+            lines.append(_row([f"paper {title}", *[_fmt(PAPER_ABLATION[v][i], key) for v in ladder]]))
+
+    lines += ["", "## Time and memory per object", "",
+              _row(["Method", "mean time (s)", "peak memory (MB)", "n"]), _row(["---"] * 4)]
+    for name in methods:
+        a = avg[name]
+        if "n" in a:
+            mem = "–" if a["peak_rss_mb"] is None else f"{a['peak_rss_mb']:.0f}"
+            t = "–" if a["time_s"] is None else f"{a['time_s']:.1f}"
+            lines.append(_row([name, t, mem, str(a["n"])]))
+
+    run_methods = [n for n in methods if "n" in avg[n]]
+    lines += ["", "## Per object (complete GT F@5cm / CD cm)", "",
+              _row(["Object", "label", "occlusion", *run_methods]), _row(["---"] * (3 + len(run_methods)))]
+    for obj in results["objects"]:
+        cells = []
+        for name in run_methods:
+            u = obj["units"].get(name)
+            if u is None:
+                cells.append("–")
+            elif u.get("status") != "ok":
+                cells.append("failed")
+            else:
+                cells.append(f"{u['complete']['fscore']:.3f} / {u['complete']['chamfer_cm']:.2f}")
+        lines.append(_row([obj["key"], obj["label"], f"{obj['occlusion']:.2f}", *cells]))
+    return "\n".join(lines) + "\n"
+
+
+def write_reports(out: Path, results: dict) -> None:
+    write_json(out / "results.json", results)
+    write_text(out / "results.md", markdown(results))

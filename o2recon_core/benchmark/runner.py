@@ -1,0 +1,303 @@
+"""Runs a suite: generate its scenes, prepare its objects once, run every object-method unit.
+
+Layout of the output folder (everything written atomically through `fileio`):
+
+    scenes/<scene>/                  the generated scene (ScanNet export layout + gt/)
+    objects/<scene>/selection.json   list_objects' summaries and the suite's picks
+    objects/<scene>/<id>/            views/ (ObjectViews), sketches.npz, amodal.npz,
+                                     visible_points.npy, object.json (written last)
+    work/<scene>/<id>/<method>/      the method's own files (mesh.ply, checkpoints, ...)
+    units/<scene>/<id>/<method>.json one finished unit: metrics, time, memory
+
+A unit whose JSON says `"status": "ok"` is skipped on the next run (resume, or adding a method)
+unless `force`; failed units are run again. Sketches are simulated once per object with the
+suite's seed and read back by every method, so all methods see the same hidden parts.
+
+Each unit runs in its own `python -m o2recon_core.benchmark.unit` process by default: its wall
+time is measured around the method call, its peak memory is the child's peak resident set size
+from `os.wait4` (torch's CPU tensors included, which tracemalloc would miss). With
+`isolate=False` units run in this process (used by the tests); memory is then not measured.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from o2recon_core.benchmark.methods import Method, RunSettings, UnitInputs, get_methods, not_run_reason
+from o2recon_core.benchmark.suites import SceneSpec, Suite, pick_objects
+from o2recon_core.camera import backproject_depth
+from o2recon_core.errors import O2ReconError
+from o2recon_core.fileio import save_npz, write_json
+from o2recon_core.progress import Reporter
+from o2recon_core.views import ObjectViews
+
+#: Points kept of the fused visible depth, for the figure's "input" column.
+VISIBLE_POINTS = 20_000
+
+
+@dataclass
+class ObjectRecord:
+    """One prepared object of the suite."""
+
+    scene: str
+    object_id: int
+    label: str
+    occlusion: float
+    folder: str  # objects/<scene>/<id>; all paths relative to the output folder
+    complete_gt: str
+    visible_gt: str
+
+    @property
+    def key(self) -> str:
+        return f"{self.scene}/{self.object_id}"
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+def unit_path(out: Path, record: ObjectRecord, method: str) -> Path:
+    return out / "units" / record.scene / str(record.object_id) / f"{method}.json"
+
+
+def work_dir(out: Path, record: ObjectRecord, method: str) -> Path:
+    return out / "work" / record.scene / str(record.object_id) / method
+
+
+def read_unit(out: Path, record: ObjectRecord, method: str) -> dict | None:
+    path = unit_path(out, record, method)
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+# --- preparation --------------------------------------------------------------------------------
+
+def _ensure_scene(spec: SceneSpec, out: Path, reporter: Reporter) -> Path:
+    """Generate the scene once; a half-generated folder never takes the final name."""
+    from o2recon_core.synth import generate_scene
+
+    final = out / "scenes" / spec.name
+    if (final / "scene_meta.json").is_file():
+        return final
+    tmp = out / "scenes" / f".{spec.name}.partial"
+    shutil.rmtree(tmp, ignore_errors=True)
+    reporter.log(f"generating scene {spec.name} (seed {spec.seed}, small={spec.small}, noise={spec.noise})")
+    generate_scene(tmp, seed=spec.seed, small=spec.small, noise=spec.noise)
+    shutil.rmtree(final, ignore_errors=True)
+    os.replace(tmp, final)
+    return final
+
+
+def _select(suite: Suite, spec: SceneSpec, scene, out: Path, reporter: Reporter) -> list[int]:
+    """The suite's objects of one scene, cached in selection.json with every candidate's summary."""
+    from o2recon_core.objects import list_objects
+    from o2recon_core.scan.groundtruth import complete_mesh_path, visible_mesh_path
+
+    path = out / "objects" / spec.name / "selection.json"
+    if path.is_file():
+        cached = json.loads(path.read_text())
+        if cached.get("rule") == _rule(suite):
+            return [int(i) for i in cached["picked"]]
+    reporter.log(f"listing objects of {spec.name}")
+    summaries = list_objects(scene, on_progress=lambda s, t: reporter.progress(f"objects {spec.name}", s, t))
+    with_gt = {s.id for s in summaries
+               if complete_mesh_path(scene, s.id) is not None and visible_mesh_path(scene, s.id) is not None}
+    picked = pick_objects(suite, summaries, with_gt)
+    write_json(path, {"rule": _rule(suite), "picked": picked, "candidates": [s.to_json() for s in summaries]})
+    return picked
+
+
+def _rule(suite: Suite) -> dict:
+    return {"min_occlusion": suite.min_occlusion, "objects_per_scene": suite.objects_per_scene}
+
+
+def _prepare_object(suite: Suite, spec: SceneSpec, scene, object_id: int, out: Path,
+                    reporter: Reporter) -> ObjectRecord:
+    """Views, ground-truth paths, the shared sketches and the visible points of one object."""
+    from o2recon_core.inpaint.sketch import simulate_sketches
+    from o2recon_core.objects import load_object_views
+    from o2recon_core.scan.groundtruth import amodal_masks, complete_mesh_path, visible_mesh_path
+
+    folder = out / "objects" / spec.name / str(object_id)
+    meta_path = folder / "object.json"
+    if meta_path.is_file():
+        return ObjectRecord(**json.loads(meta_path.read_text()))
+    reporter.log(f"preparing {spec.name} object {object_id}")
+    views = load_object_views(scene, object_id)
+    amodal = amodal_masks(scene, object_id, views.frame_ids)
+    sketches = simulate_sketches(views, amodal, suite.sketch_views, suite.sketch_seed)
+    views.save(folder / "views")
+    save_npz(folder / "sketches.npz", **{str(int(k)): np.asarray(v) for k, v in sketches.items()})
+    save_npz(folder / "amodal.npz", amodal=np.zeros((0,), bool) if amodal is None else amodal)
+    points = np.concatenate([backproject_depth(views.depths[i], views.intrinsics, views.poses[i],
+                                               views.visible_masks[i])[0] for i in range(len(views))])
+    rng = np.random.default_rng(0)
+    if len(points) > VISIBLE_POINTS:
+        points = points[rng.choice(len(points), VISIBLE_POINTS, replace=False)]
+    save_npz(folder / "visible_points.npz", points=points.astype(np.float32))
+    occlusion = _occlusion_of(out, spec, object_id)
+    record = ObjectRecord(scene=spec.name, object_id=int(object_id), label=views.label, occlusion=occlusion,
+                          folder=str(folder.relative_to(out)),
+                          complete_gt=_relative(complete_mesh_path(scene, object_id), out),
+                          visible_gt=_relative(visible_mesh_path(scene, object_id), out))
+    write_json(meta_path, record.to_json())
+    return record
+
+
+def _relative(path: Path | None, out: Path) -> str:
+    if path is None:
+        raise O2ReconError(f"{out}: an object picked by the suite lost its ground-truth mesh")
+    return str(Path(path).resolve().relative_to(out.resolve()))
+
+
+def _occlusion_of(out: Path, spec: SceneSpec, object_id: int) -> float:
+    cached = json.loads((out / "objects" / spec.name / "selection.json").read_text())
+    return float(next(c["occlusion"] for c in cached["candidates"] if int(c["id"]) == object_id))
+
+
+def prepare_suite(suite: Suite, out: Path, reporter: Reporter) -> list[ObjectRecord]:
+    """Every object of the suite, prepared once (re-runs read the cached folders)."""
+    from o2recon_core.scan import open_scene
+
+    records: list[ObjectRecord] = []
+    for spec in suite.scenes:
+        scene_dir = _ensure_scene(spec, out, reporter)
+        scene = open_scene(scene_dir)
+        for object_id in _select(suite, spec, scene, out, reporter):
+            records.append(_prepare_object(suite, spec, scene, object_id, out, reporter))
+    if len(records) < suite.min_objects:
+        raise O2ReconError(
+            f"suite {suite.name!r} needs at least {suite.min_objects} objects with occlusion >= "
+            f"{suite.min_occlusion} but its scenes have {len(records)}; see {out / 'objects'}/*/selection.json")
+    return records
+
+
+# --- units -------------------------------------------------------------------------------------
+
+def load_inputs(out: Path, record: ObjectRecord, method: str, settings: RunSettings,
+                reporter: Reporter) -> UnitInputs:
+    folder = out / record.folder
+    with np.load(folder / "sketches.npz") as data:
+        sketches = {int(k): data[k] for k in data.files}
+    with np.load(folder / "amodal.npz") as data:
+        amodal = data["amodal"]
+    work = work_dir(out, record, method)
+    work.mkdir(parents=True, exist_ok=True)
+    return UnitInputs(views=ObjectViews.load(folder / "views"), sketches=sketches,
+                      amodal=amodal if amodal.size else None, work=work, settings=settings, reporter=reporter)
+
+
+def execute_unit(out: Path, record: ObjectRecord, method: Method, settings: RunSettings,
+                 reporter: Reporter) -> dict:
+    """Run one method on one object and score its mesh against both ground truths."""
+    from o2recon_core.evaluate import evaluate_paths
+
+    inputs = load_inputs(out, record, method.name, settings, reporter)
+    start = time.perf_counter()
+    mesh = method.run(inputs)
+    elapsed = time.perf_counter() - start
+    return {
+        "status": "ok", "time_s": elapsed, "mesh": str(Path(mesh).resolve().relative_to(out.resolve())),
+        "complete": evaluate_paths(mesh, out / record.complete_gt),
+        "visible": evaluate_paths(mesh, out / record.visible_gt),
+    }
+
+
+def _run_isolated(out: Path, record: ObjectRecord, method: Method, settings: RunSettings,
+                  progress_mode: str) -> dict:
+    """One unit in a child process; peak RSS of that child from os.wait4."""
+    spec_path = work_dir(out, record, method.name) / "unit_spec.json"
+    result_path = work_dir(out, record, method.name) / "unit_result.json"
+    result_path.unlink(missing_ok=True)
+    write_json(spec_path, {"out": str(out), "record": record.to_json(), "method": method.name,
+                           "settings": settings.to_json(), "result": str(result_path),
+                           "progress": progress_mode})
+    start = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-m", "o2recon_core.benchmark.unit", str(spec_path)])
+    try:
+        _, status, usage = os.wait4(proc.pid, 0)
+    except KeyboardInterrupt:
+        proc.terminate()
+        proc.wait()
+        raise
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    process_s = time.perf_counter() - start
+    result = json.loads(result_path.read_text()) if result_path.is_file() else {
+        "status": "failed", "error": f"unit process exited with status {proc.returncode}"}
+    result.update(process_s=process_s, peak_rss_mb=usage.ru_maxrss / 1024.0, memory="peak RSS of the unit process")
+    return result
+
+
+def _run_in_process(out: Path, record: ObjectRecord, method: Method, settings: RunSettings,
+                    reporter: Reporter) -> dict:
+    start = time.perf_counter()
+    try:
+        result = execute_unit(out, record, method, settings, reporter)
+    except Exception as exc:  # a failing method is recorded and the suite goes on
+        result = {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
+    result.update(process_s=time.perf_counter() - start, peak_rss_mb=None, memory="not measured (in-process)")
+    return result
+
+
+@dataclass
+class RunSummary:
+    records: list[ObjectRecord]
+    methods: list[str]
+    not_run: dict[str, str]  # method -> reason
+    ran: int
+    skipped: int
+    failed: int
+
+
+def run_units(records: list[ObjectRecord], method_names: list[str], settings: RunSettings, out: Path,
+              reporter: Reporter, force: bool = False, isolate: bool = True) -> RunSummary:
+    """Run every unit of prepared objects not already finished; objects outer, methods inner."""
+    out = Path(out).resolve()
+    methods = get_methods(method_names)
+    not_run = {m.name: r for m in methods if (r := not_run_reason(m, settings)) is not None}
+    runnable = [m for m in methods if m.name not in not_run]
+    for name, reason in not_run.items():
+        reporter.log(f"{name}: {reason}")
+    total, ran, skipped, failed = len(records) * len(runnable), 0, 0, 0
+    step = 0
+    for record in records:
+        for method in runnable:
+            step += 1
+            previous = read_unit(out, record, method.name)
+            if not force and previous is not None and previous.get("status") == "ok":
+                skipped += 1
+                continue
+            reporter.log(f"[{step}/{total}] {record.key} ({record.label}) {method.name}")
+            if isolate:
+                result = _run_isolated(out, record, method, settings, reporter.mode)
+            else:
+                result = _run_in_process(out, record, method, settings, reporter)
+            result.update(object=record.key, method=method.name, settings=settings.to_json())
+            write_json(unit_path(out, record, method.name), result)
+            ran += 1
+            if result["status"] != "ok":
+                failed += 1
+                reporter.log(f"{record.key} {method.name} failed: {result.get('error')}")
+            reporter.progress("benchmark", step, total)
+    return RunSummary(records, [m.name for m in methods], not_run, ran, skipped, failed)
+
+
+def run_suite(suite: Suite, method_names: list[str], settings: RunSettings, out: Path, reporter: Reporter,
+              force: bool = False, isolate: bool = True) -> RunSummary:
+    """Prepare the suite's objects (once), then run its unfinished units."""
+    out = Path(out).resolve()
+    get_methods(method_names)  # unknown names fail before any scene is generated
+    records = prepare_suite(suite, out, reporter)
+    return run_units(records, method_names, settings, out, reporter, force=force, isolate=isolate)

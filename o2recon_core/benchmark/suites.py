@@ -1,0 +1,95 @@
+"""The benchmark's fixed suites: which generated scenes, which of their objects, how long to train.
+
+A suite is data, not code: scene seeds, the generator's size and noise switches, the rule that
+picks objects from each scene, the sketch seed and the iteration budget. The same suite always
+gives the same scenes (the generator is seeded), hence the same objects (the rule is a pure
+function of `list_objects`), hence the same numbers up to training non-determinism.
+
+Object rule: objects that are `usable` (enough frames), have both ground-truth meshes, and are
+at least `min_occlusion` hidden (the fraction of the amodal silhouette not visible, summed over
+all frames, from `list_objects`); the most occluded come first, ties by id; at most
+`objects_per_scene` per scene.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Protocol
+
+from o2recon_core.errors import ConfigError
+
+#: Occlusion threshold of both suites: at least a fifth of the object hidden.
+MIN_OCCLUSION = 0.2
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    """One generated scene: `o2recon synth --seed SEED [--small]` with the sensor-noise model on."""
+
+    seed: int
+    small: bool
+    noise: bool = True
+
+    @property
+    def name(self) -> str:
+        return f"synth{'-small' if self.small else ''}-{self.seed:03d}"
+
+
+@dataclass(frozen=True)
+class Suite:
+    name: str
+    scenes: tuple[SceneSpec, ...]
+    objects_per_scene: int
+    min_objects: int  # the suite is refused (not silently shrunk) when fewer qualify
+    min_occlusion: float
+    #: Training iterations per object for the learned methods; None keeps the preset's count.
+    iterations: int | None
+    sketch_views: int  # how many views get a simulated sketch
+    sketch_seed: int
+    budget_s: int  # the wall-clock the suite is designed to fit on a 2-core CPU machine
+    description: str
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+class Candidate(Protocol):
+    """What the rule reads from `o2recon_core.objects.ObjectSummary`."""
+
+    id: int
+    occlusion: float | None
+    usable: bool
+
+
+SUITES: dict[str, Suite] = {
+    "small": Suite(
+        name="small",
+        scenes=(SceneSpec(seed=0, small=True),),
+        objects_per_scene=2, min_objects=2, min_occlusion=MIN_OCCLUSION,
+        iterations=300, sketch_views=3, sketch_seed=0, budget_s=15 * 60,
+        description="1 small generated scene, its 2 most occluded objects, every method, "
+                    "300 training iterations per object (<= 15 min on 2 CPU cores)"),
+    "full": Suite(
+        name="full",
+        scenes=tuple(SceneSpec(seed=s, small=False) for s in range(1, 6)),
+        objects_per_scene=5, min_objects=20, min_occlusion=MIN_OCCLUSION,
+        iterations=2000, sketch_views=3, sketch_seed=0, budget_s=3 * 3600,
+        description="5 full-size generated scenes, up to 5 occluded objects each (>= 20), "
+                    "every method, 2000 training iterations per object (<= 3 h)"),
+}
+
+
+def get_suite(name: str) -> Suite:
+    try:
+        return SUITES[name]
+    except KeyError:
+        raise ConfigError(f"unknown suite {name!r}; choose one of: {', '.join(SUITES)}") from None
+
+
+def pick_objects(suite: Suite, candidates: list[Candidate], has_ground_truth: set[int]) -> list[int]:
+    """The suite's objects in one scene: occluded enough, usable, with both ground-truth meshes."""
+    eligible = [c for c in candidates
+                if c.usable and c.id in has_ground_truth
+                and c.occlusion is not None and c.occlusion >= suite.min_occlusion]
+    eligible.sort(key=lambda c: (-float(c.occlusion or 0.0), c.id))
+    return [int(c.id) for c in eligible[:suite.objects_per_scene]]
