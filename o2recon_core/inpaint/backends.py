@@ -57,15 +57,23 @@ class ClassicalInpainter(Inpainter):
     name = "classical"
     deterministic = True
 
-    def __init__(self, radius: int = 5) -> None:
+    def __init__(self, radius: int = 5, pad: int = 24) -> None:
         self.radius = radius
+        self.pad = pad  # the fill runs on the mask's bounding box grown by this (speed)
 
     def _fill(self, image: np.ndarray, mask: np.ndarray, prompt: str, seed: int) -> np.ndarray:
-        known = ~mask & (image.reshape(*mask.shape, -1).max(axis=2) > 0)
-        if not known.any():
-            return np.zeros_like(image)
-        unknown = (~known).astype(np.uint8)
-        return cv2.inpaint(image, unknown, self.radius, cv2.INPAINT_TELEA)
+        out = np.zeros_like(image)
+        vv, uu = np.nonzero(mask)
+        H, W = mask.shape
+        y0, y1 = max(vv.min() - self.pad, 0), min(vv.max() + 1 + self.pad, H)
+        x0, x1 = max(uu.min() - self.pad, 0), min(uu.max() + 1 + self.pad, W)
+        for ys, xs in ((slice(y0, y1), slice(x0, x1)), (slice(0, H), slice(0, W))):
+            sub, sub_mask = image[ys, xs], mask[ys, xs]
+            known = ~sub_mask & (sub.reshape(*sub_mask.shape, -1).max(axis=2) > 0)
+            if known.any():
+                out[ys, xs] = cv2.inpaint(sub, (~known).astype(np.uint8), self.radius, cv2.INPAINT_TELEA)
+                break  # else: no source near the mask, try the whole image
+        return out
 
 
 _REQUIRED_COMPONENTS = ("unet", "vae", "text_encoder", "tokenizer", "scheduler")

@@ -1,0 +1,31 @@
+"""On the generated small scene, in-painting (classical backend, simulated sketches) brings the
+masks of the frames nobody sketched closer to the amodal ground truth than the visible masks."""
+
+import json
+
+import numpy as np
+
+from o2recon_core.inpaint import InpaintConfig, run_inpaint_stage, simulate_sketches
+from o2recon_core.objects import list_objects, load_object_views
+from o2recon_core.scan import open_scene
+from o2recon_core.scan.groundtruth import amodal_masks
+
+
+def test_updated_masks_beat_visible_masks_on_occluded_objects(small_scene, tmp_path):
+    scene = open_scene(small_scene)
+    occluded = [o for o in list_objects(scene) if o.usable and o.occlusion is not None and o.occlusion >= 0.1]
+    assert occluded, "the small scene should hide some objects"
+    visible, updated = [], []
+    for obj in occluded:
+        views = load_object_views(scene, obj.id)
+        amodal = amodal_masks(scene, obj.id, views.frame_ids)
+        sketches = simulate_sketches(views, amodal, k=2, seed=0)
+        if not sketches:
+            continue
+        work = tmp_path / str(obj.id)
+        run_inpaint_stage(views, sketches, work, InpaintConfig(backend="classical"), amodal=amodal)
+        mean = json.loads((work / "inpaint" / "report.json").read_text())["iou"]["mean_unsketched"]
+        visible.append(mean["visible"])
+        updated.append(mean["updated"])
+    assert len(visible) >= 2
+    assert np.mean(updated) > np.mean(visible) + 0.03, (visible, updated)
