@@ -1,0 +1,309 @@
+"""The Blender add-on, enabled for real through a user extension repository (bpy module, headless).
+
+One module-scoped add-on and one imported scan are shared by the tests (bpy startup and the
+import are the slow parts). Completion runs against a fake core interpreter the test writes
+(progress lines, a result, an error, a slow run to cancel); the real core's completion is in
+test_blender_run.py.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+import mathutils  # noqa: E402  (after bpy)
+from bpy_extras.object_utils import world_to_camera_view  # noqa: E402
+
+from o2recon_core.camera import project, unproject  # noqa: E402
+from o2recon_core.inpaint.sketch import load_sketches  # noqa: E402
+from o2recon_core.scan import open_scene  # noqa: E402
+
+pytestmark = pytest.mark.blender
+
+REPO = Path(__file__).resolve().parents[1]
+REPO_MODULE = "o2r_test"
+ADDON = f"bl_ext.{REPO_MODULE}.o2recon"
+
+FAKE_CORE = textwrap.dedent('''\
+    """Stands in for `python -m o2recon_core --progress json run ...` (any other use: the real Python)."""
+    import json, os, sys, time
+    if sys.argv[1] != "-m":
+        os.execv(sys.executable, [sys.executable] + sys.argv[1:])
+    args = sys.argv[sys.argv.index("run") + 1:]
+    opt = lambda name, default=None: args[args.index(name) + 1] if name in args else default
+    work, oid, steps = opt("--work"), int(opt("--object")), int(opt("--iters", "5"))
+    emit = lambda **e: print(json.dumps(e), flush=True)
+    if oid == 999:
+        emit(event="error", message="object 999: not in this scan (fake core)")
+        sys.exit(2)
+    for step in range(1, steps + 1):
+        emit(event="progress", stage="train", step=step, total=steps, losses={"total": 1.0 / step}, eta_s=0.1)
+        time.sleep(float(os.environ.get("FAKE_CORE_STEP_S", "0.01")))
+    os.makedirs(work, exist_ok=True)
+    center = [1.0, 2.0, 0.5]
+    verts = [(center[0] + dx, center[1] + dy, center[2] + dz) for dx, dy, dz in
+             [(0.2, 0, 0), (-0.2, 0, 0), (0, 0.2, 0), (0, -0.2, 0), (0, 0, 0.2), (0, 0, -0.2)]]
+    faces = [(0, 2, 4), (2, 1, 4), (1, 3, 4), (3, 0, 4), (2, 0, 5), (1, 2, 5), (3, 1, 5), (0, 3, 5)]
+    with open(os.path.join(work, "mesh.ply"), "w") as fh:
+        fh.write("ply\\nformat ascii 1.0\\nelement vertex 6\\nproperty float x\\nproperty float y\\n"
+                 "property float z\\nproperty uchar red\\nproperty uchar green\\nproperty uchar blue\\n"
+                 "element face 8\\nproperty list uchar int vertex_indices\\nend_header\\n")
+        fh.writelines(f"{x} {y} {z} 200 100 50\\n" for x, y, z in verts)
+        fh.writelines(f"3 {a} {b} {c}\\n" for a, b, c in faces)
+    with open(os.path.join(work, "views.json"), "w") as fh:
+        json.dump({"object_id": oid, "center": center, "scale": 0.3}, fh)
+    emit(event="result", mesh=os.path.join(work, "mesh.ply"))
+''')
+
+
+@pytest.fixture(scope="module")
+def addon(tmp_path_factory: pytest.TempPathFactory):
+    """The extension enabled from a user repository whose package folder is this checkout."""
+    import addon_utils
+
+    repo_dir = tmp_path_factory.mktemp("extensions")
+    (repo_dir / "o2recon").symlink_to(REPO, target_is_directory=True)
+    prefs = bpy.context.preferences
+    repo = prefs.extensions.repos.new(name=REPO_MODULE, module=REPO_MODULE, custom_directory=str(repo_dir),
+                                      source="USER")
+    addon_utils.enable(ADDON, default_set=True)
+    fake = tmp_path_factory.mktemp("fakecore") / "python"
+    fake.write_text(f"#!{sys.executable}\n" + FAKE_CORE)
+    fake.chmod(0o755)
+    work = tmp_path_factory.mktemp("work")
+    addon_prefs = prefs.addons[ADDON].preferences
+    addon_prefs.work_dir = str(work)
+    addon_prefs.python_path = str(fake)
+    mod = lambda name: importlib.import_module(f"{ADDON}.o2recon_blender.{name}")  # noqa: E731
+    yield SimpleNamespace(work=work, fake=fake, import_scan=mod("import_scan"), paint=mod("paint"),
+                          complete=mod("complete"), place=mod("place"), preferences=mod("preferences"))
+    if addon_utils.check(ADDON)[1]:
+        addon_utils.disable(ADDON, default_set=True)
+    prefs.extensions.repos.remove(repo)
+
+
+@pytest.fixture(scope="module")
+def scan(addon, small_scene: Path):
+    bpy.ops.wm.read_homefile(use_empty=True)  # keeps the add-on enabled
+    coll = addon.import_scan.import_scan(bpy.context, small_scene, frame_step=4)
+    return SimpleNamespace(coll=coll, scene=open_scene(small_scene), state=bpy.context.scene.o2recon)
+
+
+def _usable(scan) -> int:
+    return next(o.object_id for o in scan.state.objects if o.usable and o.frames >= 10)
+
+
+def test_extension_registers_operators_preferences_and_menu(addon):
+    assert hasattr(bpy.types.Scene, "o2recon")
+    for op in ("complete", "cancel", "sketch_open", "sketch_save", "list_frames", "toggle_points"):
+        assert hasattr(bpy.ops.o2recon, op)
+    assert bpy.ops.import_scene.o2recon_scan.get_rna_type().name == "Import ScanNet Scan"
+    prefs = bpy.context.preferences.addons[ADDON].preferences
+    assert prefs.device == "cpu"
+    assert addon.preferences.settings(bpy.context).work_dir == addon.work
+
+
+def test_cameras_reproduce_the_scan_projection(scan):
+    K = scan.scene.color_intrinsics
+    render = bpy.context.scene.render
+    assert (render.resolution_x, render.resolution_y) == (K.width, K.height)
+    cams = [o for o in scan.coll.all_objects if o.type == "CAMERA"]
+    assert [c["o2r_frame"] for c in cams] == scan.scene.frame_ids[::4]
+    rng = np.random.default_rng(1)
+    worst = 0.0
+    for cam in cams:
+        fid = cam["o2r_frame"]
+        pose = scan.scene.poses[fid]
+        assert cam.data.background_images[0].image is not None
+        uv = rng.uniform([0, 0], [K.width, K.height], (50, 2))
+        pts = unproject(uv[:, 0], uv[:, 1], rng.uniform(0.5, 5.0, 50), K, pose)
+        expected, z = project(pts, K, pose)
+        got = np.array([tuple(world_to_camera_view(bpy.context.scene, cam, mathutils.Vector(p))) for p in pts])
+        pixels = np.stack([got[:, 0] * K.width - 0.5, (1.0 - got[:, 1]) * K.height - 0.5], axis=1)
+        worst = max(worst, float(np.abs(pixels - expected).max()))
+        np.testing.assert_allclose(got[:, 2], z, rtol=1e-4)
+    assert worst < 0.5, f"Blender camera is {worst:.3f} px off camera.project"
+
+
+def test_objects_listed_and_frames_most_hidden_first(addon, scan):
+    state = scan.state
+    assert len(state.objects) >= 3 and any(o.usable for o in state.objects)
+    state.active_object = next(i for i, o in enumerate(state.objects) if o.object_id == _usable(scan))
+    assert bpy.ops.o2recon.list_frames() == {"FINISHED"}
+    hidden = [f.hidden for f in state.frames]
+    assert len(hidden) >= 5 and hidden == sorted(hidden, reverse=True)
+    views = addon.import_scan.cached_views(state.scan_path, _usable(scan))
+    assert {f.frame_id for f in state.frames} == set(views.frame_ids)
+    assert all(f.exact for f in state.frames)  # the generated scene has amodal ground truth
+
+
+def test_point_cloud_hides_one_objects_points(addon, scan):
+    points = scan.state.points
+    oid = _usable(scan)
+    ids = np.zeros(len(points.data.vertices), np.int32)
+    points.data.attributes["instance"].data.foreach_get("value", ids)
+    assert "Col" in points.data.color_attributes and (ids == oid).sum() > 20
+
+    def rendered_points() -> int:
+        dg = bpy.context.evaluated_depsgraph_get()
+        dg.update()
+        geometry = points.evaluated_get(dg).evaluated_geometry()
+        return len(geometry.pointcloud.points)
+
+    before = rendered_points()
+    assert bpy.ops.o2recon.toggle_points(object_id=oid) == {"FINISHED"}
+    assert rendered_points() == before - (ids == oid).sum()
+    assert bpy.ops.o2recon.toggle_points(object_id=oid) == {"FINISHED"}
+    assert rendered_points() == before
+
+
+def _disk(h: int, w: int, cx: float, cy: float, r: float) -> np.ndarray:
+    yy, xx = np.mgrid[:h, :w]
+    return np.hypot(xx - cx, yy - cy)
+
+
+def test_sketch_round_trips_to_the_core(addon, scan):
+    paint, state = addon.paint, scan.state
+    oid = _usable(scan)
+    views = addon.import_scan.cached_views(state.scan_path, oid)
+    fid = views.frame_ids[0]
+    base_img, sketch_img = paint.sketch_images(bpy.context, oid, fid)
+    rgba = paint.image_rgba(sketch_img).copy()
+    h, w = rgba.shape[:2]
+    dist = _disk(h, w, w * 0.4, h * 0.5, h * 0.15)
+    weight = np.clip(1.0 - (dist - h * 0.15), 0.0, 1.0)[..., None]  # a brush with a soft 1 px edge
+    rgba[..., :3] = (1 - weight) * rgba[..., :3] + weight * paint.STROKE
+    paint.set_image_rgba(sketch_img, rgba)
+    assert paint.save_sketch(bpy.context, oid, fid) > 0
+    folder = addon.preferences.settings(bpy.context).sketch_dir(state.scan_name, oid)
+    core = load_sketches(folder, views.frame_ids, views.intrinsics)
+    expected = weight[..., 0] >= 0.5
+    assert set(core) == {fid} and (core[fid] != expected).sum() <= 0.002 * expected.sum()
+    assert paint.sketch_count(bpy.context, oid) == 1
+
+    bpy.data.images.remove(sketch_img)  # reopening shows the saved strokes
+    _, sketch_img = paint.sketch_images(bpy.context, oid, fid)
+    reopened = paint.sketched_pixels(paint.image_rgba(sketch_img), paint.image_rgba(base_img))
+    assert (reopened == core[fid]).all()
+
+    rgba = paint.image_rgba(sketch_img).copy()  # erase the left half with the eraser (alpha)
+    rgba[:, : int(w * 0.4), 3] = 0.0
+    paint.set_image_rgba(sketch_img, rgba)
+    paint.save_sketch(bpy.context, oid, fid)
+    core = load_sketches(folder, views.frame_ids, views.intrinsics)
+    assert core[fid].sum() < 0.6 * expected.sum() and not core[fid][:, : int(w * 0.4)].any()
+
+    rgba[..., 3] = 0.0  # everything erased: no sketch file (the core rejects empty sketches)
+    paint.set_image_rgba(sketch_img, rgba)
+    assert paint.save_sketch(bpy.context, oid, fid) == 0
+    assert paint.sketch_count(bpy.context, oid) == 0
+
+
+def _result_world_vertices(obj) -> np.ndarray:
+    co = np.zeros(len(obj.data.vertices) * 3, np.float32)
+    obj.data.vertices.foreach_get("co", co)
+    M = np.array(obj.matrix_world)
+    return co.reshape(-1, 3) @ M[:3, :3].T + M[:3, 3]
+
+
+def test_completion_places_the_result_at_its_centre(addon, scan):
+    state, complete, place = scan.state, addon.complete, addon.place
+    oid = _usable(scan)
+    state.active_object = next(i for i, o in enumerate(state.objects) if o.object_id == oid)
+    state.simulate_sketch, state.iters = True, 5
+    assert bpy.ops.o2recon.complete() == {"FINISHED"}  # background: blocks until placed
+    obj = place.placed_object(oid)
+    assert obj is not None and obj.users_collection[0].name == "O2-Recon objects"
+    np.testing.assert_allclose(obj.location, [1.0, 2.0, 0.5], atol=1e-6)
+    world = _result_world_vertices(obj)
+    np.testing.assert_allclose(world.mean(axis=0), [1.0, 2.0, 0.5], atol=1e-5)
+    assert abs(world[:, 0].max() - 1.2) < 1e-5 and len(obj.data.polygons) == 8
+    nodes = obj.active_material.node_tree.nodes
+    assert any(n.type == "VERTEX_COLOR" and n.layer_name == "Col" for n in nodes)
+    colors = np.zeros(len(obj.data.vertices) * 4, np.float32)
+    obj.data.color_attributes["Col"].data.foreach_get("color", colors)
+    np.testing.assert_allclose(colors.reshape(-1, 4)[0, :3], [200 / 255, 100 / 255, 50 / 255], atol=1e-6)
+    item = state.item(oid)
+    assert item.status == "done" and state.job_percent == 100.0
+    obj_dir = addon.preferences.settings(bpy.context).object_dir(state.scan_name, oid)
+    assert (obj_dir / "result" / "mesh.ply").is_file() and not list(obj_dir.glob(".run-*"))
+
+
+def test_core_errors_reach_the_user_as_one_sentence(addon, scan):
+    state = scan.state
+    item = state.objects.add()
+    item.object_id, item.label, item.usable = 999, "ghost", True
+    state.active_object, state.simulate_sketch = len(state.objects) - 1, True
+    with pytest.raises(RuntimeError, match="object 999: not in this scan"):
+        bpy.ops.o2recon.complete()
+    assert state.item(999).status == "failed" and "Traceback" not in state.last_error
+    assert addon.place.placed_object(999) is None
+    state.objects.remove(len(state.objects) - 1)
+
+
+def test_cancel_keeps_the_earlier_result_and_places_nothing(addon, scan, monkeypatch):
+    state, complete, place = scan.state, addon.complete, addon.place
+    oid = _usable(scan)
+    obj = place.placed_object(oid)
+    assert obj is not None, "needs the completed object of test_completion_places_the_result_at_its_centre"
+    obj.location = (3.0, 3.0, 3.0)  # the artist moved it
+    mesh_before = obj.data.name
+    s = addon.preferences.settings(bpy.context)
+    result = s.object_dir(state.scan_name, oid) / "result" / "mesh.ply"
+    before = result.read_bytes()
+    monkeypatch.setenv("FAKE_CORE_STEP_S", "0.5")
+    complete.QUEUE.submit(complete.requests_for(bpy.context, [oid], s)[:1] * 2, s)  # one running, one queued
+    job = complete.QUEUE.job
+    while job.running and not any(e.kind == "progress" for e in job.events()):
+        time.sleep(0.02)
+    complete.QUEUE.cancel()
+    assert not complete.QUEUE.busy and job.cancelled and job.returncode != 0
+    assert not list(result.parent.parent.glob(".run-*"))
+    assert result.read_bytes() == before
+    assert obj.data.name == mesh_before and tuple(obj.location) == (3.0, 3.0, 3.0)
+    assert state.item(oid).status == "cancelled"
+
+
+def test_interpreter_check_runs_outside_blender(addon):
+    ok, message = addon.preferences.interpreter_status(sys.executable, refresh=True)
+    assert ok, message
+    ok, message = addon.preferences.interpreter_status(str(REPO / "no-such-python"), refresh=True)
+    assert not ok and "no-such-python" in message
+
+
+def test_extension_validates_and_builds(tmp_path: Path):
+    tool = Path(bpy.utils.system_resource("SCRIPTS")) / "addons_core" / "bl_pkg" / "cli" / "blender_ext.py"
+    env = {**os.environ, "PYTHONPATH": ""}
+    proc = subprocess.run([sys.executable, str(tool), "validate", str(REPO)], capture_output=True, text=True, env=env)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    proc = subprocess.run([sys.executable, str(tool), "build", "--source-dir", str(REPO), "--output-dir", str(tmp_path)],
+                          capture_output=True, text=True, env=env)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    import zipfile
+
+    (archive,) = tmp_path.glob("o2recon-*.zip")
+    names = zipfile.ZipFile(archive).namelist()
+    assert "blender_manifest.toml" in names and "o2recon_blender/complete.py" in names
+    assert "o2recon_core/scan/export.py" in names  # the core ships with the add-on for its subprocess
+    assert not [n for n in names if n.startswith(("tests/", ".venv/", "docs/", "benchmarks/")) or "__pycache__" in n]
+
+
+def test_disable_unregisters_everything(addon):
+    import addon_utils
+
+    addon_utils.disable(ADDON, default_set=True)
+    assert not hasattr(bpy.types.Scene, "o2recon")
+    assert not hasattr(bpy.types, "O2RECON_PT_scan")
+    addon_utils.enable(ADDON, default_set=True)
+    assert hasattr(bpy.types.Scene, "o2recon")
