@@ -23,6 +23,8 @@ from o2recon_core.camera import Intrinsics, camera_rays, look_at, project
 
 #: The colour behind the object in every image given to CLIP.
 BACKGROUND = 1.0
+#: How much larger than the object's box the square crops are (the paper's 1.2).
+CROP_ENLARGE = 1.2
 #: Pitch limit (rad) keeping the look-at away from the poles, where world up +z is degenerate.
 MAX_PITCH = np.pi / 2 - 0.05
 
@@ -90,9 +92,10 @@ def square_crop(images: torch.Tensor, box: tuple[float, float, float, float], si
     return out + BACKGROUND
 
 
-def silhouette_square(weight: torch.Tensor, enlarge: float = 1.2) -> tuple[float, float, float, float] | None:
-    """Square box (pixel edges) around the pixels with weight > 0.5, enlarged; None if empty."""
-    ys, xs = torch.nonzero(weight.detach() > 0.5, as_tuple=True)
+def square_box(mask: torch.Tensor, enlarge: float = CROP_ENLARGE) -> tuple[float, float, float, float] | None:
+    """Square box (pixel edges x0, y0, x1, y1) around a (h, w) bool mask, its side `enlarge` x
+    the mask box's longer side; None for an empty mask."""
+    ys, xs = torch.nonzero(mask, as_tuple=True)
     if len(xs) == 0:
         return None
     x0, x1 = xs.min().item(), xs.max().item() + 1.0  # pixel j spans the edges [j, j + 1]
@@ -130,6 +133,6 @@ def render_novel_view(render_rays: RenderRays, pose: np.ndarray, intrinsics: Int
     R = torch.as_tensor(pose[:3, :3], dtype=out["normal"].dtype, device=out["normal"].device)
     normal = normal_image((out["normal"] @ R).reshape(h, w, 3), weight)  # world -> camera: n R
     images = torch.stack([color, normal]).permute(0, 3, 1, 2)
-    box = silhouette_square(weight) or (0.0, 0.0, float(w), float(h))
+    box = square_box(weight.detach() > 0.5) or (0.0, 0.0, float(w), float(h))
     crops = square_crop(images, box, size)
     return crops[:1], crops[1:]

@@ -17,15 +17,14 @@ import torch
 import torch.nn.functional as F
 
 from o2recon_core.errors import ModelError, O2ReconError
-from o2recon_core.train.novel_views import BACKGROUND, normal_image, square_crop
+from o2recon_core.train.novel_views import BACKGROUND, normal_image, square_box, square_crop
 from o2recon_core.views import ObjectViews
 
 #: OpenAI CLIP's pixel statistics, used when the folder has no preprocessor_config.json.
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
-WEIGHT_FILES = ("model.safetensors", "model.safetensors.index.json", "pytorch_model.bin", "pytorch_model.bin.index.json")
-#: How much larger than the object's box the square crops are (the paper's 1.2).
-CROP_ENLARGE = 1.2
+WEIGHT_FILES = ("model.safetensors", "model.safetensors.index.json",
+                "pytorch_model.bin", "pytorch_model.bin.index.json")
 
 
 def check_clip_folder(path: Path) -> None:
@@ -56,7 +55,8 @@ def _pixel_stats(path: Path) -> tuple[tuple[float, ...], tuple[float, ...]]:
         return CLIP_MEAN, CLIP_STD
     try:
         cfg = json.loads(cfg_path.read_text())
-        return tuple(float(x) for x in cfg.get("image_mean", CLIP_MEAN)), tuple(float(x) for x in cfg.get("image_std", CLIP_STD))
+        mean, std = cfg.get("image_mean", CLIP_MEAN), cfg.get("image_std", CLIP_STD)
+        return tuple(float(x) for x in mean), tuple(float(x) for x in std)
     except (OSError, ValueError, TypeError) as exc:
         raise ModelError(f"{cfg_path}: unreadable ({exc})") from exc
 
@@ -142,16 +142,6 @@ def semantic_loss(novel_color_emb: torch.Tensor, novel_normal_emb: torch.Tensor,
     return per_view.mean()
 
 
-def _mask_square(mask: np.ndarray) -> tuple[float, float, float, float] | None:
-    """Square box (pixel edges) around a mask, enlarged by CROP_ENLARGE; None for an empty mask."""
-    ys, xs = np.nonzero(mask)
-    if len(xs) == 0:
-        return None
-    x0, x1, y0, y1 = xs.min(), xs.max() + 1.0, ys.min(), ys.max() + 1.0
-    cx, cy, half = (x0 + x1) / 2, (y0 + y1) / 2, max(x1 - x0, y1 - y0) * CROP_ENLARGE / 2
-    return float(cx - half), float(cy - half), float(cx + half), float(cy + half)
-
-
 def _object_crop(color: np.ndarray, mask: np.ndarray, box: tuple[float, float, float, float], size: int) -> torch.Tensor:
     """(1, 3, size, size) crop of an 8-bit colour frame, white outside the mask."""
     rgb = torch.from_numpy(np.ascontiguousarray(color)).float().div(255.0)
@@ -170,7 +160,7 @@ def select_reference_view(clip: ClipBackend, views: ObjectViews, prompt: str | N
     scores = np.full(len(views), -np.inf)
     crops, indices = [], []
     for i, (color, mask) in enumerate(zip(views.colors, views.updated_masks)):
-        box = _mask_square(mask)
+        box = square_box(torch.from_numpy(np.ascontiguousarray(mask)))
         if box is not None:
             crops.append(_object_crop(color, mask, box, clip.image_size))
             indices.append(i)
@@ -190,7 +180,7 @@ def reference_images(views: ObjectViews, index: int, normals_world: np.ndarray,
     turned into that camera's space; masked pixels without a valid normal (e.g. in-painted,
     with a depth prior) are background."""
     mask = views.updated_masks[index]
-    box = _mask_square(mask)
+    box = square_box(torch.from_numpy(np.ascontiguousarray(mask)))
     if box is None:
         raise O2ReconError(f"object {views.object_id} ({views.label}): frame {index} has an empty mask")
     color = _object_crop(views.colors[index], mask, box, size)
