@@ -151,3 +151,24 @@ def test_readers_and_selection_import_without_torch():
     code = ("import sys, o2recon_core.scan, o2recon_core.objects, o2recon_core.scan.groundtruth; "
             "bad = {'torch', 'tqdm', 'scipy'} & set(sys.modules); assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_generated_scene_agrees_with_its_metadata(small_scene):
+    """On the shared generated scene (noisy sensor, skipped poses) labels and occlusion match what
+    the generator recorded, and usable objects' boxes sit on their true boxes."""
+    scene = open_scene(small_scene)
+    scene_meta = json.loads((small_scene / "scene_meta.json").read_text())
+    meta = {o["id"]: o for o in scene_meta["objects"]}
+    assert sorted(scene.skipped) == scene_meta["settings"]["invalid_pose_frames"]
+    summaries = list_objects(scene)
+    assert {s.id for s in summaries} == set(meta)
+    for s in summaries:
+        assert s.label == meta[s.id]["label"]
+        assert s.occlusion == pytest.approx(meta[s.id]["occlusion"], abs=0.03)
+    usable = [s for s in summaries if s.usable]
+    assert usable
+    best = max(usable, key=lambda s: s.visible_px)
+    views = load_object_views(scene, best.id)
+    lo, hi = np.asarray(meta[best.id]["world_box"])
+    assert np.all(views.center > lo) and np.all(views.center < hi)
+    assert views.scale <= np.linalg.norm(hi - lo) / 2 * 1.05
