@@ -15,6 +15,7 @@ multi-gigabyte scan takes a second or two. Instance and label images are read st
 from __future__ import annotations
 
 import struct
+import threading
 import zipfile
 import zlib
 from dataclasses import dataclass
@@ -121,19 +122,21 @@ class _LabelZip:
     def __init__(self, path: Path, kind: str) -> None:
         self.path, self.kind = path, kind
         self._zip: zipfile.ZipFile | None = None
+        self._lock = threading.Lock()  # frames are read from worker threads
 
     def exists(self) -> bool:
         return self.path.is_file()
 
     def _open(self) -> zipfile.ZipFile:
-        if self._zip is None:
-            if not self.path.is_file():
-                raise ScanError(self.path, f"missing; ScanNet's 2d-{self.kind}-filt zip is needed beside the .sens")
-            try:
-                self._zip = zipfile.ZipFile(self.path)
-            except (zipfile.BadZipFile, OSError) as exc:
-                raise ScanError(self.path, f"not a readable zip ({exc})") from None
-        return self._zip
+        with self._lock:
+            if self._zip is None:
+                if not self.path.is_file():
+                    raise ScanError(self.path, f"missing; ScanNet's 2d-{self.kind}-filt zip is needed beside the .sens")
+                try:
+                    self._zip = zipfile.ZipFile(self.path)
+                except (zipfile.BadZipFile, OSError) as exc:
+                    raise ScanError(self.path, f"not a readable zip ({exc})") from None
+            return self._zip
 
     def member(self, frame_id: int) -> str:
         return f"{self.kind}-filt/{frame_id}.png"
