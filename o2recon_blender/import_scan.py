@@ -118,6 +118,7 @@ def _points_node_group() -> bpy.types.NodeTree:
         return group
     group = bpy.data.node_groups.new(name, "GeometryNodeTree")
     group.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
+    group.interface.new_socket("Radius", in_out="INPUT", socket_type="NodeSocketFloat").default_value = POINT_RADIUS
     group.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
     nodes, links = group.nodes, group.links
     inp, out = nodes.new("NodeGroupInput"), nodes.new("NodeGroupOutput")
@@ -127,36 +128,44 @@ def _points_node_group() -> bpy.types.NodeTree:
     delete = nodes.new("GeometryNodeDeleteGeometry")
     delete.domain = "POINT"
     to_points = nodes.new("GeometryNodeMeshToPoints")
-    to_points.inputs["Radius"].default_value = POINT_RADIUS
     material = nodes.new("GeometryNodeSetMaterial")
-    material.inputs["Material"].default_value = color_attribute_material("O2-Recon point colours")
+    material.inputs["Material"].default_value = color_attribute_material("O2-Recon point colours", emission=True)
     links.new(inp.outputs[0], delete.inputs["Geometry"])
     links.new(hidden.outputs["Attribute"], delete.inputs["Selection"])
     links.new(delete.outputs["Geometry"], to_points.inputs["Mesh"])
+    links.new(inp.outputs["Radius"], to_points.inputs["Radius"])
     links.new(to_points.outputs["Points"], material.inputs["Geometry"])
     links.new(material.outputs["Geometry"], out.inputs[0])
     return group
 
 
-def color_attribute_material(name: str, attribute: str = COLOR_ATTR) -> bpy.types.Material:
-    """A material whose base colour is the mesh's colour attribute (shared by points and results)."""
+def color_attribute_material(name: str, emission: bool = False, attribute: str = COLOR_ATTR) -> bpy.types.Material:
+    """A material showing the mesh's colour attribute: lit (results) or as captured (scan points,
+    whose colours already hold the room's light)."""
     mat = bpy.data.materials.get(name)
     if mat is not None:
         return mat
     mat = bpy.data.materials.new(name)
     if mat.node_tree is None:  # Blender < 5 creates materials without nodes
         mat.use_nodes = True
-    nodes = mat.node_tree.nodes
-    bsdf = next(n for n in nodes if n.type == "BSDF_PRINCIPLED")
-    attr = nodes.new("ShaderNodeVertexColor")
+    tree = mat.node_tree
+    attr = tree.nodes.new("ShaderNodeVertexColor")
     attr.layer_name = attribute
-    mat.node_tree.links.new(attr.outputs["Color"], bsdf.inputs["Base Color"])
-    bsdf.inputs["Roughness"].default_value = 0.8
+    bsdf = next(n for n in tree.nodes if n.type == "BSDF_PRINCIPLED")
+    if emission:
+        shader = tree.nodes.new("ShaderNodeEmission")
+        tree.links.new(attr.outputs["Color"], shader.inputs["Color"])
+        output = next(n for n in tree.nodes if n.type == "OUTPUT_MATERIAL")
+        tree.links.new(shader.outputs["Emission"], output.inputs["Surface"])
+        tree.nodes.remove(bsdf)
+    else:
+        tree.links.new(attr.outputs["Color"], bsdf.inputs["Base Color"])
+        bsdf.inputs["Roughness"].default_value = 0.8
     return mat
 
 
 def add_points(name: str, points: np.ndarray, colors: np.ndarray, ids: np.ndarray,
-               coll: bpy.types.Collection) -> bpy.types.Object:
+               coll: bpy.types.Collection, radius: float = POINT_RADIUS) -> bpy.types.Object:
     mesh = bpy.data.meshes.new(name)
     mesh.vertices.add(len(points))
     mesh.vertices.foreach_set("co", points.astype(np.float32).ravel())
@@ -167,7 +176,9 @@ def add_points(name: str, points: np.ndarray, colors: np.ndarray, ids: np.ndarra
     mesh.attributes.new(HIDDEN_ATTR, "BOOLEAN", "POINT")
     mesh.update()
     obj = bpy.data.objects.new(name, mesh)
-    obj.modifiers.new("O2-Recon points", "NODES").node_group = _points_node_group()
+    modifier = obj.modifiers.new("O2-Recon points", "NODES")
+    modifier.node_group = _points_node_group()
+    modifier[modifier.node_group.interface.items_tree["Radius"].identifier] = float(radius)
     coll.objects.link(obj)
     return obj
 
@@ -196,6 +207,14 @@ def set_points_hidden(points: bpy.types.Object, object_id: int, hidden: bool) ->
     return int(mine.sum())
 
 
+def point_radius(scene: Scene, frame_id: int, stride: int) -> float:
+    """About half the gap between neighbouring cloud points at the frame's median depth, so
+    the points touch and read as surfaces."""
+    depth = scene.depth(frame_id)
+    valid = depth[depth > 0]
+    return 0.45 * stride * float(np.median(valid)) / scene.depth_intrinsics.fx if valid.size else POINT_RADIUS
+
+
 def import_scan(context: bpy.types.Context, path: str | Path, frame_step: int = 10, cloud_frames: int = 6,
                 cloud_stride: int = 4) -> bpy.types.Collection:
     """Open the scan and build its collection; fills the scene's object list. Raises O2ReconError."""
@@ -207,9 +226,10 @@ def import_scan(context: bpy.types.Context, path: str | Path, frame_step: int = 
     cams = add_cameras(scene, scene.frame_ids[::max(1, frame_step)], _collection(f"{scene.name} cameras", coll),
                        context.scene.render)
     context.scene.camera = cams[0]
-    pts, cols, ids = context_cloud(scene, spread(scene.frame_ids, cloud_frames), cloud_stride)
+    cloud_ids = spread(scene.frame_ids, cloud_frames)
+    pts, cols, ids = context_cloud(scene, cloud_ids, cloud_stride)
     state = context.scene.o2recon
-    state.points = add_points(f"{scene.name} points", pts, cols, ids, coll)
+    state.points = add_points(f"{scene.name} points", pts, cols, ids, coll, point_radius(scene, cloud_ids[0], cloud_stride))
     state.scan_path, state.scan_name = str(root), scene.name
     state.objects.clear()
     state.frames.clear()

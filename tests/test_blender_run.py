@@ -1,0 +1,84 @@
+"""run.py end to end with the real core (tiny iteration count) on the generated small scene.
+
+`python run.py` imports the scan, completes one object through the core's subprocess, places it,
+saves a .blend and renders a preview; the .blend is reopened in a fresh process. The Blender
+process must not have imported torch at the end (checked inside that process).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("bpy")
+
+from o2recon_core.objects import list_objects  # noqa: E402
+from o2recon_core.scan import open_scene  # noqa: E402
+
+pytestmark = pytest.mark.blender
+
+REPO = Path(__file__).resolve().parents[1]
+
+RUN_AND_CHECK_TORCH = textwrap.dedent("""\
+    import runpy, sys
+    sys.argv = sys.argv[1:]
+    code = 0
+    try:
+        runpy.run_path(sys.argv[0], run_name="__main__")
+    except SystemExit as exc:
+        code = exc.code
+    print("TORCH_IN_BLENDER", "torch" in sys.modules)
+    sys.exit(code)
+""")
+
+REOPEN = textwrap.dedent("""\
+    import bpy, json, sys
+    import numpy as np
+    bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
+    out = []
+    for obj in bpy.data.collections["O2-Recon objects"].objects:
+        co = np.zeros(len(obj.data.vertices) * 3, np.float32)
+        obj.data.vertices.foreach_get("co", co)
+        M = np.array(obj.matrix_world)
+        world = co.reshape(-1, 3) @ M[:3, :3].T + M[:3, 3]
+        out.append({"name": obj.name, "id": obj["o2r_object_id"], "result": obj["o2r_result"],
+                    "location": list(obj.location), "min": world.min(0).tolist(), "max": world.max(0).tolist(),
+                    "faces": len(obj.data.polygons), "colors": "Col" in obj.data.color_attributes})
+    print("OBJECTS", json.dumps(out))
+""")
+
+
+def test_run_py_completes_places_and_saves(small_scene: Path, tmp_path: Path):
+    scene = open_scene(small_scene)
+    target = max((o for o in list_objects(scene) if o.usable), key=lambda o: o.occlusion or 0.0)
+    out, preview = tmp_path / "scene.blend", tmp_path / "preview.png"
+    proc = subprocess.run(
+        [sys.executable, "-c", RUN_AND_CHECK_TORCH, str(REPO / "run.py"), str(small_scene), "--objects",
+         str(target.id), "--simulate-sketch", "--out", str(out), "--iters", "30", "--render", str(preview)],
+        capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "TORCH_IN_BLENDER False" in proc.stdout
+    assert preview.stat().st_size > 1000
+
+    reopened = subprocess.run([sys.executable, "-c", REOPEN, str(out)], capture_output=True, text=True, timeout=300)
+    assert reopened.returncode == 0, reopened.stderr[-3000:]
+    (placed,) = json.loads(reopened.stdout.split("OBJECTS", 1)[1])
+    assert placed["id"] == target.id and placed["faces"] > 0 and placed["colors"]
+    result = Path(placed["result"])
+    center = np.array(json.loads((result / "views.json").read_text())["center"])
+    np.testing.assert_allclose(placed["location"], center, atol=1e-5)  # origin at the object's centre
+
+    from o2recon_blender.ply import read_ply
+
+    mesh = read_ply(result / "mesh.ply")  # placed where the core put it, in world coordinates
+    np.testing.assert_allclose(placed["min"], mesh.vertices.min(0), atol=1e-4)
+    np.testing.assert_allclose(placed["max"], mesh.vertices.max(0), atol=1e-4)
+    gt = read_ply(small_scene / "gt" / "complete" / f"{target.id}.ply").vertices
+    assert np.all(center > gt.min(0) - 0.1) and np.all(center < gt.max(0) + 0.1)
+    assert not list(result.parent.glob(".run-*"))
