@@ -162,3 +162,16 @@ def test_model_folder_validation_names_what_is_missing(tmp_path):
     (tmp_path / "unet" / "config.json").write_text('{"in_channels": 4}')
     with pytest.raises(ModelError, match="not an in-painting model"):
         validate_model_folder(tmp_path)
+
+
+def test_fill_small_holes_fills_enclosed_pinholes_only():
+    from o2recon_core.inpaint.morphology import fill_small_holes
+    m = np.zeros((20, 20), bool)
+    m[2:18, 2:18] = True
+    m[5, 5] = m[10, 10] = m[10, 11] = False  # pinholes
+    m[12:17, 5:10] = False  # a real 25 px opening
+    m[0:2, 0:2] = False
+    out = fill_small_holes(m, 4)
+    assert out[5, 5] and out[10, 10] and out[10, 11]
+    assert not out[12:17, 5:10].any() and not out[0, 0]
+    np.testing.assert_array_equal(fill_small_holes(m, 0), m)

@@ -38,6 +38,7 @@ class InpaintConfig:
     clean_dilations: tuple[int, ...] = (5, 5, 3)  # before subtracting the visible mask
     context_dilations: tuple[int, ...] = (5, 5, 3)  # after subtracting it
     kernel_reference_width: int | None = 640
+    max_hole_fraction: float = 0.0005  # enclosed holes up to this fraction of the image get filled
     max_splat: int = 7  # largest splat footprint (px) when the target camera is closer
     dark_threshold: int = 10  # in-painted pixels darker than this (grey) leave the mask
     # diffusers backend

@@ -63,3 +63,15 @@ def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
     """Intersection over union of two bool masks (1.0 when both are empty)."""
     union = np.count_nonzero(a | b)
     return 1.0 if union == 0 else np.count_nonzero(a & b) / union
+
+
+def fill_small_holes(mask: np.ndarray, max_area: int) -> np.ndarray:
+    """`mask` with its enclosed holes of at most `max_area` pixels filled (4-connected holes)."""
+    if max_area <= 0:
+        return mask.astype(bool)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats((~mask.astype(bool)).astype(np.uint8), connectivity=4)
+    H, W = mask.shape
+    x, y, w, h, area = (stats[:, k] for k in range(5))
+    inner = (x > 0) & (y > 0) & (x + w < W) & (y + h < H) & (area <= max_area)
+    inner[0] = False  # label 0: the mask itself
+    return mask.astype(bool) | inner[labels]

@@ -22,7 +22,7 @@ import numpy as np
 
 from o2recon_core import camera
 from o2recon_core.camera import Intrinsics
-from o2recon_core.inpaint.morphology import dilate, majority, min_filter
+from o2recon_core.inpaint.morphology import dilate, fill_small_holes, majority, min_filter
 
 NO_DEPTH = np.float32(1e6)  # 'nothing projected here' in a z-buffer
 
@@ -95,12 +95,13 @@ def source_points(depth: np.ndarray, region: np.ndarray, K: Intrinsics, pose: np
 
 def clean_projected(hit: np.ndarray, zbuf: np.ndarray, visible: np.ndarray, sensor_depth: np.ndarray | None,
                     min_count: int, clean_sizes: tuple[int, ...], context_sizes: tuple[int, ...],
-                    margin: float = 0.05) -> np.ndarray:
+                    margin: float = 0.05, max_hole: int = 0) -> np.ndarray:
     """The release's clean-up (majority, dilate, minus visible, dilate) plus the depth trim.
 
     With `sensor_depth` given, every pixel the clean-up added takes the nearest projected depth
     (a min-filter over the same windows) and leaves the mask if that depth lies in observed free
-    space; None skips the trim.
+    space; None skips the trim. Last, holes of at most `max_hole` px that the mask and the
+    visible mask enclose together are filled (noisy depth drops single pixels in the trim).
     """
     mask = majority(hit, min_count)
     mask = dilate(mask, clean_sizes)
@@ -109,4 +110,6 @@ def clean_projected(hit: np.ndarray, zbuf: np.ndarray, visible: np.ndarray, sens
     if sensor_depth is not None:
         zprop = min_filter(zbuf, (3,) + tuple(clean_sizes) + tuple(context_sizes))
         mask &= ~((zprop < NO_DEPTH) & in_free_space(zprop, sensor_depth, margin))
+    if mask.any():
+        mask |= fill_small_holes(mask | visible, max_hole) & ~visible
     return mask

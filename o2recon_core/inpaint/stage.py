@@ -99,6 +99,7 @@ def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend:
     clean = _sizes(config.clean_dilations, W, ref)
     context = _sizes(config.context_dilations, W, ref)
     targets = [i for i, f in enumerate(views.frame_ids) if f not in sketches]
+    max_hole = int(config.max_hole_fraction * K.width * K.height)
     for step, i in enumerate(targets):
         hit = np.zeros(views.visible_masks.shape[1:], bool)
         zbuf = np.full(hit.shape, NO_DEPTH, np.float32)
@@ -111,7 +112,7 @@ def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend:
             stats["behind"] += splat.behind
             stats["free_space"] += splat.free_space
         masks[i] = clean_projected(hit, zbuf, views.visible_masks[i], sensor, config.majority_min_count,
-                                   clean, context, margin)
+                                   clean, context, margin, max_hole)
         details["projection"][views.frame_ids[i]] = stats
         reporter.progress(f"{STAGE} masks", step + 1, len(targets), message=f"frame {views.frame_ids[i]}")
     timer.lap("mask_projection")
