@@ -76,16 +76,17 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         export, sens = write_scene(Path(tmp) / "export", args.frames)
         for name, path in (("export", export), ("sens", sens)):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             scene = open_scene(path)
-            t1 = time.perf_counter()
+            t1, c1 = time.perf_counter(), time.process_time()
             objects = list_objects(scene)
-            t2 = time.perf_counter()
+            t2, c2 = time.perf_counter(), time.process_time()
             views = load_object_views(scene, max(objects, key=lambda o: o.frames).id)
-            t3 = time.perf_counter()
-            print(f"{name}: {args.frames} frames, {len(objects)} objects; open {1000 * (t1 - t0):.0f} ms, "
-                  f"list_objects {1000 * (t2 - t1) / args.frames:.1f} ms/frame, "
-                  f"load_object_views {t3 - t2:.2f} s for {len(views)} views")
+            t3, c3 = time.perf_counter(), time.process_time()
+            print(f"{name}: {args.frames} frames, {len(objects)} objects; open {1000 * (t1 - t0):.0f} ms; "
+                  f"list_objects {1000 * (t2 - t1) / args.frames:.1f} ms/frame "
+                  f"({1000 * (c2 - c1) / args.frames:.1f} ms CPU); load_object_views {t3 - t2:.2f} s "
+                  f"({c3 - c2:.2f} s CPU) for {len(views)} views")
 
 
 if __name__ == "__main__":
