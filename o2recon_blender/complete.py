@@ -294,6 +294,6 @@ CLASSES = (O2RECON_OT_complete, O2RECON_OT_cancel)
 
 
 def unregister() -> None:
-    QUEUE.cancel()
     if bpy.app.timers.is_registered(_tick):
         bpy.app.timers.unregister(_tick)
+    QUEUE.cancel()  # with the timer gone this waits for the child and removes its staging folder

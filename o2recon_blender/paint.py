@@ -91,7 +91,8 @@ def write_sketch_png(path: Path, mask: np.ndarray) -> None:
 
 
 def sketch_images(context: bpy.types.Context, object_id: int, frame_id: int) -> tuple[bpy.types.Image, bpy.types.Image]:
-    """(base, sketch) images for a frame, the sketch reloaded from its saved PNG when there is one."""
+    """(base, sketch) images for a frame. An open sketch keeps its (maybe unsaved) strokes; a new
+    one starts from the saved PNG when there is one."""
     state = context.scene.o2recon
     views = cached_views(state.scan_path, object_id)
     if frame_id not in views.frame_ids:
@@ -100,6 +101,9 @@ def sketch_images(context: bpy.types.Context, object_id: int, frame_id: int) -> 
     base = base_rgb(views.colors[i], views.visible_masks[i])
     base_name, sketch_name = _names(state.scan_name, object_id, frame_id)
     base_image = image_from_rgb(base_name, base)
+    existing = bpy.data.images.get(sketch_name)
+    if existing is not None and tuple(existing.size) == tuple(base_image.size):
+        return base_image, existing
     strokes = base.copy()
     saved = settings(context).sketch_dir(state.scan_name, object_id) / f"{frame_id}.png"
     if saved.is_file():

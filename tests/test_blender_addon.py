@@ -209,6 +209,17 @@ def test_sketch_round_trips_to_the_core(addon, scan):
     assert paint.save_sketch(bpy.context, oid, fid) == 0
     assert paint.sketch_count(bpy.context, oid) == 0
 
+    rgba[..., :3], rgba[..., 3] = paint.image_rgba(base_img)[..., :3], 1.0  # painting again, elsewhere
+    rgba[: h // 4, : w // 4, :3] = paint.STROKE
+    paint.set_image_rgba(sketch_img, rgba)
+    state.active_frame = next(i for i, f in enumerate(state.frames) if f.frame_id == fid)
+    assert bpy.ops.o2recon.sketch_save() == {"FINISHED"}  # the panel's choice of object and frame
+    core = load_sketches(folder, views.frame_ids, views.intrinsics)
+    assert core[fid].sum() == (h // 4) * (w // 4) and state.frames[state.active_frame].sketched
+    assert bpy.ops.o2recon.sketch_open() == {"FINISHED"}  # headless: prepares the images, no editor
+    assert bpy.ops.o2recon.sketch_clear() == {"FINISHED"}
+    assert paint.sketch_count(bpy.context, oid) == 0
+
 
 def _result_world_vertices(obj) -> np.ndarray:
     co = np.zeros(len(obj.data.vertices) * 3, np.float32)
@@ -273,6 +284,30 @@ def test_cancel_keeps_the_earlier_result_and_places_nothing(addon, scan, monkeyp
     assert result.read_bytes() == before
     assert obj.data.name == mesh_before and tuple(obj.location) == (3.0, 3.0, 3.0)
     assert state.item(oid).status == "cancelled"
+
+
+def test_timer_path_queues_several_objects_and_shows_progress(addon, scan, monkeypatch):
+    """What the UI's bpy.app.timers callback does, ticked by hand (timers never fire headless)."""
+    state, complete = scan.state, addon.complete
+    usable = [o.object_id for o in state.objects if o.usable][:2]
+    ghost = state.objects.add()
+    ghost.object_id, ghost.label, ghost.usable = 999, "ghost", True
+    monkeypatch.setenv("FAKE_CORE_STEP_S", "0.05")
+    s = addon.preferences.settings(bpy.context)
+    state.simulate_sketch, state.last_error = True, ""
+    complete.QUEUE.submit(complete.requests_for(bpy.context, [999, *usable], s), s)
+    assert [state.item(i).status for i in usable] == ["queued"] * len(usable)
+    seen = []
+    deadline = time.monotonic() + 60
+    while complete._tick() is not None and time.monotonic() < deadline:
+        seen.append((state.job_object_id, state.job_stage, round(state.job_percent), state.job_loss, state.job_eta))
+        time.sleep(0.05)
+    assert not complete.QUEUE.busy
+    assert state.item(999).status == "failed" and "not in this scan" in state.last_error
+    assert all(state.item(i).status == "done" for i in usable)
+    assert any(stage == "train" and 0 < pct < 100 and loss and eta for _, stage, pct, loss, eta in seen)
+    assert {oid for oid, *_ in seen} >= set(usable)
+    state.objects.remove(len(state.objects) - 1)
 
 
 def test_interpreter_check_runs_outside_blender(addon):
