@@ -131,9 +131,9 @@ def _room(rng: np.random.Generator) -> Room:
 
 # --- placement --------------------------------------------------------------------------------
 
-def _make(rng: np.random.Generator, category: str, x: float, y: float, yaw: float) -> Furniture:
-    parts = BUILDERS[category](rng, _materials(rng))
-    return Furniture(category, place(parts, x, y, yaw), np.array([x, y]), yaw)
+def _make(rng: np.random.Generator, category: str, yaw: float) -> Furniture:
+    """A new piece of furniture at the origin (moved into place by `_moved`)."""
+    return Furniture(category, BUILDERS[category](rng, _materials(rng)), np.zeros(2), yaw)
 
 
 def _half_depth(obj: Furniture) -> float:
@@ -149,8 +149,7 @@ def _half_width(obj: Furniture) -> float:
 
 def _moved(obj: Furniture, x: float, y: float) -> Furniture:
     """The same object with its footprint centre at (x, y)."""
-    offset = np.array([x, y, 0.0]) - np.append(obj.position, 0.0)
-    return Furniture(obj.category, [p.placed(offset, 0.0) for p in obj.parts], np.array([x, y]), obj.yaw)
+    return replace(obj, position=np.array([x, y]))
 
 
 def _overlap(a: np.ndarray, b: np.ndarray, margin: float) -> bool:
@@ -179,52 +178,50 @@ def _template(rng: np.random.Generator, room: Room) -> list[Furniture]:
     W, D = room.width, room.depth
     objs: list[Furniture] = []
     # back wall: tall piece behind a sofa
-    back = _make(rng, "bookshelf" if rng.random() < 0.6 else "cabinet", 0.0, 0.0, float(rng.normal(0, 0.02)))
+    back = _make(rng, "bookshelf" if rng.random() < 0.6 else "cabinet", float(rng.normal(0, 0.02)))
     back_x = float(rng.uniform(0.9, 1.5))
     back = _moved(back, back_x, D - _half_depth(back) - 0.02)
     objs.append(back)
-    sofa = _make(rng, "sofa", 0.0, 0.0, float(rng.normal(0, 0.04)))
+    sofa = _make(rng, "sofa", float(rng.normal(0, 0.04)))
     sofa_x = max(back_x + float(rng.uniform(-0.2, 0.3)), _half_width(sofa) + 0.12)
     sofa = _moved(sofa, sofa_x, D - 2 * _half_depth(back) - 0.12 - _half_depth(sofa))
     objs.append(sofa)
     # centre: table or desk with a chair behind it (seen over and under the top)
     use_desk = rng.random() < 0.35
-    top = _make(rng, "desk" if use_desk else "table", 0.0, 0.0, float(math.pi if use_desk else 0.0) + float(rng.normal(0, 0.08)))
+    top = _make(rng, "desk" if use_desk else "table", float(math.pi if use_desk else 0.0) + float(rng.normal(0, 0.08)))
     top_x, top_y = W * float(rng.uniform(0.48, 0.56)), D * float(rng.uniform(0.4, 0.46))
     top = _moved(top, top_x, top_y)
     objs.append(top)
-    chair = _make(rng, "chair", 0.0, 0.0, float(rng.normal(0, 0.15)))
+    chair = _make(rng, "chair", float(rng.normal(0, 0.15)))
     chair = _moved(chair, top_x + float(rng.uniform(-0.2, 0.2)),
                    top_y + _half_depth(top) + _half_depth(chair) + float(rng.uniform(0.06, 0.14)))
     objs.append(chair)
     # back-right corner: armchair turned towards the room, an ottoman in front of it
     yaw = -float(rng.uniform(0.3, 0.6))
-    arm = _make(rng, "armchair", 0.0, 0.0, yaw)
+    arm = _make(rng, "armchair", yaw)
     arm_x, arm_y = W - _half_width(arm) - 0.3, D - _half_depth(arm) - 0.35
     arm = _moved(arm, arm_x, arm_y)
     objs.append(arm)
     front = np.array([math.sin(yaw), -math.cos(yaw)])
-    ott = _make(rng, "ottoman", 0.0, 0.0, yaw)
+    ott = _make(rng, "ottoman", yaw)
     dist = _half_depth(arm) + _half_depth(ott) + float(rng.uniform(0.12, 0.25))
     objs.append(_moved(ott, arm_x + dist * front[0], arm_y + dist * front[1]))
     if rng.random() < 0.7:  # floor lamp at the sofa's end
-        lamp = _make(rng, "lamp", 0.0, 0.0, 0.0)
+        lamp = _make(rng, "lamp", 0.0)
         objs.append(_moved(lamp, sofa_x + _half_width(sofa) + 0.3, D - 0.4))
     if rng.random() < 0.5:  # cabinet by the right wall, mostly cut by the frame border
-        side = _make(rng, "cabinet", 0.0, 0.0, -math.pi / 2 + float(rng.normal(0, 0.02)))
+        side = _make(rng, "cabinet", -math.pi / 2 + float(rng.normal(0, 0.02)))
         objs.append(_moved(side, W - _half_depth(side) - 0.02, D * float(rng.uniform(0.42, 0.52))))
     return objs
 
 
 def _mirrored(obj: Furniture, width: float) -> Furniture:
-    """The object reflected across x = width / 2 (rebuilt by turning, so parts stay z-rotations)."""
-    x, y = obj.position
+    """The object reflected across x = width / 2: parts mirrored in the object frame, yaw negated."""
     parts = []
-    for p in obj.parts:
-        c = p.center.copy()
-        c[0] = width - c[0]
+    for p in obj.local_parts:
+        c = p.center * np.array([-1.0, 1.0, 1.0])
         parts.append(replace(p, center=c, yaw=-p.yaw) if isinstance(p, Box) else replace(p, center=c))
-    return Furniture(obj.category, parts, np.array([width - x, y]), -obj.yaw)
+    return replace(obj, local_parts=parts, position=np.array([width - obj.position[0], obj.position[1]]), yaw=-obj.yaw)
 
 
 def make_layout(rng: np.random.Generator, max_tries: int = 50) -> Layout:

@@ -9,7 +9,7 @@ placed with `place`; the object's complete surface is the union of its parts' me
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
@@ -147,19 +147,30 @@ Primitive = Box | Cylinder
 
 @dataclass
 class Furniture:
-    """One object instance: its category and parts in world coordinates."""
+    """One object instance: its category, parts in the object frame, and where it stands.
+
+    The union mesh is built in the object frame and moved afterwards: parts that are coplanar
+    there stay exactly coplanar, so the boolean union stays watertight after vertex merging.
+    """
 
     category: str
-    parts: list[Primitive]
+    local_parts: list[Primitive]
     position: np.ndarray  # (x, y) of the footprint centre
-    yaw: float
+    yaw: float  # 0: front towards -y
     instance_id: int = 0
-    info: dict = field(default_factory=dict)
+
+    @property
+    def parts(self) -> list[Primitive]:
+        """The parts in world coordinates."""
+        return place(self.local_parts, float(self.position[0]), float(self.position[1]), self.yaw)
 
     def mesh(self) -> trimesh.Trimesh:
-        """Closed surface of the union of the parts (internal faces removed)."""
-        meshes = [p.mesh() for p in self.parts]
-        return meshes[0] if len(meshes) == 1 else trimesh.boolean.union(meshes, engine="manifold")
+        """Closed surface of the union of the parts in world coordinates (internal faces removed)."""
+        meshes = [p.mesh() for p in self.local_parts]
+        union = meshes[0] if len(meshes) == 1 else trimesh.boolean.union(meshes, engine="manifold")
+        T = np.eye(4)
+        T[:3, :3], T[:2, 3] = _rot_z(self.yaw), self.position
+        return union.apply_transform(T)
 
     def bounds(self) -> np.ndarray:
         """World axis-aligned box (2, 3) of the parts."""

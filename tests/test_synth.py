@@ -1,0 +1,271 @@
+"""Generated scenes: ScanNet export layout and formats, ground truth consistent with the renders, noise model."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from PIL import Image
+
+from o2recon_core import camera
+from o2recon_core.camera import Intrinsics
+from o2recon_core.synth import generate_scene, settings_for
+from o2recon_core.synth.groundtruth import bisect_to_size
+from o2recon_core.synth.layout import _fits, make_layout
+from o2recon_core.synth.shapes import Box, Cylinder
+from o2recon_core.synth.texture import Material
+
+MAT = Material((0.5, 0.5, 0.5), (0.2, 0.2, 0.2))
+
+
+def _img(path: Path) -> np.ndarray:
+    return np.array(Image.open(path))
+
+
+def _meta(scene: Path) -> dict:
+    return json.loads((scene / "scene_meta.json").read_text())
+
+
+def _intrinsics(scene: Path, which: str, size: tuple[int, int]) -> Intrinsics:
+    return Intrinsics.from_matrix(np.loadtxt(scene / "intrinsic" / f"intrinsic_{which}.txt")[:3, :3], *size)
+
+
+def _cameras(scene: Path) -> tuple[Intrinsics, Intrinsics]:
+    st = _meta(scene)["settings"]
+    c, d = st["color_intrinsics"], st["depth_intrinsics"]
+    return (_intrinsics(scene, "color", (c["width"], c["height"])),
+            _intrinsics(scene, "depth", (d["width"], d["height"])))
+
+
+def _frames(scene: Path) -> list[int]:
+    return sorted(int(p.stem) for p in (scene / "color").glob("*.jpg"))
+
+
+def _valid_frames(scene: Path) -> list[int]:
+    return [f for f in _frames(scene) if camera.is_valid_pose(np.loadtxt(scene / "pose" / f"{f}.txt"))]
+
+
+def test_export_layout_and_formats(small_scene: Path):
+    cfg = settings_for(small=True)
+    frames = _frames(small_scene)
+    assert frames == list(range(cfg.n_frames))
+    for f in frames[:3]:
+        color = _img(small_scene / "color" / f"{f}.jpg")
+        depth = _img(small_scene / "depth" / f"{f}.png")
+        inst = _img(small_scene / "instance-filt" / f"{f}.png")
+        label = _img(small_scene / "label-filt" / f"{f}.png")
+        assert color.shape == (cfg.color.height, cfg.color.width, 3) and color.dtype == np.uint8
+        assert depth.shape == (cfg.depth.height, cfg.depth.width) and depth.dtype == np.uint16
+        assert inst.shape == label.shape == (cfg.color.height, cfg.color.width)
+        assert inst.dtype == np.uint8 and label.dtype == np.uint16
+        assert 300 < np.median(depth[depth > 0]) < 6000  # millimetres
+    Kc, Kd = _cameras(small_scene)
+    assert np.loadtxt(small_scene / "intrinsic" / "intrinsic_color.txt").shape == (4, 4)
+    assert Kc.fx == pytest.approx(1170.19 / 4, rel=1e-6) and Kd.fx == pytest.approx(577.87 / 4, rel=1e-3)
+    assert Kc.cx != pytest.approx(Kd.scaled(Kc.width, Kc.height).cx)  # two different cameras, as in ScanNet
+    poses = [np.loadtxt(small_scene / "pose" / f"{f}.txt") for f in frames]
+    invalid = [f for f, p in zip(frames, poses) if not camera.is_valid_pose(p)]
+    assert invalid == _meta(small_scene)["settings"]["invalid_pose_frames"] and len(invalid) >= 1
+    assert all(np.all(np.isneginf(poses[f])) for f in invalid)
+
+
+def test_labels_tsv_names_every_label_and_objects_are_varied(small_scene: Path):
+    with open(small_scene / "scannetv2-labels.combined.tsv", newline="") as fh:
+        rows = list(csv.DictReader(fh, delimiter="\t"))
+    assert {"id", "raw_category", "category", "nyu40id", "nyu40class"} <= set(rows[0])
+    names = {int(r["id"]): r["raw_category"] for r in rows}
+    seen_labels: set[int] = set()
+    for f in _frames(small_scene)[::5]:
+        seen_labels |= set(np.unique(_img(small_scene / "label-filt" / f"{f}.png")).tolist())
+    assert seen_labels <= set(names) and {"wall", "floor"} <= {names[i] for i in seen_labels}
+    objects = _meta(small_scene)["objects"]
+    assert 5 <= len(objects) <= 8 and [o["id"] for o in objects] == list(range(1, len(objects) + 1))
+    assert len({o["label"] for o in objects}) >= 4
+    assert any(o["label"][0] in "aeiou" for o in objects)
+    for o in objects:
+        assert names[o["label_id"]] == o["label"]
+
+
+def test_instance_masks_lie_inside_amodal_masks(small_scene: Path):
+    gt = small_scene / "gt" / "amodal"
+    for f in _frames(small_scene):
+        inst = _img(small_scene / "instance-filt" / f"{f}.png")
+        for obj_id in np.unique(inst[inst > 0]):
+            amodal = _img(gt / str(obj_id) / f"{f}.png")
+            assert amodal.dtype == np.uint8 and set(np.unique(amodal)) <= {0, 255}
+            assert not np.any((inst == obj_id) & (amodal == 0)), (f, obj_id)
+    for path in gt.glob("*/*.png"):  # written only where non-empty
+        assert _img(path).any()
+
+
+def _distance_to_mesh(mesh: trimesh.Trimesh, pts: np.ndarray, k: int = 12) -> np.ndarray:
+    """Exact point-to-surface distance over the k triangles (of a 3 cm bisection) with the nearest centres."""
+    from scipy.spatial import cKDTree
+
+    tri = bisect_to_size(mesh.triangles, 0.03)
+    _, idx = cKDTree(tri.mean(axis=1)).query(pts, k=k)
+    cand = tri[idx.ravel()]
+    closest = trimesh.triangles.closest_point(cand, np.repeat(pts, k, axis=0))
+    return np.linalg.norm(closest - np.repeat(pts, k, axis=0), axis=1).reshape(-1, k).min(axis=1)
+
+
+def _scene_labels_on_depth_grid(scene: Path, frame: int, name: str) -> np.ndarray:
+    Kc, Kd = _cameras(scene)
+    img = _img(scene / name / f"{frame}.png")
+    return camera.resample_to_camera(img, Kc, Kd, nearest=True)
+
+
+def test_clean_depth_lies_on_complete_ground_truth(small_scene_clean: Path):
+    """Noise-free depth back-projected through an object's mask lies on gt/complete (exact geometry)."""
+    _, Kd = _cameras(small_scene_clean)
+    frames = _valid_frames(small_scene_clean)[::4]
+    rng = np.random.default_rng(0)
+    for obj in _meta(small_scene_clean)["objects"]:
+        mesh = trimesh.load(small_scene_clean / "gt" / "complete" / f"{obj['id']}.ply")
+        assert mesh.is_watertight
+        pts = []
+        for f in frames:
+            depth = _img(small_scene_clean / "depth" / f"{f}.png").astype(np.float64) / 1000.0
+            inst = _scene_labels_on_depth_grid(small_scene_clean, f, "instance-filt")
+            p, _ = camera.backproject_depth(depth, Kd, np.loadtxt(small_scene_clean / "pose" / f"{f}.txt"),
+                                            mask=inst == obj["id"])
+            pts.append(p)
+        pts = np.concatenate(pts)
+        if len(pts) == 0:
+            continue
+        pts = pts[rng.choice(len(pts), min(len(pts), 300), replace=False)]
+        dist = _distance_to_mesh(mesh, pts)
+        assert np.median(dist) < 0.002 and np.quantile(dist, 0.9) < 0.01, (obj["label"], np.quantile(dist, [0.5, 0.9]))
+
+
+def test_clean_depth_of_floor_and_walls_is_the_room(small_scene_clean: Path):
+    _, Kd = _cameras(small_scene_clean)
+    size = np.array(_meta(small_scene_clean)["room"]["size"])
+    names = {int(r.split("\t")[0]): r.split("\t")[1]
+             for r in (small_scene_clean / "scannetv2-labels.combined.tsv").read_text().splitlines()[1:]}
+    floor_id = next(i for i, n in names.items() if n == "floor")
+    wall_id = next(i for i, n in names.items() if n == "wall")
+    f = _valid_frames(small_scene_clean)[0]
+    depth = _img(small_scene_clean / "depth" / f"{f}.png").astype(np.float64) / 1000.0
+    label = _scene_labels_on_depth_grid(small_scene_clean, f, "label-filt")
+    pose = np.loadtxt(small_scene_clean / "pose" / f"{f}.txt")
+    floor, _ = camera.backproject_depth(depth, Kd, pose, mask=label == floor_id)
+    assert len(floor) > 100 and np.quantile(np.abs(floor[:, 2]), 0.95) < 0.003
+    wall, _ = camera.backproject_depth(depth, Kd, pose, mask=label == wall_id)
+    to_plane = np.min(np.abs(np.concatenate([wall[:, :2], wall[:, :2] - size[:2]], axis=1)), axis=1)
+    assert len(wall) > 100 and np.quantile(to_plane, 0.95) < 0.005
+
+
+def test_visible_ground_truth_is_seen_in_some_frame(small_scene_clean: Path):
+    Kc, _ = _cameras(small_scene_clean)
+    frames = _valid_frames(small_scene_clean)
+    poses = {f: np.loadtxt(small_scene_clean / "pose" / f"{f}.txt") for f in frames}
+    inst = {f: _img(small_scene_clean / "instance-filt" / f"{f}.png") for f in frames}
+    rng = np.random.default_rng(1)
+    for obj in _meta(small_scene_clean)["objects"]:
+        vis = trimesh.load(small_scene_clean / "gt" / "visible" / f"{obj['id']}.ply")
+        complete = trimesh.load(small_scene_clean / "gt" / "complete" / f"{obj['id']}.ply")
+        if obj["frames_visible"] == 0:
+            continue
+        assert 0 < vis.area < complete.area * 0.95  # some of the surface is never seen
+        pts = vis.triangles_center[rng.choice(len(vis.faces), min(200, len(vis.faces)), replace=False)]
+        hit = np.zeros(len(pts), bool)
+        for f in frames:
+            uv, z = camera.project(pts, Kc, poses[f])
+            u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+            ok = (z > 0) & (u >= 1) & (v >= 1) & (u < Kc.width - 1) & (v < Kc.height - 1)
+            for du in (-1, 0, 1):
+                for dv in (-1, 0, 1):
+                    hit[ok] |= inst[f][v[ok] + dv, u[ok] + du] == obj["id"]
+        assert hit.mean() > 0.95, (obj["label"], hit.mean())
+
+
+def test_several_objects_are_substantially_occluded(small_scene: Path):
+    frames = _valid_frames(small_scene)
+    meta = _meta(small_scene)
+    ratios = {}
+    for obj in meta["objects"]:
+        vis = amodal = 0
+        for f in frames:
+            path = small_scene / "gt" / "amodal" / str(obj["id"]) / f"{f}.png"
+            if path.is_file():
+                amodal += np.count_nonzero(_img(path))
+                vis += np.count_nonzero(_img(small_scene / "instance-filt" / f"{f}.png") == obj["id"])
+        ratios[obj["id"]] = 1 - vis / amodal if amodal else 0.0
+        assert ratios[obj["id"]] == pytest.approx(obj["occlusion"], abs=1e-3)
+    assert sum(r >= 0.2 for r in ratios.values()) >= 2, ratios
+
+
+def test_noise_changes_depth_like_a_structured_light_sensor(small_scene: Path, small_scene_clean: Path):
+    for name in ("pose", "instance-filt", "label-filt"):  # same geometry and camera path
+        f = _frames(small_scene)[5]
+        suffix = "txt" if name == "pose" else "png"
+        assert (small_scene / name / f"{f}.{suffix}").read_bytes() == (small_scene_clean / name / f"{f}.{suffix}").read_bytes()
+    near, far, holes_noisy, holes_clean = [], [], 0, 0
+    for f in _frames(small_scene):
+        noisy = _img(small_scene / "depth" / f"{f}.png").astype(np.float64) / 1000
+        clean = _img(small_scene_clean / "depth" / f"{f}.png").astype(np.float64) / 1000
+        holes_noisy += np.count_nonzero(noisy == 0)
+        holes_clean += np.count_nonzero(clean == 0)
+        both = (noisy > 0) & (clean > 0)
+        err = np.abs(noisy - clean)[both]
+        z = clean[both]
+        near.append(err[(z > 1.0) & (z < 2.0)])
+        far.append(err[(z > 3.0) & (z < 4.5)])
+        assert not np.array_equal(_img(small_scene / "color" / f"{f}.jpg"), _img(small_scene_clean / "color" / f"{f}.jpg"))
+    assert holes_clean == 0 and holes_noisy > 0
+    near_err, far_err = np.median(np.concatenate(near)), np.median(np.concatenate(far))
+    assert 0 < near_err < 0.02 and far_err > 2 * near_err  # error grows ~ z^2
+
+
+def test_same_seed_same_files(small_scene: Path, tmp_path: Path):
+    again = generate_scene(tmp_path / "again", seed=0, small=True, noise=True)
+    files = sorted(p.relative_to(small_scene) for p in small_scene.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(again) for p in again.rglob("*") if p.is_file())
+    for rel in files:
+        assert (small_scene / rel).read_bytes() == (again / rel).read_bytes(), rel
+
+
+def test_layouts_are_collision_free_and_vary_with_the_seed():
+    layouts = [make_layout(np.random.default_rng(s)) for s in range(6)]
+    for lay in layouts:
+        assert _fits(lay.objects, lay.room) and 6 <= len(lay.objects) <= 8
+    assert len({tuple(o.category for o in lay.objects) for lay in layouts}) > 1
+    assert len({round(lay.room.width, 6) for lay in layouts}) == len(layouts)
+
+
+@pytest.mark.parametrize("prim", [
+    Box(np.array([0.3, 0.2, 0.5]), np.array([0.4, 0.2, 0.3]), 0.7, MAT),
+    Cylinder(np.array([-0.2, 0.1, 0.0]), 0.25, 0.1, 0.9, MAT),
+])
+def test_ray_hits_lie_on_the_primitive_mesh(prim):
+    rng = np.random.default_rng(2)
+    origin = np.array([2.0, -2.5, 1.4])
+    targets = prim.corners().mean(axis=0) + rng.uniform(-0.4, 0.4, (500, 3))
+    dirs = targets - origin
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    t = prim.intersect(origin, dirs)
+    hit = np.isfinite(t)
+    assert 50 < hit.sum() < 500
+    pts = origin + t[hit, None] * dirs[hit]
+    assert _distance_to_mesh(prim.mesh(), pts).max() < 1e-3
+    n = prim.normals(pts)
+    assert np.all(np.sum(n * dirs[hit], axis=1) < 0)  # outward normals face the camera at the first hit
+    centre = prim.corners().mean(axis=0)
+    inscribed = float(np.min(prim.half)) if isinstance(prim, Box) else min(prim.radius, 0.5 * (prim.z1 - prim.z0))
+    to_centre = centre - origin
+    miss_dist = np.linalg.norm(np.cross(dirs[~hit], to_centre), axis=1)
+    assert np.all(miss_dist > inscribed)  # a ray through the inscribed sphere cannot miss
+
+
+def test_bisection_keeps_the_surface_and_bounds_edges():
+    mesh = trimesh.creation.box(extents=[1.0, 0.3, 0.05])
+    tri = bisect_to_size(mesh.triangles, 0.1)
+    edges = np.linalg.norm(np.roll(tri, -1, axis=1) - tri, axis=2)
+    assert edges.max() <= 0.1 + 1e-12
+    fine = trimesh.Trimesh(tri.reshape(-1, 3), np.arange(3 * len(tri)).reshape(-1, 3))
+    assert fine.area == pytest.approx(mesh.area, rel=1e-9)
