@@ -14,10 +14,11 @@ from __future__ import annotations
 
 import math
 import os
-from collections import Counter
-from concurrent.futures import ThreadPoolExecutor
+from collections import Counter, deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
-from typing import Callable
+from pathlib import Path
+from typing import Callable, Iterator
 
 import cv2
 import numpy as np
@@ -95,7 +96,7 @@ class _FrameStats:
 
 
 def _frame_stats(scene: Scene, fid: int, selection: ObjectSelection, min_px: int, only: int | None,
-                 amodal_folders: dict) -> _FrameStats:
+                 amodal_folders: dict[int, Path | None]) -> _FrameStats:
     inst = scene.to_depth_grid(scene.instance(fid)).ravel()
     label = scene.to_depth_grid(scene.label(fid)).ravel()
     counts = np.bincount(np.maximum(inst, 0))
@@ -140,27 +141,47 @@ class _Survey:
 
 def _survey(scene: Scene, selection: ObjectSelection, only: int | None = None,
             with_occlusion: bool = False, on_progress: ProgressFn | None = None) -> _Survey:
-    """One pass over the frames (decoding in threads: OpenCV releases the GIL), merged in order."""
+    """One pass over the frames on the depth grid: passing frames, label votes, occlusion."""
     K = scene.depth_intrinsics
     min_px = selection.min_pixels(K.width, K.height)
     amodal_folders = {oid: amodal_dir(scene, oid) for oid in amodal_object_ids(scene)} if with_occlusion else {}
     out = _Survey()
     total = len(scene.frame_ids)
-    with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as pool:
-        stats = pool.map(lambda fid: _frame_stats(scene, fid, selection, min_px, only, amodal_folders),
+    stats = _ordered_map(lambda fid: _frame_stats(scene, fid, selection, min_px, only, amodal_folders),
                          scene.frame_ids)
-        for step, (fid, st) in enumerate(zip(scene.frame_ids, stats), start=1):
-            out.seen.update(st.raw_px)
-            for oid, px in st.clean_px.items():
-                out.frame_pixels.setdefault(oid, {})[fid] = px
-            for oid, votes in st.label_votes.items():
-                out.label_votes.setdefault(oid, Counter()).update(votes)
-            for oid, (a, hidden) in st.amodal.items():
-                out.amodal_px[oid] += a
-                out.hidden_px[oid] += hidden
-            if on_progress is not None and (step % max(1, total // 100) == 0 or step == total):
-                on_progress(step, total)
+    for step, (fid, st) in enumerate(zip(scene.frame_ids, stats), start=1):
+        out.seen.update(st.raw_px)
+        for oid, px in st.clean_px.items():
+            out.frame_pixels.setdefault(oid, {})[fid] = px
+        for oid, votes in st.label_votes.items():
+            out.label_votes.setdefault(oid, Counter()).update(votes)
+        for oid, (a, hidden) in st.amodal.items():
+            out.amodal_px[oid] += a
+            out.hidden_px[oid] += hidden
+        if on_progress is not None and (step % max(1, total // 100) == 0 or step == total):
+            on_progress(step, total)
     return out
+
+
+def _ordered_map(fn: Callable[[int], _FrameStats], items: list[int]) -> Iterator[_FrameStats]:
+    """fn over items in worker threads (image decoding releases the GIL), results in order.
+
+    At most a few frames are in flight, so memory stays flat on long scans and an error (or
+    Ctrl-C) surfaces at once instead of after every queued frame has been read.
+    """
+    workers = min(8, os.cpu_count() or 1)
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        window: deque[Future] = deque()
+        try:
+            for item in items:
+                window.append(pool.submit(fn, item))
+                if len(window) >= 2 * workers:
+                    yield window.popleft().result()
+            while window:
+                yield window.popleft().result()
+        finally:
+            for pending in window:
+                pending.cancel()
 
 
 def _label_of(scene: Scene, votes: Counter | None) -> str:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from o2recon_core.cli import main
-from o2recon_core.errors import ConfigError
+from o2recon_core.errors import ConfigError, ScanError
 from o2recon_core.objects import (ObjectSelection, behind_depth_edge, clean_mask, list_objects,
                                   load_object_views, normalisation, select_views)
 from o2recon_core.scan import open_scene
@@ -172,3 +172,11 @@ def test_generated_scene_agrees_with_its_metadata(small_scene):
     lo, hi = np.asarray(meta[best.id]["world_box"])
     assert np.all(views.center > lo) and np.all(views.center < hi)
     assert views.scale <= np.linalg.norm(hi - lo) / 2 * 1.05
+
+
+def test_a_bad_frame_stops_the_survey_with_its_name(tmp_path):
+    root = write_export_scene(tmp_path / "s", n_frames=40)
+    (root / "instance-filt" / "3.png").write_bytes(b"broken")
+    scene = open_scene(root)
+    with pytest.raises(ScanError, match=r"instance-filt/3\.png: not a readable image"):
+        list_objects(scene)
