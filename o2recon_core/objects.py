@@ -54,6 +54,20 @@ class ObjectSelection:
     outlier_percentile: float = 1.0
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        problems = [name for name, bad in (
+            ("min_frames >= 1", self.min_frames < 1),
+            ("0 < small_scan_fraction <= 1", not 0 < self.small_scan_fraction <= 1),
+            ("min_pixels_at_full_res >= 0", self.min_pixels_at_full_res < 0),
+            ("1 <= min_views <= max_views", not 1 <= self.min_views <= self.max_views),
+            ("frames_per_cluster >= 1", self.frames_per_cluster < 1),
+            ("kernel odd and >= 1", self.kernel < 1 or self.kernel % 2 == 0),
+            ("0 <= outlier_percentile < 50", not 0 <= self.outlier_percentile < 50),
+            ("edge_jump > 0", not self.edge_jump > 0),
+        ) if bad]
+        if problems:
+            raise ConfigError(f"object selection settings must satisfy: {', '.join(problems)}")
+
     def min_pixels(self, width: int, height: int) -> int:
         """The pixel threshold on a width x height grid (same fraction of the image)."""
         return int(math.ceil(self.min_pixels_at_full_res * width * height / (self.full_res[0] * self.full_res[1])))

@@ -28,6 +28,8 @@ def test_thresholds_follow_the_release_and_scale():
     assert sel.min_pixels(640, 480) == 9_795  # same fraction of the image
     assert sel.min_frames_for(2000) == 20 and sel.min_frames_for(24) == 5 and sel.min_frames_for(1) == 1
     assert [sel.num_views(n) for n in (8, 25, 100, 300, 1000)] == [8, 20, 20, 30, 40]
+    with pytest.raises(ConfigError, match="1 <= min_views <= max_views"):
+        ObjectSelection(min_views=30, max_views=20)
 
 
 def test_clean_mask_removes_slivers_keeps_blobs():
