@@ -310,6 +310,51 @@ def test_timer_path_queues_several_objects_and_shows_progress(addon, scan, monke
     state.objects.remove(len(state.objects) - 1)
 
 
+class _CheckingLayout:
+    """Stands in for UILayout headless: checks that drawn properties and operators exist."""
+
+    def __init__(self, calls: list) -> None:
+        self.calls = calls
+        self.alert = False
+
+    def __getattr__(self, name):
+        def call(*args, **kwargs):
+            self.calls.append(name)
+            if name == "prop":
+                assert hasattr(args[0], args[1]), f"no property {args[1]}"
+            elif name == "operator":
+                category, op = args[0].split(".")
+                assert hasattr(getattr(bpy.ops, category), op), f"no operator {args[0]}"
+            elif name == "template_list":
+                assert hasattr(bpy.types, args[0]) and hasattr(args[2], args[3]) and hasattr(args[4], args[5])
+            return self
+        return call
+
+
+def test_panels_draw_with_existing_properties_and_operators(addon, scan):
+    ui = importlib.import_module(f"{ADDON}.o2recon_blender.ui")
+    state = scan.state
+    state.job_running, state.job_stage, state.job_percent, state.job_eta = True, "train", 40.0, "12 s"
+    state.last_error = "x" * 100
+    calls: list = []
+    for panel in (ui.O2RECON_PT_scan, ui.O2RECON_PT_sketch, ui.O2RECON_PT_complete, ui.O2RECON_PT_place):
+        panel.draw(SimpleNamespace(layout=_CheckingLayout(calls)), bpy.context)
+    for ul, items in ((ui.O2RECON_UL_objects, state.objects), (ui.O2RECON_UL_frames, state.frames)):
+        for item in items:
+            ul.draw_item(None, bpy.context, _CheckingLayout(calls), state, item, 0, state, "")
+    prefs = bpy.context.preferences.addons[ADDON].preferences
+
+    class DrawnPrefs:  # the preferences, with a checking layout (a bpy struct's layout is read-only)
+        layout = _CheckingLayout(calls)
+
+        def __getattr__(self, name):
+            return getattr(prefs, name)
+
+    type(prefs).draw(DrawnPrefs(), bpy.context)
+    assert calls.count("operator") >= 6 and "progress" in calls
+    state.job_running, state.last_error = False, ""
+
+
 def test_interpreter_check_runs_outside_blender(addon):
     ok, message = addon.preferences.interpreter_status(sys.executable, refresh=True)
     assert ok, message
