@@ -145,9 +145,9 @@ class CompletionQueue:
         status, error = "done", ""
         if ok:
             result_dir = request.object_dir / "result"
-            promote(staging, result_dir)
             scene = bpy.data.scenes.get(request.scene_name)
             try:
+                promote(staging, result_dir)
                 obj = place_result(scene, request.object_id, request.label, result_dir)
                 if self.on_placed is not None:
                     self.on_placed(request, obj)
