@@ -138,3 +138,22 @@ def test_no_frames_missing_intrinsics_and_foreign_extrinsics(tmp_path, scene_dir
         open_scene(root)
     with pytest.raises(ScanError, match="does not exist"):
         open_scene(tmp_path / "nowhere")
+
+
+def test_zero_padded_file_names(tmp_path):
+    root = write_export_scene(tmp_path / "s", n_frames=3)
+    for sub in ("color", "depth", "pose", "instance-filt", "label-filt"):
+        for p in (root / sub).iterdir():
+            p.rename(p.with_name(f"{int(p.stem):06d}{p.suffix}"))
+    scene = open_scene(root)
+    assert scene.frame_ids == [0, 1, 2]
+    assert scene.rgbd(2).instance.any() and scene.label(2).any()
+
+
+def test_frames_without_instance_or_label_image_are_skipped(tmp_path):
+    root = write_export_scene(tmp_path / "s", n_frames=4)
+    (root / "instance-filt" / "1.png").unlink()
+    (root / "label-filt" / "2.png").unlink()
+    scene = open_scene(root)
+    assert scene.frame_ids == [0, 3]
+    assert scene.skipped == {1: "no instance image", 2: "no label image"}

@@ -4,7 +4,7 @@
     intrinsic/intrinsic_color.txt, intrinsic/intrinsic_depth.txt (4x4)
     instance-filt/N.png, label-filt/N.png                   (optional: extrinsic_*.txt, must be identity)
 
-Frames missing one of colour, depth, pose (or instance, when the folder has instance images)
+Frames missing one of colour, depth, pose (or instance/label, when the scan has such images)
 are skipped with a reason. Image sizes are taken from the first usable frame; every later read
 checks against them, so a stray image of another size is reported rather than misregistered.
 """
@@ -54,36 +54,40 @@ def read_matrix(path: Path) -> np.ndarray:
 
 
 class ExportSource:
-    """Per-frame reads from an export folder; sizes are (width, height)."""
+    """Per-frame reads from an export folder; sizes are (width, height).
 
-    def __init__(self, root: Path, color_files: dict[int, Path], color_size: tuple[int, int],
+    Files are found by listing (so zero-padded names like `000120.jpg` work too); a frame whose
+    file has gone since gets the conventional name in its error.
+    """
+
+    def __init__(self, root: Path, files: dict[str, dict[int, Path]], color_size: tuple[int, int],
                  depth_size: tuple[int, int], label_size: tuple[int, int]) -> None:
-        self.root = root
-        self.color_files = color_files
+        self.root, self.files = root, files
         self.color_size, self.depth_size, self.label_size = color_size, depth_size, label_size
-        self.instance_dir = root / "instance-filt"
-        self.label_dir = root / "label-filt"
-        self.has_labels = self.label_dir.is_dir()
+        self.has_labels = (root / "label-filt").is_dir()
+
+    def _path(self, kind: str, folder: str, frame_id: int, suffix: str) -> Path:
+        return self.files[kind].get(frame_id, self.root / folder / f"{frame_id}{suffix}")
 
     def read_color(self, frame_id: int) -> np.ndarray:
-        path = self.color_files.get(frame_id, self.root / "color" / f"{frame_id}.jpg")
+        path = self._path("color", "color", frame_id, ".jpg")
         return decode_color(read_bytes(path), self.color_size, path)
 
     def read_depth(self, frame_id: int) -> np.ndarray:
-        path = self.root / "depth" / f"{frame_id}.png"
+        path = self._path("depth", "depth", frame_id, ".png")
         return decode_depth(read_bytes(path), self.depth_size, path)
 
     def read_instance(self, frame_id: int) -> np.ndarray:
-        if not self.instance_dir.is_dir():
-            raise ScanError(self.instance_dir, "missing; unzip ScanNet's <scene>_2d-instance-filt.zip here")
-        path = self.instance_dir / f"{frame_id}.png"
+        if not (self.root / "instance-filt").is_dir():
+            raise ScanError(self.root / "instance-filt", "missing; unzip ScanNet's <scene>_2d-instance-filt.zip here")
+        path = self._path("instance", "instance-filt", frame_id, ".png")
         return decode_index_image(read_bytes(path), self.label_size, path, "instance")
 
     def read_label(self, frame_id: int) -> np.ndarray:
         """Label ids; a scan without `label-filt/` reads as unlabelled (0) everywhere."""
         if not self.has_labels:
             return np.zeros(self.label_size[::-1], dtype=np.int32)
-        path = self.label_dir / f"{frame_id}.png"
+        path = self._path("label", "label-filt", frame_id, ".png")
         return decode_index_image(read_bytes(path), self.label_size, path, "label")
 
 
@@ -99,21 +103,25 @@ def open_export(root: str | Path) -> Scene:
             require_identity_extrinsic(read_matrix(ext), ext, which)
 
     files = {
-        "colour image": _numbered_files(root / "color", COLOR_SUFFIXES),
-        "depth image": _numbered_files(root / "depth", (".png",)),
+        "color": _numbered_files(root / "color", COLOR_SUFFIXES),
+        "depth": _numbered_files(root / "depth", (".png",)),
         "pose": _numbered_files(root / "pose", (".txt",)),
+        "instance": _numbered_files(root / "instance-filt", (".png",)),
+        "label": _numbered_files(root / "label-filt", (".png",)),
     }
-    instance_files = _numbered_files(root / "instance-filt", (".png",))
-    if instance_files:
-        files["instance image"] = instance_files
-    all_ids = set().union(*(f.keys() for f in files.values()))
+    # every frame needs these; instance and label images only when the scan has them at all
+    required = {"colour image": files["color"], "depth image": files["depth"], "pose": files["pose"]}
+    for kind in ("instance", "label"):
+        if files[kind]:
+            required[f"{kind} image"] = files[kind]
+    all_ids = set().union(*(f.keys() for f in required.values()))
     if not all_ids:
         raise ScanError(root, "no frames: expected color/N.jpg, depth/N.png and pose/N.txt")
 
     skipped: dict[int, str] = {}
     raw_poses: dict[int, np.ndarray] = {}
     for fid in sorted(all_ids):
-        missing = [what for what, f in files.items() if fid not in f]
+        missing = [what for what, f in required.items() if fid not in f]
         if missing:
             skipped[fid] = "no " + " or ".join(missing)
             continue
@@ -127,16 +135,13 @@ def open_export(root: str | Path) -> Scene:
         raise ScanError(root, f"no usable frames: all {len(skipped)} skipped (frame {first}: {skipped[first]})")
 
     first = frame_ids[0]
-    color_path, depth_path = files["colour image"][first], files["depth image"][first]
-    color_size = image_size(read_bytes(color_path), color_path)
-    depth_size = image_size(read_bytes(depth_path), depth_path)
-    label_size = (image_size(read_bytes(instance_files[first]), instance_files[first])
-                  if instance_files else color_size)
-    source = ExportSource(root, files["colour image"], color_size, depth_size, label_size)
+    sizes = {kind: image_size(read_bytes(files[kind][first]), files[kind][first])
+             for kind in ("color", "depth", "instance") if first in files[kind]}
+    source = ExportSource(root, files, sizes["color"], sizes["depth"], sizes.get("instance", sizes["color"]))
     return Scene(
         name=root.name, path=root, source=source,
-        color_intrinsics=intrinsics_from_matrix(K_color, color_size, root / "intrinsic" / "intrinsic_color.txt"),
-        depth_intrinsics=intrinsics_from_matrix(K_depth, depth_size, root / "intrinsic" / "intrinsic_depth.txt"),
-        label_size=label_size, frame_ids=frame_ids, poses=poses,
+        color_intrinsics=intrinsics_from_matrix(K_color, source.color_size, root / "intrinsic" / "intrinsic_color.txt"),
+        depth_intrinsics=intrinsics_from_matrix(K_depth, source.depth_size, root / "intrinsic" / "intrinsic_depth.txt"),
+        label_size=source.label_size, frame_ids=frame_ids, poses=poses,
         label_names=label_names_for(root), skipped=skipped,
     )

@@ -241,11 +241,14 @@ def open_sens(path: str | Path) -> Scene:
 
     instance_zip, label_zip = (_LabelZip(p, k) for p, k in zip(label_zip_paths(path), ("instance", "label")))
     skipped: dict[int, str] = {}
-    with_instances = instance_zip.frame_ids() if instance_zip.exists() else None
+    # frames need an instance (label) image when the scan has the zip at all
+    members = {f"{z.kind} image": z.frame_ids() for z in (instance_zip, label_zip) if z.exists()}
+    with_instances = members.get("instance image")
     poses = {}
     for fid, e in enumerate(entries):
-        if with_instances is not None and fid not in with_instances:
-            skipped[fid] = "no instance image"
+        missing = [what for what, ids in members.items() if fid not in ids]
+        if missing:
+            skipped[fid] = "no " + " or ".join(missing)
         else:
             poses[fid] = e.pose
     frame_ids, poses = sort_poses(poses, skipped)
