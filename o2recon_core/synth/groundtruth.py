@@ -43,50 +43,40 @@ def bisect_to_size(triangles: np.ndarray, size: float) -> np.ndarray:
     return np.concatenate(done) if done else np.zeros((0, 3, 3))
 
 
-@dataclass
-class _Surface:
-    mesh: trimesh.Trimesh
-    centroids: np.ndarray
-    normals: np.ndarray
-    seen: np.ndarray
-
-
 class VisibleSurface:
     """Accumulates, frame by frame, which faces of each object's complete surface were observed."""
 
     def __init__(self, complete: dict[int, trimesh.Trimesh], face_size: float) -> None:
-        self.surfaces: dict[int, _Surface] = {}
+        self.meshes: dict[int, trimesh.Trimesh] = {}
         for obj_id, mesh in complete.items():
             tri = bisect_to_size(mesh.triangles, face_size)
-            fine = trimesh.Trimesh(tri.reshape(-1, 3), np.arange(3 * len(tri)).reshape(-1, 3))
-            self.surfaces[obj_id] = _Surface(fine, fine.triangles_center, fine.face_normals,
-                                             np.zeros(len(fine.faces), bool))
+            self.meshes[obj_id] = trimesh.Trimesh(tri.reshape(-1, 3), np.arange(3 * len(tri)).reshape(-1, 3))
+        # all objects' faces in one array, so each frame is a single vectorised pass
+        self.owner = np.concatenate([np.full(len(m.faces), i) for i, m in self.meshes.items()])
+        self.centroids = np.concatenate([m.triangles_center for m in self.meshes.values()])
+        self.normals = np.concatenate([m.face_normals for m in self.meshes.values()])
+        self.seen = np.zeros(len(self.owner), bool)
 
     def observe(self, renderer: Renderer, K: Intrinsics, pose: np.ndarray, depth_range: tuple[float, float]) -> None:
-        ids = list(self.surfaces)
-        pts = np.concatenate([self.surfaces[i].centroids for i in ids])
-        nrm = np.concatenate([self.surfaces[i].normals for i in ids])
+        todo = np.nonzero(~self.seen)[0]  # a face seen once stays seen
+        pts = self.centroids[todo]
         uv, z = project(pts, K, pose)
-        facing = np.sum(nrm * (pose[:3, 3] - pts), axis=1) > 0
+        facing = np.sum(self.normals[todo] * (pose[:3, 3] - pts), axis=1) > 0
         inside = (uv[:, 0] > -0.5) & (uv[:, 0] < K.width - 0.5) & (uv[:, 1] > -0.5) & (uv[:, 1] < K.height - 0.5)
         cand = np.nonzero(facing & inside & (z >= depth_range[0]) & (z <= depth_range[1]))[0]
-        seen = np.zeros(len(pts), bool)
-        seen[cand] = renderer.unoccluded(K, pose, pts[cand])
-        start = 0
-        for i in ids:
-            s = self.surfaces[i]
-            s.seen |= seen[start:start + len(s.seen)]
-            start += len(s.seen)
+        self.seen[todo[cand]] = renderer.unoccluded(K, pose, pts[cand])
+
+    def _seen_faces(self, obj_id: int) -> np.ndarray:
+        return self.seen[self.owner == obj_id]
 
     def visible_mesh(self, obj_id: int) -> trimesh.Trimesh:
-        s = self.surfaces[obj_id]
-        return s.mesh.submesh([np.nonzero(s.seen)[0]], append=True) if s.seen.any() else trimesh.Trimesh()
+        seen = self._seen_faces(obj_id)
+        return self.meshes[obj_id].submesh([np.nonzero(seen)[0]], append=True) if seen.any() else trimesh.Trimesh()
 
     def seen_fraction(self, obj_id: int) -> float:
         """Share of the complete surface area that was observed."""
-        s = self.surfaces[obj_id]
-        area = s.mesh.area_faces
-        return float(area[s.seen].sum() / area.sum())
+        area = self.meshes[obj_id].area_faces
+        return float(area[self._seen_faces(obj_id)].sum() / area.sum())
 
 
 @dataclass

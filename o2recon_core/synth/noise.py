@@ -3,7 +3,7 @@
 Depth, in this order (all in `DepthNoise`):
 1. Gaussian noise on disparity, d = f * b / z, with f the sensor's native focal length (577.87 px
    at 640x480, whatever the output resolution) and baseline b, so the error grows like z^2.
-2. Disparity quantisation to 1/8 px (depth steps of z^2 / (8 f b): ~2 mm at 1 m, ~17 mm at 3 m).
+2. Disparity quantisation to 1/8 px (depth steps of z^2 / (8 f b): ~3 mm at 1 m, ~26 mm at 3 m).
 3. Depth edges: pixels whose 3x3 neighbourhood spans a jump of more than 4% of their depth are
    either dropped or become flying pixels (a random mix of the near and far depth).
 4. Holes: surfaces seen at grazing angles (|cos| below a ramp), beyond the maximum or under the

@@ -9,6 +9,7 @@ seed: renders are deterministic.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -28,15 +29,20 @@ class Material:
             raise ValueError(f"unknown pattern {self.pattern!r}; one of {PATTERNS}")
 
 
-def _hash(ix: np.ndarray, iy: np.ndarray, iz: np.ndarray, seed: int) -> np.ndarray:
-    """Deterministic pseudo-random value in [0, 1) per integer lattice point."""
-    h = (ix.astype(np.int64) * 73856093) ^ (iy.astype(np.int64) * 19349663) ^ (iz.astype(np.int64) * 83492791)
-    h = (h ^ (seed * 2654435761)) & 0xFFFFFFFF
-    h = (h * 2246822519) & 0xFFFFFFFF
-    h ^= h >> 13
-    h = (h * 3266489917) & 0xFFFFFFFF
-    h ^= h >> 16
-    return (h & 0xFFFFFF).astype(np.float64) / float(0x1000000)
+_LATTICE = 32  # value-noise period in lattice cells (patterns repeat every 32 cells)
+
+
+@lru_cache(maxsize=64)
+def _lattice(seed: int) -> np.ndarray:
+    """Random values in [0, 1) on a periodic 3-D lattice, one table per material seed."""
+    return np.random.default_rng(seed).random((_LATTICE, _LATTICE, _LATTICE))
+
+
+def _hash(ix: np.ndarray | float, iy: np.ndarray | float, iz: np.ndarray | float, seed: int) -> np.ndarray:
+    """Deterministic pseudo-random value in [0, 1) per integer lattice point (broadcasting)."""
+    m = _LATTICE - 1
+    ix, iy, iz = (np.asarray(a).astype(np.int64) & m for a in (ix, iy, iz))
+    return _lattice(seed)[ix, iy, iz]
 
 
 def value_noise(p: np.ndarray, seed: int) -> np.ndarray:
@@ -45,15 +51,16 @@ def value_noise(p: np.ndarray, seed: int) -> np.ndarray:
     f = p - base
     f = f * f * (3.0 - 2.0 * f)
     i = base.astype(np.int64)
-    out = np.zeros(len(p))
-    for dx in (0, 1):
-        wx = f[:, 0] if dx else 1.0 - f[:, 0]
-        for dy in (0, 1):
-            wy = f[:, 1] if dy else 1.0 - f[:, 1]
-            for dz in (0, 1):
-                wz = f[:, 2] if dz else 1.0 - f[:, 2]
-                out += wx * wy * wz * _hash(i[:, 0] + dx, i[:, 1] + dy, i[:, 2] + dz, seed)
-    return out
+    table = _lattice(seed)
+    m = _LATTICE - 1
+    ix, iy, iz = i[:, 0] & m, i[:, 1] & m, i[:, 2] & m
+    ix1, iy1, iz1 = (ix + 1) & m, (iy + 1) & m, (iz + 1) & m
+    fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
+    c00 = table[ix, iy, iz] * (1 - fx) + table[ix1, iy, iz] * fx
+    c10 = table[ix, iy1, iz] * (1 - fx) + table[ix1, iy1, iz] * fx
+    c01 = table[ix, iy, iz1] * (1 - fx) + table[ix1, iy, iz1] * fx
+    c11 = table[ix, iy1, iz1] * (1 - fx) + table[ix1, iy1, iz1] * fx
+    return (c00 * (1 - fy) + c10 * fy) * (1 - fz) + (c01 * (1 - fy) + c11 * fy) * fz
 
 
 def albedo(material: Material, uvw: np.ndarray) -> np.ndarray:
@@ -71,11 +78,11 @@ def albedo(material: Material, uvw: np.ndarray) -> np.ndarray:
         mix = 0.35 * weave + 0.25 * grain
     elif material.pattern == "books":  # spines along the first axis, one colour per spine
         spine = np.floor(uvw[:, 0] / s + 0.6 * value_noise(uvw[:, :1].repeat(3, 1) / s, seed))
-        mix = _hash(spine, spine * 0 + 1, spine * 0 + 2, seed)
+        mix = _hash(spine, 1, 2, seed)
     elif material.pattern == "planks":  # floor boards along x, staggered joints
         row = np.floor(uvw[:, 1] / s)
         joint = np.floor(uvw[:, 0] / (6 * s) + _hash(row, row, row, seed))
-        board = _hash(row, joint, row * 0, seed + 1)
+        board = _hash(row, joint, 0, seed + 1)
         gap = (np.abs(uvw[:, 1] / s - np.round(uvw[:, 1] / s)) < 0.04)
         mix = 0.45 * board + 0.25 * grain
         mix = np.where(gap, 0.95, mix)
