@@ -4,6 +4,7 @@ A box object stands behind a low wall; cameras circle in front, so the wall hide
 lower part in most frames. The scene is small (80x60 px, 14 frames) to keep the test fast.
 """
 
+import dataclasses
 import json
 
 import numpy as np
@@ -159,3 +160,21 @@ def test_load_sketches_reads_pngs_and_names_bad_files(scene, tmp_path):
     Image.fromarray(big).save(tmp_path / "7.png")
     with pytest.raises(O2ReconError, match="7.png: frame 7 is not one of"):
         load_sketches(tmp_path, views.frame_ids, grid, colour_k)
+
+
+def test_floor_is_found_and_stops_sketch_spill_below_the_object(scene, tmp_path):
+    from o2recon_core.inpaint.floor import estimate_floor
+    views, amodal = scene
+    assert abs(estimate_floor(views)) < 0.02  # the floor box's top is z = 0
+    level = camera.look_at([0.0, -3.0, 1.5], [0.0, 0.0, 1.5])  # facing a wall: heights spread evenly
+    wall_only = dataclasses.replace(views, poses=np.array([level] * len(views)),
+                                    depths=np.full_like(views.depths, 3.0))
+    assert estimate_floor(wall_only) is None
+    sketches = simulate_sketches(views, amodal, 2, seed=0)
+    means = {}
+    for check in (True, False):
+        run_inpaint_stage(views, sketches, tmp_path / str(check), InpaintConfig(floor_check=check), amodal=amodal)
+        report = json.loads((tmp_path / str(check) / "inpaint" / "report.json").read_text())
+        means[check] = report["iou"]["mean_unsketched"]["updated"]
+        assert (report["floor_z"] is not None) == check
+    assert means[True] > means[False], means

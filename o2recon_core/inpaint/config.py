@@ -33,6 +33,8 @@ class InpaintConfig:
     inpaint_color: bool = True
     free_space_check: bool = True
     free_space_margin_m: float = 0.05  # plus 3 sigma of the depth sensor's noise at that depth
+    floor_check: bool = True  # sketched points below the estimated floor (z-up world) are dropped
+    floor_margin_m: float = 0.03
     depth_fill_dilations: tuple[int, ...] = (3, 3)
     majority_min_count: int = 5  # of 9 in a 3x3 window
     clean_dilations: tuple[int, ...] = (5, 5, 3)  # before subtracting the visible mask

@@ -21,6 +21,7 @@ from o2recon_core.inpaint.config import InpaintConfig
 from o2recon_core.inpaint.contact_sheet import (AMODAL_COLOR, PROJECTED_COLOR, SKETCH_COLOR, VISIBLE_COLOR,
                                                 FrameTiles, outline, render_contact_sheet, tint)
 from o2recon_core.inpaint.depth import inpaint_depth
+from o2recon_core.inpaint.floor import below_floor, estimate_floor
 from o2recon_core.inpaint.morphology import mask_iou, scaled_kernel
 from o2recon_core.inpaint.projection import (NO_DEPTH, clean_projected, in_free_space, source_points,
                                              splat_points)
@@ -77,7 +78,8 @@ def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend:
     margin = config.free_space_margin_m
     index = {f: i for i, f in enumerate(views.frame_ids)}
     masks = np.zeros_like(views.visible_masks)
-    details: dict = {"depth": {}, "projection": {}}
+    floor = estimate_floor(views) if config.floor_check else None
+    details: dict = {"depth": {}, "projection": {}, "floor_z": floor}
     sources = []
     prompt = depth_prompt(views.label)
     for n, (frame, sketch) in enumerate(sorted(sketches.items())):
@@ -88,6 +90,8 @@ def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend:
         own = sketch.copy()
         if config.free_space_check:  # sketched pixels whose own sensor sees background behind them
             own &= ~((result.depth > 0) & in_free_space(result.depth, views.depths[i], margin))
+        if floor is not None:  # spilled below the object's base, behind an occluder
+            own &= ~below_floor(result.depth, own, K, views.poses[i], floor, config.floor_margin_m)
         masks[i] = own
         points, size_m = source_points(result.depth, own | views.visible_masks[i], K, views.poses[i])
         sources.append((points, size_m))
@@ -174,7 +178,7 @@ def run_inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work:
     variant = variant_name(config)
     masks = np.zeros_like(views.visible_masks)
     colors, kept = views.colors, np.zeros_like(masks)
-    details: dict = {"depth": {}, "projection": {}}
+    details: dict = {"depth": {}, "projection": {}, "floor_z": None}
     backend_name = "none"
     if config.project_masks and sketches:
         backend = make_inpainter(config)
@@ -232,7 +236,7 @@ def run_inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work:
         "sketched_frames": sorted(sketches), "timings_s": timer.seconds,
         "total_s": round(sum(timer.seconds.values()), 3),
         "depth_inpainting": {f: {k: v for k, v in d.items() if k != "depth"} for f, d in details["depth"].items()},
-        "projection": details["projection"],
+        "projection": details["projection"], "floor_z": details["floor_z"],
         "pixels": {"visible": int(views.visible_masks.sum()), "updated": int(updated.sum())},
         "iou": {"frames": frame_ious, "mean_unsketched": summary},
         "settings": config.to_dict(),
