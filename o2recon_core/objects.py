@@ -68,6 +68,10 @@ class ObjectSelection:
         if problems:
             raise ConfigError(f"object selection settings must satisfy: {', '.join(problems)}")
 
+    def to_json(self) -> dict:
+        """The settings as JSON values (kept in `ObjectViews.info` as provenance)."""
+        return {**asdict(self), "full_res": list(self.full_res)}
+
     def min_pixels(self, width: int, height: int) -> int:
         """The pixel threshold on a width x height grid (same fraction of the image)."""
         return int(math.ceil(self.min_pixels_at_full_res * width * height / (self.full_res[0] * self.full_res[1])))
@@ -312,7 +316,7 @@ def load_object_views(scene: Scene, object_id: int, selection: ObjectSelection |
         scene_path=str(scene.path), frame_ids=frame_ids, intrinsics=K,
         poses=np.stack([scene.poses[f] for f in frame_ids]), colors=colors, depths=depths,
         visible_masks=masks, updated_masks=masks.copy(), center=center, scale=scale,
-        info={"stage": "objects", "candidate_frames": len(candidates), "selection": asdict(selection)})
+        info={"stage": "objects", "candidate_frames": len(candidates), "selection": selection.to_json()})
 
 
 def objects_table(summaries: list[ObjectSummary]) -> str:

@@ -14,6 +14,7 @@ from o2recon_core.objects import (ObjectSelection, behind_depth_edge, clean_mask
                                   load_object_views, normalisation, select_views)
 from o2recon_core.scan import open_scene
 from o2recon_core.scan.groundtruth import amodal_masks, complete_mesh_path, visible_mesh_path
+from o2recon_core.views import ObjectViews
 from scan_fixture import DEPTH_K, SPHERES, render, ring_poses, write_export_scene
 
 
@@ -126,6 +127,15 @@ def test_load_object_views(gt_scene_dir):
     np.testing.assert_allclose(views.center, [0, 0, 0], atol=0.06)
     assert 0.3 < views.scale < 0.3 * np.sqrt(3) + 0.02
     assert views.frame_ids == load_object_views(scene, 1).frame_ids  # deterministic
+
+
+def test_object_views_save_and_load(gt_scene_dir, tmp_path):
+    views = load_object_views(open_scene(gt_scene_dir), 2)
+    views.save(tmp_path / "2")
+    back = ObjectViews.load(tmp_path / "2")
+    assert back.frame_ids == views.frame_ids and back.info == views.info and back.label == "coffee table"
+    np.testing.assert_array_equal(back.visible_masks, views.visible_masks)
+    assert open_scene(back.scene_path).name == "s"
 
 
 def test_load_object_views_errors(gt_scene_dir):
