@@ -167,6 +167,9 @@ def test_floor_is_found_and_stops_sketch_spill_below_the_object(scene, tmp_path)
     views, amodal = scene
     assert abs(estimate_floor(views)) < 0.02  # the floor box's top is z = 0
     level = camera.look_at([0.0, -3.0, 1.5], [0.0, 0.0, 1.5])  # facing a wall: heights spread evenly
+    roll = np.radians(30)  # rolled, so that no image row sits at one height
+    level[:3, :3] = level[:3, :3] @ np.array([[np.cos(roll), -np.sin(roll), 0], [np.sin(roll), np.cos(roll), 0],
+                                              [0, 0, 1]])
     wall_only = dataclasses.replace(views, poses=np.array([level] * len(views)),
                                     depths=np.full_like(views.depths, 3.0))
     assert estimate_floor(wall_only) is None
