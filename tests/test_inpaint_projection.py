@@ -78,12 +78,12 @@ def test_clean_up_dilation_is_trimmed_where_the_target_sees_background_behind():
 
 
 def test_clean_up_subtracts_the_visible_mask_before_the_context_dilation():
-    hit = np.zeros((48, 64), bool)
-    hit[10:38, 10:54] = True
-    visible = hit.copy()
+    visible = np.zeros((48, 64), bool)
     visible[10:38, 10:40] = True
-    hit_only_visible = visible & False
-    hit_only_visible[12:36, 12:38] = True
-    # a projection entirely inside the visible mask adds nothing after subtraction
-    out = clean_projected(hit_only_visible, np.full((48, 64), NO_DEPTH, np.float32), visible, None, 5, (3,), (3,))
-    assert not out.any()
+    hit = np.zeros_like(visible)
+    hit[12:36, 12:38] = True  # a projection entirely inside the visible mask adds nothing
+    no_depth = np.full((48, 64), NO_DEPTH, np.float32)
+    assert not clean_projected(hit, no_depth, visible, None, 5, (3,), (3,)).any()
+    hit[12:36, 38:46] = True  # one reaching past it adds the part outside plus a 1 px context band
+    out = clean_projected(hit, no_depth, visible, None, 5, (3,), (3,))
+    assert out[20, 44] and out[20, 39] and not out[20, 37] and not out[20, 48]

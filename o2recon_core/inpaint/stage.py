@@ -124,7 +124,7 @@ def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend:
 
 
 def _inpaint_colors(views: ObjectViews, masks: np.ndarray, backend: Inpainter, config: InpaintConfig,
-                    reporter: Reporter) -> tuple[np.ndarray, np.ndarray, list[int]]:
+                    reporter: Reporter) -> tuple[np.ndarray, np.ndarray]:
     """In-painted colour images and the kept in-painted pixels (not dark, outside the visible mask)."""
     prompt = color_prompt(views.label)
     images = views.colors.copy()
@@ -138,7 +138,7 @@ def _inpaint_colors(views: ObjectViews, masks: np.ndarray, backend: Inpainter, c
         kept[i] = masks[i] & ~visible & (grey >= config.dark_threshold)
         images[i][kept[i]] = painted[kept[i]]  # real observations are never overwritten
         reporter.progress(f"{STAGE} colour", step + 1, len(frames), message=f"frame {views.frame_ids[i]}")
-    return images, kept, frames
+    return images, kept
 
 
 def _frame_tiles(views: ObjectViews, i: int, sketched: bool, mask: np.ndarray, colors: np.ndarray,
@@ -188,7 +188,7 @@ def run_inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work:
                      f"{len(sketches)} sketched frame(s), variant {variant}")
         masks, details = _inpaint_masks(views, sketches, backend, config, reporter, timer)
         if config.inpaint_color:
-            colors, kept, _ = _inpaint_colors(views, masks, backend, config, reporter)
+            colors, kept = _inpaint_colors(views, masks, backend, config, reporter)
             timer.lap("color_inpainting")
             updated = views.visible_masks | kept
         else:
