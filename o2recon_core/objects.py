@@ -48,8 +48,8 @@ class ObjectSelection:
     max_views: int = 40
     frames_per_cluster: int = 10
     kernel: int = 3
-    #: Mask pixels this fraction of their depth behind a neighbour are left out of the fused
-    #: points (flying pixels), then points outside these per-axis percentiles (and 100 - it).
+    #: Depth of mask pixels this fraction of their depth behind a neighbour is set invalid (flying
+    #: pixels); fused points outside these per-axis percentiles (and 100 - it) are ignored too.
     edge_jump: float = 0.04
     outlier_percentile: float = 1.0
     seed: int = 0
@@ -298,12 +298,15 @@ def load_object_views(scene: Scene, object_id: int, selection: ObjectSelection |
     depths = np.zeros((len(frame_ids), K.height, K.width), np.float32)
     masks = np.zeros((len(frame_ids), K.height, K.width), bool)
     points = []
+    dropped = 0
     for i, fid in enumerate(frame_ids):
         frame = scene.rgbd(fid)
-        colors[i], depths[i] = frame.color, frame.depth
         masks[i] = clean_mask(frame.instance == object_id, selection.kernel)
-        steady = masks[i] & ~behind_depth_edge(frame.depth, selection.edge_jump)
-        points.append(backproject_depth(frame.depth, K, frame.pose, steady)[0])
+        # inside the object, depth behind a jump is a flying pixel or the background: invalid
+        flying = masks[i] & (frame.depth > 0) & behind_depth_edge(frame.depth, selection.edge_jump)
+        dropped += int(flying.sum())
+        colors[i], depths[i] = frame.color, np.where(flying, np.float32(0), frame.depth)
+        points.append(backproject_depth(depths[i], K, frame.pose, masks[i])[0])
     cloud = np.concatenate(points)
     if len(cloud) < 8:
         raise O2ReconError(f"{scene.path}: object {object_id} has almost no valid depth inside its masks "
@@ -316,7 +319,8 @@ def load_object_views(scene: Scene, object_id: int, selection: ObjectSelection |
         scene_path=str(scene.path), frame_ids=frame_ids, intrinsics=K,
         poses=np.stack([scene.poses[f] for f in frame_ids]), colors=colors, depths=depths,
         visible_masks=masks, updated_masks=masks.copy(), center=center, scale=scale,
-        info={"stage": "objects", "candidate_frames": len(candidates), "selection": selection.to_json()})
+        info={"stage": "objects", "candidate_frames": len(candidates), "flying_depth_px": dropped,
+              "selection": selection.to_json()})
 
 
 def objects_table(summaries: list[ObjectSummary]) -> str:

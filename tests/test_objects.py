@@ -122,7 +122,7 @@ def test_load_object_views(gt_scene_dir):
     np.testing.assert_array_equal(views.updated_masks, views.visible_masks)
     i = views.frame_ids.index(views.frame_ids[3])
     np.testing.assert_allclose(views.poses[i], scene.poses[views.frame_ids[3]])
-    assert (views.depths[views.visible_masks] > 0).all()
+    assert (views.depths[views.visible_masks] > 0).mean() > 0.85  # the rest: rims, occlusion edges
     # the sphere of radius 0.3 at the origin lands inside the unit sphere
     np.testing.assert_allclose(views.center, [0, 0, 0], atol=0.06)
     assert 0.3 < views.scale < 0.3 * np.sqrt(3) + 0.02
@@ -192,3 +192,20 @@ def test_a_bad_frame_stops_the_survey_with_its_name(tmp_path):
     scene = open_scene(root)
     with pytest.raises(ScanError, match=r"instance-filt/3\.png: not a readable image"):
         list_objects(scene)
+
+
+def test_flying_depth_inside_the_mask_becomes_invalid(tmp_path):
+    from PIL import Image
+    root = write_export_scene(tmp_path / "s", n_frames=6, spheres=SPHERES[:1])
+    selection = ObjectSelection(min_views=6)
+    before = load_object_views(open_scene(root), 1, selection)
+    depth = np.asarray(Image.open(root / "depth" / "0.png")).copy()
+    v, u = DEPTH_K.height // 2, DEPTH_K.width // 2  # the sphere's centre pixel
+    depth[v, u] = depth[v, u] + 900  # 0.9 m behind the surface around it
+    Image.fromarray(depth).save(root / "depth" / "0.png")
+    views = load_object_views(open_scene(root), 1, selection)
+    i = views.frame_ids.index(0)
+    assert views.visible_masks[i, v, u] and before.depths[i, v, u] > 0 and views.depths[i, v, u] == 0
+    # only that pixel is new (its neighbours are in front of it); rims were already dropped
+    assert views.info["flying_depth_px"] == before.info["flying_depth_px"] + 1
+    np.testing.assert_allclose(views.center, before.center, atol=1e-3)
