@@ -1,0 +1,241 @@
+"""Typed settings of the reconstruction stage; the presets `paper` and `fast` are data.
+
+The defaults are the paper's (and the authors' release where the paper is silent). A preset is a
+table of dotted overrides on top of them, and so is every `--set key=value` from the command
+line, so `o2recon train WORK --preset fast --set renderer.n_samples=24` means what it says.
+Each config builds its component (`FieldConfig.build()` -> `NeuSField`, ...).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass
+from dataclasses import field as _field
+from typing import Any, Literal
+
+from o2recon_core.errors import ConfigError
+from o2recon_core.field.color import ColorNetwork
+from o2recon_core.field.model import NeuSField, SingleVariance
+from o2recon_core.field.renderer import NeuSRenderer
+from o2recon_core.field.sdf import CascadedSDF, PlainSDF
+
+
+@dataclass
+class SDFConfig:
+    cascade: bool = True  # False: the ablation's single MLP
+    coarse_freqs: int = 3  # 0.5x NeuS's 6 bands
+    fine_freqs: int = 6
+    hidden: int = 64
+    coarse_layers: int = 4
+    coarse_skip: tuple[int, ...] = (3,)
+    fine_layers: int = 2
+    feature_dims: int = 64
+    init_radius: float = 0.5
+    weight_norm: bool = True
+    # the single MLP; NeuS's own is 6 bands, 8 x 256 (~16x the cascade's cost per point)
+    plain_freqs: int = 6
+    plain_hidden: int = 256
+    plain_layers: int = 8
+    plain_skip: tuple[int, ...] = (4,)
+
+
+@dataclass
+class FieldConfig:
+    sdf: SDFConfig = _field(default_factory=SDFConfig)
+    color_hidden: int = 64
+    color_layers: int = 2
+    view_freqs: int = 4
+    variance_init: float = 0.3
+    gradient: Literal["autograd", "finite_difference"] = "autograd"
+    fd_eps: float = 5e-3  # finite-difference step (normalised units)
+
+    def build(self) -> NeuSField:
+        s = self.sdf
+        if s.cascade:
+            sdf = CascadedSDF(s.coarse_freqs, s.fine_freqs, s.hidden, s.coarse_layers, tuple(s.coarse_skip),
+                              s.fine_layers, s.feature_dims, s.init_radius, s.weight_norm)
+        else:
+            sdf = PlainSDF(s.plain_freqs, s.plain_hidden, s.plain_layers, tuple(s.plain_skip), s.feature_dims,
+                           s.init_radius, s.weight_norm)
+        color = ColorNetwork(s.feature_dims, self.color_hidden, self.color_layers, self.view_freqs, s.weight_norm)
+        return NeuSField(sdf, color, SingleVariance(self.variance_init), self.gradient, self.fd_eps)
+
+
+@dataclass
+class RendererConfig:
+    n_samples: int = 64
+    n_importance: int = 64
+    up_sample_steps: int = 4
+    n_depth_samples: int = 0  # depth-guided samples where the object's own depth is observed
+    depth_band: float = 0.1
+    radius: float = 1.0
+
+    def build(self, perturb: bool = True) -> NeuSRenderer:
+        return NeuSRenderer(self.n_samples, self.n_importance, self.up_sample_steps, self.n_depth_samples,
+                            self.depth_band, self.radius, perturb)
+
+
+@dataclass
+class RayConfig:
+    rays_per_iter: int = 512  # from one image
+    mask_fraction: float = 0.5  # share drawn inside the updated mask; the rest uniform
+
+
+@dataclass
+class LossConfig:
+    color: float = 1.0
+    silhouette: float = 5.0
+    eikonal: float = 0.1
+    depth: float = 1.0
+    sdf: float = 1.0
+    free_space: float = 1.0
+    normal: float = 1.0
+    normal_warmup: int = 20000  # linear ramp of the normal weight
+    truncation: float = 0.16  # normalised units
+
+
+@dataclass
+class ScheduleConfig:
+    iters: int = 50000
+    stage1_iters: int = 20000  # coarse block alone until here (cascade only)
+    lr: float = 2e-4
+    warmup_iters: int = 5000
+    decay: Literal["step", "cosine"] = "step"  # step: the paper's x0.5 every 20k; cosine: the release
+    step_every: int = 20000
+    step_gamma: float = 0.5
+    cosine_min: float = 0.05
+    anneal_end: int = 25000  # NeuS cos-annealing
+
+
+@dataclass
+class SemanticConfig:
+    clip_path: str | None = None  # no CLIP model: the semantic loss is off
+    start: int = 10000
+    every: int = 5
+    weight: float = 1.0
+    scale: float = 0.25  # render resolution relative to the training images
+    size: int = 224
+    n_samples: int = 32
+
+
+@dataclass
+class TrainConfig:
+    preset: str = "paper"
+    field: FieldConfig = _field(default_factory=FieldConfig)
+    renderer: RendererConfig = _field(default_factory=RendererConfig)
+    rays: RayConfig = _field(default_factory=RayConfig)
+    loss: LossConfig = _field(default_factory=LossConfig)
+    schedule: ScheduleConfig = _field(default_factory=ScheduleConfig)
+    semantic: SemanticConfig = _field(default_factory=SemanticConfig)
+    normal_model: str | None = None  # None: normals from the sensor depth
+    seed: int = 0
+    device: str = "cpu"
+    checkpoint_every: int = 1000
+    log_every: int = 10
+    extract_resolution: int = 512
+    keep_unseen: bool = False  # keep faces no training camera sees
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    # ~1/400 of the paper's field evaluations: fewer rays, samples concentrated at the observed
+    # depth, a short schedule with a larger learning rate. Autograd gradients: on CPU the
+    # tetrahedral finite differences measured 2x slower for these small MLPs (bench_train.py).
+    "fast": {
+        "rays.rays_per_iter": 192,
+        "renderer.n_samples": 8, "renderer.n_depth_samples": 12, "renderer.n_importance": 8,
+        "renderer.up_sample_steps": 1,
+        "schedule.iters": 2000, "schedule.stage1_iters": 1000, "schedule.lr": 1e-3,
+        "schedule.warmup_iters": 100, "schedule.step_every": 800, "schedule.anneal_end": 500,
+        "loss.normal_warmup": 400,
+        "semantic.start": 400, "semantic.every": 5,
+        "checkpoint_every": 250, "extract_resolution": 128,
+    },
+}
+
+
+def make_config(preset: str = "paper", overrides: dict[str, Any] | list[str] | None = None) -> TrainConfig:
+    """The preset's config with `overrides` ({"a.b": value} or ["a.b=value", ...]) applied."""
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    cfg = TrainConfig(preset=preset)
+    apply_overrides(cfg, PRESETS[preset])
+    apply_overrides(cfg, overrides or {})
+    return cfg
+
+
+def apply_overrides(cfg: Any, overrides: dict[str, Any] | list[str]) -> None:
+    if isinstance(overrides, list):
+        pairs = {}
+        for item in overrides:
+            if "=" not in item:
+                raise ConfigError(f"--set {item!r}: expected key=value")
+            k, v = item.split("=", 1)
+            pairs[k.strip()] = v.strip()
+        overrides = pairs
+    for key, value in overrides.items():
+        *path, name = key.split(".")
+        target = cfg
+        for part in path:
+            if not dataclasses.is_dataclass(target) or not hasattr(target, part):
+                raise ConfigError(f"unknown setting {key!r}")
+            target = getattr(target, part)
+        fields = {f.name: f for f in dataclasses.fields(target)} if dataclasses.is_dataclass(target) else {}
+        if name not in fields or dataclasses.is_dataclass(getattr(target, name)):
+            raise ConfigError(f"unknown setting {key!r}")
+        hint = typing.get_type_hints(type(target))[name]
+        setattr(target, name, _coerce(key, value, hint))
+
+
+def _coerce(key: str, value: Any, hint: Any) -> Any:
+    """Turn a command-line string (or a Python value) into the field's declared type."""
+    args = typing.get_args(hint)
+    origin = typing.get_origin(hint)
+    if type(None) in args:  # Optional[...]
+        if value is None or (isinstance(value, str) and value.lower() in ("none", "")):
+            return None
+        hint = next(a for a in args if a is not type(None))
+        args, origin = typing.get_args(hint), typing.get_origin(hint)
+    try:
+        if origin is Literal:
+            if value not in args:
+                raise ValueError(f"expected one of {args}")
+            return value
+        if origin is tuple:
+            items = value.split(",") if isinstance(value, str) else list(value)
+            return tuple(int(i) for i in items if str(i).strip() != "")
+        if hint is bool:
+            if isinstance(value, str):
+                if value.lower() not in ("1", "0", "true", "false", "yes", "no"):
+                    raise ValueError("expected true or false")
+                return value.lower() in ("1", "true", "yes")
+            return bool(value)
+        if hint is int:
+            return int(float(value)) if isinstance(value, str) else int(value)
+        if hint is float:
+            return float(value)
+        return str(value)
+    except ValueError as exc:
+        raise ConfigError(f"setting {key}={value!r}: {exc}") from exc
+
+
+def config_to_dict(cfg: TrainConfig) -> dict[str, Any]:
+    return dataclasses.asdict(cfg)
+
+
+def config_from_dict(data: dict[str, Any]) -> TrainConfig:
+    """Inverse of `config_to_dict` (JSON turns tuples into lists; they come back as tuples)."""
+    flat: dict[str, Any] = {}
+
+    def walk(prefix: str, d: dict[str, Any]) -> None:
+        for k, v in d.items():
+            if isinstance(v, dict):
+                walk(f"{prefix}{k}.", v)
+            else:
+                flat[prefix + k] = v
+
+    walk("", data)
+    cfg = TrainConfig()
+    apply_overrides(cfg, flat)
+    return cfg

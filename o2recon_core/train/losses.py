@@ -1,0 +1,72 @@
+"""The reconstruction losses, one small function each (weights are applied by the trainer).
+
+Which rays each term sees is the paper's choice, not the release's: colour, normal and
+silhouette use the updated (in-painted) mask; depth, SDF and free-space terms only the original
+visible mask with observed depth, because neither in-painted nor occluder depth is trustworthy.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of `values` over `mask` (leading dims), 0 (still differentiable) when nothing is masked."""
+    m = mask.to(values.dtype)
+    while m.dim() < values.dim():
+        m = m[..., None]
+    denom = m.expand_as(values).sum().clamp_min(1.0)
+    return (values * m).sum() / denom
+
+
+def color_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Per-ray L1 norm of the colour error, averaged over the masked rays."""
+    return masked_mean((pred - target).abs().sum(-1), mask)
+
+
+def silhouette_loss(opacity: torch.Tensor, mask: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
+    """Binary cross-entropy between the summed weights and the (updated) object mask."""
+    return F.binary_cross_entropy(opacity.clamp(eps, 1.0 - eps), mask.to(opacity.dtype))
+
+
+def eikonal_loss(gradients: torch.Tensor) -> torch.Tensor:
+    """``E |1 - ||grad s|| |`` over the samples: the paper's L1 form (NeuS squares it)."""
+    if gradients.numel() == 0:
+        return gradients.sum()
+    return (gradients.norm(dim=-1) - 1.0).abs().mean()
+
+
+def depth_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """L1 between rendered and observed z-depth (both z-depth, never ray distance vs z)."""
+    return masked_mean((pred - target).abs(), valid)
+
+
+def normal_loss(pred: torch.Tensor, prior: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Angular term ``1 - n_rendered . n_prior`` on rays where the prior is valid."""
+    cos = (F.normalize(pred, dim=-1) * F.normalize(prior, dim=-1)).sum(-1)
+    return masked_mean(1.0 - cos, valid)
+
+
+def sdf_losses(sdf: torch.Tensor, t: torch.Tensor, surface_t: torch.Tensor, valid: torch.Tensor,
+               truncation: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """SDF and free-space terms from observed depth (Neural RGB-D / Go-Surf style).
+
+    Per sample at distance `t` on a ray whose observed surface lies at `surface_t`: within the
+    truncation band the SDF should equal the projective distance ``surface_t - t`` (L1); in
+    front of the band the point is empty, so its SDF should be at least `truncation` (a hinge,
+    because the true SDF there may be larger). Behind the band nothing is known.
+    """
+    if sdf.numel() == 0:
+        zero = sdf.sum()
+        return zero, zero
+    target = surface_t[:, None] - t
+    ok = valid[:, None]
+    band = ok & (target.abs() <= truncation)
+    front = ok & (target > truncation)
+    return masked_mean((sdf - target).abs(), band), masked_mean(F.relu(truncation - sdf), front)
+
+
+def linear_warmup(iteration: int, warmup_iters: int) -> float:
+    """Weight factor ramping linearly from 0 to 1 over `warmup_iters`."""
+    return 1.0 if warmup_iters <= 0 else min(1.0, iteration / warmup_iters)
