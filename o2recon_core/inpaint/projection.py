@@ -7,8 +7,9 @@ and splatted into the other frames (all camera maths through `camera.py`). Unlik
   that lands at z < d - tol sits in observed free space and cannot be part of the object; it is
   dropped. Points behind the observed surface (z > d) are hidden in that frame, which is exactly
   what in-painting must recover: they stay. tol = margin + 3 sigma of a Kinect-like sensor;
-- each point covers the footprint its source pixel has in the target (up to `max_splat` px), so
-  a closer target camera gets no holes;
+- each point covers the footprint its source pixel has in the target (the pixel centres within
+  it, up to `max_splat` px wide), so a closer target camera gets no holes and a farther one no
+  inflated masks;
 - after the release's clean-up (majority, dilate, subtract visible, dilate), the dilated pixels
   inherit the nearest projected depth and pass the free-space check again, so dilation cannot
   spill onto background that the target camera sees behind the object.
@@ -61,28 +62,29 @@ def splat_points(points: np.ndarray, pixel_size_m: np.ndarray, K: Intrinsics, po
     front = np.isfinite(z) & (z > 1e-6)
     behind = int(np.count_nonzero(~front))
     uv, z, size_m = uv[front], z[front], np.asarray(pixel_size_m, dtype=np.float64)[front]
-    ui, vi = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
-    side = np.clip(np.ceil(size_m * K.fx / z - 1e-6), 1, max(1, max_splat)).astype(np.int64)
-    margin_px = (side - 1) // 2 + 1
-    inside = (ui >= -margin_px) & (ui < W + margin_px) & (vi >= -margin_px) & (vi < H + margin_px)
+    # the source pixel covers [u - s/2, u + s/2] in the target; splat onto the pixel centres inside
+    half = np.clip(size_m * K.fx / z, 1.0, max(1, max_splat)) / 2.0
+    lo_u, lo_v = np.ceil(uv[:, 0] - half - 1e-9), np.ceil(uv[:, 1] - half - 1e-9)
+    n_u = np.maximum(np.floor(uv[:, 0] + half) - lo_u + 1, 1).astype(np.int64)
+    n_v = np.maximum(np.floor(uv[:, 1] + half) - lo_v + 1, 1).astype(np.int64)
+    lo_u, lo_v = lo_u.astype(np.int64), lo_v.astype(np.int64)
+    inside = (lo_u + n_u > 0) & (lo_u < W) & (lo_v + n_v > 0) & (lo_v < H)
     outside = int(np.count_nonzero(~inside))
-    ui, vi, z, side = ui[inside], vi[inside], z[inside], side[inside]
+    lo_u, lo_v, n_u, n_v, z = lo_u[inside], lo_v[inside], n_u[inside], n_v[inside], z[inside].astype(np.float32)
     dropped = 0
-    for s in np.unique(side):
-        sel = side == s
-        us, vs, zs = ui[sel], vi[sel], z[sel].astype(np.float32)
-        for dy in range(-((s - 1) // 2), s // 2 + 1):
-            for dx in range(-((s - 1) // 2), s // 2 + 1):
-                u, v = us + dx, vs + dy
-                ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
-                u, v, zz = u[ok], v[ok], zs[ok]
-                if sensor_depth is not None:
-                    free = in_free_space(zz, sensor_depth[v, u], margin)
-                    dropped += int(np.count_nonzero(free))
-                    u, v, zz = u[~free], v[~free], zz[~free]
-                idx = v * W + u
-                hit[idx] = True
-                np.minimum.at(zbuf, idx, zz)
+    for dy in range(int(n_v.max(initial=0))):
+        for dx in range(int(n_u.max(initial=0))):
+            sel = (dx < n_u) & (dy < n_v)
+            u, v, zz = lo_u[sel] + dx, lo_v[sel] + dy, z[sel]
+            ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
+            u, v, zz = u[ok], v[ok], zz[ok]
+            if sensor_depth is not None:
+                free = in_free_space(zz, sensor_depth[v, u], margin)
+                dropped += int(np.count_nonzero(free))
+                u, v, zz = u[~free], v[~free], zz[~free]
+            idx = v * W + u
+            hit[idx] = True
+            np.minimum.at(zbuf, idx, zz)
     return Splat(hit.reshape(H, W), zbuf.reshape(H, W), behind, outside, dropped)
 
 
