@@ -2,8 +2,8 @@
 
 The layout is a seeded template built for occlusion, the way real rooms hide things: a
 bookshelf or cabinet against the back wall behind a sofa, a chair behind a table or desk, an
-armchair in a corner behind an ottoman, optionally a lamp beside the sofa and a cabinet by the
-right wall (cut by the frame border). The camera path (trajectory.py) stays near
+armchair in a corner behind an ottoman, optionally a second chair at the table's end, a lamp
+beside the sofa and a cabinet by the right wall (cut by the frame border). The camera path (trajectory.py) stays near
 the front wall, so the backs of objects are never seen.
 """
 
@@ -196,6 +196,11 @@ def _template(rng: np.random.Generator, room: Room) -> list[Furniture]:
     chair = _moved(chair, top_x + float(rng.uniform(-0.2, 0.2)),
                    top_y + _half_depth(top) + _half_depth(chair) + float(rng.uniform(0.06, 0.14)))
     objs.append(chair)
+    if rng.random() < 0.6:  # a second chair at one end of the table, facing it, partly in front of it
+        side = 1.0 if rng.random() < 0.5 else -1.0
+        end = _make(rng, "chair", side * math.pi / 2 + float(rng.normal(0, 0.15)))
+        objs.append(_moved(end, top_x + side * (_half_width(top) + _half_depth(end) + float(rng.uniform(0.0, 0.08))),
+                           top_y - float(rng.uniform(0.05, 0.25))))
     # back-right corner: armchair turned towards the room, an ottoman in front of it
     yaw = -float(rng.uniform(0.3, 0.6))
     arm = _make(rng, "armchair", yaw)
@@ -209,7 +214,7 @@ def _template(rng: np.random.Generator, room: Room) -> list[Furniture]:
     if rng.random() < 0.7:  # floor lamp at the sofa's end
         lamp = _make(rng, "lamp", 0.0)
         objs.append(_moved(lamp, sofa_x + _half_width(sofa) + 0.3, D - 0.4))
-    if rng.random() < 0.5:  # cabinet by the right wall, mostly cut by the frame border
+    if len(objs) < 8 and rng.random() < 0.5:  # cabinet by the right wall, mostly cut by the frame border
         side = _make(rng, "cabinet", -math.pi / 2 + float(rng.normal(0, 0.02)))
         objs.append(_moved(side, W - _half_depth(side) - 0.02, D * float(rng.uniform(0.42, 0.52))))
     return objs

@@ -272,7 +272,7 @@ def desk(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
 
 
 def cabinet(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
-    w, d, h = rng.uniform(0.8, 1.0), rng.uniform(0.42, 0.5), rng.uniform(0.95, 1.2)
+    w, d, h = rng.uniform(0.8, 1.0), rng.uniform(0.42, 0.5), rng.uniform(0.95, 1.5)
     parts = [_box(0, 0.005, 0.0, w - 0.04, d - 0.03, 0.08, m["frame"]),
              _box(0, 0, 0.079, w, d - 0.02, h - 0.079, m["body"])]
     for sx in (-1, 1):  # two doors with handles

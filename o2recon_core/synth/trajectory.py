@@ -31,11 +31,11 @@ def camera_path(rng: np.random.Generator, room: Room, n_frames: int) -> np.ndarr
     W, D = room.width, room.depth
     start, end = (0.2, 0.82) if rng.random() < 0.5 else (0.82, 0.2)
     x = W * (start + (end - start) * s) + _wobble(rng, s, 0.08)
-    y = 0.3 + 0.2 * np.sin(np.pi * s) + _wobble(rng, s, 0.05)  # a shallow arc into the room
+    y = 0.35 + 0.2 * np.sin(np.pi * s) + _wobble(rng, s, 0.05)  # a shallow arc into the room
     z = rng.uniform(1.35, 1.5) + _wobble(rng, s, 0.08)
     gaze_x = W * (0.5 + 0.75 * (x / W - 0.5)) + _wobble(rng, s, 0.35)  # mostly straight ahead
     gaze_y = D * rng.uniform(0.62, 0.72) + _wobble(rng, s, 0.2)
-    gaze_z = rng.uniform(0.45, 0.65) + _wobble(rng, s, 0.12)
+    gaze_z = rng.uniform(0.4, 0.6) + _wobble(rng, s, 0.12)
     roll = _wobble(rng, s, math.radians(2.5))
     poses = np.empty((n_frames, 4, 4))
     for i in range(n_frames):
