@@ -12,10 +12,9 @@ uniformly on their surfaces (area-weighted), not through their vertices, so that
 with large flat faces is not penalised for its tessellation. Sampling density: 30 points per
 cm^2 (`DENSITY`), at least `MIN_POINTS` and at most `MAX_POINTS` per surface. Two independent
 samplings of the same surface at density rho are about 0.5 / sqrt(rho) apart on average:
-0.09 cm at the target density and 0.13 cm for a 3 m^2 object at the cap, far below the 2 cm
-threshold. Denser sampling buys nothing measurable and costs a lot: a k-d tree query from a
-point d away from a surface visits about pi d^2 rho candidates. Point clouds are used as they
-are, subsampled to `MAX_POINTS` when larger.
+0.09 cm at the target density and 0.2 cm for a 4 m^2 object at the cap, far below the 2 cm
+threshold. Denser sampling buys nothing measurable and costs a lot (see `nearest_distances`).
+Point clouds are used as they are, subsampled to `MAX_POINTS` when larger.
 Sampling uses fixed seeds (one for the prediction, another for the ground truth): the same
 files always give the same numbers.
 """
@@ -23,6 +22,7 @@ files always give the same numbers.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import trimesh
@@ -32,7 +32,9 @@ from o2recon_core.errors import O2ReconError
 
 DENSITY = 3e5  # surface samples per square metre
 MIN_POINTS = 10_000
-MAX_POINTS = 500_000
+MAX_POINTS = 200_000
+EXACT_WITHIN_M = 0.05  # nearest-neighbour distances are exact up to here (see nearest_distances)
+COARSE_CELL_M = 0.01
 THRESHOLDS_CM = (2.0, 5.0, 10.0)
 
 
@@ -82,9 +84,37 @@ def sample_surface(mesh: trimesh.Trimesh, count: int, rng: np.random.Generator) 
     return a + r1[:, None] * (b - a) + r2[:, None] * (c - a)
 
 
-def _prf(d_pred: np.ndarray, d_gt: np.ndarray, threshold_m: float) -> dict[str, float]:
-    precision = float(np.mean(d_pred < threshold_m))
-    recall = float(np.mean(d_gt < threshold_m))
+def nearest_distances(query: np.ndarray, ref: np.ndarray,
+                      thresholds_m: Sequence[float] = ()) -> tuple[np.ndarray, dict[float, np.ndarray]]:
+    """Distance from each query point to its nearest `ref` point, and for each threshold t whether it is < t.
+
+    A k-d tree query from a point far from a dense surface visits thousands of candidates at
+    nearly the same distance (a 20 cm hole took seconds per 100k points). So the exact search
+    stops at `EXACT_WITHIN_M`; points beyond it take their distance to one ref point per
+    `COARSE_CELL_M` cell, an upper bound at most one cell diagonal too large (measured: 0.3 mm
+    on average for points 15 cm away). The threshold tests stay exact: only points whose
+    coarse distance lies within a cell diagonal above a threshold are searched again, exactly.
+    """
+    tree = cKDTree(ref)
+    d, _ = tree.query(query, distance_upper_bound=EXACT_WITHIN_M, workers=-1)
+    far = ~np.isfinite(d)
+    if far.any():
+        _, first = np.unique(np.floor(ref / COARSE_CELL_M).astype(np.int64), axis=0, return_index=True)
+        d[far], _ = cKDTree(ref[first]).query(query[far], workers=-1)
+    slack = COARSE_CELL_M * np.sqrt(3.0)
+    within = {}
+    for t in thresholds_m:
+        hit = d < t
+        unsure = np.nonzero(far & ~hit & (d < t + slack))[0]
+        if len(unsure):
+            exact, _ = tree.query(query[unsure], distance_upper_bound=t, workers=-1)
+            hit[unsure] = exact < t
+        within[t] = hit
+    return d, within
+
+
+def _prf(within_pred: np.ndarray, within_gt: np.ndarray) -> dict[str, float]:
+    precision, recall = float(np.mean(within_pred)), float(np.mean(within_gt))
     fscore = 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)
     return {"fscore": fscore, "precision": precision, "recall": recall}
 
@@ -100,10 +130,10 @@ def score(pred_points: np.ndarray, gt_points: np.ndarray, threshold_cm: float = 
     gt = np.asarray(gt_points, dtype=np.float64).reshape(-1, 3)
     if len(pred) == 0 or len(gt) == 0:
         raise O2ReconError(f"cannot score an empty point set ({len(pred)} predicted, {len(gt)} ground-truth points)")
-    d_pred, _ = cKDTree(gt).query(pred, workers=-1)
-    d_gt, _ = cKDTree(pred).query(gt, workers=-1)
     thresholds = sorted(set(THRESHOLDS_CM) | {float(threshold_cm)})
-    at = {_threshold_key(t): _prf(d_pred, d_gt, t / 100.0) for t in thresholds}
+    d_pred, in_pred = nearest_distances(pred, gt, [t / 100.0 for t in thresholds])
+    d_gt, in_gt = nearest_distances(gt, pred, [t / 100.0 for t in thresholds])
+    at = {_threshold_key(t): _prf(in_pred[t / 100.0], in_gt[t / 100.0]) for t in thresholds}
     accuracy, completion = 100.0 * float(d_pred.mean()), 100.0 * float(d_gt.mean())
     return {
         **at[_threshold_key(threshold_cm)],

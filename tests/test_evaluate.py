@@ -7,10 +7,11 @@ import json
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial import cKDTree
 
 from o2recon_core.cli import main
 from o2recon_core.errors import O2ReconError
-from o2recon_core.evaluate import evaluate_paths, load_points, sample_surface, score
+from o2recon_core.evaluate import evaluate_paths, load_points, nearest_distances, sample_surface, score
 
 
 @pytest.fixture(scope="module")
@@ -92,3 +93,17 @@ def test_cli_prints_json_and_a_readable_line(spheres, capsys):
     assert "F@5cm 1.000" in capsys.readouterr().out
     assert main(["evaluate", str(spheres / "nope.ply"), str(spheres / "big.ply")]) == 2
     assert "nope.ply" in capsys.readouterr().err
+
+
+def test_far_points_keep_exact_threshold_tests_and_near_exact_distances():
+    rng = np.random.default_rng(2)
+    ref = rng.random((20_000, 3)) * [1.0, 1.0, 0.0]  # a dense 1 m square
+    query = rng.random((3000, 3)) * [1.2, 1.2, 0.3]  # up to 30 cm above it and 20 cm beyond its edges
+    exact, _ = cKDTree(ref).query(query)
+    d, within = nearest_distances(query, ref, [0.02, 0.1, 0.2])
+    assert np.all(d >= exact - 1e-12)
+    near = exact < 0.05
+    np.testing.assert_allclose(d[near], exact[near])
+    assert np.max(d - exact) < 0.01 * np.sqrt(3) and np.mean(d - exact) < 1e-3
+    for t, hit in within.items():
+        np.testing.assert_array_equal(hit, exact < t)
