@@ -1,0 +1,318 @@
+"""The reconstruction loop: losses, the two-stage schedule, checkpoints, resume, progress.
+
+One iteration = one ray batch from one image (plus, every `semantic.every` iterations after
+`semantic.start` and only with a CLIP model, a CLIP-supervised novel view). All state that
+decides the next iteration (field, Adam, the numpy and torch generators, the iteration) lives in
+the checkpoint, so stopping and resuming gives the same result as training straight through.
+Ctrl-C and SIGTERM finish the current iteration, save a checkpoint and then stop.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import threading
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import torch
+
+from o2recon_core.camera import backproject_depth
+from o2recon_core.errors import ConfigError, O2ReconError
+from o2recon_core.field.model import NeuSField
+from o2recon_core.fileio import atomic_path, write_json
+from o2recon_core.progress import QUIET, Reporter
+from o2recon_core.train import losses as L
+from o2recon_core.train.config import TrainConfig, config_from_dict, config_to_dict
+from o2recon_core.train.rays import RayBatch, RaySampler
+from o2recon_core.views import ObjectViews
+
+TRAIN_DIR = "train"
+CHECKPOINT = "checkpoint.pt"
+CONFIG_JSON = "config.json"
+
+
+def resolve_device(name: str) -> torch.device:
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"--device {name}: no CUDA device is available here; use --device cpu")
+    if name not in ("cpu",) and not name.startswith("cuda"):
+        raise ConfigError(f"--device {name}: expected cpu or cuda[:N]")
+    return torch.device(name)
+
+
+def checkpoint_path(work: Path) -> Path:
+    return Path(work) / TRAIN_DIR / CHECKPOINT
+
+
+def learning_rate(cfg: TrainConfig, iteration: int) -> float:
+    """Linear warm-up, then x`step_gamma` every `step_every` (the paper) or cosine (the release)."""
+    s = cfg.schedule
+    if s.warmup_iters > 0 and iteration < s.warmup_iters:
+        return s.lr * (iteration + 1) / s.warmup_iters
+    if s.decay == "step":
+        return s.lr * s.step_gamma ** (iteration // max(1, s.step_every))
+    progress = (iteration - s.warmup_iters) / max(1, s.iters - s.warmup_iters)
+    return s.lr * ((math.cos(math.pi * min(1.0, progress)) + 1.0) * 0.5 * (1 - s.cosine_min) + s.cosine_min)
+
+
+def stage_at(cfg: TrainConfig, iteration: int) -> int:
+    return 2 if cfg.field.sdf.cascade and iteration >= cfg.schedule.stage1_iters else 1
+
+
+def object_box(views: ObjectViews, enlarge: float = 1.1, radius: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Box of the object's fused visible depth in normalised coordinates, enlarged about its
+    centre and clipped to the bounding sphere's cube."""
+    pts = [backproject_depth(d, views.intrinsics, p, m)[0] for d, p, m in
+           zip(views.depths, views.poses, views.visible_masks)]
+    allp = views.to_normalized(np.concatenate(pts)) if sum(len(p) for p in pts) else np.zeros((1, 3))
+    lo, hi = allp.min(0), allp.max(0)
+    c, h = (lo + hi) / 2, (hi - lo) / 2 * enlarge
+    return np.clip(c - h, -radius, radius), np.clip(c + h, -radius, radius)
+
+
+@dataclass
+class TrainResult:
+    iteration: int
+    seconds: float
+    checkpoint: Path
+    losses: dict[str, float] = field(default_factory=dict)
+    interrupted: bool = False
+
+
+class Trainer:
+    """Trains one object's field from its `ObjectViews`; writes `work/train/`."""
+
+    def __init__(self, views: ObjectViews, config: TrainConfig, work: Path, reporter: Reporter = QUIET,
+                 normal_prior: object | None = None) -> None:
+        self.views, self.config, self.work, self.reporter = views, config, Path(work), reporter
+        self.device = resolve_device(config.device)
+        torch.manual_seed(config.seed)
+        self.field: NeuSField = config.field.build().to(self.device)
+        self.renderer = config.renderer.build(perturb=True)
+        self.optimizer = torch.optim.Adam(self.field.parameters(), lr=config.schedule.lr)
+        self.rng = np.random.default_rng(config.seed)
+        self.generator = torch.Generator(self.device).manual_seed(config.seed)
+        self.iteration = 0
+        normals, valid = self._normal_prior(normal_prior)
+        self.sampler = RaySampler(views, config.rays, normals, valid)
+        self.semantic = _SemanticStep.create(self, reporter)
+        self._stop = False
+
+    def _normal_prior(self, prior: object | None) -> tuple[np.ndarray | None, np.ndarray | None]:
+        if self.config.loss.normal <= 0:
+            return None, None
+        from o2recon_core.train.normals import DepthNormalPrior, load_normal_prior
+
+        if prior is None:
+            prior = load_normal_prior(Path(self.config.normal_model) if self.config.normal_model else None,
+                                      self.device)
+        normals, valid = prior.normals(self.views)
+        if isinstance(prior, DepthNormalPrior):
+            # sensor depth inside the in-painted region belongs to the occluder, not the object
+            valid = valid & self.views.visible_masks
+        self.reporter.log(f"normal prior: {getattr(prior, 'name', type(prior).__name__)}, "
+                          f"{int(valid.sum())} valid pixels")
+        return normals, valid
+
+    # --- one iteration ------------------------------------------------------------------------
+
+    def render_batch(self, batch: RayBatch) -> dict[str, torch.Tensor]:
+        ratio = min(1.0, self.iteration / max(1, self.config.schedule.anneal_end))
+        return self.renderer.render(self.field, batch.origins, batch.dirs, cos_anneal_ratio=ratio,
+                                    guide_t=batch.guide_t, guide_valid=batch.depth_valid,
+                                    z_scale=batch.z_scale, generator=self.generator)
+
+    def compute_losses(self, batch: RayBatch, out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        w = self.config.loss
+        hit = out["hit_index"]
+        sdf_l, free_l = L.sdf_losses(out["sdf"], out["t"], batch.guide_t[hit], batch.depth_valid[hit], w.truncation)
+        terms = {
+            "color": (w.color, L.color_loss(out["color"], batch.color, batch.updated)),
+            "silhouette": (w.silhouette, L.silhouette_loss(out["weight"], batch.updated)),
+            "eikonal": (w.eikonal, L.eikonal_loss(out["gradient"])),
+            "depth": (w.depth, L.depth_loss(out["depth"], batch.depth, batch.depth_valid)),
+            "sdf": (w.sdf, sdf_l),
+            "free_space": (w.free_space, free_l),
+            "normal": (w.normal * L.linear_warmup(self.iteration, w.normal_warmup),
+                       L.normal_loss(out["normal"], batch.normal, batch.updated & batch.normal_valid)),
+        }
+        return {k: weight * value for k, (weight, value) in terms.items() if weight > 0}
+
+    def step(self) -> dict[str, float]:
+        """One optimisation step; returns the weighted loss terms and their total."""
+        cfg = self.config
+        self.field.sdf.set_stage(stage_at(cfg, self.iteration))
+        for group in self.optimizer.param_groups:
+            group["lr"] = learning_rate(cfg, self.iteration)
+        batch = self.sampler.sample(self.rng, self.device)
+        terms = self.compute_losses(batch, self.render_batch(batch))
+        if self.semantic is not None and self.semantic.due(self.iteration):
+            terms["semantic"] = cfg.semantic.weight * self.semantic.loss()
+        total = torch.stack(list(terms.values())).sum()
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        self.optimizer.step()
+        self.iteration += 1
+        logged = {k: float(v.detach()) for k, v in terms.items()}
+        logged["total"] = float(total.detach())
+        return logged
+
+    # --- the loop -------------------------------------------------------------------------------
+
+    def train(self, resume: bool = False) -> TrainResult:
+        cfg = self.config
+        ckpt = checkpoint_path(self.work)
+        if resume:
+            if ckpt.is_file():
+                self.load_checkpoint(ckpt)
+                self.reporter.log(f"resumed from {ckpt} at iteration {self.iteration}")
+            else:
+                self.reporter.log(f"no checkpoint at {ckpt}: starting from scratch")
+        write_json(self.work / TRAIN_DIR / CONFIG_JSON, config_to_dict(cfg))
+        total = cfg.schedule.iters
+        start, logged, interrupted = time.monotonic(), {}, False
+        with self._stop_on_signals():
+            while self.iteration < total:
+                logged = self.step()
+                it = self.iteration
+                if it % cfg.log_every == 0 or it == total:
+                    self.reporter.progress("train", it, total, logged)
+                if self._stop:
+                    interrupted = True
+                    break
+                if cfg.checkpoint_every > 0 and it % cfg.checkpoint_every == 0 and it < total:
+                    self.save_checkpoint(logged)
+        self.save_checkpoint(logged)
+        if interrupted:
+            self.reporter.log(f"stopped at iteration {self.iteration}; checkpoint saved to {ckpt} "
+                              "(continue with --resume)")
+        return TrainResult(self.iteration, time.monotonic() - start, ckpt, logged, interrupted)
+
+    @contextmanager
+    def _stop_on_signals(self) -> Iterator[None]:
+        """While training, SIGINT/SIGTERM only raise a flag: the loop saves and stops cleanly."""
+        self._stop = False
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+
+        def handler(signum: int, frame: object) -> None:
+            self._stop = True
+
+        previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield
+        finally:
+            for s, h in previous.items():
+                signal.signal(s, h)
+
+    # --- checkpoints ----------------------------------------------------------------------------
+
+    def save_checkpoint(self, losses: dict[str, float] | None = None) -> Path:
+        path = checkpoint_path(self.work)
+        state = {
+            "iteration": self.iteration,
+            "field": self.field.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "numpy_rng": self.rng.bit_generator.state,
+            "torch_generator": self.generator.get_state(),
+            "config": config_to_dict(self.config),
+            "losses": dict(losses or {}),
+        }
+        with atomic_path(path) as tmp:
+            torch.save(state, tmp)
+        return path
+
+    def load_checkpoint(self, path: Path) -> None:
+        state = load_checkpoint_state(path, self.device)
+        saved = config_from_dict(state["config"])
+        if saved.field != self.config.field:
+            raise ConfigError(f"{path}: the checkpoint's network settings differ from this run's "
+                              "(e.g. --no-cascade or field.* changed); train in a fresh work folder")
+        self.field.load_state_dict(state["field"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.rng.bit_generator.state = state["numpy_rng"]
+        self.generator.set_state(state["torch_generator"])
+        self.iteration = int(state["iteration"])
+
+
+def load_checkpoint_state(path: Path, device: torch.device | str = "cpu") -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise O2ReconError(f"{path}: no checkpoint; run `o2recon train` (or `o2recon run`) for this work folder first")
+    try:
+        return torch.load(path, map_location=device, weights_only=False)
+    except Exception as exc:  # a truncated or foreign file: say which
+        raise O2ReconError(f"{path}: unreadable checkpoint ({exc})") from exc
+
+
+def load_field(work: Path, device: torch.device | str = "cpu") -> tuple[NeuSField, TrainConfig, int]:
+    """The trained field of a work folder (eval mode), its config and its iteration."""
+    state = load_checkpoint_state(checkpoint_path(work), device)
+    cfg = config_from_dict(state["config"])
+    fld = cfg.field.build().to(device)
+    fld.load_state_dict(state["field"])
+    fld.eval()
+    return fld, cfg, int(state["iteration"])
+
+
+class _SemanticStep:
+    """The CLIP step: a novel view's colour and normal images against a reference view and the
+    label's text (paper eq. L_se). Exists only when a CLIP model is configured."""
+
+    def __init__(self, trainer: Trainer) -> None:
+        from o2recon_core.train import semantic
+
+        self.trainer = trainer
+        cfg = trainer.config.semantic
+        views = trainer.views
+        self._semantic = semantic
+        self.clip = semantic.ClipBackend.from_pretrained(Path(cfg.clip_path), trainer.device)
+        self.reference = semantic.select_reference_view(self.clip, views)
+        with torch.no_grad():
+            self.text = self.clip.encode_text([f"a {views.label}"])
+            ref_color, ref_normal = semantic.reference_images(views, self.reference, trainer.sampler.normals)
+            self.ref_color = self.clip.encode_images(ref_color.to(trainer.device))
+            self.ref_normal = self.clip.encode_images(ref_normal.to(trainer.device))
+        self.poses_norm = views.poses.copy()
+        self.poses_norm[:, :3, 3] = views.to_normalized(views.poses[:, :3, 3])
+        lo, hi = object_box(views, radius=trainer.config.renderer.radius)
+        self.corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        self.radius = float(np.linalg.norm(hi - lo) / 2)
+        r = trainer.config.renderer
+        self.renderer = type(trainer.renderer)(cfg.n_samples, 0, 0, 0, r.depth_band, r.radius, True)
+
+    @classmethod
+    def create(cls, trainer: Trainer, reporter: Reporter) -> "_SemanticStep | None":
+        cfg = trainer.config.semantic
+        if not cfg.clip_path or cfg.weight <= 0:
+            reporter.log("semantic loss off (no CLIP model given; use --clip PATH)")
+            return None
+        step = cls(trainer)
+        reporter.log(f"semantic loss on from iteration {cfg.start}, every {cfg.every}; "
+                     f"reference view: frame {trainer.views.frame_ids[step.reference]}")
+        return step
+
+    def due(self, iteration: int) -> bool:
+        cfg = self.trainer.config.semantic
+        return iteration >= cfg.start and (iteration - cfg.start) % max(1, cfg.every) == 0
+
+    def loss(self) -> torch.Tensor:
+        from o2recon_core.train.novel_views import render_novel_view, sample_novel_pose
+
+        t = self.trainer
+        cfg = t.config.semantic
+        pose = sample_novel_pose(t.rng, self.poses_norm, self.radius)
+
+        def render_rays(origins: torch.Tensor, dirs: torch.Tensor) -> dict[str, torch.Tensor]:
+            out = self.renderer.render(t.field, origins, dirs, generator=t.generator)
+            return {"color": out["color"], "normal": out["normal_sum"], "weight": out["weight"]}
+
+        color, normal = render_novel_view(render_rays, pose, t.views.intrinsics, self.corners, cfg.scale,
+                                          cfg.size, t.device)
+        return self._semantic.semantic_loss(self.clip.encode_images(color), self.clip.encode_images(normal),
+                                            self.ref_color, self.ref_normal, self.text)

@@ -1,0 +1,123 @@
+"""Schedule, settings, checkpoint + resume determinism, interruption, mesh extraction in world."""
+
+import math
+import os
+import signal
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from recon_helpers import CENTER, sphere_views
+
+from o2recon_core.errors import ConfigError, O2ReconError
+from o2recon_core.train.config import config_from_dict, config_to_dict, make_config
+from o2recon_core.train.extract import extract_mesh, field_mesh
+from o2recon_core.train.trainer import Trainer, learning_rate, load_checkpoint_state, stage_at
+
+TINY = {
+    "rays.rays_per_iter": 16, "renderer.n_samples": 4, "renderer.n_depth_samples": 4,
+    "renderer.n_importance": 4, "renderer.up_sample_steps": 1, "schedule.stage1_iters": 3,
+    "schedule.warmup_iters": 2, "checkpoint_every": 0, "log_every": 1,
+}
+
+
+def tiny_config(iters: int, **extra):
+    return make_config("fast", {**TINY, "schedule.iters": iters, **extra})
+
+
+def test_learning_rate_schedules():
+    cfg = make_config("paper")
+    assert math.isclose(learning_rate(cfg, 0), 2e-4 / 5000)
+    assert math.isclose(learning_rate(cfg, 10000), 2e-4)
+    assert math.isclose(learning_rate(cfg, 20000), 1e-4) and math.isclose(learning_rate(cfg, 45000), 5e-5)
+    cos = make_config("paper", {"schedule.decay": "cosine"})
+    assert math.isclose(learning_rate(cos, 5000), 2e-4)
+    assert math.isclose(learning_rate(cos, 50000), 2e-4 * 0.05)
+    assert stage_at(cfg, 19999) == 1 and stage_at(cfg, 20000) == 2
+    assert stage_at(make_config("paper", ["field.sdf.cascade=false"]), 30000) == 1
+
+
+def test_settings_overrides_and_round_trip():
+    cfg = make_config("fast", ["renderer.n_samples=24", "field.sdf.cascade=no", "semantic.clip_path=/m",
+                               "field.sdf.coarse_skip=2,3", "schedule.decay=cosine"])
+    assert cfg.renderer.n_samples == 24 and cfg.field.sdf.cascade is False
+    assert cfg.semantic.clip_path == "/m" and cfg.field.sdf.coarse_skip == (2, 3)
+    assert config_from_dict(config_to_dict(cfg)) == cfg
+    for bad in (["nope=1"], ["renderer.nope=1"], ["renderer.n_samples=abc"], ["schedule.decay=linear"],
+                ["renderer"]):
+        with pytest.raises(ConfigError):
+            make_config("fast", bad)
+    with pytest.raises(ConfigError):
+        make_config("slow")
+
+
+def _state(trainer: Trainer):
+    return {k: v.clone() for k, v in trainer.field.state_dict().items()}
+
+
+def test_resume_gives_the_same_state_as_training_straight(tmp_path):
+    views = sphere_views(n_views=3, width=16, height=12)
+    straight = Trainer(views, tiny_config(5), tmp_path / "a")
+    straight.train()
+    first = Trainer(views, tiny_config(2), tmp_path / "b")
+    first.train()
+    assert load_checkpoint_state(tmp_path / "b" / "train" / "checkpoint.pt")["iteration"] == 2
+    resumed = Trainer(views, tiny_config(5), tmp_path / "b")
+    result = resumed.train(resume=True)
+    assert result.iteration == 5 and resumed.field.sdf.stage == 2
+    a, b = _state(straight), _state(resumed)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    sa, sb = straight.optimizer.state_dict()["state"], resumed.optimizer.state_dict()["state"]
+    assert all(torch.equal(sa[i]["exp_avg_sq"], sb[i]["exp_avg_sq"]) for i in sa)
+    assert straight.rng.bit_generator.state == resumed.rng.bit_generator.state
+
+
+def test_resume_refuses_a_different_network(tmp_path):
+    views = sphere_views(n_views=3, width=16, height=12)
+    Trainer(views, tiny_config(1), tmp_path).train()
+    with pytest.raises(ConfigError):
+        Trainer(views, tiny_config(2, **{"field.sdf.cascade": False, "field.sdf.plain_hidden": 16,
+                                         "field.sdf.plain_layers": 2, "field.sdf.plain_skip": ""}),
+                tmp_path).train(resume=True)
+
+
+def test_sigterm_finishes_the_iteration_saves_and_stops(tmp_path):
+    views = sphere_views(n_views=3, width=16, height=12)
+    trainer = Trainer(views, tiny_config(50), tmp_path)
+    step = trainer.step
+
+    def step_then_signal():
+        out = step()
+        if trainer.iteration == 2:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return out
+
+    trainer.step = step_then_signal
+    result = trainer.train()
+    assert result.interrupted and result.iteration == 2
+    assert load_checkpoint_state(result.checkpoint)["iteration"] == 2
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+
+
+def test_extract_untrained_sphere_lands_in_world_coordinates(tmp_path):
+    views = sphere_views(n_views=4, width=24, height=18)
+    trainer = Trainer(views, tiny_config(0), tmp_path)
+    trainer.save_checkpoint()
+    out = extract_mesh(tmp_path, tmp_path / "m.ply", resolution=40, keep_unseen=True, views=views)
+    mesh = trimesh.load(out, process=False)
+    normalised = field_mesh(trainer.field, 1.0, 40)
+    np.testing.assert_allclose(mesh.vertices, normalised.vertices * views.scale + CENTER, atol=1e-5)
+    # the geometric init is a rough sphere of radius 0.5 (normalised) around the object centre
+    r = np.linalg.norm(np.asarray(mesh.vertices) - CENTER, axis=1)
+    assert abs(np.median(r) - 0.5 * views.scale) < 0.25 * 0.5 * views.scale
+    assert np.linalg.norm(mesh.vertices.mean(0) - CENTER) < 0.3 * views.scale
+    assert mesh.visual.vertex_colors.shape == (len(mesh.vertices), 4)
+    culled = trimesh.load(extract_mesh(tmp_path, tmp_path / "c.ply", resolution=40, views=views), process=False)
+    assert 0 < len(culled.faces) < len(mesh.faces)  # the far side / bottom no camera sees is gone
+
+
+def test_extract_without_checkpoint_is_a_clear_error(tmp_path):
+    with pytest.raises(O2ReconError, match="no checkpoint"):
+        extract_mesh(tmp_path, views=sphere_views(n_views=2, width=8, height=6))
