@@ -43,7 +43,7 @@ def settings_for(small: bool) -> SynthSettings:
     """ScanNet resolutions by default; --small: 1/4 colour, 1/4 depth, ~1/3 of the frames."""
     if small:
         return SynthSettings(COLOR_K.scaled(324, 242), DEPTH_K.scaled(160, 120), 26, 2, 0.05)
-    return SynthSettings(COLOR_K, DEPTH_K, 80, 4, 0.015)
+    return SynthSettings(COLOR_K, DEPTH_K, 80, 4, 0.025)
 
 
 def _nyu40class(label_id: int) -> str:

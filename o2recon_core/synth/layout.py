@@ -14,7 +14,6 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from o2recon_core.synth.labels import LABEL_ID
 from o2recon_core.synth.shapes import BUILDERS, Box, Furniture, place
 from o2recon_core.synth.texture import Material
 
@@ -38,12 +37,16 @@ class Room:
 
     def intersect(self, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Distance to the room's shell along each ray and which face it hits (0..5: -x +x -y +y -z +z)."""
-        d = np.where(np.abs(dirs) < 1e-12, 1e-12, dirs)
-        bound = np.where(d > 0, self.size, 0.0)
-        t_axis = (bound - origin) / d
-        axis = t_axis.argmin(axis=1)
-        t = t_axis[np.arange(len(d)), axis]
-        face = 2 * axis + (d[np.arange(len(d)), axis] > 0)
+        t = np.full(len(dirs), np.inf)
+        face = np.zeros(len(dirs), np.int64)
+        for axis in range(3):
+            d = dirs[:, axis]
+            d = np.where(np.abs(d) < 1e-12, 1e-12, d)
+            positive = d > 0
+            t_axis = (np.where(positive, self.size[axis], 0.0) - origin[axis]) / d
+            closer = t_axis < t
+            t = np.where(closer, t_axis, t)
+            face = np.where(closer, 2 * axis + positive, face)
         return t, face
 
     @staticmethod
@@ -74,9 +77,6 @@ class Room:
 class Layout:
     room: Room
     objects: list[Furniture] = field(default_factory=list)
-
-    def label_id(self, obj: Furniture) -> int:
-        return LABEL_ID[obj.category]
 
 
 # --- materials --------------------------------------------------------------------------------

@@ -82,7 +82,8 @@ class ColorNoise:
         return asdict(self)
 
     def apply(self, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        out = image.astype(np.float32) * rng.uniform(*self.gain) + rng.normal(0.0, self.sigma, image.shape)
+        noise = rng.standard_normal(image.shape, dtype=np.float32) * np.float32(self.sigma)
+        out = image.astype(np.float32) * np.float32(rng.uniform(*self.gain)) + noise
         return np.clip(np.round(out), 0, 255).astype(np.uint8)
 
 
