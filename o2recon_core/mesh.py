@@ -41,7 +41,11 @@ class Grid:
     def points(self, start: int = 0, stop: int | None = None) -> np.ndarray:
         """Coordinates (N, 3) of the samples with flat (C-order, x slowest) indices [start, stop)."""
         stop = self.size if stop is None else min(stop, self.size)
-        ijk = np.stack(np.unravel_index(np.arange(start, stop), self.shape), axis=1)
+        return self.coords(np.arange(start, stop))
+
+    def coords(self, flat_indices: np.ndarray) -> np.ndarray:
+        """Coordinates (N, 3) of the samples with the given flat (C-order) indices."""
+        ijk = np.stack(np.unravel_index(np.asarray(flat_indices), self.shape), axis=1)
         return np.asarray(self.origin, dtype=np.float64) + ijk * self.voxel_size
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 import trimesh
-from scipy.ndimage import map_coordinates
+from scipy.ndimage import map_coordinates, maximum_filter
 
 from o2recon_core.camera import backproject_depth, project
 from o2recon_core.errors import O2ReconError
@@ -46,12 +46,14 @@ def fuse_object(views: ObjectViews, voxel_size: float = 0.01, truncation: float 
         raise O2ReconError(f"object {views.object_id}: a {shape} grid at {voxel_size} m voxels is too large; "
                            f"use a larger voxel size (its box is {np.round(hi - lo, 2).tolist()} m)")
     grid = Grid(lo, float(voxel_size), shape)  # type: ignore[arg-type]
-    centres = grid.points()
+    band = _narrow_band(grid, cloud, trunc)
+    centres = grid.coords(band)
 
-    tsdf = np.zeros(grid.size, np.float32)
-    weight = np.zeros(grid.size, np.float32)
-    color_sum = np.zeros((grid.size, 3), np.float32)
-    color_weight = np.zeros(grid.size, np.float32)
+    n = len(band)
+    tsdf = np.zeros(n, np.float32)
+    weight = np.zeros(n, np.float32)
+    color_sum = np.zeros((n, 3), np.float32)
+    color_weight = np.zeros(n, np.float32)
     for depth, pose, mask, color in zip(views.depths, views.poses, masks, views.colors):
         uv, z = project(centres, K, pose)
         with np.errstate(invalid="ignore"):
@@ -66,19 +68,37 @@ def fuse_object(views: ObjectViews, voxel_size: float = 0.01, truncation: float 
         idx, sdf, pu, pv = idx[ok], sdf[ok], pu[ok], pv[ok]
         obs = np.minimum(1.0, sdf / trunc).astype(np.float32)
         weight[idx] += 1.0
-        tsdf[idx] += (obs - tsdf[idx]) / weight[idx]
+        tsdf[idx] += (obs - tsdf[idx]) / weight[idx]  # running weighted mean, weight 1 per frame
         near = np.abs(sdf) < trunc
         color_sum[idx[near]] += color[pv[near], pu[near]].astype(np.float32) / 255.0
         color_weight[idx[near]] += 1.0
 
-    mesh = marching_cubes_volume(tsdf.reshape(shape), lo, voxel_size, level=0.0, mask=(weight > 0).reshape(shape))
-    return color_vertices(mesh, _vertex_colors(mesh.vertices, grid, color_sum, color_weight))
+    mesh = marching_cubes_volume(_scatter(grid, band, tsdf), lo, voxel_size, level=0.0,
+                                 mask=_scatter(grid, band, weight) > 0)
+    return color_vertices(mesh, _vertex_colors(mesh.vertices, grid, _scatter(grid, band, color_sum),
+                                               _scatter(grid, band, color_weight)))
+
+
+def _narrow_band(grid: Grid, cloud: np.ndarray, trunc: float) -> np.ndarray:
+    """Flat indices of the voxels within about a truncation of a fused point: only they can hold
+    a zero crossing, and skipping the rest makes fusion several times faster."""
+    occupied = np.zeros(grid.shape, np.uint8)
+    ijk = np.clip(np.round((cloud - grid.origin) / grid.voxel_size).astype(int), 0, np.array(grid.shape) - 1)
+    occupied[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = 1
+    reach = int(np.ceil(trunc / grid.voxel_size)) + 1
+    return np.flatnonzero(maximum_filter(occupied, size=2 * reach + 1))
+
+
+def _scatter(grid: Grid, band: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Band values back on the full grid (zeros elsewhere), shaped (*grid.shape, ...)."""
+    full = np.zeros((grid.size,) + values.shape[1:], values.dtype)
+    full[band] = values
+    return full.reshape(grid.shape + values.shape[1:])
 
 
 def _vertex_colors(vertices: np.ndarray, grid: Grid, color_sum: np.ndarray, color_weight: np.ndarray) -> np.ndarray:
     """Observed colour at each vertex: trilinear weighted averages, so unseen voxels add nothing."""
     coords = ((np.asarray(vertices) - grid.origin) / grid.voxel_size).T
-    w = map_coordinates(color_weight.reshape(grid.shape), coords, order=1, mode="nearest")
-    rgb = np.stack([map_coordinates(color_sum[:, c].reshape(grid.shape), coords, order=1, mode="nearest")
-                    for c in range(3)], axis=1)
+    w = map_coordinates(color_weight, coords, order=1, mode="nearest")
+    rgb = np.stack([map_coordinates(color_sum[..., c], coords, order=1, mode="nearest") for c in range(3)], axis=1)
     return np.where(w[:, None] > 0, rgb / np.maximum(w, 1e-12)[:, None], 0.5)

@@ -1,0 +1,135 @@
+"""`run_object`: one object from the scan to its completed mesh, every stage in order.
+
+scan -> object views -> sketches (given or simulated) -> in-painting -> training -> mesh, then,
+where the scene has ground truth, metrics against gt/complete and gt/visible for the mesh and
+for the visible-only TSDF baseline. This is the Python API behind `o2recon run`, the benchmark
+and the Blender add-on (through the CLI's JSON progress lines).
+"""
+
+from __future__ import annotations
+
+import resource
+import time
+from dataclasses import dataclass
+from dataclasses import field as _field
+from pathlib import Path
+from typing import Any
+
+from o2recon_core.fileio import write_json
+from o2recon_core.progress import QUIET, Reporter
+from o2recon_core.train.config import TrainConfig
+from o2recon_core.views import ObjectViews
+
+METRICS_JSON = "metrics.json"
+MESH_PLY = "mesh.ply"
+TSDF_PLY = "tsdf.ply"
+
+
+@dataclass
+class RunOptions:
+    """What `o2recon run` lets a user choose besides the training settings."""
+
+    sketch_dir: Path | None = None
+    simulate_views: int | None = None  # simulate sketches for this many frames (needs amodal gt)
+    inpaint: bool = True  # False: train on the original masks (the ablation without in-painting)
+    backend: str = "classical"
+    model_path: Path | None = None
+    seed: int = 0
+    baseline: bool = True  # TSDF baseline for comparison when ground truth exists
+    resume: bool = False
+    extra: dict[str, Any] = _field(default_factory=dict)  # further InpaintConfig fields
+
+
+def _peak_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def prepare_views(scene_path: Path, object_id: int, work: Path, options: RunOptions, device: str,
+                  reporter: Reporter = QUIET) -> tuple[ObjectViews, Any]:
+    """Object views after the in-painting stage (or as seen, with `inpaint=False`), saved in `work`."""
+    from o2recon_core.inpaint import InpaintConfig, run_inpaint_stage
+    from o2recon_core.inpaint.sketch import sketches_for
+    from o2recon_core.objects import load_object_views
+    from o2recon_core.scan import open_scene
+    from o2recon_core.scan.groundtruth import amodal_masks
+
+    scene = open_scene(scene_path)
+    if options.resume and (work / "views.npz").is_file():
+        reporter.log(f"resuming: reusing the object views in {work}")
+        return ObjectViews.load(work), scene
+    views = load_object_views(scene, object_id, on_progress=lambda s, t: reporter.progress("views", s, t))
+    amodal = amodal_masks(scene, object_id, views.frame_ids)
+    if not options.inpaint:
+        reporter.log("in-painting off: training on the original (visible) masks")
+        views.info = {**views.info, "stage": "objects", "inpaint": {"variant": "none"}}
+        views.save(work)
+        return views, scene
+    config = InpaintConfig(backend=options.backend, model_path=options.model_path, seed=options.seed,
+                           device=device, sketch_views=options.simulate_views or 2, **options.extra)
+    config.validate()
+    sketches = sketches_for(views, amodal, options.sketch_dir, options.simulate_views, options.seed,
+                            scene.color_intrinsics)
+    return run_inpaint_stage(views, sketches, work, config, reporter, amodal), scene
+
+
+def evaluate_against_groundtruth(scene: Any, object_id: int, meshes: dict[str, Path]) -> dict[str, dict]:
+    """{method: {"complete": metrics, "visible": metrics}} for the gt meshes the scene has."""
+    from o2recon_core.evaluate import evaluate_paths
+    from o2recon_core.scan.groundtruth import complete_mesh_path, visible_mesh_path
+
+    gts = {"complete": complete_mesh_path(scene, object_id), "visible": visible_mesh_path(scene, object_id)}
+    return {name: {kind: evaluate_paths(mesh, gt) for kind, gt in gts.items() if gt is not None}
+            for name, mesh in meshes.items()}
+
+
+def run_object(scene_path: str | Path, object_id: int, work: str | Path, config: TrainConfig,
+               options: RunOptions | None = None, reporter: Reporter = QUIET) -> dict[str, Any]:
+    """Every stage for one object; returns paths, per-stage seconds, metrics and peak memory.
+
+    Writes `work/views.*`, `work/inpaint/`, `work/train/`, `work/mesh.ply`, and with ground truth
+    `work/tsdf.ply` and `work/metrics.json`.
+    """
+    from o2recon_core.baselines.tsdf import fuse_object
+    from o2recon_core.mesh import export_mesh
+    from o2recon_core.train.extract import extract_mesh
+    from o2recon_core.train.trainer import Trainer
+
+    options = options or RunOptions()
+    work = Path(work)
+    timings: dict[str, float] = {}
+    t0 = time.monotonic()
+    views, scene = prepare_views(Path(scene_path), object_id, work, options, config.device, reporter)
+    timings["views_and_inpaint_s"] = time.monotonic() - t0
+
+    t = time.monotonic()
+    result = Trainer(views, config, work, reporter).train(resume=options.resume)
+    timings["train_s"] = time.monotonic() - t
+    summary: dict[str, Any] = {"object_id": int(object_id), "label": views.label, "work": str(work),
+                               "iterations": result.iteration, "interrupted": result.interrupted,
+                               "checkpoint": str(result.checkpoint), "losses": result.losses}
+    if result.interrupted:
+        summary["timings"] = timings
+        return summary
+
+    t = time.monotonic()
+    mesh_path = extract_mesh(work, work / MESH_PLY, device=config.device, reporter=reporter, views=views)
+    timings["extract_s"] = time.monotonic() - t
+    summary["mesh"] = str(mesh_path)
+
+    meshes = {"o2recon": mesh_path}
+    from o2recon_core.scan.groundtruth import complete_mesh_path
+
+    if options.baseline and complete_mesh_path(scene, object_id) is not None:
+        t = time.monotonic()
+        meshes["tsdf"] = export_mesh(fuse_object(views), work / TSDF_PLY)
+        timings["tsdf_s"] = time.monotonic() - t
+        summary["tsdf_mesh"] = str(meshes["tsdf"])
+    t = time.monotonic()
+    metrics = evaluate_against_groundtruth(scene, object_id, meshes)
+    timings["evaluate_s"] = time.monotonic() - t
+    timings["total_s"] = time.monotonic() - t0
+    summary.update(timings=timings, peak_rss_mib=round(_peak_rss_mib(), 1))
+    if any(metrics.values()):
+        summary["metrics"] = metrics
+        write_json(work / METRICS_JSON, summary)
+    return summary
