@@ -209,10 +209,134 @@ def _run_inpaint(args: argparse.Namespace, reporter: Reporter) -> int:
     return 0
 
 
+# --- reconstruction: train, extract, run -----------------------------------------------------
+
+def _add_train_settings(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", choices=["fast", "paper"], default="fast",
+                   help="fast: minutes on a CPU (default); paper: the paper's 50k iterations (GPU hours)")
+    p.add_argument("--iters", type=int, default=None, help="training iterations (default: the preset's)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda[:N] (default cpu)")
+    p.add_argument("--clip", type=Path, default=None, help="CLIP model folder: turns the semantic loss on")
+    p.add_argument("--normal-model", type=Path, default=None,
+                   help="TorchScript normal estimator (default: normals from the sensor depth)")
+    p.add_argument("--no-cascade", action="store_true", help="a single SDF MLP instead of the cascade (ablation)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="any training setting, e.g. --set renderer.n_samples=24 (repeatable)")
+
+
+def _train_config(args: argparse.Namespace):
+    from o2recon_core.train.config import apply_overrides, make_config
+
+    overrides = {"device": args.device}
+    if args.iters is not None:
+        overrides["schedule.iters"] = args.iters
+    if args.clip is not None:
+        overrides["semantic.clip_path"] = str(args.clip)
+    if args.normal_model is not None:
+        overrides["normal_model"] = str(args.normal_model)
+    if args.no_cascade:
+        overrides["field.sdf.cascade"] = False
+    config = make_config(args.preset, overrides)
+    apply_overrides(config, list(args.overrides))  # --set wins over the explicit flags
+    return config
+
+
+def _say(reporter: Reporter, line: str) -> None:
+    if reporter.mode == "json":
+        reporter.log(line)
+    elif reporter.mode == "bar":
+        sys.stdout.write(line + "\n")
+
+
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train the object's field from WORK/views.npz; checkpoints in WORK/train/")
+    p.add_argument("work", type=Path, help="the object's work folder (after `o2recon inpaint`)")
+    _add_train_settings(p)
+    p.add_argument("--resume", action="store_true", help="continue from WORK/train/checkpoint.pt")
+    p.set_defaults(handler=_run_train)
+
+
+def _run_train(args: argparse.Namespace, reporter: Reporter) -> int:
+    from o2recon_core.train.trainer import Trainer
+    from o2recon_core.views import ObjectViews
+
+    result = Trainer(ObjectViews.load(args.work), _train_config(args), args.work, reporter).train(resume=args.resume)
+    _say(reporter, f"{'stopped' if result.interrupted else 'trained'} at iteration {result.iteration} "
+                   f"({result.seconds:.0f} s); checkpoint {result.checkpoint}")
+    reporter.result(iteration=result.iteration, checkpoint=str(result.checkpoint), losses=result.losses,
+                    interrupted=result.interrupted, seconds=round(result.seconds, 1))
+    return 130 if result.interrupted else 0
+
+
+def _add_extract(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("extract", help="the trained field's mesh in world coordinates (.ply, .obj or .glb)")
+    p.add_argument("work", type=Path)
+    p.add_argument("--out", type=Path, default=None, help="mesh to write (default WORK/mesh.ply)")
+    p.add_argument("--resolution", type=int, default=None, help="marching-cubes grid (default: the preset's)")
+    p.add_argument("--keep-unseen", action="store_true", help="keep faces no training camera sees")
+    p.add_argument("--device", default="cpu")
+    p.set_defaults(handler=_run_extract)
+
+
+def _run_extract(args: argparse.Namespace, reporter: Reporter) -> int:
+    from o2recon_core.train.extract import extract_mesh
+    from o2recon_core.train.trainer import resolve_device
+
+    path = extract_mesh(args.work, args.out, args.resolution, True if args.keep_unseen else None,
+                        resolve_device(args.device), reporter)
+    _say(reporter, f"wrote {path}")
+    reporter.result(mesh=str(path))
+    return 0
+
+
+def _add_run(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="every stage for one object: views, in-painting, training, mesh, metrics")
+    p.add_argument("scene", type=Path, help="ScanNet export folder or .sens file")
+    p.add_argument("--object", type=int, required=True, help="instance id (see `o2recon objects`)")
+    p.add_argument("--work", type=Path, required=True, help="the object's work folder")
+    how = p.add_mutually_exclusive_group()
+    how.add_argument("--sketch", type=Path, help="folder of sketch PNGs named <frame id>.png")
+    how.add_argument("--simulate-sketch", action="store_true",
+                     help="simulate a user's sketches from amodal ground truth (generated scenes)")
+    how.add_argument("--no-inpaint", action="store_true", help="train on the original masks (ablation)")
+    p.add_argument("--views", type=int, default=2, help="frames to simulate sketches for (default 2)")
+    p.add_argument("--backend", choices=["classical", "diffusers"], default="classical")
+    p.add_argument("--model", type=Path, default=None, help="Stable Diffusion in-painting folder (diffusers)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-baseline", action="store_true", help="skip the TSDF baseline")
+    p.add_argument("--resume", action="store_true", help="reuse WORK's views and continue its checkpoint")
+    _add_train_settings(p)
+    p.set_defaults(handler=_run_run)
+
+
+def _run_run(args: argparse.Namespace, reporter: Reporter) -> int:
+    from o2recon_core.errors import ConfigError
+    from o2recon_core.evaluate import summary_line
+    from o2recon_core.pipeline import RunOptions, run_object
+
+    if not (args.sketch or args.simulate_sketch or args.no_inpaint or args.resume):
+        raise ConfigError("say how the hidden parts are marked: --sketch DIR, --simulate-sketch or --no-inpaint")
+    options = RunOptions(sketch_dir=args.sketch, simulate_views=args.views if args.simulate_sketch else None,
+                         inpaint=not args.no_inpaint, backend=args.backend, model_path=args.model, seed=args.seed,
+                         baseline=not args.no_baseline, resume=args.resume)
+    summary = run_object(args.scene, args.object, args.work, _train_config(args), options, reporter)
+    if summary.get("interrupted"):
+        _say(reporter, f"stopped at iteration {summary['iterations']}; continue with --resume")
+        return 130
+    _say(reporter, f"wrote {summary['mesh']} ({summary['timings']['total_s']:.0f} s, "
+                   f"peak memory {summary['peak_rss_mib']:.0f} MiB)")
+    for method, by_gt in summary.get("metrics", {}).items():
+        for kind, metrics in by_gt.items():
+            _say(reporter, f"{method:8s} vs gt/{kind:8s}: {summary_line(metrics)}")
+    reporter.result(**summary)
+    return 0
+
+
 COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_synth, _add_objects, _add_evaluate, _add_baseline_tsdf,
     _add_benchmark,
     _add_inpaint,
+    _add_train, _add_extract, _add_run,
 ]
 
 
