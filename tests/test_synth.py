@@ -13,7 +13,8 @@ from PIL import Image
 
 from o2recon_core import camera
 from o2recon_core.camera import Intrinsics
-from o2recon_core.synth import generate_scene, settings_for
+from o2recon_core.cli import main
+from o2recon_core.synth import describe_scene, generate_scene, settings_for
 from o2recon_core.synth.groundtruth import bisect_to_size
 from o2recon_core.synth.layout import _fits, make_layout
 from o2recon_core.synth.shapes import Box, Cylinder
@@ -167,10 +168,12 @@ def test_visible_ground_truth_is_seen_in_some_frame(small_scene_clean: Path):
     inst = {f: _img(small_scene_clean / "instance-filt" / f"{f}.png") for f in frames}
     rng = np.random.default_rng(1)
     for obj in _meta(small_scene_clean)["objects"]:
-        vis = trimesh.load(small_scene_clean / "gt" / "visible" / f"{obj['id']}.ply")
-        complete = trimesh.load(small_scene_clean / "gt" / "complete" / f"{obj['id']}.ply")
-        if obj["frames_visible"] == 0:
+        vis_path = small_scene_clean / "gt" / "visible" / f"{obj['id']}.ply"
+        assert vis_path.is_file() == (obj["seen_surface"] > 0)
+        if not vis_path.is_file():
             continue
+        vis = trimesh.load(vis_path)
+        complete = trimesh.load(small_scene_clean / "gt" / "complete" / f"{obj['id']}.ply")
         assert 0 < vis.area < complete.area * 0.95  # some of the surface is never seen
         pts = vis.triangles_center[rng.choice(len(vis.faces), min(200, len(vis.faces)), replace=False)]
         hit = np.zeros(len(pts), bool)
@@ -269,3 +272,17 @@ def test_bisection_keeps_the_surface_and_bounds_edges():
     assert edges.max() <= 0.1 + 1e-12
     fine = trimesh.Trimesh(tri.reshape(-1, 3), np.arange(3 * len(tri)).reshape(-1, 3))
     assert fine.area == pytest.approx(mesh.area, rel=1e-9)
+
+
+def test_summary_names_every_object(small_scene: Path):
+    text = describe_scene(small_scene, seconds=1.0)
+    for obj in _meta(small_scene)["objects"]:
+        assert f"{obj['id']} {obj['label']} (hidden {100 * obj['occlusion']:.0f}%" in text
+    assert f"{settings_for(small=True).n_frames} frames" in text
+
+
+def test_cli_refuses_a_folder_that_is_not_a_generated_scene(tmp_path: Path, capsys):
+    (tmp_path / "notes.txt").write_text("mine")
+    assert main(["--progress", "quiet", "synth", str(tmp_path), "--small"]) == 2
+    assert "not empty" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]

@@ -101,7 +101,8 @@ def generate_scene(out: Path, seed: int, small: bool = False, noise: bool = True
     objects = []
     for obj in layout.objects:
         oid = obj.instance_id
-        writer.mesh("visible", oid, visible.visible_mesh(oid))
+        if visible.seen_fraction(oid) > 0:  # no file for an object no frame saw (an empty PLY loads as a Scene)
+            writer.mesh("visible", oid, visible.visible_mesh(oid))
         label_id = LABEL_ID[obj.category]
         objects.append({
             "id": oid, "label": obj.category, "label_id": label_id, "category": obj.category,
@@ -132,7 +133,7 @@ def _meta(seed: int, small: bool, noise: bool, cfg: SynthSettings, layout: Layou
         "objects": objects,
         "gt": {
             "complete": "gt/complete/<id>.ply: closed mesh of the union of the object's parts (world, metres)",
-            "visible": "gt/visible/<id>.ply: faces of the subdivided complete mesh seen unoccluded by a valid depth frame within range",
+            "visible": "gt/visible/<id>.ply: faces of the subdivided complete mesh seen unoccluded by a valid depth frame within range (absent if none)",
             "amodal": "gt/amodal/<id>/<frame>.png: uint8 0/255 full silhouette on the instance-image grid, frames where non-empty",
         },
     }

@@ -70,6 +70,7 @@ class VisibleSurface:
         return self.seen[self.owner == obj_id]
 
     def visible_mesh(self, obj_id: int) -> trimesh.Trimesh:
+        """The seen faces as one mesh (empty when none was seen)."""
         seen = self._seen_faces(obj_id)
         return self.meshes[obj_id].submesh([np.nonzero(seen)[0]], append=True) if seen.any() else trimesh.Trimesh()
 
