@@ -34,6 +34,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--out", type=Path, required=True, help=".blend to write")
     p.add_argument("--preset", choices=["fast", "paper"], default="fast")
     p.add_argument("--iters", type=int, default=0, help="override the preset's iterations")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="a core training setting, e.g. --set extract_resolution=64 (repeatable)")
     p.add_argument("--render", type=Path, help="also render a preview PNG (Cycles, CPU)")
     p.add_argument("--work", type=Path, help="work folder (default: OUT's folder / OUT-name_work)")
     p.add_argument("--python", default=sys.executable, help="interpreter with o2recon_core and torch")
@@ -127,7 +129,8 @@ def main(argv: list[str]) -> int:
         print(f"error: {args.scene}: no object(s) {missing}; objects: {sorted(known)}", file=sys.stderr)
         return 2
     state.simulate_sketch, state.preset, state.iters = args.simulate_sketch, args.preset, args.iters
-    requests = requests_for(context, args.objects, s, args.sketch_dir.resolve() if args.sketch_dir else None)
+    requests = requests_for(context, args.objects, s, args.sketch_dir.resolve() if args.sketch_dir else None,
+                            tuple(args.overrides))
     problem = check_ready(requests, s)
     if problem:
         print(f"error: {problem}", file=sys.stderr)

@@ -35,17 +35,20 @@ class Request:
     sketch_dir: Path | None  # None: simulate sketches from ground truth
     preset: str = "fast"
     iters: int = 0
+    overrides: tuple[str, ...] = ()  # the core's `--set KEY=VALUE` training settings
 
 
 def core_argv(python: str, request: Request, work: Path, s: Settings) -> list[str]:
     argv = [python, "-m", "o2recon_core", "--progress", "json", "run", request.scan_path,
             "--object", str(request.object_id), "--work", str(work), "--preset", request.preset,
-            "--device", s.device]
+            "--device", s.device, "--no-baseline"]  # the TSDF baseline is for benchmarks only
     argv += ["--sketch", str(request.sketch_dir)] if request.sketch_dir is not None else ["--simulate-sketch"]
     if request.iters > 0:
         argv += ["--iters", str(request.iters)]
+    for override in request.overrides:
+        argv += ["--set", override]
     if s.inpaint_model:
-        argv += ["--inpaint-model", s.inpaint_model]
+        argv += ["--backend", "diffusers", "--model", s.inpaint_model]
     if s.clip_model:
         argv += ["--clip", s.clip_model]
     return argv
@@ -212,7 +215,7 @@ def _tick() -> float | None:
 
 
 def requests_for(context: bpy.types.Context, object_ids: list[int], s: Settings,
-                 sketch_root: Path | None = None) -> list[Request]:
+                 sketch_root: Path | None = None, overrides: tuple[str, ...] = ()) -> list[Request]:
     """One request per object; sketches from `s`'s work folder unless `sketch_root` is given
     (`<root>/<object>/` when it exists, else `<root>` itself for a single object)."""
     state = context.scene.o2recon
@@ -226,7 +229,7 @@ def requests_for(context: bpy.types.Context, object_ids: list[int], s: Settings,
         else:
             sketch_dir = s.sketch_dir(state.scan_name, oid)
         out.append(Request(context.scene.name, state.scan_path, oid, item.label if item else "object",
-                           s.object_dir(state.scan_name, oid), sketch_dir, state.preset, state.iters))
+                           s.object_dir(state.scan_name, oid), sketch_dir, state.preset, state.iters, overrides))
     return out
 
 

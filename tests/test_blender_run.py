@@ -54,13 +54,14 @@ REOPEN = textwrap.dedent("""\
 """)
 
 
+@pytest.mark.slow  # ~95 s on a loaded 2-core machine: the core trains, meshes and evaluates
 def test_run_py_completes_places_and_saves(small_scene: Path, tmp_path: Path):
     scene = open_scene(small_scene)
     target = max((o for o in list_objects(scene) if o.usable), key=lambda o: o.occlusion or 0.0)
     out, preview = tmp_path / "scene.blend", tmp_path / "preview.png"
     proc = subprocess.run(
         [sys.executable, "-c", RUN_AND_CHECK_TORCH, str(REPO / "run.py"), str(small_scene), "--objects",
-         str(target.id), "--simulate-sketch", "--out", str(out), "--iters", "30", "--render", str(preview)],
+         str(target.id), "--simulate-sketch", "--out", str(out), "--iters", "30", "--set", "extract_resolution=64", "--render", str(preview)],
         capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "TORCH_IN_BLENDER False" in proc.stdout
