@@ -8,8 +8,11 @@ from recon_helpers import CENTER, RADIUS, sphere_views
 
 from o2recon_core.baselines.tsdf import fuse_object
 from o2recon_core.camera import backproject_depth
+from o2recon_core.cli import main
 from o2recon_core.errors import O2ReconError
-from o2recon_core.evaluate import sample_surface, score
+from o2recon_core.evaluate import load_points, sample_surface, score
+from o2recon_core.objects import list_objects
+from o2recon_core.scan import open_scene
 
 
 @pytest.fixture(scope="module")
@@ -57,3 +60,28 @@ def test_no_depth_in_the_masks_is_a_clear_error(views):
     empty.visible_masks[:] = False
     with pytest.raises(O2ReconError, match="no valid depth"):
         fuse_object(empty)
+
+
+def _score_file(pred, gt) -> dict:
+    return score(load_points(pred, seed=0, max_points=40_000), load_points(gt, seed=1, max_points=40_000))
+
+
+def test_generated_scene_visible_objects_score_high_and_hidden_parts_stay_missing(small_scene, tmp_path, capsys):
+    """Acceptance: through the CLI on a generated scene, an unoccluded object is reconstructed
+    (F@5cm >= 0.9 against what the cameras saw) and an occluded one is clearly incomplete."""
+    usable = sorted((o for o in list_objects(open_scene(small_scene)) if o.usable), key=lambda o: o.occlusion)
+    clear, hidden = usable[0], usable[-1]  # the pipeline refuses objects too few frames show
+    assert clear.occlusion < 0.1 and hidden.occlusion > 0.3
+
+    results = {}
+    for obj in (clear, hidden):
+        out = tmp_path / f"{obj.id}.ply"
+        assert main(["baseline-tsdf", str(small_scene), "--object", str(obj.id), "--out", str(out)]) == 0
+        results[obj.id] = {kind: _score_file(out, small_scene / "gt" / kind / f"{obj.id}.ply")
+                           for kind in ("visible", "complete")}
+    assert "vertices" in capsys.readouterr().err
+    assert results[clear.id]["visible"]["fscore"] >= 0.9
+    occluded = results[hidden.id]
+    assert occluded["visible"]["fscore"] >= 0.85
+    assert occluded["complete"]["fscore"] < occluded["visible"]["fscore"] - 0.2
+    assert occluded["complete"]["recall"] < 0.6
