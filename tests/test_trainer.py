@@ -9,10 +9,12 @@ import pytest
 import torch
 import trimesh
 
-from recon_helpers import CENTER, sphere_views
+from recon_helpers import CENTER, RADIUS, sphere_views
 
 from o2recon_core.errors import ConfigError, O2ReconError
-from o2recon_core.train.config import config_from_dict, config_to_dict, make_config
+from o2recon_core.train.bounds import fit_bounding_sphere
+from o2recon_core.train.config import RayConfig, config_from_dict, config_to_dict, make_config
+from o2recon_core.train.rays import RaySampler
 from o2recon_core.train.extract import extract_mesh, field_mesh
 from o2recon_core.train.trainer import Trainer, learning_rate, load_checkpoint_state, stage_at
 
@@ -108,14 +110,28 @@ def test_extract_untrained_sphere_lands_in_world_coordinates(tmp_path):
     out = extract_mesh(tmp_path, tmp_path / "m.ply", resolution=40, keep_unseen=True, views=views)
     mesh = trimesh.load(out, process=False)
     normalised = field_mesh(trainer.field, 1.0, 40)
-    np.testing.assert_allclose(mesh.vertices, normalised.vertices * views.scale + CENTER, atol=1e-5)
+    center, scale = trainer.views.center, trainer.views.scale  # the fitted bounding sphere
+    np.testing.assert_allclose(mesh.vertices, normalised.vertices * scale + center, atol=1e-5)
     # the geometric init is a rough sphere of radius 0.5 (normalised) around the object centre
-    r = np.linalg.norm(np.asarray(mesh.vertices) - CENTER, axis=1)
-    assert abs(np.median(r) - 0.5 * views.scale) < 0.25 * 0.5 * views.scale
-    assert np.linalg.norm(mesh.vertices.mean(0) - CENTER) < 0.3 * views.scale
+    r = np.linalg.norm(np.asarray(mesh.vertices) - center, axis=1)
+    assert abs(np.median(r) - 0.5 * scale) < 0.25 * 0.5 * scale
+    assert np.linalg.norm(mesh.vertices.mean(0) - center) < 0.3 * scale
     assert mesh.visual.vertex_colors.shape == (len(mesh.vertices), 4)
     culled = trimesh.load(extract_mesh(tmp_path, tmp_path / "c.ply", resolution=40, views=views), process=False)
     assert 0 < len(culled.faces) < len(mesh.faces)  # the far side / bottom no camera sees is gone
+
+
+def test_bounding_sphere_holds_the_hidden_half():
+    views = sphere_views(n_views=6, width=48, height=36, hide_right_half=True)
+    fitted = fit_bounding_sphere(views)
+    assert np.linalg.norm(fitted.center - CENTER) < 0.05
+    assert RADIUS <= fitted.scale < 1.4 * RADIUS  # the whole ball, not the room
+    assert fitted.info["bounds"]["visible_scale"] == views.scale
+    # every updated-mask ray now hits the unit sphere of the normalised frame
+    for i in range(len(views)):
+        b = RaySampler(fitted, RayConfig()).batch(i, np.flatnonzero(views.updated_masks[i]))
+        closest = b.origins - (b.origins * b.dirs).sum(-1, keepdim=True) * b.dirs
+        assert (closest.norm(dim=-1) < 1.0).all()
 
 
 def test_extract_without_checkpoint_is_a_clear_error(tmp_path):

@@ -129,6 +129,7 @@ class TrainConfig:
     schedule: ScheduleConfig = _field(default_factory=ScheduleConfig)
     semantic: SemanticConfig = _field(default_factory=SemanticConfig)
     normal_model: str | None = None  # None: normals from the sensor depth
+    fit_bounds: bool = True  # re-normalise to the updated masks' bounding sphere (train/bounds.py)
     seed: int = 0
     device: str = "cpu"
     checkpoint_every: int = 1000

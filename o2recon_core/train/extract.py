@@ -3,7 +3,8 @@
 Marching cubes over the bounding sphere's cube in normalised coordinates (the completed object
 may reach beyond the box of what was seen; the field is clipped to the sphere the renderer
 used), vertex colours from the colour branch looking along the flipped normal (the most frontal
-view a camera could have), back to world by ``x * scale + center``, floating fragments
+view a camera could have), back to world by ``x * scale + center`` (the normalisation stored in
+the checkpoint: the trainer re-fits it to the updated masks), floating fragments
 dropped, and, as in the paper, the faces that no training camera sees removed (the mesh itself
 is the only occluder, so completed surfaces behind other objects stay).
 """
@@ -56,14 +57,15 @@ def extract_mesh(work: Path, out: Path | None = None, resolution: int | None = N
                  reporter: Reporter = QUIET, views: ObjectViews | None = None) -> Path:
     """Write the work folder's mesh (default `work/mesh.ply`); settings default to the trained config's."""
     work = Path(work)
-    field, cfg, iteration = load_field(work, device)
+    trained = load_field(work, device)
+    field, cfg, iteration = trained.field, trained.config, trained.iteration
     views = views if views is not None else ObjectViews.load(work)
     res = resolution or cfg.extract_resolution
     keep = cfg.keep_unseen if keep_unseen is None else keep_unseen
     reporter.progress("extract", 0, 3, message=f"marching cubes at {res}^3 (iteration {iteration})")
     mesh = field_mesh(field, cfg.renderer.radius, res, device)
     reporter.progress("extract", 1, 3, message="cleaning")
-    mesh = meshlib.keep_largest_components(meshlib.to_world(mesh, views.center, views.scale))
+    mesh = meshlib.keep_largest_components(meshlib.to_world(mesh, trained.center, trained.scale))
     if not keep:
         mesh = meshlib.remove_unseen_faces(mesh, views.poses, views.intrinsics)
     path = meshlib.export_mesh(mesh, out or work / "mesh.ply")

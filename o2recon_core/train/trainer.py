@@ -27,6 +27,7 @@ from o2recon_core.field.model import NeuSField
 from o2recon_core.fileio import atomic_path, write_json
 from o2recon_core.progress import QUIET, Reporter
 from o2recon_core.train import losses as L
+from o2recon_core.train.bounds import fit_bounding_sphere
 from o2recon_core.train.config import TrainConfig, config_from_dict, config_to_dict
 from o2recon_core.train.rays import RayBatch, RaySampler
 from o2recon_core.views import ObjectViews
@@ -88,7 +89,11 @@ class Trainer:
 
     def __init__(self, views: ObjectViews, config: TrainConfig, work: Path, reporter: Reporter = QUIET,
                  normal_prior: object | None = None) -> None:
-        self.views, self.config, self.work, self.reporter = views, config, Path(work), reporter
+        self.config, self.work, self.reporter = config, Path(work), reporter
+        self.views = fit_bounding_sphere(views) if config.fit_bounds else views
+        if config.fit_bounds:
+            reporter.log(f"bounding sphere: radius {self.views.scale:.3f} m "
+                         f"({self.views.scale / views.scale:.2f}x the visible part's)")
         self.device = resolve_device(config.device)
         torch.manual_seed(config.seed)
         self.field: NeuSField = config.field.build().to(self.device)
@@ -110,7 +115,7 @@ class Trainer:
         if prior is None:
             prior = load_normal_prior(Path(self.config.normal_model) if self.config.normal_model else None,
                                       self.device)
-        normals, valid = prior.normals(self.views)
+        normals, valid = prior.normals(self.views)  # world frame: independent of the normalisation
         if isinstance(prior, DepthNormalPrior):
             # sensor depth inside the in-painted region belongs to the occluder, not the object
             valid = valid & self.views.visible_masks
@@ -221,6 +226,8 @@ class Trainer:
             "numpy_rng": self.rng.bit_generator.state,
             "torch_generator": self.generator.get_state(),
             "config": config_to_dict(self.config),
+            "center": [float(c) for c in self.views.center],
+            "scale": float(self.views.scale),
             "losses": dict(losses or {}),
         }
         with atomic_path(path) as tmp:
@@ -250,14 +257,24 @@ def load_checkpoint_state(path: Path, device: torch.device | str = "cpu") -> dic
         raise O2ReconError(f"{path}: unreadable checkpoint ({exc})") from exc
 
 
-def load_field(work: Path, device: torch.device | str = "cpu") -> tuple[NeuSField, TrainConfig, int]:
-    """The trained field of a work folder (eval mode), its config and its iteration."""
+@dataclass
+class TrainedField:
+    field: NeuSField
+    config: TrainConfig
+    iteration: int
+    center: np.ndarray  # the normalisation the field was trained in: x_world = x * scale + center
+    scale: float
+
+
+def load_field(work: Path, device: torch.device | str = "cpu") -> TrainedField:
+    """The trained field of a work folder (eval mode) with its config, iteration and normalisation."""
     state = load_checkpoint_state(checkpoint_path(work), device)
     cfg = config_from_dict(state["config"])
     fld = cfg.field.build().to(device)
     fld.load_state_dict(state["field"])
     fld.eval()
-    return fld, cfg, int(state["iteration"])
+    return TrainedField(fld, cfg, int(state["iteration"]), np.asarray(state["center"], dtype=np.float64),
+                        float(state["scale"]))
 
 
 class _SemanticStep:
