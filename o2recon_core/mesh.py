@@ -102,9 +102,10 @@ def marching_cubes_volume(volume: np.ndarray, bbox_min: Sequence[float], voxel_s
         raise O2ReconError(
             f"the field has no crossing of level {level} in the box starting at {np.round(bbox_min, 4).tolist()} "
             f"(voxel {voxel_size:g}): the surface is outside the box, or the field is empty or all inside")
-    work = np.where(valid, volume, np.float32(level + 1.0))
+    complete = bool(valid.all())
+    work = volume if complete else np.where(valid, volume, np.float32(level + 1.0))  # no copy at 512^3 unless needed
     verts, faces, _, _ = marching_cubes(work, level=level, spacing=(voxel_size,) * 3, allow_degenerate=False)
-    if not valid.all():
+    if not complete:
         idx = verts / voxel_size
         idx = np.where(np.abs(idx - np.round(idx)) < 1e-4, np.round(idx), idx)
         top = np.array(volume.shape) - 1
