@@ -26,7 +26,7 @@ def test_free_space_check_drops_points_the_target_sees_through_and_keeps_hidden_
     assert plain.hit.sum() > 60  # plain projection marks the patch ...
     seen_through = splat_points(points, size, K, TARGET, wall_behind)
     assert not seen_through.hit.any()  # ... but the target saw empty space there: all dropped
-    assert seen_through.free_space >= plain.hit.sum()
+    assert seen_through.rejected >= plain.hit.sum()
     hidden = splat_points(points, size, K, TARGET, wall_front)
     np.testing.assert_array_equal(hidden.hit, plain.hit)  # behind the occluder: exactly what to recover
     assert np.allclose(hidden.zbuf[hidden.hit], 3.0)
@@ -87,3 +87,16 @@ def test_clean_up_subtracts_the_visible_mask_before_the_context_dilation():
     hit[12:36, 38:46] = True  # one reaching past it adds the part outside plus a 1 px context band
     out = clean_projected(hit, no_depth, visible, None, 5, (3,), (3,))
     assert out[20, 44] and out[20, 39] and not out[20, 37] and not out[20, 48]
+
+
+def test_surface_check_drops_points_lying_on_a_seen_surface_that_is_not_the_object():
+    points = patch(0.0)
+    size = np.full(len(points), 0.03)
+    floor_like = np.full((48, 64), 3.01, np.float32)  # the target sees some surface right there
+    not_object = np.ones((48, 64), bool)
+    on_other = splat_points(points, size, K, TARGET, floor_like, other_surface=not_object)
+    assert not on_other.hit.any() and on_other.rejected > 0
+    on_object = splat_points(points, size, K, TARGET, floor_like, other_surface=~not_object)
+    assert on_object.hit.sum() > 60  # the seen surface is the object itself: consistent
+    hidden = splat_points(points, size, K, TARGET, np.full((48, 64), 2.0, np.float32), other_surface=not_object)
+    assert hidden.hit.sum() > 60  # behind another surface: hidden, kept

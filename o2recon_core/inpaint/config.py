@@ -31,7 +31,8 @@ class InpaintConfig:
     depth_samples: int = 8  # repeat-and-select: depth in-paintings per sketched frame
     project_masks: bool = True
     inpaint_color: bool = True
-    free_space_check: bool = True
+    free_space_check: bool = True  # depth tests in the projection (False: the release's plain splat)
+    surface_check: bool = True  # with them: points on a seen non-object surface are dropped too
     free_space_margin_m: float = 0.05  # plus 3 sigma of the depth sensor's noise at that depth
     floor_check: bool = True  # sketched points below the estimated floor (z-up world) are dropped
     floor_margin_m: float = 0.03

@@ -7,6 +7,8 @@ and splatted into the other frames (all camera maths through `camera.py`). Unlik
   that lands at z < d - tol sits in observed free space and cannot be part of the object; it is
   dropped. Points behind the observed surface (z > d) are hidden in that frame, which is exactly
   what in-painting must recover: they stay. tol = margin + 3 sigma of a Kinect-like sensor;
+- surface check: a point at |z - d| <= tol on a pixel that is not the object lies on a surface
+  the target sees (floor, table): had the object been there, the target would have seen it;
 - each point covers the footprint its source pixel has in the target (the pixel centres within
   it, up to `max_splat` px wide), so a closer target camera gets no holes and a farther one no
   inflated masks;
@@ -34,10 +36,22 @@ def sensor_tolerance(d: np.ndarray, margin: float) -> np.ndarray:
     return margin + 3.0 * sigma
 
 
-def in_free_space(z: np.ndarray, sensor_depth: np.ndarray, margin: float) -> np.ndarray:
-    """True where a point at depth z lies clearly in front of the measured surface (d > 0)."""
+def contradicted(z: np.ndarray, sensor_depth: np.ndarray, margin: float,
+                 other_surface: np.ndarray | None = None) -> np.ndarray:
+    """True where a camera's measured depth d rules out an object point at depth z.
+
+    Free space: z < d - tol, the camera saw through it. Surface check (`other_surface` given: per
+    pixel, True where the measured surface is not the object): |z - d| <= tol there means the
+    point lies on another surface (a floor, a table) that the camera sees; were the object there,
+    the camera would see the object. Points behind the measured surface are never contradicted.
+    """
     d = np.asarray(sensor_depth, dtype=np.float64)
-    return (d > 0) & (np.asarray(z, dtype=np.float64) < d - sensor_tolerance(d, margin))
+    z = np.asarray(z, dtype=np.float64)
+    tol = sensor_tolerance(d, margin)
+    bad = (d > 0) & (z < d - tol)
+    if other_surface is not None:
+        bad |= (d > 0) & np.asarray(other_surface, bool) & (np.abs(z - d) <= tol)
+    return bad
 
 
 @dataclass
@@ -46,14 +60,16 @@ class Splat:
     zbuf: np.ndarray  # (H, W) float32: nearest kept depth, NO_DEPTH elsewhere
     behind: int  # points dropped for z <= 0
     outside: int  # points that land outside the image
-    free_space: int  # footprint pixels dropped by the free-space check
+    rejected: int  # footprint pixels the target's depth contradicts (free space, other surface)
 
 
 def splat_points(points: np.ndarray, pixel_size_m: np.ndarray, K: Intrinsics, pose: np.ndarray,
-                 sensor_depth: np.ndarray | None, margin: float = 0.05, max_splat: int = 7) -> Splat:
+                 sensor_depth: np.ndarray | None, margin: float = 0.05, max_splat: int = 7,
+                 other_surface: np.ndarray | None = None) -> Splat:
     """Splat world points into a camera; `pixel_size_m` is each point's source-pixel size in metres.
 
-    `sensor_depth=None` disables the free-space check (the release's behaviour, for comparison).
+    `sensor_depth=None` disables the depth tests (the release's behaviour, for comparison);
+    `other_surface` (the target's not-object pixels) adds the surface check (`contradicted`).
     """
     H, W = K.height, K.width
     hit = np.zeros(H * W, bool)
@@ -79,9 +95,10 @@ def splat_points(points: np.ndarray, pixel_size_m: np.ndarray, K: Intrinsics, po
             ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
             u, v, zz = u[ok], v[ok], zz[ok]
             if sensor_depth is not None:
-                free = in_free_space(zz, sensor_depth[v, u], margin)
-                dropped += int(np.count_nonzero(free))
-                u, v, zz = u[~free], v[~free], zz[~free]
+                bad = contradicted(zz, sensor_depth[v, u], margin,
+                                   None if other_surface is None else other_surface[v, u])
+                dropped += int(np.count_nonzero(bad))
+                u, v, zz = u[~bad], v[~bad], zz[~bad]
             idx = v * W + u
             hit[idx] = True
             np.minimum.at(zbuf, idx, zz)
@@ -97,12 +114,12 @@ def source_points(depth: np.ndarray, region: np.ndarray, K: Intrinsics, pose: np
 
 def clean_projected(hit: np.ndarray, zbuf: np.ndarray, visible: np.ndarray, sensor_depth: np.ndarray | None,
                     min_count: int, clean_sizes: tuple[int, ...], context_sizes: tuple[int, ...],
-                    margin: float = 0.05, max_hole: int = 0) -> np.ndarray:
+                    margin: float = 0.05, max_hole: int = 0, surface_check: bool = False) -> np.ndarray:
     """The release's clean-up (majority, dilate, minus visible, dilate) plus the depth trim.
 
     With `sensor_depth` given, every pixel the clean-up added takes the nearest projected depth
-    (a min-filter over the same windows) and leaves the mask if that depth lies in observed free
-    space; None skips the trim. Last, holes of at most `max_hole` px that the mask and the
+    (a min-filter over the same windows) and leaves the mask if the target's depth contradicts it
+    (free space; with `surface_check` also another surface at that depth); None skips the trim. Last, holes of at most `max_hole` px that the mask and the
     visible mask enclose together are filled (noisy depth drops single pixels in the trim).
     """
     mask = majority(hit, min_count)
@@ -111,7 +128,8 @@ def clean_projected(hit: np.ndarray, zbuf: np.ndarray, visible: np.ndarray, sens
     mask = dilate(mask, context_sizes)
     if sensor_depth is not None:
         zprop = min_filter(zbuf, (3,) + tuple(clean_sizes) + tuple(context_sizes))
-        mask &= ~((zprop < NO_DEPTH) & in_free_space(zprop, sensor_depth, margin))
+        mask &= ~((zprop < NO_DEPTH) & contradicted(zprop, sensor_depth, margin,
+                                                    ~visible if surface_check else None))
     if mask.any():
         mask |= fill_small_holes(mask | visible, max_hole) & ~visible
     return mask

@@ -23,7 +23,7 @@ from o2recon_core.inpaint.contact_sheet import (AMODAL_COLOR, PROJECTED_COLOR, S
 from o2recon_core.inpaint.depth import inpaint_depth
 from o2recon_core.inpaint.floor import below_floor, estimate_floor
 from o2recon_core.inpaint.morphology import mask_iou, scaled_kernel
-from o2recon_core.inpaint.projection import (NO_DEPTH, clean_projected, in_free_space, source_points,
+from o2recon_core.inpaint.projection import (NO_DEPTH, clean_projected, contradicted, source_points,
                                              splat_points)
 from o2recon_core.inpaint.prompts import color_prompt, depth_prompt
 from o2recon_core.progress import QUIET, Reporter
@@ -88,8 +88,9 @@ def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend:
                                config.depth_samples, config.seed + 1000 * n,
                                _sizes(config.depth_fill_dilations, W, ref))
         own = sketch.copy()
-        if config.free_space_check:  # sketched pixels whose own sensor sees background behind them
-            own &= ~((result.depth > 0) & in_free_space(result.depth, views.depths[i], margin))
+        if config.free_space_check:  # sketched pixels whose own sensor sees through them or another surface
+            other = ~views.visible_masks[i] if config.surface_check else None
+            own &= ~((result.depth > 0) & contradicted(result.depth, views.depths[i], margin, other))
         if floor is not None:  # spilled below the object's base, behind an occluder
             own &= ~below_floor(result.depth, own, K, views.poses[i], floor, config.floor_margin_m)
         masks[i] = own
@@ -108,15 +109,16 @@ def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend:
         hit = np.zeros(views.visible_masks.shape[1:], bool)
         zbuf = np.full(hit.shape, NO_DEPTH, np.float32)
         sensor = views.depths[i] if config.free_space_check else None
-        stats = {"behind": 0, "free_space": 0}
+        other = ~views.visible_masks[i] if config.surface_check else None
+        stats = {"behind": 0, "rejected": 0}
         for points, size_m in sources:
-            splat = splat_points(points, size_m, K, views.poses[i], sensor, margin, config.max_splat)
+            splat = splat_points(points, size_m, K, views.poses[i], sensor, margin, config.max_splat, other)
             hit |= splat.hit
             zbuf = np.minimum(zbuf, splat.zbuf)
             stats["behind"] += splat.behind
-            stats["free_space"] += splat.free_space
+            stats["rejected"] += splat.rejected
         masks[i] = clean_projected(hit, zbuf, views.visible_masks[i], sensor, config.majority_min_count,
-                                   clean, context, margin, max_hole)
+                                   clean, context, margin, max_hole, config.surface_check)
         details["projection"][views.frame_ids[i]] = stats
         reporter.progress(f"{STAGE} masks", step + 1, len(targets), message=f"frame {views.frame_ids[i]}")
     timer.lap("mask_projection")
