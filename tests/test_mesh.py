@@ -135,3 +135,21 @@ def test_color_vertices_checks_count_and_converts_floats():
     assert np.all(coloured.visual.vertex_colors == [128, 128, 128, 255])
     with pytest.raises(ValueError):
         color_vertices(mesh, np.zeros((3, 3)))
+
+
+def test_unseen_face_removal_on_a_generated_scene_keeps_every_visible_surface(small_scene):
+    """Ground truth: what any frame saw (gt/visible) must survive; the never-viewable part must go."""
+    from o2recon_core.evaluate import sample_surface, score
+    from o2recon_core.objects import list_objects, load_object_views
+    from o2recon_core.scan import open_scene
+
+    scene = open_scene(small_scene)
+    clear = min((o for o in list_objects(scene) if o.usable), key=lambda o: o.occlusion)
+    views = load_object_views(scene, clear.id)
+    complete = trimesh.load(small_scene / "gt" / "complete" / f"{clear.id}.ply", process=False).subdivide_to_size(0.035)
+    visible = trimesh.load(small_scene / "gt" / "visible" / f"{clear.id}.ply", process=False)
+    kept = remove_unseen_faces(complete, views.poses, views.intrinsics)
+    rng = np.random.default_rng(0)
+    m = score(sample_surface(kept, 20_000, rng), sample_surface(visible, 20_000, rng))
+    assert m["at"]["2"]["recall"] > 0.98
+    assert kept.area < 0.8 * complete.area
