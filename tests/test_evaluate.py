@@ -107,3 +107,11 @@ def test_far_points_keep_exact_threshold_tests_and_near_exact_distances():
     assert np.max(d - exact) < 0.01 * np.sqrt(3) and np.mean(d - exact) < 1e-3
     for t, hit in within.items():
         np.testing.assert_array_equal(hit, exact < t)
+
+
+def test_cli_json_progress_mode_prints_one_result_line(spheres, capsys):
+    assert main(["--progress", "json", "evaluate", str(spheres / "a.ply"), str(spheres / "a_copy.ply"), "--json"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 1
+    event = json.loads(lines[0])
+    assert event["event"] == "result" and event["metrics"]["fscore"] == 1.0
