@@ -22,8 +22,11 @@ def run_benchmark(suite_name: str, out: Path, methods: list[str], settings: RunS
     from o2recon_core.benchmark.runner import run_suite
 
     suite = get_suite(suite_name)
-    if settings.iterations is None:
-        settings = replace(settings, iterations=suite.iterations)
+    if settings.preset == "fast":
+        # the suite's budget shapes the fast preset (--iterations still wins); --preset paper runs
+        # the paper's schedule
+        settings = replace(settings, iterations=settings.iterations or suite.iterations,
+                           train_overrides={**suite.train_overrides, **settings.train_overrides})
     out = Path(out).resolve()
     summary = run_suite(suite, methods, settings, out, reporter, force=force, isolate=isolate)
     results = collect(out, suite, summary.records, summary.methods, summary.not_run, settings)

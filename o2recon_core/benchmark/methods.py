@@ -29,23 +29,26 @@ from o2recon_core.views import ObjectViews
 
 @dataclass(frozen=True)
 class RunSettings:
-    """What the command line chose for every learned method of a run."""
+    """What the command line and the suite chose for every learned method of a run."""
 
     preset: str = "fast"  # TrainConfig preset
     iterations: int | None = None  # overrides the preset's iteration count (the suite's budget)
     device: str = "cpu"
     clip_path: Path | None = None
     seed: int = 0
+    train_overrides: dict = field(default_factory=dict)  # dotted TrainConfig settings of the suite
 
     def to_json(self) -> dict:
         return {"preset": self.preset, "iterations": self.iterations, "device": self.device,
-                "clip_path": None if self.clip_path is None else str(self.clip_path), "seed": self.seed}
+                "clip_path": None if self.clip_path is None else str(self.clip_path), "seed": self.seed,
+                "train_overrides": dict(self.train_overrides)}
 
     @classmethod
     def from_json(cls, d: dict) -> "RunSettings":
         clip = d.get("clip_path")
         return cls(preset=d["preset"], iterations=d.get("iterations"), device=d["device"],
-                   clip_path=None if clip is None else Path(clip), seed=int(d.get("seed", 0)))
+                   clip_path=None if clip is None else Path(clip), seed=int(d.get("seed", 0)),
+                   train_overrides=dict(d.get("train_overrides", {})))
 
 
 @dataclass

@@ -200,30 +200,34 @@ def load_inputs(out: Path, record: ObjectRecord, method: str, settings: RunSetti
 
 
 def execute_unit(out: Path, record: ObjectRecord, method: Method, settings: RunSettings,
-                 reporter: Reporter) -> dict:
-    """Run one method on one object and score its mesh against both ground truths."""
-    from o2recon_core.evaluate import evaluate_paths
+                 reporter: Reporter, eval_max_points: int | None = None) -> dict:
+    """Run one method on one object and score its mesh against both ground truths, as
+    `o2recon evaluate` does (surface samples, same seeds), at most `eval_max_points` per surface."""
+    from o2recon_core.evaluate import MAX_POINTS, load_points, score
 
     inputs = load_inputs(out, record, method.name, settings, reporter)
     start = time.perf_counter()
     mesh = method.run(inputs)
     elapsed = time.perf_counter() - start
+    cap = eval_max_points or MAX_POINTS
+    pred = load_points(mesh, seed=0, max_points=cap)  # the seeds of `evaluate_paths`
     return {
         "status": "ok", "time_s": elapsed, "mesh": str(Path(mesh).resolve().relative_to(out.resolve())),
-        "complete": evaluate_paths(mesh, out / record.complete_gt),
-        "visible": evaluate_paths(mesh, out / record.visible_gt),
+        "eval_max_points": cap,
+        **{gt: score(pred, load_points(out / path, seed=1, max_points=cap))
+           for gt, path in (("complete", record.complete_gt), ("visible", record.visible_gt))},
     }
 
 
 def _run_isolated(out: Path, record: ObjectRecord, method: Method, settings: RunSettings,
-                  progress_mode: str) -> dict:
+                  progress_mode: str, eval_max_points: int | None) -> dict:
     """One unit in a child process; peak RSS of that child from os.wait4."""
     spec_path = work_dir(out, record, method.name) / "unit_spec.json"
     result_path = work_dir(out, record, method.name) / "unit_result.json"
     result_path.unlink(missing_ok=True)
     write_json(spec_path, {"out": str(out), "record": record.to_json(), "method": method.name,
                            "settings": settings.to_json(), "result": str(result_path),
-                           "progress": progress_mode})
+                           "progress": progress_mode, "eval_max_points": eval_max_points})
     start = time.perf_counter()
     proc = subprocess.Popen([sys.executable, "-m", "o2recon_core.benchmark.unit", str(spec_path)])
     try:
@@ -241,10 +245,10 @@ def _run_isolated(out: Path, record: ObjectRecord, method: Method, settings: Run
 
 
 def _run_in_process(out: Path, record: ObjectRecord, method: Method, settings: RunSettings,
-                    reporter: Reporter) -> dict:
+                    reporter: Reporter, eval_max_points: int | None) -> dict:
     start = time.perf_counter()
     try:
-        result = execute_unit(out, record, method, settings, reporter)
+        result = execute_unit(out, record, method, settings, reporter, eval_max_points)
     except Exception as exc:  # a failing method is recorded and the suite goes on
         result = {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
     result.update(process_s=time.perf_counter() - start, peak_rss_mb=None, memory="not measured (in-process)")
@@ -262,7 +266,8 @@ class RunSummary:
 
 
 def run_units(records: list[ObjectRecord], method_names: list[str], settings: RunSettings, out: Path,
-              reporter: Reporter, force: bool = False, isolate: bool = True) -> RunSummary:
+              reporter: Reporter, force: bool = False, isolate: bool = True,
+              eval_max_points: int | None = None) -> RunSummary:
     """Run every unit of prepared objects not already finished; objects outer, methods inner."""
     out = Path(out).resolve()
     methods = get_methods(method_names)
@@ -281,9 +286,9 @@ def run_units(records: list[ObjectRecord], method_names: list[str], settings: Ru
                 continue
             reporter.log(f"[{step}/{total}] {record.key} ({record.label}) {method.name}")
             if isolate:
-                result = _run_isolated(out, record, method, settings, reporter.mode)
+                result = _run_isolated(out, record, method, settings, reporter.mode, eval_max_points)
             else:
-                result = _run_in_process(out, record, method, settings, reporter)
+                result = _run_in_process(out, record, method, settings, reporter, eval_max_points)
             result.update(object=record.key, method=method.name, settings=settings.to_json())
             write_json(unit_path(out, record, method.name), result)
             ran += 1
@@ -300,4 +305,5 @@ def run_suite(suite: Suite, method_names: list[str], settings: RunSettings, out:
     out = Path(out).resolve()
     get_methods(method_names)  # unknown names fail before any scene is generated
     records = prepare_suite(suite, out, reporter)
-    return run_units(records, method_names, settings, out, reporter, force=force, isolate=isolate)
+    return run_units(records, method_names, settings, out, reporter, force=force, isolate=isolate,
+                     eval_max_points=suite.eval_max_points)

@@ -14,7 +14,7 @@ all frames, from `list_objects`); the most occluded come first, ties by id; at m
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 from o2recon_core.errors import ConfigError
 
@@ -42,8 +42,13 @@ class Suite:
     objects_per_scene: int
     min_objects: int  # the suite is refused (not silently shrunk) when fewer qualify
     min_occlusion: float
-    #: Training iterations per object for the learned methods; None keeps the preset's count.
+    #: Training iterations per object for the learned methods (fast preset); None keeps the preset's.
     iterations: int | None
+    #: Further dotted TrainConfig settings of the fast preset's budget (e.g. rays per iteration).
+    train_overrides: dict[str, Any]
+    #: Surface samples per mesh when scoring (None: the evaluator's own cap). Fewer samples keep
+    #: the nearest-neighbour queries of a poor reconstruction (far from every GT point) short.
+    eval_max_points: int | None
     sketch_views: int  # how many views get a simulated sketch
     sketch_seed: int
     budget_s: int  # the wall-clock the suite is designed to fit on a 2-core CPU machine
@@ -66,16 +71,18 @@ SUITES: dict[str, Suite] = {
         name="small",
         scenes=(SceneSpec(seed=0, small=True),),
         objects_per_scene=2, min_objects=2, min_occlusion=MIN_OCCLUSION,
-        iterations=300, sketch_views=3, sketch_seed=0, budget_s=15 * 60,
-        description="1 small generated scene, its 2 most occluded objects, every method, "
-                    "300 training iterations per object (<= 15 min on 2 CPU cores)"),
+        iterations=60, train_overrides={"extract_resolution": 64}, eval_max_points=100_000,
+        sketch_views=2, sketch_seed=0, budget_s=15 * 60,
+        description="1 small generated scene (160x120 depth, 26 frames), its 2 most occluded objects, "
+                    "every method, 60 training iterations per object, meshes at 64^3"),
     "full": Suite(
         name="full",
-        scenes=tuple(SceneSpec(seed=s, small=False) for s in range(1, 6)),
-        objects_per_scene=5, min_objects=20, min_occlusion=MIN_OCCLUSION,
-        iterations=2000, sketch_views=3, sketch_seed=0, budget_s=3 * 3600,
-        description="5 full-size generated scenes, up to 5 occluded objects each (>= 20), "
-                    "every method, 2000 training iterations per object (<= 3 h)"),
+        scenes=tuple(SceneSpec(seed=s, small=True) for s in range(1, 11)),
+        objects_per_scene=3, min_objects=20, min_occlusion=MIN_OCCLUSION,
+        iterations=100, train_overrides={"extract_resolution": 64}, eval_max_points=100_000,
+        sketch_views=2, sketch_seed=0, budget_s=3 * 3600,
+        description="10 small generated scenes, up to 3 occluded objects each (>= 20), every method, "
+                    "100 training iterations per object, meshes at 64^3"),
 }
 
 

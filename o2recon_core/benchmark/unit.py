@@ -25,7 +25,7 @@ def main(argv: list[str]) -> int:
     try:
         method = get_methods([spec["method"]])[0]
         result = execute_unit(Path(spec["out"]), ObjectRecord(**spec["record"]), method,
-                              RunSettings.from_json(spec["settings"]), reporter)
+                              RunSettings.from_json(spec["settings"]), reporter, spec.get("eval_max_points"))
     except BaseException as exc:
         write_json(result_path, {"status": "failed", "error": f"{type(exc).__name__}: {exc}"})
         raise
