@@ -209,7 +209,7 @@ def _template(rng: np.random.Generator, room: Room) -> list[Furniture]:
     objs.append(arm)
     front = np.array([math.sin(yaw), -math.cos(yaw)])
     ott = _make(rng, "ottoman", yaw)
-    dist = _half_depth(arm) + _half_depth(ott) + float(rng.uniform(0.12, 0.25))
+    dist = _half_depth(arm) + _half_depth(ott) + float(rng.uniform(0.03, 0.12))
     objs.append(_moved(ott, arm_x + dist * front[0], arm_y + dist * front[1]))
     if rng.random() < 0.7:  # floor lamp at the sofa's end
         lamp = _make(rng, "lamp", 0.0)
