@@ -137,3 +137,18 @@ def test_bounding_sphere_holds_the_hidden_half():
 def test_extract_without_checkpoint_is_a_clear_error(tmp_path):
     with pytest.raises(O2ReconError, match="no checkpoint"):
         extract_mesh(tmp_path, views=sphere_views(n_views=2, width=8, height=6))
+
+
+def test_semantic_step_with_a_tiny_clip(tmp_path):
+    from tiny_clip import build_tiny_clip
+
+    clip = build_tiny_clip(tmp_path / "clip")
+    views = sphere_views(n_views=3, width=16, height=12)
+    cfg = tiny_config(2, **{"semantic.clip_path": str(clip), "semantic.start": 1, "semantic.every": 1,
+                            "semantic.scale": 1.0, "semantic.size": 32, "semantic.n_samples": 4})
+    trainer = Trainer(views, cfg, tmp_path / "w")
+    assert "semantic" not in trainer.step()  # before `start`
+    before = {k: v.clone() for k, v in trainer.field.color.state_dict().items()}
+    logged = trainer.step()
+    assert math.isfinite(logged["semantic"]) and 0.0 <= logged["semantic"] <= 4.0
+    assert any(not torch.equal(before[k], v) for k, v in trainer.field.color.state_dict().items())

@@ -103,7 +103,7 @@ class Trainer:
         self.generator = torch.Generator(self.device).manual_seed(config.seed)
         self.iteration = 0
         normals, valid = self._normal_prior(normal_prior)
-        self.sampler = RaySampler(views, config.rays, normals, valid)
+        self.sampler = RaySampler(self.views, config.rays, normals, valid)
         self.semantic = _SemanticStep.create(self, reporter)
         self._stop = False
 
@@ -180,6 +180,7 @@ class Trainer:
         write_json(self.work / TRAIN_DIR / CONFIG_JSON, config_to_dict(cfg))
         total = cfg.schedule.iters
         start, logged, interrupted = time.monotonic(), {}, False
+        self.reporter.progress("train", self.iteration, total)  # starts the ETA clock
         with self._stop_on_signals():
             while self.iteration < total:
                 logged = self.step()
@@ -278,8 +279,8 @@ def load_field(work: Path, device: torch.device | str = "cpu") -> TrainedField:
 
 
 class _SemanticStep:
-    """The CLIP step: a novel view's colour and normal images against a reference view and the
-    label's text (paper eq. L_se). Exists only when a CLIP model is configured."""
+    """The CLIP step: a novel view's colour and normal images against the reference view and the
+    label's text (paper eq. L_se, `semantic.SemanticTargets`). Exists only with a CLIP model."""
 
     def __init__(self, trainer: Trainer) -> None:
         from o2recon_core.train import semantic
@@ -287,14 +288,9 @@ class _SemanticStep:
         self.trainer = trainer
         cfg = trainer.config.semantic
         views = trainer.views
-        self._semantic = semantic
         self.clip = semantic.ClipBackend.from_pretrained(Path(cfg.clip_path), trainer.device)
-        self.reference = semantic.select_reference_view(self.clip, views)
-        with torch.no_grad():
-            self.text = self.clip.encode_text([f"a {views.label}"])
-            ref_color, ref_normal = semantic.reference_images(views, self.reference, trainer.sampler.normals)
-            self.ref_color = self.clip.encode_images(ref_color.to(trainer.device))
-            self.ref_normal = self.clip.encode_images(ref_normal.to(trainer.device))
+        self.targets = semantic.SemanticTargets.build(self.clip, views, trainer.sampler.normals,
+                                                      trainer.sampler.normal_valid)
         self.poses_norm = views.poses.copy()
         self.poses_norm[:, :3, 3] = views.to_normalized(views.poses[:, :3, 3])
         lo, hi = object_box(views, radius=trainer.config.renderer.radius)
@@ -310,8 +306,9 @@ class _SemanticStep:
             reporter.log("semantic loss off (no CLIP model given; use --clip PATH)")
             return None
         step = cls(trainer)
-        reporter.log(f"semantic loss on from iteration {cfg.start}, every {cfg.every}; "
-                     f"reference view: frame {trainer.views.frame_ids[step.reference]}")
+        reporter.log(f"semantic loss on from iteration {cfg.start}, every {cfg.every}; prompt "
+                     f"{step.targets.prompt!r}, reference view: frame "
+                     f"{trainer.views.frame_ids[step.targets.reference_index]}")
         return step
 
     def due(self, iteration: int) -> bool:
@@ -331,5 +328,4 @@ class _SemanticStep:
 
         color, normal = render_novel_view(render_rays, pose, t.views.intrinsics, self.corners, cfg.scale,
                                           cfg.size, t.device)
-        return self._semantic.semantic_loss(self.clip.encode_images(color), self.clip.encode_images(normal),
-                                            self.ref_color, self.ref_normal, self.text)
+        return self.targets.loss(self.clip, color, normal)
