@@ -286,6 +286,25 @@ def test_cancel_keeps_the_earlier_result_and_places_nothing(addon, scan, monkeyp
     assert state.item(oid).status == "cancelled"
 
 
+def test_cancelling_the_real_core_leaves_no_result(addon, scan):
+    """The real core, stopped at its first progress line: nothing placed, nothing left behind."""
+    state, complete, place = scan.state, addon.complete, addon.place
+    s = addon.preferences.Settings(python=sys.executable, work_dir=addon.work / "real")
+    oid = next(o.object_id for o in state.objects if o.usable and place.placed_object(o.object_id) is None)
+    state.simulate_sketch, state.iters = True, 200
+    complete.QUEUE.submit(complete.requests_for(bpy.context, [oid], s), s)
+    job, deadline = complete.QUEUE.job, time.monotonic() + 240
+    while job.running and time.monotonic() < deadline:
+        if any(e.kind == "progress" for e in job.events()):
+            break
+        time.sleep(0.1)
+    assert job.running, f"the core ended before its first progress line: {job.error}"
+    complete.QUEUE.cancel()
+    obj_dir = s.object_dir(state.scan_name, oid)
+    assert job.cancelled and not complete.QUEUE.busy and state.item(oid).status == "cancelled"
+    assert list(obj_dir.iterdir()) == [] and place.placed_object(oid) is None
+
+
 def test_timer_path_queues_several_objects_and_shows_progress(addon, scan, monkeypatch):
     """What the UI's bpy.app.timers callback does, ticked by hand (timers never fire headless)."""
     state, complete = scan.state, addon.complete
@@ -334,6 +353,8 @@ class _CheckingLayout:
 def test_panels_draw_with_existing_properties_and_operators(addon, scan):
     ui = importlib.import_module(f"{ADDON}.o2recon_blender.ui")
     state = scan.state
+    state.active_object = next(i for i, o in enumerate(state.objects) if o.object_id == _usable(scan))
+    assert bpy.ops.o2recon.list_frames() == {"FINISHED"}
     state.job_running, state.job_stage, state.job_percent, state.job_eta = True, "train", 40.0, "12 s"
     state.last_error = "x" * 100
     calls: list = []
@@ -351,7 +372,7 @@ def test_panels_draw_with_existing_properties_and_operators(addon, scan):
             return getattr(prefs, name)
 
     type(prefs).draw(DrawnPrefs(), bpy.context)
-    assert calls.count("operator") >= 6 and "progress" in calls
+    assert calls.count("operator") == 9 and "progress" in calls  # 8 in the panels, Check in preferences
     state.job_running, state.last_error = False, ""
 
 
