@@ -1,4 +1,5 @@
-"""run.py end to end with the real core (tiny iteration count) on the generated small scene.
+"""run.py end to end on the generated small scene: with a stand-in core (fast), and with the real
+core at a tiny iteration count (slow).
 
 `python run.py` imports the scan, completes one object through the core's subprocess, places it,
 saves a .blend and renders a preview; the .blend is reopened in a fresh process. The Blender
@@ -54,6 +55,36 @@ REOPEN = textwrap.dedent("""\
 """)
 
 
+def _reopen(blend: Path) -> list[dict]:
+    proc = subprocess.run([sys.executable, "-c", REOPEN, str(blend)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.split("OBJECTS", 1)[1])
+
+
+def test_run_py_with_a_fake_core_saves_every_object(small_scene: Path, tmp_path: Path):
+    """The headless flow for two objects, fast: a stand-in core (see test_blender_addon.py)."""
+    from test_blender_addon import FAKE_CORE
+
+    fake = tmp_path / "python"
+    fake.write_text(f"#!{sys.executable}\n" + FAKE_CORE)
+    fake.chmod(0o755)
+    ids = [o.id for o in list_objects(open_scene(small_scene)) if o.usable][:2]
+    out = tmp_path / "fake.blend"
+    proc = subprocess.run(
+        [sys.executable, "-c", RUN_AND_CHECK_TORCH, str(REPO / "run.py"), str(small_scene), "--objects",
+         *map(str, ids), "--simulate-sketch", "--out", str(out), "--python", str(fake), "--hide-points"],
+        capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "TORCH_IN_BLENDER False" in proc.stdout
+    placed = _reopen(out)
+    assert sorted(p["id"] for p in placed) == ids
+    assert all(np.allclose(p["location"], [1.0, 2.0, 0.5]) for p in placed)
+    bad = subprocess.run([sys.executable, str(REPO / "run.py"), str(small_scene), "--objects", "12345",
+                          "--simulate-sketch", "--out", str(tmp_path / "bad.blend"), "--python", str(fake)],
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "no object(s) [12345]" in bad.stderr
+
+
 @pytest.mark.slow  # ~95 s on a loaded 2-core machine: the core trains, meshes and evaluates
 def test_run_py_completes_places_and_saves(small_scene: Path, tmp_path: Path):
     scene = open_scene(small_scene)
@@ -67,9 +98,7 @@ def test_run_py_completes_places_and_saves(small_scene: Path, tmp_path: Path):
     assert "TORCH_IN_BLENDER False" in proc.stdout
     assert preview.stat().st_size > 1000
 
-    reopened = subprocess.run([sys.executable, "-c", REOPEN, str(out)], capture_output=True, text=True, timeout=300)
-    assert reopened.returncode == 0, reopened.stderr[-3000:]
-    (placed,) = json.loads(reopened.stdout.split("OBJECTS", 1)[1])
+    (placed,) = _reopen(out)
     assert placed["id"] == target.id and placed["faces"] > 0 and placed["colors"]
     result = Path(placed["result"])
     center = np.array(json.loads((result / "views.json").read_text())["center"])
