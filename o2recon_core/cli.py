@@ -119,8 +119,11 @@ def _run_baseline_tsdf(args: argparse.Namespace, reporter: Reporter) -> int:
     mesh = fuse_object(views, voxel_size=args.voxel_size)
     path = export_mesh(mesh, args.out)
     seconds = time.monotonic() - start
-    reporter.log(f"wrote {path}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces from "
-                 f"{len(views)} frames in {seconds:.1f} s")
+    text = f"wrote {path}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces from {len(views)} frames in {seconds:.1f} s"
+    if reporter.mode == "json":  # stdout carries only JSON lines then
+        reporter.log(text)
+    else:
+        sys.stdout.write(text + "\n")
     reporter.result(mesh=str(path), vertices=len(mesh.vertices), faces=len(mesh.faces), frames=len(views),
                     seconds=round(seconds, 2))
     return 0

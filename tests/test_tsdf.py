@@ -79,7 +79,7 @@ def test_generated_scene_visible_objects_score_high_and_hidden_parts_stay_missin
         assert main(["baseline-tsdf", str(small_scene), "--object", str(obj.id), "--out", str(out)]) == 0
         results[obj.id] = {kind: _score_file(out, small_scene / "gt" / kind / f"{obj.id}.ply")
                            for kind in ("visible", "complete")}
-    assert "vertices" in capsys.readouterr().err
+    assert capsys.readouterr().out.count("vertices") == 2
     assert results[clear.id]["visible"]["fscore"] >= 0.9
     occluded = results[hidden.id]
     assert occluded["visible"]["fscore"] >= 0.85

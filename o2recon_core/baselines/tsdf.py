@@ -15,7 +15,7 @@ import trimesh
 from scipy.ndimage import map_coordinates, maximum_filter
 
 from o2recon_core.camera import backproject_depth, project
-from o2recon_core.errors import O2ReconError
+from o2recon_core.errors import ConfigError, O2ReconError
 from o2recon_core.mesh import Grid, color_vertices, marching_cubes_volume
 from o2recon_core.views import ObjectViews
 
@@ -32,6 +32,8 @@ def fuse_object(views: ObjectViews, voxel_size: float = 0.01, truncation: float 
     `use_updated_masks` fuses the in-painting stage's masks (with whatever depth the views carry
     there) instead of the original visible masks.
     """
+    if not voxel_size > 0 or (truncation is not None and not truncation > 0):
+        raise ConfigError(f"voxel size ({voxel_size}) and truncation ({truncation}) must be positive")
     trunc = DEFAULT_TRUNCATION_VOXELS * voxel_size if truncation is None else float(truncation)
     masks = views.updated_masks if use_updated_masks else views.visible_masks
     K = views.intrinsics
