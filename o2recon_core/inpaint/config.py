@@ -9,6 +9,7 @@ from typing import Literal
 from o2recon_core.errors import ConfigError
 
 Backend = Literal["classical", "diffusers"]
+SurfaceCheck = Literal["off", "floor", "all"]
 
 
 @dataclass
@@ -32,7 +33,11 @@ class InpaintConfig:
     project_masks: bool = True
     inpaint_color: bool = True
     free_space_check: bool = True  # depth tests in the projection (False: the release's plain splat)
-    surface_check: bool = True  # with them: points on a seen non-object surface are dropped too
+    # with them, points on a surface the target sees that is not the object are dropped too:
+    # 'floor' only for points at floor height (sketch spill at the base), 'all' for every point
+    # (also removes hidden parts touching their occluder), 'off'
+    surface_check: SurfaceCheck = "floor"
+    floor_band_m: float = 0.05
     free_space_margin_m: float = 0.05  # plus 3 sigma of the depth sensor's noise at that depth
     floor_check: bool = True  # sketched points below the estimated floor (z-up world) are dropped
     floor_margin_m: float = 0.03
@@ -56,6 +61,8 @@ class InpaintConfig:
             raise ConfigError(f"unknown in-painting backend {self.backend!r} (classical or diffusers)")
         if self.backend == "diffusers" and self.model_path is None:
             raise ConfigError("the diffusers backend needs --model PATH (a Stable Diffusion in-painting folder)")
+        if self.surface_check not in ("off", "floor", "all"):
+            raise ConfigError(f"surface_check must be 'off', 'floor' or 'all', not {self.surface_check!r}")
         if self.depth_samples < 1:
             raise ConfigError(f"depth_samples must be at least 1, not {self.depth_samples}")
         if self.sketch_views < 1:

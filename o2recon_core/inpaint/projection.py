@@ -65,11 +65,12 @@ class Splat:
 
 def splat_points(points: np.ndarray, pixel_size_m: np.ndarray, K: Intrinsics, pose: np.ndarray,
                  sensor_depth: np.ndarray | None, margin: float = 0.05, max_splat: int = 7,
-                 other_surface: np.ndarray | None = None) -> Splat:
+                 other_surface: np.ndarray | None = None, surface_points: np.ndarray | None = None) -> Splat:
     """Splat world points into a camera; `pixel_size_m` is each point's source-pixel size in metres.
 
     `sensor_depth=None` disables the depth tests (the release's behaviour, for comparison);
-    `other_surface` (the target's not-object pixels) adds the surface check (`contradicted`).
+    `other_surface` (the target's not-object pixels) adds the surface check (`contradicted`) for
+    the points flagged in `surface_points` (None: all points).
     """
     H, W = K.height, K.width
     hit = np.zeros(H * W, bool)
@@ -78,6 +79,8 @@ def splat_points(points: np.ndarray, pixel_size_m: np.ndarray, K: Intrinsics, po
     front = np.isfinite(z) & (z > 1e-6)
     behind = int(np.count_nonzero(~front))
     uv, z, size_m = uv[front], z[front], np.asarray(pixel_size_m, dtype=np.float64)[front]
+    check = np.ones(len(points), bool) if surface_points is None else np.asarray(surface_points, bool)
+    check = check[front]
     # the source pixel covers [u - s/2, u + s/2] in the target; splat onto the pixel centres inside
     half = np.clip(size_m * K.fx / z, 1.0, max(1, max_splat)) / 2.0
     lo_u, lo_v = np.ceil(uv[:, 0] - half - 1e-9), np.ceil(uv[:, 1] - half - 1e-9)
@@ -87,16 +90,17 @@ def splat_points(points: np.ndarray, pixel_size_m: np.ndarray, K: Intrinsics, po
     inside = (lo_u + n_u > 0) & (lo_u < W) & (lo_v + n_v > 0) & (lo_v < H)
     outside = int(np.count_nonzero(~inside))
     lo_u, lo_v, n_u, n_v, z = lo_u[inside], lo_v[inside], n_u[inside], n_v[inside], z[inside].astype(np.float32)
+    check = check[inside]
     dropped = 0
     for dy in range(int(n_v.max(initial=0))):
         for dx in range(int(n_u.max(initial=0))):
             sel = (dx < n_u) & (dy < n_v)
-            u, v, zz = lo_u[sel] + dx, lo_v[sel] + dy, z[sel]
+            u, v, zz, cc = lo_u[sel] + dx, lo_v[sel] + dy, z[sel], check[sel]
             ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
-            u, v, zz = u[ok], v[ok], zz[ok]
+            u, v, zz, cc = u[ok], v[ok], zz[ok], cc[ok]
             if sensor_depth is not None:
                 bad = contradicted(zz, sensor_depth[v, u], margin,
-                                   None if other_surface is None else other_surface[v, u])
+                                   None if other_surface is None else other_surface[v, u] & cc)
                 dropped += int(np.count_nonzero(bad))
                 u, v, zz = u[~bad], v[~bad], zz[~bad]
             idx = v * W + u
@@ -119,8 +123,9 @@ def clean_projected(hit: np.ndarray, zbuf: np.ndarray, visible: np.ndarray, sens
 
     With `sensor_depth` given, every pixel the clean-up added takes the nearest projected depth
     (a min-filter over the same windows) and leaves the mask if the target's depth contradicts it
-    (free space; with `surface_check` also another surface at that depth); None skips the trim. Last, holes of at most `max_hole` px that the mask and the
-    visible mask enclose together are filled (noisy depth drops single pixels in the trim).
+    (free space; with `surface_check` also another surface at that depth); None skips the trim.
+    Last, holes of at most `max_hole` px that the mask and the visible mask enclose together are
+    filled (noisy depth drops single pixels in the trim).
     """
     mask = majority(hit, min_count)
     mask = dilate(mask, clean_sizes)

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from o2recon_core import camera
+from o2recon_core.camera import Intrinsics
 from o2recon_core.fileio import write_image, write_json
 from o2recon_core.inpaint.backends import Inpainter, make_inpainter
 from o2recon_core.inpaint.config import InpaintConfig
@@ -70,6 +72,31 @@ class _Timer:
         self._start = now
 
 
+def _surface_flags(config: InpaintConfig, floor: float | None, points: np.ndarray) -> np.ndarray | None:
+    """Which source points the surface check applies to (None: all of them)."""
+    if config.surface_check == "all":
+        return None
+    if config.surface_check == "off" or floor is None:
+        return np.zeros(len(points), bool)
+    return np.abs(points[:, 2] - floor) < config.floor_band_m
+
+
+def _surface_pixels(config: InpaintConfig, floor: float | None, depth: np.ndarray, visible: np.ndarray,
+                    K: Intrinsics, pose: np.ndarray) -> np.ndarray | None:
+    """A sketched frame's pixels where the surface check applies: not the object (and at floor height)."""
+    if config.surface_check == "off":
+        return None
+    other = ~visible
+    if config.surface_check == "floor":
+        if floor is None:
+            return None
+        points, pix = camera.backproject_depth(depth, K, pose, other)
+        near = np.zeros_like(other)
+        near[pix[:, 0], pix[:, 1]] = np.abs(points[:, 2] - floor) < config.floor_band_m
+        other = near
+    return other
+
+
 def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend: Inpainter,
                    config: InpaintConfig, reporter: Reporter, timer: _Timer) -> tuple[np.ndarray, dict]:
     """Per frame the region to in-paint: the (depth-checked) sketch, or the cleaned projected mask."""
@@ -89,13 +116,13 @@ def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend:
                                _sizes(config.depth_fill_dilations, W, ref))
         own = sketch.copy()
         if config.free_space_check:  # sketched pixels whose own sensor sees through them or another surface
-            other = ~views.visible_masks[i] if config.surface_check else None
+            other = _surface_pixels(config, floor, result.depth, views.visible_masks[i], K, views.poses[i])
             own &= ~((result.depth > 0) & contradicted(result.depth, views.depths[i], margin, other))
         if floor is not None:  # spilled below the object's base, behind an occluder
             own &= ~below_floor(result.depth, own, K, views.poses[i], floor, config.floor_margin_m)
         masks[i] = own
         points, size_m = source_points(result.depth, own | views.visible_masks[i], K, views.poses[i])
-        sources.append((points, size_m))
+        sources.append((points, size_m, _surface_flags(config, floor, points)))
         details["depth"][frame] = {"depth": result.depth, "valid_counts": result.valid_counts,
                                    "chosen": result.chosen, "sketch_kept": int(own.sum()),
                                    "sketch_pixels": int(sketch.sum())}
@@ -109,16 +136,16 @@ def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend:
         hit = np.zeros(views.visible_masks.shape[1:], bool)
         zbuf = np.full(hit.shape, NO_DEPTH, np.float32)
         sensor = views.depths[i] if config.free_space_check else None
-        other = ~views.visible_masks[i] if config.surface_check else None
+        other = ~views.visible_masks[i] if config.surface_check != "off" else None
         stats = {"behind": 0, "rejected": 0}
-        for points, size_m in sources:
-            splat = splat_points(points, size_m, K, views.poses[i], sensor, margin, config.max_splat, other)
+        for points, size_m, flags in sources:
+            splat = splat_points(points, size_m, K, views.poses[i], sensor, margin, config.max_splat, other, flags)
             hit |= splat.hit
             zbuf = np.minimum(zbuf, splat.zbuf)
             stats["behind"] += splat.behind
             stats["rejected"] += splat.rejected
         masks[i] = clean_projected(hit, zbuf, views.visible_masks[i], sensor, config.majority_min_count,
-                                   clean, context, margin, max_hole, config.surface_check)
+                                   clean, context, margin, max_hole, config.surface_check == "all")
         details["projection"][views.frame_ids[i]] = stats
         reporter.progress(f"{STAGE} masks", step + 1, len(targets), message=f"frame {views.frame_ids[i]}")
     timer.lap("mask_projection")
