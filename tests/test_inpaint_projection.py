@@ -100,3 +100,6 @@ def test_surface_check_drops_points_lying_on_a_seen_surface_that_is_not_the_obje
     assert on_object.hit.sum() > 60  # the seen surface is the object itself: consistent
     hidden = splat_points(points, size, K, TARGET, np.full((48, 64), 2.0, np.float32), other_surface=not_object)
     assert hidden.hit.sum() > 60  # behind another surface: hidden, kept
+    unflagged = splat_points(points, size, K, TARGET, floor_like, other_surface=not_object,
+                             surface_points=np.zeros(len(points), bool))
+    assert unflagged.hit.sum() == on_object.hit.sum()  # the check applies only to flagged points
