@@ -10,16 +10,13 @@ memory and the per-object figures.
 from __future__ import annotations
 
 import datetime as _dt
-import os
-import platform
-import subprocess
 import sys
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 
 from o2recon_core.benchmark.methods import METHODS, RunSettings
+from o2recon_core.benchmark.provenance import machine_info, versions
 from o2recon_core.benchmark.runner import ObjectRecord, read_unit
 from o2recon_core.benchmark.suites import Suite
 from o2recon_core.fileio import write_json, write_text
@@ -31,41 +28,6 @@ ABLATION = ("v1", "v2", "v3", "v4", "full")
 #: The paper's ablation (Table 3) against complete (Scan2CAD) ground truth, 77 ScanNet objects.
 PAPER_ABLATION = {"v1": (0.502, 9.73), "v2": (0.511, 8.72), "v3": (0.553, 6.80), "v4": (0.560, 6.51),
                   "full": (0.568, 6.15)}
-
-
-def machine_info() -> dict:
-    """CPU model, core count and RAM, read from /proc where it exists."""
-    cpu = platform.processor() or platform.machine()
-    ram_gb = None
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemTotal"):
-                ram_gb = round(int(line.split()[1]) / 1024 ** 2, 1)
-                break
-    except OSError:
-        pass
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return {"cpu": cpu, "cores": cores, "ram_gb": ram_gb, "os": platform.platform()}
-
-
-def versions() -> dict:
-    import torch
-
-    try:
-        o2recon = metadata.version("o2recon")
-    except metadata.PackageNotFoundError:
-        o2recon = "not installed"
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent,
-                                capture_output=True, text=True, timeout=10).stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        commit = None
-    return {"python": sys.version.split()[0], "torch": torch.__version__, "numpy": np.__version__,
-            "o2recon": o2recon, "git_commit": commit}
 
 
 def _mean(values: list[float]) -> float | None:

@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from o2recon_core.benchmark.methods import Method, RunSettings, UnitInputs, get_methods, not_run_reason
+from o2recon_core.benchmark.provenance import git_commit
 from o2recon_core.benchmark.suites import SceneSpec, Suite, pick_objects
 from o2recon_core.camera import backproject_depth
 from o2recon_core.errors import O2ReconError
@@ -213,7 +214,7 @@ def execute_unit(out: Path, record: ObjectRecord, method: Method, settings: RunS
     pred = load_points(mesh, seed=0, max_points=cap)  # the seeds of `evaluate_paths`
     return {
         "status": "ok", "time_s": elapsed, "mesh": str(Path(mesh).resolve().relative_to(out.resolve())),
-        "eval_max_points": cap,
+        "eval_max_points": cap, "git_commit": git_commit(),
         **{gt: score(pred, load_points(out / path, seed=1, max_points=cap))
            for gt, path in (("complete", record.complete_gt), ("visible", record.visible_gt))},
     }
