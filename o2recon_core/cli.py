@@ -307,6 +307,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", type=Path, default=None, help="Stable Diffusion in-painting folder (diffusers)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-baseline", action="store_true", help="skip the TSDF baseline")
+    p.add_argument("--no-metrics", action="store_true", help="skip scoring against the scene's ground truth")
     p.add_argument("--resume", action="store_true", help="reuse WORK's views and continue its checkpoint")
     _add_train_settings(p)
     p.set_defaults(handler=_run_run)
@@ -321,7 +322,7 @@ def _run_run(args: argparse.Namespace, reporter: Reporter) -> int:
         raise ConfigError("say how the hidden parts are marked: --sketch DIR, --simulate-sketch or --no-inpaint")
     options = RunOptions(sketch_dir=args.sketch, simulate_views=args.views if args.simulate_sketch else None,
                          inpaint=not args.no_inpaint, backend=args.backend, model_path=args.model, seed=args.seed,
-                         baseline=not args.no_baseline, resume=args.resume)
+                         baseline=not args.no_baseline, metrics=not args.no_metrics, resume=args.resume)
     summary = run_object(args.scene, args.object, args.work, _train_config(args), options, reporter)
     if summary.get("interrupted"):
         _say(reporter, f"stopped at iteration {summary['iterations']}; continue with --resume")

@@ -36,6 +36,7 @@ class RunOptions:
     model_path: Path | None = None
     seed: int = 0
     baseline: bool = True  # TSDF baseline for comparison when ground truth exists
+    metrics: bool = True  # score against the scene's ground truth, where it has one
     resume: bool = False
     extra: dict[str, Any] = _field(default_factory=dict)  # further InpaintConfig fields
 
@@ -119,13 +120,14 @@ def run_object(scene_path: str | Path, object_id: int, work: str | Path, config:
     meshes = {"o2recon": mesh_path}
     from o2recon_core.scan.groundtruth import complete_mesh_path
 
-    if options.baseline and complete_mesh_path(scene, object_id) is not None:
+    has_gt = options.metrics and complete_mesh_path(scene, object_id) is not None
+    if options.baseline and has_gt:
         t = time.monotonic()
         meshes["tsdf"] = export_mesh(fuse_object(views), work / TSDF_PLY)
         timings["tsdf_s"] = time.monotonic() - t
         summary["tsdf_mesh"] = str(meshes["tsdf"])
     t = time.monotonic()
-    metrics = evaluate_against_groundtruth(scene, object_id, meshes)
+    metrics = evaluate_against_groundtruth(scene, object_id, meshes) if options.metrics else {}
     timings["evaluate_s"] = time.monotonic() - t
     timings["total_s"] = time.monotonic() - t0
     summary.update(timings=timings, peak_rss_mib=round(_peak_rss_mib(), 1))

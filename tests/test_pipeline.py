@@ -1,0 +1,64 @@
+"""`run_object` and the `train` / `extract` / `run` commands on a generated scene."""
+
+import json
+
+import pytest
+import torch
+import trimesh
+
+from o2recon_core.cli import main
+from o2recon_core.pipeline import RunOptions, run_object
+from o2recon_core.train.config import make_config
+from o2recon_core.views import ObjectViews
+
+TINY = ["rays.rays_per_iter=32", "renderer.n_samples=4", "renderer.n_depth_samples=4", "renderer.n_importance=0",
+        "schedule.stage1_iters=2", "checkpoint_every=0", "extract_resolution=32"]
+OCCLUDED = 4  # the generator's seed-0 chair, about half hidden
+
+
+@pytest.mark.slow
+def test_run_object_writes_mesh_metrics_and_baseline(small_scene, tmp_path):
+    config = make_config("fast", TINY + ["schedule.iters=3"])
+    summary = run_object(small_scene, OCCLUDED, tmp_path, config, RunOptions(simulate_views=2))
+    assert summary["iterations"] == 3 and not summary["interrupted"]
+    mesh = trimesh.load(summary["mesh"], process=False)
+    assert len(mesh.faces) > 0
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    for method in ("o2recon", "tsdf"):
+        for kind in ("complete", "visible"):
+            m = saved["metrics"][method][kind]
+            assert 0.0 <= m["fscore"] <= 1.0 and m["chamfer_cm"] > 0
+    assert set(summary["timings"]) >= {"train_s", "extract_s", "total_s"} and summary["peak_rss_mib"] > 0
+    views = ObjectViews.load(tmp_path)
+    assert views.info["stage"] == "inpaint" and (views.updated_masks.sum() > views.visible_masks.sum())
+
+
+def test_train_and_extract_commands(small_scene, tmp_path, capsys):
+    work = tmp_path / "w"
+    assert main(["--progress", "quiet", "run", str(small_scene), "--object", str(OCCLUDED), "--work", str(work),
+                 "--no-inpaint", "--no-metrics", "--iters", "2", *sum([["--set", s] for s in TINY], [])]) == 0
+    assert main(["--progress", "json", "train", str(work), "--iters", "4", "--resume",
+                 *sum([["--set", s] for s in TINY], [])]) == 0
+    assert not (work / "metrics.json").exists() and not (work / "tsdf.ply").exists()
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert any(e["event"] == "log" and "resumed" in e["message"] for e in lines)
+    assert [e for e in lines if e["event"] == "result"][-1]["iteration"] == 4
+    out = tmp_path / "m.obj"
+    assert main(["--progress", "quiet", "extract", str(work), "--out", str(out), "--resolution", "24",
+                 "--keep-unseen"]) == 0
+    assert len(trimesh.load(out, process=False).faces) > 0
+    assert main(["--progress", "quiet", "extract", str(tmp_path / "empty"), "--out", str(out)]) == 2
+    if not torch.cuda.is_available():  # a clear error, not a crash, where there is no GPU
+        assert main(["--progress", "quiet", "train", str(work), "--device", "cuda"]) == 2
+
+
+@pytest.mark.slow
+def test_fast_preset_completes_the_hidden_part_better_than_the_baselines(small_scene, tmp_path):
+    """Acceptance: the full pipeline beats TSDF and the no-in-painting trainer on gt/complete."""
+    full = run_object(small_scene, OCCLUDED, tmp_path / "full", make_config("fast"), RunOptions(simulate_views=2))
+    plain = run_object(small_scene, OCCLUDED, tmp_path / "plain", make_config("fast"),
+                       RunOptions(inpaint=False, baseline=False))
+    ours, tsdf = full["metrics"]["o2recon"]["complete"], full["metrics"]["tsdf"]["complete"]
+    no_inpaint = plain["metrics"]["o2recon"]["complete"]
+    assert ours["fscore"] > max(tsdf["fscore"], no_inpaint["fscore"])
+    assert ours["chamfer_cm"] < min(tsdf["chamfer_cm"], no_inpaint["chamfer_cm"])
