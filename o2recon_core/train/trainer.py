@@ -21,7 +21,6 @@ from typing import Iterator
 import numpy as np
 import torch
 
-from o2recon_core.camera import backproject_depth
 from o2recon_core.errors import ConfigError, O2ReconError
 from o2recon_core.field.model import NeuSField
 from o2recon_core.fileio import atomic_path, write_json
@@ -62,17 +61,6 @@ def learning_rate(cfg: TrainConfig, iteration: int) -> float:
 
 def stage_at(cfg: TrainConfig, iteration: int) -> int:
     return 2 if cfg.field.sdf.cascade and iteration >= cfg.schedule.stage1_iters else 1
-
-
-def object_box(views: ObjectViews, enlarge: float = 1.1, radius: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """Box of the object's fused visible depth in normalised coordinates, enlarged about its
-    centre and clipped to the bounding sphere's cube."""
-    pts = [backproject_depth(d, views.intrinsics, p, m)[0] for d, p, m in
-           zip(views.depths, views.poses, views.visible_masks)]
-    allp = views.to_normalized(np.concatenate(pts)) if sum(len(p) for p in pts) else np.zeros((1, 3))
-    lo, hi = allp.min(0), allp.max(0)
-    c, h = (lo + hi) / 2, (hi - lo) / 2 * enlarge
-    return np.clip(c - h, -radius, radius), np.clip(c + h, -radius, radius)
 
 
 @dataclass
@@ -293,10 +281,10 @@ class _SemanticStep:
                                                       trainer.sampler.normal_valid)
         self.poses_norm = views.poses.copy()
         self.poses_norm[:, :3, 3] = views.to_normalized(views.poses[:, :3, 3])
-        lo, hi = object_box(views, radius=trainer.config.renderer.radius)
-        self.corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        self.radius = float(np.linalg.norm(hi - lo) / 2)
         r = trainer.config.renderer
+        # the views are normalised to the updated masks' bounding sphere: its cube is the object's box
+        self.corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * r.radius
+        self.radius = r.radius
         self.renderer = type(trainer.renderer)(cfg.n_samples, 0, 0, 0, r.depth_band, r.radius, True)
 
     @classmethod
