@@ -39,7 +39,7 @@ class _Summary:
 def test_suites_are_fixed_and_pick_deterministically() -> None:
     small, full = get_suite("small"), get_suite("full")
     assert [s.seed for s in small.scenes] == [0] and small.scenes[0].small and small.scenes[0].noise
-    assert small.objects_per_scene == 2 and small.iterations == 60 and small.budget_s == 900
+    assert small.objects_per_scene == 2 and small.iterations == 30 and small.budget_s == 900
     assert len(full.scenes) >= 4 and len(full.scenes) * full.objects_per_scene >= full.min_objects >= 20
     assert all(s.noise for s in full.scenes) and len({s.name for s in full.scenes}) == len(full.scenes)
     candidates = [_Summary(1, 0.5), _Summary(2, 0.1), _Summary(3, 0.9, usable=False), _Summary(4, 0.5),
@@ -111,6 +111,8 @@ def test_resume_skips_finished_units_and_full_is_not_run_without_clip(tmp_path: 
     assert (second.ran, second.skipped) == (3, 1)
     run_units(records, ["fake"], settings, tmp_path, QUIET, force=True, isolate=False)
     assert fake_method[5:] == [(3, "fake"), (5, "fake")]
+    run_units(records, ["fake"], RunSettings(iterations=20), tmp_path, QUIET, isolate=False)
+    assert fake_method[7:] == [(3, "fake"), (5, "fake")]  # another budget: nothing to reuse
     unit = json.loads(unit_path(tmp_path, records[0], "fake").read_text())
     assert unit["status"] == "ok" and 0.5 < unit["complete"]["fscore"] < 1.0
     assert unit["visible"]["precision"] < unit["complete"]["precision"]  # the visible GT lacks sides

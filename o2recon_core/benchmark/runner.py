@@ -9,8 +9,9 @@ Layout of the output folder (everything written atomically through `fileio`):
     work/<scene>/<id>/<method>/      the method's own files (mesh.ply, checkpoints, ...)
     units/<scene>/<id>/<method>.json one finished unit: metrics, time, memory
 
-A unit whose JSON says `"status": "ok"` is skipped on the next run (resume, or adding a method)
-unless `force`; failed units are run again. Sketches are simulated once per object with the
+A unit whose JSON says `"status": "ok"` with the same settings is skipped on the next run
+(resume, or adding a method) unless `force`; failed units, and units made with other settings
+(another preset, budget or device), are run again. Sketches are simulated once per object with the
 suite's seed and read back by every method, so all methods see the same hidden parts.
 
 Each unit runs in its own `python -m o2recon_core.benchmark.unit` process by default: its wall
@@ -81,6 +82,14 @@ def read_unit(out: Path, record: ObjectRecord, method: str) -> dict | None:
         return json.loads(path.read_text())
     except (OSError, json.JSONDecodeError):
         return None
+
+
+def is_finished(unit: dict | None, settings: RunSettings, eval_max_points: int | None) -> bool:
+    """A unit is reused only when it succeeded with the same settings and scoring cap."""
+    from o2recon_core.evaluate import MAX_POINTS
+
+    return (unit is not None and unit.get("status") == "ok" and unit.get("settings") == settings.to_json()
+            and unit.get("eval_max_points") == (eval_max_points or MAX_POINTS))
 
 
 # --- preparation --------------------------------------------------------------------------------
@@ -281,8 +290,7 @@ def run_units(records: list[ObjectRecord], method_names: list[str], settings: Ru
     for record in records:
         for method in runnable:
             step += 1
-            previous = read_unit(out, record, method.name)
-            if not force and previous is not None and previous.get("status") == "ok":
+            if not force and is_finished(read_unit(out, record, method.name), settings, eval_max_points):
                 skipped += 1
                 continue
             reporter.log(f"[{step}/{total}] {record.key} ({record.label}) {method.name}")

@@ -71,10 +71,10 @@ SUITES: dict[str, Suite] = {
         name="small",
         scenes=(SceneSpec(seed=0, small=True),),
         objects_per_scene=2, min_objects=2, min_occlusion=MIN_OCCLUSION,
-        iterations=60, train_overrides={"extract_resolution": 64}, eval_max_points=100_000,
+        iterations=30, train_overrides={"extract_resolution": 64}, eval_max_points=100_000,
         sketch_views=2, sketch_seed=0, budget_s=15 * 60,
         description="1 small generated scene (160x120 depth, 26 frames), its 2 most occluded objects, "
-                    "every method, 60 training iterations per object, meshes at 64^3"),
+                    "every method, 30 training iterations per object, meshes at 64^3"),
     "full": Suite(
         name="full",
         scenes=tuple(SceneSpec(seed=s, small=True) for s in range(1, 11)),
