@@ -217,7 +217,8 @@ def _run_inpaint(args: argparse.Namespace, reporter: Reporter) -> int:
 def _add_train_settings(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", choices=["fast", "paper"], default="fast",
                    help="fast: minutes on a CPU (default); paper: the paper's 50k iterations (GPU hours)")
-    p.add_argument("--iters", type=int, default=None, help="training iterations (default: the preset's)")
+    p.add_argument("--iters", type=int, default=None,
+                   help="training iterations (default: the preset's); the schedule scales with it")
     p.add_argument("--device", default="cpu", help="cpu or cuda[:N] (default cpu)")
     p.add_argument("--clip", type=Path, default=None, help="CLIP model folder: turns the semantic loss on")
     p.add_argument("--normal-model", type=Path, default=None,
@@ -228,11 +229,11 @@ def _add_train_settings(p: argparse.ArgumentParser) -> None:
 
 
 def _train_config(args: argparse.Namespace):
-    from o2recon_core.train.config import apply_overrides, make_config
+    from o2recon_core.train.config import apply_overrides, make_config, schedule_for
 
-    overrides = {"device": args.device}
-    if args.iters is not None:
-        overrides["schedule.iters"] = args.iters
+    overrides: dict = {"device": args.device}
+    if args.iters is not None:  # the preset's schedule, stretched or shrunk to N iterations
+        overrides.update(schedule_for(args.preset, args.iters))
     if args.clip is not None:
         overrides["semantic.clip_path"] = str(args.clip)
     if args.normal_model is not None:

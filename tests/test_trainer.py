@@ -13,7 +13,7 @@ from recon_helpers import CENTER, RADIUS, sphere_views
 
 from o2recon_core.errors import ConfigError, O2ReconError
 from o2recon_core.train.bounds import fit_bounding_sphere
-from o2recon_core.train.config import RayConfig, config_from_dict, config_to_dict, make_config
+from o2recon_core.train.config import RayConfig, config_from_dict, config_to_dict, make_config, schedule_for
 from o2recon_core.train.rays import RaySampler
 from o2recon_core.train.extract import extract_mesh, field_mesh
 from o2recon_core.train.trainer import Trainer, learning_rate, load_checkpoint_state, stage_at
@@ -39,6 +39,13 @@ def test_learning_rate_schedules():
     assert math.isclose(learning_rate(cos, 50000), 2e-4 * 0.05)
     assert stage_at(cfg, 19999) == 1 and stage_at(cfg, 20000) == 2
     assert stage_at(make_config("paper", ["field.sdf.cascade=false"]), 30000) == 1
+
+
+def test_schedule_scales_with_the_budget():
+    o = schedule_for("fast", 500)
+    assert o["schedule.iters"] == 500 and o["schedule.stage1_iters"] == 250 and o["schedule.step_every"] == 200
+    assert make_config("fast", o).semantic.start == 100
+    assert schedule_for("paper", 50000)["schedule.stage1_iters"] == 20000
 
 
 def test_settings_overrides_and_round_trip():

@@ -166,6 +166,26 @@ def make_config(preset: str = "paper", overrides: dict[str, Any] | list[str] | N
     return cfg
 
 
+#: Settings counted in iterations: `schedule_for` scales them with the iteration budget.
+ITERATION_KEYS = ("schedule.stage1_iters", "schedule.warmup_iters", "schedule.step_every", "schedule.anneal_end",
+                  "loss.normal_warmup", "semantic.start", "checkpoint_every")
+
+
+def schedule_for(preset: str, iterations: int) -> dict[str, int]:
+    """Overrides giving `preset` a budget of `iterations` with the same shape: every
+    iteration-counted setting scales by iterations / the preset's (the fine block still trains
+    the second half of the run, the semantic step still starts after a fifth of it...)."""
+    base = make_config(preset)
+    ratio = iterations / base.schedule.iters
+    out = {"schedule.iters": int(iterations)}
+    for key in ITERATION_KEYS:
+        section, name = key.split(".") if "." in key else (None, key)
+        value = getattr(getattr(base, section) if section else base, name)
+        if value > 0:
+            out[key] = max(1, round(value * ratio))
+    return out
+
+
 def apply_overrides(cfg: Any, overrides: dict[str, Any] | list[str]) -> None:
     if isinstance(overrides, list):
         pairs = {}
