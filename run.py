@@ -92,7 +92,7 @@ def render_preview(scene: bpy.types.Scene, targets: list[bpy.types.Object], path
     scene.world = world
     world.color = (0.8, 0.8, 0.8)
     if world.node_tree is not None and "Background" in world.node_tree.nodes:
-        world.node_tree.nodes["Background"].inputs["Strength"].default_value = 1.0
+        world.node_tree.nodes["Background"].inputs["Color"].default_value = (0.8, 0.8, 0.8, 1.0)
     sun = bpy.data.objects.new("O2-Recon preview sun", bpy.data.lights.new("O2-Recon preview sun", "SUN"))
     sun.data.energy = 3.0
     sun.rotation_euler = (0.6, 0.2, 0.8)
