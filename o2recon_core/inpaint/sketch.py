@@ -148,7 +148,11 @@ def simulate_sketches(views: ObjectViews, amodal: np.ndarray, k: int, seed: int)
 def sketches_for(views: ObjectViews, amodal: np.ndarray | None, sketch_dir: str | Path | None,
                  simulate_views: int | None, seed: int, color_intrinsics: Intrinsics | None = None
                  ) -> dict[int, np.ndarray]:
-    """The sketches a run uses: read from `sketch_dir`, or simulated for `simulate_views` frames."""
+    """The sketches a run uses: read from `sketch_dir`, or simulated for `simulate_views` frames.
+
+    Simulation gives no sketch (an empty dict) for an object that no frame hides enough to sketch;
+    the stage then keeps the visible masks and says so.
+    """
     if (sketch_dir is None) == (simulate_views is None):
         raise O2ReconError("give either a sketch folder or a number of views to simulate sketches for")
     if sketch_dir is not None:
@@ -156,7 +160,4 @@ def sketches_for(views: ObjectViews, amodal: np.ndarray | None, sketch_dir: str 
     if amodal is None:
         raise O2ReconError(f"{views.scene_path}: simulated sketches need amodal ground truth (a generated "
                            "scene with gt/amodal); sketch the hidden parts and pass --sketch DIR instead")
-    sketches = simulate_sketches(views, amodal, simulate_views, seed)
-    if not sketches:
-        raise O2ReconError(f"object {views.object_id} is not hidden in any of its views: nothing to sketch")
-    return sketches
+    return simulate_sketches(views, amodal, simulate_views, seed)

@@ -223,7 +223,8 @@ def run_inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work:
         else:
             updated = views.visible_masks | masks
     else:
-        reporter.log(f"variant {variant}: no in-painting" if sketches else "no sketches: masks stay as seen")
+        reporter.log(f"variant {variant}: no in-painting" if sketches else
+                     "no sketches (no frame hides enough of the object to sketch): masks stay as seen")
         updated = views.visible_masks.copy()
 
     frame_ious: dict[int, dict] = {}
