@@ -136,6 +136,28 @@ def test_cameras_reproduce_the_scan_projection(scan):
     assert worst < 0.5, f"Blender camera is {worst:.3f} px off camera.project"
 
 
+@pytest.mark.parametrize("fx, fy", [(500.0, 540.0), (560.0, 500.0)])
+def test_camera_conversion_with_unequal_focal_lengths(addon, fx: float, fy: float):
+    from o2recon_core.camera import Intrinsics, look_at
+
+    convert = importlib.import_module(f"{ADDON}.o2recon_blender.convert")
+    scene = bpy.data.scenes.new("fx-fy")
+    K = Intrinsics(fx, fy, 300.2, 250.7, 640, 480)
+    pose = look_at(np.array([1.0, -2.0, 1.5]), np.array([0.2, 0.1, 0.6]))
+    cam = bpy.data.objects.new("fx-fy", bpy.data.cameras.new("fx-fy"))
+    scene.collection.objects.link(cam)
+    convert.apply_intrinsics(cam.data, scene.render, K)
+    convert.apply_pose(cam, pose)
+    np.testing.assert_allclose(convert.opencv_pose(cam), pose, atol=1e-6)
+    rng = np.random.default_rng(2)
+    uv = rng.uniform([0, 0], [640, 480], (100, 2))
+    pts = unproject(uv[:, 0], uv[:, 1], rng.uniform(0.5, 5.0, 100), K, pose)
+    got = np.array([tuple(world_to_camera_view(scene, cam, mathutils.Vector(p))) for p in pts])
+    pixels = np.stack([got[:, 0] * K.width - 0.5, (1.0 - got[:, 1]) * K.height - 0.5], axis=1)
+    assert np.abs(pixels - project(pts, K, pose)[0]).max() < 0.01
+    bpy.data.scenes.remove(scene)
+
+
 def test_objects_listed_and_frames_most_hidden_first(addon, scan):
     state = scan.state
     assert len(state.objects) >= 3 and any(o.usable for o in state.objects)
