@@ -181,3 +181,18 @@ def test_floor_is_found_and_stops_sketch_spill_below_the_object(scene, tmp_path)
         means[check] = report["iou"]["mean_unsketched"]["updated"]
         assert (report["floor_z"] is not None) == check
     assert means[True] > means[False], means
+
+
+def test_no_sketch_keeps_the_visible_masks_and_still_reports(scene, tmp_path):
+    from o2recon_core.inpaint.sketch import sketches_for
+    views, amodal = scene
+    unhidden = amodal & views.visible_masks  # nothing hidden anywhere
+    assert sketches_for(views, unhidden, None, 2, seed=0) == {}
+    with pytest.raises(O2ReconError, match="either"):
+        sketches_for(views, amodal, tmp_path, 2, seed=0)
+    with pytest.raises(O2ReconError, match="amodal ground truth"):
+        sketches_for(views, None, None, 2, seed=0)
+    out = run_inpaint_stage(views, {}, tmp_path, InpaintConfig(), amodal=amodal)
+    np.testing.assert_array_equal(out.updated_masks, views.visible_masks)
+    report = json.loads((tmp_path / "inpaint" / "report.json").read_text())
+    assert report["backend"] == "none" and report["sketched_frames"] == []
