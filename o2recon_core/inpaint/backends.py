@@ -157,12 +157,11 @@ class DiffusersInpainter(Inpainter):
         dtype = torch.float16 if self.device.startswith("cuda") else torch.float32
         try:
             pipe = StableDiffusionInpaintPipeline.from_pretrained(
-                path, local_files_only=True, safety_checker=None, requires_safety_checker=False,
-                dtype=dtype)
+                path, local_files_only=True, safety_checker=None, requires_safety_checker=False)
         except (OSError, ValueError, KeyError) as exc:
             raise ModelError(f"{path}: cannot load the in-painting pipeline ({exc})") from exc
         pipe.set_progress_bar_config(disable=True)
-        self.pipe = pipe.to(self.device)
+        self.pipe = pipe.to(self.device, dtype)  # (not from_pretrained's dtype: its name changed in 0.3x)
         self.size, self.steps, self.guidance_scale, self.enlarge = size, steps, guidance_scale, enlarge
         self._torch = torch
 
