@@ -335,7 +335,7 @@ def test_timer_path_queues_several_objects_and_shows_progress(addon, scan, monke
     ghost.object_id, ghost.label, ghost.usable = 999, "ghost", True
     monkeypatch.setenv("FAKE_CORE_STEP_S", "0.05")
     s = addon.preferences.settings(bpy.context)
-    state.simulate_sketch, state.last_error = True, ""
+    state.simulate_sketch, state.iters, state.last_error = True, 5, ""
     complete.QUEUE.submit(complete.requests_for(bpy.context, [999, *usable], s), s)
     assert [state.item(i).status for i in usable] == ["queued"] * len(usable)
     seen = []
