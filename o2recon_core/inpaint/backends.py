@@ -23,8 +23,6 @@ class Inpainter(ABC):
     """Fills `mask` in `image` (uint8, (H, W, 3) colour or (H, W) grey), guided by `prompt`."""
 
     name: str = "inpainter"
-    #: True when the output does not depend on the seed (repeat-and-select then has nothing to choose)
-    deterministic: bool = False
 
     def inpaint(self, image: np.ndarray, mask: np.ndarray, prompt: str, seed: int) -> np.ndarray:
         image = np.asarray(image)
@@ -55,7 +53,6 @@ class ClassicalInpainter(Inpainter):
     """
 
     name = "classical"
-    deterministic = True
 
     def __init__(self, radius: int = 5, pad: int = 24) -> None:
         self.radius = radius
