@@ -122,8 +122,13 @@ class CoreJob:
         elif event.kind == "exit":
             self.returncode = int(event.data["returncode"])
             if self.returncode != 0 and not self.cancelled and self.error is None:
-                tail = [l for l in self._stderr_tail if l.strip()]
-                self.error = tail[-1] if tail else f"the core exited with status {self.returncode}"
+                tail = [line for line in self._stderr_tail if line.strip()]
+                if tail:
+                    self.error = tail[-1]
+                elif self.returncode < 0:
+                    self.error = f"the core was stopped from outside (signal {-self.returncode})"
+                else:
+                    self.error = f"the core exited with status {self.returncode}"
 
     def events(self) -> list[JobEvent]:
         """Everything that arrived since the last call, without waiting (for a UI timer)."""
