@@ -136,6 +136,33 @@ def test_cameras_reproduce_the_scan_projection(scan):
     assert worst < 0.5, f"Blender camera is {worst:.3f} px off camera.project"
 
 
+def test_sens_import_packs_the_colour_frames(addon, small_scene: Path, tmp_path: Path):
+    """A .sens has no colour files to point at: the camera backgrounds are packed images."""
+    import zipfile
+
+    from o2recon_core.scan import write_sens
+    from o2recon_core.scan.sens import label_zip_paths
+
+    src = open_scene(small_scene)
+    fids = src.frame_ids[:3]
+    sens = tmp_path / "scan.sens"
+    write_sens(sens, src.color_intrinsics, src.depth_intrinsics,
+               [(src.color(f), src.source.read_depth(f), src.poses[f]) for f in fids])
+    for zip_path, kind in zip(label_zip_paths(sens), ("instance-filt", "label-filt")):
+        with zipfile.ZipFile(zip_path, "w") as z:  # .sens frames are numbered from 0
+            for i, f in enumerate(fids):
+                z.write(small_scene / kind / f"{f}.png", f"{kind}/{i}.png")
+    scene = bpy.data.scenes.new("sens")
+    with bpy.context.temp_override(scene=scene):
+        coll = addon.import_scan.import_scan(bpy.context, sens, frame_step=1, cloud_frames=2)
+    cams = [o for o in coll.all_objects if o.type == "CAMERA"]
+    assert len(cams) == 3 and len(scene.o2recon.points.data.vertices) > 100 and len(scene.o2recon.objects) > 0
+    image = cams[0].data.background_images[0].image
+    assert image.packed_file is not None and tuple(image.size) == (src.color_intrinsics.width,
+                                                                     src.color_intrinsics.height)
+    bpy.data.scenes.remove(scene)
+
+
 @pytest.mark.parametrize("fx, fy", [(500.0, 540.0), (560.0, 500.0)])
 def test_camera_conversion_with_unequal_focal_lengths(addon, fx: float, fy: float):
     from o2recon_core.camera import Intrinsics, look_at
