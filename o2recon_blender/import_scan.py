@@ -68,7 +68,7 @@ def _frame_image(scene: Scene, frame_id: int) -> bpy.types.Image:
     return image_from_rgb(f"{scene.name} colour {frame_id}", rgb)
 
 
-def image_from_rgb(name: str, rgb: np.ndarray, alpha: np.ndarray | None = None) -> bpy.types.Image:
+def image_from_rgb(name: str, rgb: np.ndarray) -> bpy.types.Image:
     """A packed Blender image from a top-to-bottom uint8 or [0, 1] float RGB array."""
     h, w = rgb.shape[:2]
     image = bpy.data.images.get(name)
@@ -78,8 +78,6 @@ def image_from_rgb(name: str, rgb: np.ndarray, alpha: np.ndarray | None = None) 
         image = bpy.data.images.new(name, w, h, alpha=True)
     rgba = np.ones((h, w, 4), np.float32)
     rgba[..., :3] = rgb / 255.0 if rgb.dtype == np.uint8 else rgb
-    if alpha is not None:
-        rgba[..., 3] = alpha
     image.pixels.foreach_set(rgba[::-1].ravel())
     image.update()
     image.pack()

@@ -107,7 +107,11 @@ def sketch_images(context: bpy.types.Context, object_id: int, frame_id: int) -> 
     strokes = base.copy()
     saved = settings(context).sketch_dir(state.scan_name, object_id) / f"{frame_id}.png"
     if saved.is_file():
-        strokes[read_sketch_png(saved)] = STROKE
+        painted = read_sketch_png(saved)
+        if painted.shape != strokes.shape[:2]:
+            raise ValueError(f"{saved}: sketch is {painted.shape[1]}x{painted.shape[0]}, this frame is "
+                             f"{strokes.shape[1]}x{strokes.shape[0]}; move it away to sketch here")
+        strokes[painted] = STROKE
     sketch_image = image_from_rgb(sketch_name, strokes)
     return base_image, sketch_image
 
