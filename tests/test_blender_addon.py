@@ -225,6 +225,8 @@ def _disk(h: int, w: int, cx: float, cy: float, r: float) -> np.ndarray:
 def test_sketch_round_trips_to_the_core(addon, scan):
     paint, state = addon.paint, scan.state
     oid = _usable(scan)
+    state.active_object = next(i for i, o in enumerate(state.objects) if o.object_id == oid)
+    assert bpy.ops.o2recon.list_frames() == {"FINISHED"}
     views = addon.import_scan.cached_views(state.scan_path, oid)
     fid = views.frame_ids[0]
     base_img, sketch_img = paint.sketch_images(bpy.context, oid, fid)
@@ -315,11 +317,14 @@ def test_core_errors_reach_the_user_as_one_sentence(addon, scan):
 def test_cancel_keeps_the_earlier_result_and_places_nothing(addon, scan, monkeypatch):
     state, complete, place = scan.state, addon.complete, addon.place
     oid = _usable(scan)
+    s = addon.preferences.settings(bpy.context)
+    state.simulate_sketch, state.iters = True, 5
+    if place.placed_object(oid) is None:  # an earlier result, completed by the fake core
+        complete.QUEUE.submit(complete.requests_for(bpy.context, [oid], s), s)
+        complete.QUEUE.run_blocking()
     obj = place.placed_object(oid)
-    assert obj is not None, "needs the completed object of test_completion_places_the_result_at_its_centre"
     obj.location = (3.0, 3.0, 3.0)  # the artist moved it
     mesh_before = obj.data.name
-    s = addon.preferences.settings(bpy.context)
     result = s.object_dir(state.scan_name, oid) / "result" / "mesh.ply"
     before = result.read_bytes()
     monkeypatch.setenv("FAKE_CORE_STEP_S", "0.5")
