@@ -244,7 +244,8 @@ def check_ready(requests: list[Request], s: Settings) -> str | None:
             return (f"Object {r.object_id} has no sketches in {r.sketch_dir}: sketch 1-3 frames, "
                     "or enable Simulate Sketches")
     ok, message = interpreter_status(s.python)
-    return None if ok else f"Core interpreter not usable: {message} (set it in the add-on preferences)"
+    return None if ok else (f"Core interpreter not usable: {message} (set Core Python in the add-on "
+                            "preferences, or pass run.py --python)")
 
 
 class O2RECON_OT_complete(bpy.types.Operator):
