@@ -6,6 +6,7 @@ results.json, results.md and results.png from whatever has finished.
 
 from __future__ import annotations
 
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -21,6 +22,7 @@ def run_benchmark(suite_name: str, out: Path, methods: list[str], settings: RunS
     from o2recon_core.benchmark.report import collect, write_reports
     from o2recon_core.benchmark.runner import run_suite
 
+    start = time.monotonic()
     suite = get_suite(suite_name)
     if settings.preset == "fast":
         # the suite's budget shapes the fast preset (--iterations still wins); --preset paper runs
@@ -30,7 +32,8 @@ def run_benchmark(suite_name: str, out: Path, methods: list[str], settings: RunS
     out = Path(out).resolve()
     summary = run_suite(suite, methods, settings, out, reporter, force=force, isolate=isolate)
     results = collect(out, suite, summary.records, summary.methods, summary.not_run, settings)
-    results["run"] = {"ran": summary.ran, "skipped": summary.skipped, "failed": summary.failed}
+    results["run"] = {"ran": summary.ran, "skipped": summary.skipped, "failed": summary.failed,
+                      "wall_s": round(time.monotonic() - start, 1)}
     write_reports(out, results)
     write_figure(out, results, out / "results.png")
     reporter.log(f"{summary.ran} unit(s) run, {summary.skipped} reused, {summary.failed} failed; "

@@ -112,7 +112,14 @@ def markdown(results: dict) -> str:
         for i, (key, title) in enumerate((("fscore", "F@5cm"), ("chamfer_cm", "CD"))):
             lines.append(_row([f"paper {title}", *[_fmt(PAPER_ABLATION[v][i], key) for v in ladder]]))
 
+    units = [u for o in results["objects"] for u in o["units"].values()]
+    run = results.get("run", {})
     lines += ["", "## Time and memory per object", "",
+              f"Unit processes (method + scoring + interpreter start) took {sum(u['process_s'] for u in units):.0f} s "
+              f"in all; this invocation ran {run.get('ran', '?')} unit(s), reused {run.get('skipped', '?')}"
+              + (f" and took {run['wall_s']:.0f} s" if "wall_s" in run else "") + ". "
+              "Time = the method alone (in-painting + training + extraction for the learned ones); "
+              "memory = peak resident set of the unit's process.", "",
               _row(["Method", "mean time (s)", "peak memory (MB)", "n"]), _row(["---"] * 4)]
     for name in methods:
         a = avg[name]
