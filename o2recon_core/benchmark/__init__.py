@@ -6,6 +6,7 @@ results.json, results.md and results.png from whatever has finished.
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -13,6 +14,13 @@ from pathlib import Path
 from o2recon_core.benchmark.methods import RunSettings
 from o2recon_core.benchmark.suites import get_suite
 from o2recon_core.progress import Reporter
+
+
+def _previous_runs(out: Path) -> list[dict]:
+    try:
+        return list(json.loads((out / "results.json").read_text()).get("runs", []))
+    except (OSError, ValueError):
+        return []
 
 
 def run_benchmark(suite_name: str, out: Path, methods: list[str], settings: RunSettings, reporter: Reporter,
@@ -32,8 +40,10 @@ def run_benchmark(suite_name: str, out: Path, methods: list[str], settings: RunS
     out = Path(out).resolve()
     summary = run_suite(suite, methods, settings, out, reporter, force=force, isolate=isolate)
     results = collect(out, suite, summary.records, summary.methods, summary.not_run, settings)
-    results["run"] = {"ran": summary.ran, "skipped": summary.skipped, "failed": summary.failed,
+    results["run"] = {"date": results["date"], "command": results["command"], "ran": summary.ran,
+                      "skipped": summary.skipped, "failed": summary.failed,
                       "wall_s": round(time.monotonic() - start, 1)}
+    results["runs"] = _previous_runs(out) + [results["run"]]  # every invocation that built this folder
     write_reports(out, results)
     write_figure(out, results, out / "results.png")
     reporter.log(f"{summary.ran} unit(s) run, {summary.skipped} reused, {summary.failed} failed; "

@@ -117,7 +117,9 @@ def markdown(results: dict) -> str:
     lines += ["", "## Time and memory per object", "",
               f"Unit processes (method + scoring + interpreter start) took {sum(u['process_s'] for u in units):.0f} s "
               f"in all; this invocation ran {run.get('ran', '?')} unit(s), reused {run.get('skipped', '?')}"
-              + (f" and took {run['wall_s']:.0f} s" if "wall_s" in run else "") + ". "
+              + (f" and took {run['wall_s']:.0f} s" if "wall_s" in run else "") + "; "
+              f"{len(results.get('runs', []))} invocation(s) built this folder "
+              f"({sum(r['wall_s'] for r in results.get('runs', [])):.0f} s in all). "
               "Time = the method alone (in-painting + training + extraction for the learned ones); "
               "memory = peak resident set of the unit's process.", "",
               _row(["Method", "mean time (s)", "peak memory (MB)", "n"]), _row(["---"] * 4)]
