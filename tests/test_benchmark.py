@@ -138,13 +138,10 @@ def test_reports_and_figure_from_a_results_set(tmp_path: Path, fake_method) -> N
 
 
 def test_learned_variants_share_the_budget_and_differ_only_in_their_switches() -> None:
-    from o2recon_core.benchmark.learned import budget_overrides, train_config
+    from o2recon_core.benchmark.learned import train_config
     from o2recon_core.train.config import make_config
 
     base = make_config("fast")
-    budget = budget_overrides("fast", base.schedule.iters // 20)
-    assert budget["schedule.iters"] == base.schedule.iters // 20
-    assert budget["schedule.stage1_iters"] == round(base.schedule.stage1_iters / 20)  # fine block still trains
     settings = RunSettings(iterations=100, train_overrides={"extract_resolution": 64}, clip_path=Path("/clip"))
     configs = {name: train_config(registry.Variant(*flags), settings) for name, flags in
                {"v3": (True, True, False, False), "v4": (True, True, True, False),
@@ -152,4 +149,5 @@ def test_learned_variants_share_the_budget_and_differ_only_in_their_switches() -
     assert [c.field.sdf.cascade for c in configs.values()] == [False, True, True]
     assert [c.semantic.clip_path for c in configs.values()] == [None, None, "/clip"]
     assert {c.schedule.iters for c in configs.values()} == {100}
+    assert {c.schedule.stage1_iters for c in configs.values()} == {round(base.schedule.stage1_iters * 100 / base.schedule.iters)}
     assert {c.extract_resolution for c in configs.values()} == {64}

@@ -1,10 +1,9 @@
 """The learned methods v1..full: in-painting stage (per variant) -> trainer -> mesh extraction.
 
-The iteration budget of a suite is applied to the preset by scaling every iteration-counted
-setting of its schedule (coarse-only stage, warm-up, lr steps, cos-anneal, normal warm-up, start
-of the semantic step, checkpoint interval) by budget / preset iterations, so a short run keeps
-the preset's shape: the cascade's fine block still trains for the second half, the semantic
-step still starts after a fifth of the run.
+The iteration budget of a suite is applied with `train.config.schedule_for`, which scales every
+iteration-counted setting of the preset's schedule, so a short run keeps the preset's shape:
+the cascade's fine block still trains for the second half, the semantic step still starts
+after a fifth of the run.
 """
 
 from __future__ import annotations
@@ -13,31 +12,12 @@ from pathlib import Path
 from typing import Any
 
 from o2recon_core.benchmark.methods import RunSettings, UnitInputs, Variant
-from o2recon_core.train.config import TrainConfig, make_config
-
-#: Settings counted in iterations, scaled with the budget.
-SCHEDULE_KEYS = ("schedule.stage1_iters", "schedule.warmup_iters", "schedule.step_every",
-                 "schedule.anneal_end", "loss.normal_warmup", "semantic.start", "checkpoint_every")
-
-
-def _get(cfg: Any, dotted: str) -> Any:
-    for part in dotted.split("."):
-        cfg = getattr(cfg, part)
-    return cfg
-
-
-def budget_overrides(preset: str, iterations: int) -> dict[str, int]:
-    """Overrides that shorten (or lengthen) the preset's schedule to `iterations`, same shape."""
-    base = make_config(preset)
-    ratio = iterations / base.schedule.iters
-    scaled = {k: max(1, round(_get(base, k) * ratio)) for k in SCHEDULE_KEYS if _get(base, k) > 0}
-    return {"schedule.iters": int(iterations), **scaled}
-
+from o2recon_core.train.config import TrainConfig, make_config, schedule_for
 
 def train_config(variant: Variant, settings: RunSettings) -> TrainConfig:
     overrides: dict[str, Any] = {}
     if settings.iterations is not None:
-        overrides.update(budget_overrides(settings.preset, settings.iterations))
+        overrides.update(schedule_for(settings.preset, settings.iterations))
     overrides.update(settings.train_overrides)
     overrides.update({
         "field.sdf.cascade": variant.cascade, "device": settings.device, "seed": settings.seed,
