@@ -57,7 +57,7 @@ class UnitInputs:
 
     views: ObjectViews
     sketches: dict[int, np.ndarray]  # view index -> sketched (hidden-part) mask, shared by all methods
-    amodal: np.ndarray | None  # (N, H, W) ground-truth amodal masks, only for sketch simulation
+    amodal: np.ndarray | None  # (N, H, W) amodal gt: the in-painting stage reports mask IoU with it, never trains on it
     work: Path  # the method's own folder for this object
     settings: RunSettings
     reporter: Reporter

@@ -150,7 +150,7 @@ def _prepare_object(suite: Suite, spec: SceneSpec, scene, object_id: int, out: P
     sketches = simulate_sketches(views, amodal, suite.sketch_views, suite.sketch_seed)
     views.save(folder / "views")
     save_npz(folder / "sketches.npz", **{str(int(k)): np.asarray(v) for k, v in sketches.items()})
-    save_npz(folder / "amodal.npz", amodal=np.zeros((0,), bool) if amodal is None else amodal)
+    save_npz(folder / "amodal.npz", amodal=amodal)  # picked objects have amodal gt (their occlusion)
     points = np.concatenate([backproject_depth(views.depths[i], views.intrinsics, views.poses[i],
                                                views.visible_masks[i])[0] for i in range(len(views))])
     rng = np.random.default_rng(0)
@@ -205,8 +205,8 @@ def load_inputs(out: Path, record: ObjectRecord, method: str, settings: RunSetti
         amodal = data["amodal"]
     work = work_dir(out, record, method)
     work.mkdir(parents=True, exist_ok=True)
-    return UnitInputs(views=ObjectViews.load(folder / "views"), sketches=sketches,
-                      amodal=amodal if amodal.size else None, work=work, settings=settings, reporter=reporter)
+    return UnitInputs(views=ObjectViews.load(folder / "views"), sketches=sketches, amodal=amodal, work=work,
+                      settings=settings, reporter=reporter)
 
 
 def execute_unit(out: Path, record: ObjectRecord, method: Method, settings: RunSettings,
