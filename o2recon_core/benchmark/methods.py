@@ -16,7 +16,7 @@ tests use it for a fake one).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -123,9 +123,7 @@ def _register_defaults() -> None:
         ("full", "+ semantic loss (CLIP)", Variant(True, True, True, True)),
     ]
     for name, summary, variant in ladder:
-        register(Method(name, summary, _learned(variant), needs_clip=variant.semantic,
-                        details={"project_masks": variant.project_masks, "inpaint_color": variant.inpaint_color,
-                                 "cascade": variant.cascade, "semantic": variant.semantic}))
+        register(Method(name, summary, _learned(variant), needs_clip=variant.semantic, details=asdict(variant)))
 
 
 _register_defaults()
