@@ -41,15 +41,17 @@ def test_normal_loss_angular():
     assert math.isclose(float(L.normal_loss(pred, prior, valid)), (0.0 + 1.0 + 2.0) / 3, rel_tol=1e-6)
 
 
-def test_sdf_and_free_space_terms():
+def test_sdf_band_and_free_space_terms():
     t = torch.tensor([[0.5, 0.9, 1.0, 1.1, 1.5], [0.5, 0.9, 1.0, 1.1, 1.5]])
     sdf = torch.tensor([[0.1, 0.1, 0.05, -0.1, 0.3], [9.0, 9.0, 9.0, 9.0, 9.0]])
     surface = torch.tensor([1.0, 1.0])
     valid = torch.tensor([True, False])  # the second ray has no observed depth
-    sdf_l, free_l = L.sdf_losses(sdf, t, surface, valid, truncation=0.16)
-    # band: targets 0.1, 0, -0.1 vs 0.1, 0.05, -0.1; front: t=0.5 (target 0.5) with sdf 0.1
-    assert math.isclose(float(sdf_l), 0.05 / 3, rel_tol=1e-5)
-    assert math.isclose(float(free_l), 0.16 - 0.1, rel_tol=1e-5)
+    # band: targets 0.1, 0, -0.1 vs 0.1, 0.05, -0.1; behind the band (t=1.5) nothing is known
+    assert math.isclose(float(L.sdf_band_loss(sdf, t, surface, valid, 0.16)), 0.05 / 3, rel_tol=1e-5)
+    # front: only t=0.5 (0.5 in front) with sdf 0.1 < 0.16
+    assert math.isclose(float(L.free_space_loss(sdf, t, surface, valid, 0.16)), 0.16 - 0.1, rel_tol=1e-5)
+    both = torch.tensor([True, True])  # the second ray's sdf 9 >= truncation: no penalty, but counted
+    assert math.isclose(float(L.free_space_loss(sdf, t, surface, both, 0.16)), 0.06 / 2, rel_tol=1e-5)
 
 
 def test_linear_warmup():

@@ -93,6 +93,7 @@ class LossConfig:
     normal: float = 1.0
     normal_warmup: int = 20000  # linear ramp of the normal weight
     truncation: float = 0.16  # normalised units
+    free_space_all_rays: bool = True  # free space in front of every observed depth, not only the object's
 
 
 @dataclass

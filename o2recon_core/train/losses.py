@@ -1,8 +1,10 @@
 """The reconstruction losses, one small function each (weights are applied by the trainer).
 
 Which rays each term sees is the paper's choice, not the release's: colour, normal and
-silhouette use the updated (in-painted) mask; depth, SDF and free-space terms only the original
-visible mask with observed depth, because neither in-painted nor occluder depth is trustworthy.
+silhouette use the updated (in-painted) mask; depth and SDF terms only the original visible mask
+with observed depth, because neither in-painted nor occluder depth is the object's. Free space
+is the exception (`loss.free_space_all_rays`): whatever surface a pixel observed, the space in
+front of it is empty, so the hidden part must lie behind its occluder.
 """
 
 from __future__ import annotations
@@ -48,23 +50,28 @@ def normal_loss(pred: torch.Tensor, prior: torch.Tensor, valid: torch.Tensor) ->
     return masked_mean(1.0 - cos, valid)
 
 
-def sdf_losses(sdf: torch.Tensor, t: torch.Tensor, surface_t: torch.Tensor, valid: torch.Tensor,
-               truncation: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """SDF and free-space terms from observed depth (Neural RGB-D / Go-Surf style).
+def sdf_band_loss(sdf: torch.Tensor, t: torch.Tensor, surface_t: torch.Tensor, valid: torch.Tensor,
+                  truncation: float) -> torch.Tensor:
+    """Near the observed surface the SDF is the projective distance (Neural RGB-D / Go-Surf).
 
     Per sample at distance `t` on a ray whose observed surface lies at `surface_t`: within the
-    truncation band the SDF should equal the projective distance ``surface_t - t`` (L1); in
-    front of the band the point is empty, so its SDF should be at least `truncation` (a hinge,
-    because the true SDF there may be larger). Behind the band nothing is known.
+    truncation band the SDF should equal ``surface_t - t`` (L1). Only for rays that see the
+    object itself (the caller's `valid`).
     """
     if sdf.numel() == 0:
-        zero = sdf.sum()
-        return zero, zero
+        return sdf.sum()
     target = surface_t[:, None] - t
-    ok = valid[:, None]
-    band = ok & (target.abs() <= truncation)
-    front = ok & (target > truncation)
-    return masked_mean((sdf - target).abs(), band), masked_mean(F.relu(truncation - sdf), front)
+    return masked_mean((sdf - target).abs(), valid[:, None] & (target.abs() <= truncation))
+
+
+def free_space_loss(sdf: torch.Tensor, t: torch.Tensor, surface_t: torch.Tensor, valid: torch.Tensor,
+                    truncation: float) -> torch.Tensor:
+    """In front of an observed surface (farther than `truncation`) space is empty: SDF >= truncation
+    (a hinge, the true SDF may be larger). Holds for any observed surface, the occluder's too."""
+    if sdf.numel() == 0:
+        return sdf.sum()
+    front = valid[:, None] & (surface_t[:, None] - t > truncation)
+    return masked_mean(F.relu(truncation - sdf), front)
 
 
 def linear_warmup(iteration: int, warmup_iters: int) -> float:

@@ -122,7 +122,10 @@ class Trainer:
     def compute_losses(self, batch: RayBatch, out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         w = self.config.loss
         hit = out["hit_index"]
-        sdf_l, free_l = L.sdf_losses(out["sdf"], out["t"], batch.guide_t[hit], batch.depth_valid[hit], w.truncation)
+        surface_t = batch.guide_t[hit]
+        free_rays = batch.depth > 0 if w.free_space_all_rays else batch.depth_valid
+        sdf_l = L.sdf_band_loss(out["sdf"], out["t"], surface_t, batch.depth_valid[hit], w.truncation)
+        free_l = L.free_space_loss(out["sdf"], out["t"], surface_t, free_rays[hit], w.truncation)
         terms = {
             "color": (w.color, L.color_loss(out["color"], batch.color, batch.updated)),
             "silhouette": (w.silhouette, L.silhouette_loss(out["weight"], batch.updated)),
