@@ -13,7 +13,6 @@ from pathlib import Path
 
 from o2recon_core.benchmark.methods import RunSettings
 from o2recon_core.benchmark.suites import get_suite
-from o2recon_core.errors import ModelError
 from o2recon_core.progress import Reporter
 
 
@@ -33,8 +32,10 @@ def run_benchmark(suite_name: str, out: Path, methods: list[str], settings: RunS
 
     start = time.monotonic()
     suite = get_suite(suite_name)
-    if settings.clip_path is not None and not Path(settings.clip_path).is_dir():
-        raise ModelError(f"{settings.clip_path}: no such CLIP model folder (--clip)")
+    if settings.clip_path is not None:
+        from o2recon_core.train.semantic import check_clip_folder
+
+        check_clip_folder(Path(settings.clip_path))  # before hours of other methods, not at `full`
     if settings.preset == "fast":
         # the suite's budget shapes the fast preset (--iterations still wins); --preset paper runs
         # the paper's schedule
