@@ -79,10 +79,10 @@ SUITES: dict[str, Suite] = {
         name="full",
         scenes=tuple(SceneSpec(seed=s, small=True) for s in range(1, 11)),
         objects_per_scene=2, min_objects=20, min_occlusion=MIN_OCCLUSION,
-        iterations=60, train_overrides={"extract_resolution": 64}, eval_max_points=100_000,
+        iterations=40, train_overrides={"extract_resolution": 64}, eval_max_points=100_000,
         sketch_views=2, sketch_seed=0, budget_s=3 * 3600,
         description="10 small generated scenes, the 2 most occluded objects of each (20), every method, "
-                    "60 training iterations per object, meshes at 64^3"),
+                    "40 training iterations per object, meshes at 64^3"),
 }
 
 
