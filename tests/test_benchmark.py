@@ -106,6 +106,8 @@ def test_resume_skips_finished_units_and_full_is_not_run_without_clip(tmp_path: 
     assert not unit_path(tmp_path, records[0], "full").exists()
 
     unit_path(tmp_path, records[1], "fake").unlink()  # as if interrupted during the second object
+    listed = run_units(records, ["fake"], settings, tmp_path, QUIET, isolate=False, report_only=True)
+    assert (listed.ran, listed.skipped, len(fake_method)) == (0, 1, 2)
     second = run_units(records, ["fake", "v4"], settings, tmp_path, QUIET, isolate=False)
     assert fake_method[2:] == [(3, "v4"), (5, "fake"), (5, "v4")]
     assert (second.ran, second.skipped) == (3, 1)

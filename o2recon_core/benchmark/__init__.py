@@ -24,8 +24,9 @@ def _previous_runs(out: Path) -> list[dict]:
 
 
 def run_benchmark(suite_name: str, out: Path, methods: list[str], settings: RunSettings, reporter: Reporter,
-                  force: bool = False, isolate: bool = True) -> dict:
-    """Run the suite's unfinished units and write the reports; returns results.json's content."""
+                  force: bool = False, isolate: bool = True, report_only: bool = False) -> dict:
+    """Run the suite's unfinished units (none with `report_only`) and write the reports; returns
+    results.json's content."""
     from o2recon_core.benchmark.figures import write_figure
     from o2recon_core.benchmark.report import collect, write_reports
     from o2recon_core.benchmark.runner import run_suite
@@ -42,7 +43,8 @@ def run_benchmark(suite_name: str, out: Path, methods: list[str], settings: RunS
         settings = replace(settings, iterations=settings.iterations or suite.iterations,
                            train_overrides={**suite.train_overrides, **settings.train_overrides})
     out = Path(out).resolve()
-    summary = run_suite(suite, methods, settings, out, reporter, force=force, isolate=isolate)
+    summary = run_suite(suite, methods, settings, out, reporter, force=force, isolate=isolate,
+                        report_only=report_only)
     results = collect(out, suite, summary.records, summary.methods, summary.not_run, settings)
     results["run"] = {"date": results["date"], "command": results["command"], "ran": summary.ran,
                       "skipped": summary.skipped, "failed": summary.failed,

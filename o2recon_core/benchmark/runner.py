@@ -277,8 +277,9 @@ class RunSummary:
 
 def run_units(records: list[ObjectRecord], method_names: list[str], settings: RunSettings, out: Path,
               reporter: Reporter, force: bool = False, isolate: bool = True,
-              eval_max_points: int | None = None) -> RunSummary:
-    """Run every unit of prepared objects not already finished; objects outer, methods inner."""
+              eval_max_points: int | None = None, report_only: bool = False) -> RunSummary:
+    """Run every unit of prepared objects not already finished; objects outer, methods inner.
+    With `report_only` nothing runs: the summary counts what is finished."""
     out = Path(out).resolve()
     methods = get_methods(method_names)
     not_run = {m.name: r for m in methods if (r := not_run_reason(m, settings)) is not None}
@@ -292,6 +293,8 @@ def run_units(records: list[ObjectRecord], method_names: list[str], settings: Ru
             step += 1
             if not force and is_finished(read_unit(out, record, method.name), settings, eval_max_points):
                 skipped += 1
+                continue
+            if report_only:
                 continue
             reporter.log(f"[{step}/{total}] {record.key} ({record.label}) {method.name}")
             if isolate:
@@ -309,10 +312,10 @@ def run_units(records: list[ObjectRecord], method_names: list[str], settings: Ru
 
 
 def run_suite(suite: Suite, method_names: list[str], settings: RunSettings, out: Path, reporter: Reporter,
-              force: bool = False, isolate: bool = True) -> RunSummary:
+              force: bool = False, isolate: bool = True, report_only: bool = False) -> RunSummary:
     """Prepare the suite's objects (once), then run its unfinished units."""
     out = Path(out).resolve()
     get_methods(method_names)  # unknown names fail before any scene is generated
     records = prepare_suite(suite, out, reporter)
     return run_units(records, method_names, settings, out, reporter, force=force, isolate=isolate,
-                     eval_max_points=suite.eval_max_points)
+                     eval_max_points=suite.eval_max_points, report_only=report_only)
