@@ -123,11 +123,15 @@ def test_resume_skips_finished_units_and_full_is_not_run_without_clip(tmp_path: 
 def test_reports_and_figure_from_a_results_set(tmp_path: Path, fake_method) -> None:
     records = [_prepared_object(tmp_path, 3)]
     settings = RunSettings(iterations=10)
-    summary = run_units(records, ["fake", "v4", "full"], settings, tmp_path, QUIET, isolate=False)
-    results = collect(tmp_path, get_suite("small"), records, summary.methods, summary.not_run, settings)
+    suite = get_suite("small")
+    summary = run_units(records, ["fake", "v4", "full"], settings, tmp_path, QUIET, isolate=False,
+                        eval_max_points=suite.eval_max_points)
+    results = collect(tmp_path, suite, records, summary.methods, summary.not_run, settings)
     assert results["averages"]["full"] == {"status": "not run (no CLIP model)"}
     assert results["averages"]["v4"]["complete"]["fscore"] > results["averages"]["fake"]["complete"]["fscore"]
     assert {"cpu", "cores", "ram_gb"} <= set(results["machine"]) and "torch" in results["versions"]
+    other = collect(tmp_path, suite, records, ["v4"], {}, RunSettings(iterations=99))
+    assert other["averages"]["v4"]["n"] == 0 and other["objects"][0]["units"] == {}  # no mixing of budgets
     text = markdown(results)
     assert "| full | not run (no CLIP model) |" in text
     assert "paper F@5cm" in text and "| v4 |" in text and "| fake/3 | box | 0.40 |" in text

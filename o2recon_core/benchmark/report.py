@@ -17,7 +17,7 @@ import numpy as np
 
 from o2recon_core.benchmark.methods import METHODS, RunSettings
 from o2recon_core.benchmark.provenance import machine_info, versions
-from o2recon_core.benchmark.runner import ObjectRecord, read_unit
+from o2recon_core.benchmark.runner import ObjectRecord, is_finished, read_unit
 from o2recon_core.benchmark.suites import Suite
 from o2recon_core.fileio import write_json, write_text
 
@@ -37,18 +37,18 @@ def _mean(values: list[float]) -> float | None:
 
 def collect(out: Path, suite: Suite, records: list[ObjectRecord], methods: list[str],
             not_run: dict[str, str], settings: RunSettings) -> dict:
-    """Everything results.json holds, from the unit files on disk."""
+    """Everything results.json holds, from the unit files on disk made with these settings (a
+    unit left by a run with another budget or preset is not mixed in)."""
     objects, finished = [], {m: [] for m in methods}
     for record in records:
         units = {}
         for m in methods:
-            if m in not_run:
+            unit = None if m in not_run else read_unit(out, record, m)
+            if unit is None or unit.get("settings") != settings.to_json():
                 continue
-            unit = read_unit(out, record, m)
-            if unit is not None:
-                units[m] = unit
-                if unit.get("status") == "ok":
-                    finished[m].append(unit)
+            units[m] = unit
+            if is_finished(unit, settings, suite.eval_max_points):
+                finished[m].append(unit)
         objects.append({**record.to_json(), "key": record.key, "units": units})
     averages = {}
     for m in methods:
