@@ -130,6 +130,11 @@ def test_reports_and_figure_from_a_results_set(tmp_path: Path, fake_method) -> N
     assert results["averages"]["full"] == {"status": "not run (no CLIP model)"}
     assert results["averages"]["v4"]["complete"]["fscore"] > results["averages"]["fake"]["complete"]["fscore"]
     assert {"cpu", "cores", "ram_gb"} <= set(results["machine"]) and "torch" in results["versions"]
+    records.append(_prepared_object(tmp_path, 5))
+    run_units(records, ["fake"], settings, tmp_path, QUIET, isolate=False, eval_max_points=suite.eval_max_points)
+    partial = collect(tmp_path, suite, records, ["fake", "v4"], {}, settings)
+    assert partial["averaged_over"] == ["fake/3"]  # v4 has not run on object 5 yet: rows compare
+    assert (partial["averages"]["fake"]["n"], partial["averages"]["fake"]["finished"]) == (1, 2)
     other = collect(tmp_path, suite, records, ["v4"], {}, RunSettings(iterations=99))
     assert other["averages"]["v4"]["n"] == 0 and other["objects"][0]["units"] == {}  # no mixing of budgets
     text = markdown(results)

@@ -39,7 +39,7 @@ def collect(out: Path, suite: Suite, records: list[ObjectRecord], methods: list[
             not_run: dict[str, str], settings: RunSettings) -> dict:
     """Everything results.json holds, from the unit files on disk made with these settings (a
     unit left by a run with another budget or preset is not mixed in)."""
-    objects, finished = [], {m: [] for m in methods}
+    objects, finished = [], {m: {} for m in methods}
     for record in records:
         units = {}
         for m in methods:
@@ -48,17 +48,20 @@ def collect(out: Path, suite: Suite, records: list[ObjectRecord], methods: list[
                 continue
             units[m] = unit
             if is_finished(unit, settings, suite.eval_max_points):
-                finished[m].append(unit)
+                finished[m][record.key] = unit
         objects.append({**record.to_json(), "key": record.key, "units": units})
+    # averages over the objects every method that ran has finished, so that rows compare
+    ran = [m for m in methods if m not in not_run]
+    common = [r.key for r in records if all(r.key in finished[m] for m in ran)]
     averages = {}
     for m in methods:
         if m in not_run:
             averages[m] = {"status": not_run[m]}
             continue
-        done = finished[m]
+        done = [finished[m][k] for k in common]
         averages[m] = {
-            "status": "ok" if len(done) == len(records) else f"{len(done)} of {len(records)} objects",
-            "n": len(done),
+            "status": "ok" if len(finished[m]) == len(records) else f"{len(finished[m])} of {len(records)} objects",
+            "n": len(done), "finished": len(finished[m]),
             **{gt: {k: _mean([u[gt][k] for u in done]) for k in METRICS} for gt in GROUND_TRUTHS},
             "time_s": _mean([u["time_s"] for u in done]),
             "peak_rss_mb": max((u["peak_rss_mb"] for u in done if u.get("peak_rss_mb") is not None), default=None),
@@ -68,7 +71,7 @@ def collect(out: Path, suite: Suite, records: list[ObjectRecord], methods: list[
         "suite": suite.to_json(), "settings": settings.to_json(), "machine": machine_info(),
         "versions": versions(), "command": " ".join(["o2recon", *sys.argv[1:]]) if sys.argv else None,
         "methods": {m: {"summary": METHODS[m].summary, **METHODS[m].details} for m in methods if m in METHODS},
-        "not_run": not_run, "objects": objects, "averages": averages,
+        "not_run": not_run, "objects": objects, "averaged_over": common, "averages": averages,
     }
 
 
@@ -91,7 +94,8 @@ def markdown(results: dict) -> str:
              f"preset `{results['settings']['preset']}`, {suite['iterations'] or 'preset'} iterations, "
              f"device `{results['settings']['device']}`", "",
              f"{suite['description']}. Objects with occlusion >= {suite['min_occlusion']}; "
-             f"{len(results['objects'])} objects. Distances in cm, F-score at 5 cm.", "",
+             f"{len(results['objects'])} objects; averages over the {len(results['averaged_over'])} objects "
+             "that every method run has finished (n). Distances in cm, F-score at 5 cm.", "",
              "## Reconstruction (layout of the paper's Table 1)", "",
              _row(["Method", *[f"{gt} {METRIC_TITLES[k]}" for gt in GROUND_TRUTHS for k in METRICS], "n"]),
              _row(["---"] * (2 + len(GROUND_TRUTHS) * len(METRICS)))]
