@@ -339,7 +339,36 @@ def _run_run(args: argparse.Namespace, reporter: Reporter) -> int:
     return 0
 
 
+
+def _add_demo(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="generate a scene, complete its most hidden object, score it (quick start)")
+    p.add_argument("out", type=Path, help="folder for the scene, the work folder and comparison.png")
+    p.add_argument("--seed", type=int, default=0, help="scene seed")
+    p.add_argument("--small", action="store_true", help="a small scene (160x120 depth): minutes less, coarser")
+    _add_train_settings(p)
+    p.set_defaults(handler=_run_demo)
+
+
+def _run_demo(args: argparse.Namespace, reporter: Reporter) -> int:
+    from o2recon_core.demo import run_demo
+    from o2recon_core.evaluate import summary_line
+
+    summary = run_demo(args.out, args.seed, args.small, _train_config(args), reporter)
+    if summary.get("interrupted"):
+        _say(reporter, f"stopped at iteration {summary['iterations']}; run the same command again to continue")
+        return 130
+    _say(reporter, f"\nobject {summary['object_id']} ({summary['label']}, {summary['occlusion']:.0%} hidden): "
+                   f"{summary['timings']['total_s'] / 60:.1f} min, peak memory {summary['peak_rss_mib']:.0f} MiB")
+    for method, by_gt in summary.get("metrics", {}).items():
+        for kind, metrics in by_gt.items():
+            _say(reporter, f"  {method:8s} vs gt/{kind:8s}: {summary_line(metrics)}")
+    _say(reporter, f"mesh: {summary['mesh']}\nin-painting: {summary['contact_sheet']}\n"
+                   f"side by side: {summary['comparison']}")
+    reporter.result(**summary)
+    return 0
+
 COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
+    _add_demo,
     _add_synth, _add_objects, _add_evaluate, _add_baseline_tsdf,
     _add_benchmark,
     _add_inpaint,
