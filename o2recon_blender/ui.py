@@ -41,6 +41,16 @@ class _Panel:
     bl_category = "O2-Recon"
 
 
+class _ScanSubPanel(_Panel):
+    """Sub-panels of the Scan panel: shown once a scan is imported."""
+
+    bl_parent_id = "O2RECON_PT_scan"
+
+    @classmethod
+    def poll(cls, context):
+        return bool(context.scene.o2recon.scan_path)
+
+
 class O2RECON_PT_scan(_Panel, bpy.types.Panel):
     bl_label = "Scan"
 
@@ -55,13 +65,8 @@ class O2RECON_PT_scan(_Panel, bpy.types.Panel):
         layout.template_list("O2RECON_UL_objects", "", state, "objects", state, "active_object", rows=6)
 
 
-class O2RECON_PT_sketch(_Panel, bpy.types.Panel):
+class O2RECON_PT_sketch(_ScanSubPanel, bpy.types.Panel):
     bl_label = "Sketch"
-    bl_parent_id = "O2RECON_PT_scan"
-
-    @classmethod
-    def poll(cls, context):
-        return bool(context.scene.o2recon.scan_path)
 
     def draw(self, context):
         layout = self.layout
@@ -81,13 +86,8 @@ class O2RECON_PT_sketch(_Panel, bpy.types.Panel):
                      icon="CHECKMARK" if 1 <= n <= 3 else "INFO")
 
 
-class O2RECON_PT_complete(_Panel, bpy.types.Panel):
+class O2RECON_PT_complete(_ScanSubPanel, bpy.types.Panel):
     bl_label = "Complete"
-    bl_parent_id = "O2RECON_PT_scan"
-
-    @classmethod
-    def poll(cls, context):
-        return bool(context.scene.o2recon.scan_path)
 
     def draw(self, context):
         layout = self.layout
@@ -117,13 +117,8 @@ class O2RECON_PT_complete(_Panel, bpy.types.Panel):
                 box.label(text=state.last_error[i:i + 60], icon="ERROR" if i == 0 else "BLANK1")
 
 
-class O2RECON_PT_place(_Panel, bpy.types.Panel):
+class O2RECON_PT_place(_ScanSubPanel, bpy.types.Panel):
     bl_label = "Objects"
-    bl_parent_id = "O2RECON_PT_scan"
-
-    @classmethod
-    def poll(cls, context):
-        return bool(context.scene.o2recon.scan_path)
 
     def draw(self, context):
         layout = self.layout
