@@ -23,6 +23,14 @@ def _print_json(obj: object) -> None:
     sys.stdout.write(json.dumps(obj, indent=2) + "\n")
 
 
+def _say(reporter: Reporter, line: str) -> None:
+    """A sentence for the user: a log event in JSON mode (stdout carries only JSON lines then)."""
+    if reporter.mode == "json":
+        reporter.log(line)
+    elif reporter.mode == "bar":
+        sys.stdout.write(line + "\n")
+
+
 # --- foundation -------------------------------------------------------------------------------
 
 def _add_synth(sub: argparse._SubParsersAction) -> None:
@@ -42,10 +50,7 @@ def _run_synth(args: argparse.Namespace, reporter: Reporter) -> int:
     start = time.monotonic()
     out = generate_scene(args.out, seed=args.seed, small=args.small, noise=not args.no_noise, reporter=reporter)
     text = describe_scene(out, seconds=time.monotonic() - start)
-    if reporter.mode == "json":
-        reporter.log(text)
-    else:
-        sys.stdout.write(text + "\n")
+    _say(reporter, text)
     return 0
 
 
@@ -120,10 +125,7 @@ def _run_baseline_tsdf(args: argparse.Namespace, reporter: Reporter) -> int:
     path = export_mesh(mesh, args.out)
     seconds = time.monotonic() - start
     text = f"wrote {path}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces from {len(views)} frames in {seconds:.1f} s"
-    if reporter.mode == "json":  # stdout carries only JSON lines then
-        reporter.log(text)
-    else:
-        sys.stdout.write(text + "\n")
+    _say(reporter, text)
     reporter.result(mesh=str(path), vertices=len(mesh.vertices), faces=len(mesh.faces), frames=len(views),
                     seconds=round(seconds, 2))
     return 0
@@ -207,10 +209,7 @@ def _run_inpaint(args: argparse.Namespace, reporter: Reporter) -> int:
     mean = report["iou"]["mean_unsketched"]
     if mean:
         line += f"; mean IoU vs amodal, non-sketched frames: visible {mean['visible']:.3f} -> {mean['updated']:.3f}"
-    if reporter.mode == "json":
-        reporter.log(line)
-    else:
-        sys.stdout.write(line + "\n")
+    _say(reporter, line)
     return 0
 
 
@@ -245,13 +244,6 @@ def _train_config(args: argparse.Namespace):
     config = make_config(args.preset, overrides)
     apply_overrides(config, list(args.overrides))  # --set wins over the explicit flags
     return config
-
-
-def _say(reporter: Reporter, line: str) -> None:
-    if reporter.mode == "json":
-        reporter.log(line)
-    elif reporter.mode == "bar":
-        sys.stdout.write(line + "\n")
 
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
