@@ -52,7 +52,7 @@ def test_train_and_extract_commands(small_scene, tmp_path, capsys):
         assert main(["--progress", "quiet", "train", str(work), "--device", "cuda"]) == 2
 
 
-@pytest.mark.slow
+@pytest.mark.acceptance
 def test_fast_preset_completes_the_hidden_part_better_than_the_baselines(small_scene, tmp_path):
     """Acceptance: the full pipeline beats TSDF and the no-in-painting trainer on gt/complete."""
     full = run_object(small_scene, OCCLUDED, tmp_path / "full", make_config("fast"), RunOptions(simulate_views=2))
