@@ -336,7 +336,9 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="generate a scene, complete its most hidden object, score it (quick start)")
     p.add_argument("out", type=Path, help="folder for the scene, the work folder and comparison.png")
     p.add_argument("--seed", type=int, default=0, help="scene seed")
-    p.add_argument("--small", action="store_true", help="a small scene (160x120 depth): minutes less, coarser")
+    p.add_argument("--full-size", action="store_true",
+                   help="a scene at ScanNet's resolution (1296x968 colour, 640x480 depth) instead of the small one "
+                        "(324x242, 160x120): about twice the time")
     _add_train_settings(p)
     p.set_defaults(handler=_run_demo)
 
@@ -345,7 +347,7 @@ def _run_demo(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.demo import run_demo
     from o2recon_core.evaluate import summary_line
 
-    summary = run_demo(args.out, args.seed, args.small, _train_config(args), reporter)
+    summary = run_demo(args.out, args.seed, not args.full_size, _train_config(args), reporter)
     if summary.get("interrupted"):
         _say(reporter, f"stopped at iteration {summary['iterations']}; run the same command again to continue")
         return 130
