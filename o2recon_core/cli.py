@@ -310,7 +310,6 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
 
 def _run_run(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.errors import ConfigError
-    from o2recon_core.evaluate import summary_line
     from o2recon_core.pipeline import RunOptions, run_object
 
     if not (args.sketch or args.simulate_sketch or args.no_inpaint or args.resume):
@@ -324,12 +323,18 @@ def _run_run(args: argparse.Namespace, reporter: Reporter) -> int:
         return 130
     _say(reporter, f"wrote {summary['mesh']} ({summary['timings']['total_s']:.0f} s, "
                    f"peak memory {summary['peak_rss_mib']:.0f} MiB)")
-    for method, by_gt in summary.get("metrics", {}).items():
-        for kind, metrics in by_gt.items():
-            _say(reporter, f"{method:8s} vs gt/{kind:8s}: {summary_line(metrics)}")
+    _say_metrics(reporter, summary)
     reporter.result(**summary)
     return 0
 
+
+def _say_metrics(reporter: Reporter, summary: dict) -> None:
+    """One line per method and ground truth of a `run_object` summary."""
+    from o2recon_core.evaluate import summary_line
+
+    for method, by_gt in summary.get("metrics", {}).items():
+        for kind, metrics in by_gt.items():
+            _say(reporter, f"  {method:8s} vs gt/{kind:8s}: {summary_line(metrics)}")
 
 
 def _add_demo(sub: argparse._SubParsersAction) -> None:
@@ -345,7 +350,6 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
 
 def _run_demo(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.demo import run_demo
-    from o2recon_core.evaluate import summary_line
 
     summary = run_demo(args.out, args.seed, not args.full_size, _train_config(args), reporter)
     if summary.get("interrupted"):
@@ -353,9 +357,7 @@ def _run_demo(args: argparse.Namespace, reporter: Reporter) -> int:
         return 130
     _say(reporter, f"\nobject {summary['object_id']} ({summary['label']}, {summary['occlusion']:.0%} hidden): "
                    f"{summary['timings']['total_s'] / 60:.1f} min, peak memory {summary['peak_rss_mib']:.0f} MiB")
-    for method, by_gt in summary.get("metrics", {}).items():
-        for kind, metrics in by_gt.items():
-            _say(reporter, f"  {method:8s} vs gt/{kind:8s}: {summary_line(metrics)}")
+    _say_metrics(reporter, summary)
     _say(reporter, f"mesh: {summary['mesh']}\nin-painting: {summary['contact_sheet']}\n"
                    f"side by side: {summary['comparison']}")
     reporter.result(**summary)
