@@ -40,6 +40,7 @@ def run_demo(out: Path, seed: int, small: bool, config: TrainConfig, reporter: R
     from o2recon_core.pipeline import RunOptions, run_object
     from o2recon_core.scan import open_scene
     from o2recon_core.synth import generate_scene
+    from o2recon_core.train.trainer import checkpoint_path
 
     scene_dir = out / SCENE_DIR
     if not (scene_dir / "scene_meta.json").is_file():
@@ -49,7 +50,8 @@ def run_demo(out: Path, seed: int, small: bool, config: TrainConfig, reporter: R
     obj = pick_object(scene)
     reporter.log(f"completing object {obj.id} ({obj.label}, {obj.occlusion:.0%} of its silhouette hidden)")
     work = out / f"object-{obj.id}"
-    summary = run_object(scene_dir, obj.id, work, config, RunOptions(simulate_views=2), reporter)
+    resume = checkpoint_path(work).is_file()  # an interrupted demo continues where it stopped
+    summary = run_object(scene_dir, obj.id, work, config, RunOptions(simulate_views=2, resume=resume), reporter)
     if summary.get("interrupted"):
         return summary
     summary["occlusion"] = obj.occlusion
@@ -64,9 +66,9 @@ def draw_comparison(scene: Any, object_id: int, summary: dict[str, Any], path: P
 
     from o2recon_core.benchmark.figures import (CELL, COLUMN_COLOURS, object_camera, point_shade, splat,
                                                 surface_points)
+    from o2recon_core.camera import backproject_depth
     from o2recon_core.scan.groundtruth import complete_mesh_path
     from o2recon_core.views import ObjectViews
-    from o2recon_core.camera import backproject_depth
 
     gt_path = complete_mesh_path(scene, object_id)
     lo, hi = trimesh.load(gt_path, force="mesh", process=False).bounds
