@@ -147,6 +147,8 @@ def _add_benchmark(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--clip", type=Path, default=None,
                    help="CLIP model folder; without it `full` is reported as not run")
     p.add_argument("--force", action="store_true", help="re-run units that already finished")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="units run at once, each with cores/jobs threads (default 1; 2 on a 2-core CPU)")
     p.add_argument("--report-only", action="store_true",
                    help="run nothing: write the reports from the units finished so far")
     p.set_defaults(handler=_run_benchmark)
@@ -159,7 +161,7 @@ def _run_benchmark(args: argparse.Namespace, reporter: Reporter) -> int:
     settings = RunSettings(preset=args.preset, iterations=args.iterations, device=args.device,
                            clip_path=args.clip)
     results = run_benchmark(args.suite, args.out, list(args.methods or DEFAULT_METHODS), settings, reporter,
-                            force=args.force, report_only=args.report_only)
+                            force=args.force, report_only=args.report_only, jobs=args.jobs)
     reporter.result(results=str(args.out / "results.json"), run=results["run"])
     return 1 if results["run"]["failed"] else 0
 

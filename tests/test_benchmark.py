@@ -162,3 +162,16 @@ def test_learned_variants_share_the_budget_and_differ_only_in_their_switches() -
     assert {c.schedule.iters for c in configs.values()} == {100}
     assert {c.schedule.stage1_iters for c in configs.values()} == {round(base.schedule.stage1_iters * 100 / base.schedule.iters)}
     assert {c.extract_resolution for c in configs.values()} == {64}
+
+
+def test_parallel_isolated_units_each_report_their_own_process(tmp_path: Path) -> None:
+    """`jobs=2`: two real `tsdf` units run as child processes at once; each result carries its
+    own peak memory and the finished set resumes as usual."""
+    records = [_prepared_object(tmp_path, 3), _prepared_object(tmp_path, 5)]
+    summary = run_units(records, ["tsdf"], RunSettings(), tmp_path, QUIET, jobs=2)
+    assert (summary.ran, summary.failed) == (2, 0)
+    units = [json.loads(unit_path(tmp_path, r, "tsdf").read_text()) for r in records]
+    assert [u["object"] for u in units] == ["fake/3", "fake/5"]
+    assert all(u["status"] == "ok" and u["peak_rss_mb"] > 50 and 0 <= u["complete"]["fscore"] <= 1 for u in units)
+    again = run_units(records, ["tsdf"], RunSettings(), tmp_path, QUIET, jobs=2)
+    assert (again.ran, again.skipped) == (0, 2)

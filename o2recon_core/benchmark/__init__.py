@@ -24,7 +24,7 @@ def _previous_runs(out: Path) -> list[dict]:
 
 
 def run_benchmark(suite_name: str, out: Path, methods: list[str], settings: RunSettings, reporter: Reporter,
-                  force: bool = False, isolate: bool = True, report_only: bool = False) -> dict:
+                  force: bool = False, isolate: bool = True, report_only: bool = False, jobs: int = 1) -> dict:
     """Run the suite's unfinished units (none with `report_only`) and write the reports; returns
     results.json's content."""
     from o2recon_core.benchmark.figures import write_figure
@@ -44,7 +44,7 @@ def run_benchmark(suite_name: str, out: Path, methods: list[str], settings: RunS
                            train_overrides={**suite.train_overrides, **settings.train_overrides})
     out = Path(out).resolve()
     summary = run_suite(suite, methods, settings, out, reporter, force=force, isolate=isolate,
-                        report_only=report_only)
+                        report_only=report_only, jobs=jobs)
     results = collect(out, suite, summary.records, summary.methods, summary.not_run, settings)
     results["run"] = {"date": results["date"], "command": results["command"], "ran": summary.ran,
                       "skipped": summary.skipped, "failed": summary.failed,

@@ -30,6 +30,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -229,27 +230,27 @@ def execute_unit(out: Path, record: ObjectRecord, method: Method, settings: RunS
     }
 
 
-def _run_isolated(out: Path, record: ObjectRecord, method: Method, settings: RunSettings,
-                  progress_mode: str, eval_max_points: int | None) -> dict:
-    """One unit in a child process; peak RSS of that child from os.wait4."""
+def _start_isolated(out: Path, record: ObjectRecord, method: Method, settings: RunSettings,
+                    progress_mode: str, eval_max_points: int | None, threads: int | None) -> subprocess.Popen:
+    """One unit's child process (its result lands in work/.../unit_result.json)."""
     spec_path = work_dir(out, record, method.name) / "unit_spec.json"
-    result_path = work_dir(out, record, method.name) / "unit_result.json"
-    result_path.unlink(missing_ok=True)
+    (spec_path.parent / "unit_result.json").unlink(missing_ok=True)
     write_json(spec_path, {"out": str(out), "record": record.to_json(), "method": method.name,
-                           "settings": settings.to_json(), "result": str(result_path),
+                           "settings": settings.to_json(), "result": str(spec_path.parent / "unit_result.json"),
                            "progress": progress_mode, "eval_max_points": eval_max_points})
-    start = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "o2recon_core.benchmark.unit", str(spec_path)])
-    try:
-        _, status, usage = os.wait4(proc.pid, 0)
-    except KeyboardInterrupt:
-        proc.terminate()
-        proc.wait()
-        raise
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    process_s = time.perf_counter() - start
+    env = dict(os.environ)
+    if threads is not None:  # parallel units share the cores instead of oversubscribing them
+        env["OMP_NUM_THREADS"] = env["MKL_NUM_THREADS"] = str(threads)
+    return subprocess.Popen([sys.executable, "-m", "o2recon_core.benchmark.unit", str(spec_path)], env=env)
+
+
+def _finish_isolated(out: Path, record: ObjectRecord, method: Method, status: int, usage: Any,
+                     process_s: float) -> dict:
+    """The child's result file, with its exit status, wall time and peak RSS (from os.wait4)."""
+    result_path = work_dir(out, record, method.name) / "unit_result.json"
+    code = os.waitstatus_to_exitcode(status)
     result = json.loads(result_path.read_text()) if result_path.is_file() else {
-        "status": "failed", "error": f"unit process exited with status {proc.returncode}"}
+        "status": "failed", "error": f"unit process exited with status {code}"}
     result.update(process_s=process_s, peak_rss_mb=usage.ru_maxrss / 1024.0, memory="peak RSS of the unit process")
     return result
 
@@ -277,45 +278,73 @@ class RunSummary:
 
 def run_units(records: list[ObjectRecord], method_names: list[str], settings: RunSettings, out: Path,
               reporter: Reporter, force: bool = False, isolate: bool = True,
-              eval_max_points: int | None = None, report_only: bool = False) -> RunSummary:
+              eval_max_points: int | None = None, report_only: bool = False, jobs: int = 1) -> RunSummary:
     """Run every unit of prepared objects not already finished; objects outer, methods inner.
-    With `report_only` nothing runs: the summary counts what is finished."""
+    With `report_only` nothing runs: the summary counts what is finished. `jobs` isolated units
+    run at once, each with cpu_count / jobs threads: the fast preset's small MLPs keep a second
+    thread poorly busy, so on 2 cores two 1-thread units beat one 2-thread unit."""
     out = Path(out).resolve()
     methods = get_methods(method_names)
     not_run = {m.name: r for m in methods if (r := not_run_reason(m, settings)) is not None}
     runnable = [m for m in methods if m.name not in not_run]
     for name, reason in not_run.items():
         reporter.log(f"{name}: {reason}")
-    total, ran, skipped, failed = len(records) * len(runnable), 0, 0, 0
-    step = 0
-    for record in records:
-        for method in runnable:
-            step += 1
-            if not force and is_finished(read_unit(out, record, method.name), settings, eval_max_points):
-                skipped += 1
-                continue
-            if report_only:
-                continue
+    total = len(records) * len(runnable)
+    todo: list[tuple[int, ObjectRecord, Method]] = []
+    skipped = 0
+    for step, (record, method) in enumerate(((r, m) for r in records for m in runnable), start=1):
+        if not force and is_finished(read_unit(out, record, method.name), settings, eval_max_points):
+            skipped += 1
+        elif not report_only:
+            todo.append((step, record, method))
+    ran = failed = 0
+
+    def finish(record: ObjectRecord, method: Method, result: dict) -> None:
+        nonlocal ran, failed
+        result.update(object=record.key, method=method.name, settings=settings.to_json())
+        write_json(unit_path(out, record, method.name), result)
+        ran += 1
+        if result["status"] != "ok":
+            failed += 1
+            reporter.log(f"{record.key} {method.name} failed: {result.get('error')}")
+        reporter.progress("benchmark", skipped + ran, total)
+
+    if not isolate:
+        for step, record, method in todo:
             reporter.log(f"[{step}/{total}] {record.key} ({record.label}) {method.name}")
-            if isolate:
-                result = _run_isolated(out, record, method, settings, reporter.mode, eval_max_points)
-            else:
-                result = _run_in_process(out, record, method, settings, reporter, eval_max_points)
-            result.update(object=record.key, method=method.name, settings=settings.to_json())
-            write_json(unit_path(out, record, method.name), result)
-            ran += 1
-            if result["status"] != "ok":
-                failed += 1
-                reporter.log(f"{record.key} {method.name} failed: {result.get('error')}")
-            reporter.progress("benchmark", step, total)
+            finish(record, method, _run_in_process(out, record, method, settings, reporter, eval_max_points))
+        return RunSummary(records, [m.name for m in methods], not_run, ran, skipped, failed)
+    jobs = max(1, int(jobs))
+    threads = max(1, (os.cpu_count() or 1) // jobs) if jobs > 1 else None
+    child_progress = reporter.mode if jobs == 1 else "quiet"  # interleaved bars would be noise
+    running: dict[int, tuple[ObjectRecord, Method, float, subprocess.Popen]] = {}
+    pending = list(todo)
+    try:
+        while pending or running:
+            while pending and len(running) < jobs:
+                step, record, method = pending.pop(0)
+                reporter.log(f"[{step}/{total}] {record.key} ({record.label}) {method.name}")
+                proc = _start_isolated(out, record, method, settings, child_progress, eval_max_points, threads)
+                running[proc.pid] = (record, method, time.perf_counter(), proc)
+            pid, status, usage = os.wait4(-1, 0)
+            if pid not in running:
+                continue
+            record, method, started, proc = running.pop(pid)
+            proc.returncode = os.waitstatus_to_exitcode(status)
+            finish(record, method, _finish_isolated(out, record, method, status, usage, time.perf_counter() - started))
+    except KeyboardInterrupt:
+        for *_, proc in running.values():
+            proc.terminate()
+            proc.wait()
+        raise
     return RunSummary(records, [m.name for m in methods], not_run, ran, skipped, failed)
 
 
 def run_suite(suite: Suite, method_names: list[str], settings: RunSettings, out: Path, reporter: Reporter,
-              force: bool = False, isolate: bool = True, report_only: bool = False) -> RunSummary:
-    """Prepare the suite's objects (once), then run its unfinished units."""
+              force: bool = False, isolate: bool = True, report_only: bool = False, jobs: int = 1) -> RunSummary:
+    """Prepare the suite's objects (once), then run its unfinished units (`jobs` at a time)."""
     out = Path(out).resolve()
     get_methods(method_names)  # unknown names fail before any scene is generated
     records = prepare_suite(suite, out, reporter)
     return run_units(records, method_names, settings, out, reporter, force=force, isolate=isolate,
-                     eval_max_points=suite.eval_max_points, report_only=report_only)
+                     eval_max_points=suite.eval_max_points, report_only=report_only, jobs=jobs)
