@@ -39,7 +39,7 @@ class _Summary:
 def test_suites_are_fixed_and_pick_deterministically() -> None:
     small, full = get_suite("small"), get_suite("full")
     assert [s.seed for s in small.scenes] == [0] and small.scenes[0].small and small.scenes[0].noise
-    assert small.objects_per_scene == 2 and small.iterations == 30 and small.budget_s == 900
+    assert small.objects_per_scene == 2 and small.iterations == full.iterations == 800 and small.budget_s == 900
     assert len(full.scenes) >= 4 and len(full.scenes) * full.objects_per_scene >= full.min_objects >= 20
     assert all(s.noise for s in full.scenes) and len({s.name for s in full.scenes}) == len(full.scenes)
     candidates = [_Summary(1, 0.5), _Summary(2, 0.1), _Summary(3, 0.9, usable=False), _Summary(4, 0.5),
@@ -162,6 +162,11 @@ def test_learned_variants_share_the_budget_and_differ_only_in_their_switches() -
     assert {c.schedule.iters for c in configs.values()} == {100}
     assert {c.schedule.stage1_iters for c in configs.values()} == {round(base.schedule.stage1_iters * 100 / base.schedule.iters)}
     assert {c.extract_resolution for c in configs.values()} == {64}
+    suite = get_suite("full")  # the suites' single MLP has the cascade's size, and resumes
+    plain = train_config(registry.Variant(True, True, False, False),
+                         RunSettings.from_json(json.loads(json.dumps(RunSettings(train_overrides=suite.train_overrides).to_json()))))
+    assert (plain.field.sdf.plain_hidden, plain.field.sdf.plain_layers, plain.field.sdf.plain_skip) == (
+        base.field.sdf.hidden, base.field.sdf.coarse_layers + base.field.sdf.fine_layers, (3,))
 
 
 def test_parallel_isolated_units_each_report_their_own_process(tmp_path: Path) -> None:

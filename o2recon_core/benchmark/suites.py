@@ -21,6 +21,17 @@ from o2recon_core.errors import ConfigError
 #: Occlusion threshold of both suites: at least a fifth of the object hidden.
 MIN_OCCLUSION = 0.2
 
+#: Iterations per object of both suites (the fast preset's schedule scaled by `schedule_for`).
+SUITE_ITERATIONS = 800
+
+#: The ablation's single MLP in the suites: the cascade's widths and depth (4 + 2 layers of 64)
+#: with the fine block's 6 bands, so v3 -> v4 isolates the cascade (coarse block first, fine
+#: residual later) at equal cost. NeuS's own 8 x 256 (SDFConfig's default, what `o2recon train
+#: --no-cascade` uses) costs 4-7x the cascade per iteration on CPU, and three such variants would
+#: not fit the suites' budgets. The skip is a string so that it survives JSON (resume compares
+#: settings).
+MATCHED_PLAIN_SDF = {"field.sdf.plain_hidden": 64, "field.sdf.plain_layers": 6, "field.sdf.plain_skip": "3"}
+
 
 @dataclass(frozen=True)
 class SceneSpec:
@@ -71,18 +82,20 @@ SUITES: dict[str, Suite] = {
         name="small",
         scenes=(SceneSpec(seed=0, small=True),),
         objects_per_scene=2, min_objects=2, min_occlusion=MIN_OCCLUSION,
-        iterations=30, train_overrides={"extract_resolution": 64}, eval_max_points=100_000,
+        iterations=SUITE_ITERATIONS, train_overrides=dict(MATCHED_PLAIN_SDF), eval_max_points=100_000,
         sketch_views=2, sketch_seed=0, budget_s=15 * 60,
-        description="1 small generated scene (160x120 depth, 26 frames), its 2 most occluded objects, "
-                    "every method, 30 training iterations per object, meshes at 64^3"),
+        description=f"1 small generated scene (160x120 depth, 26 frames), its 2 most occluded objects, "
+                    f"every method, {SUITE_ITERATIONS} training iterations per object (fast preset), "
+                    f"single-MLP ablation at the cascade's size, meshes at 128^3"),
     "full": Suite(
         name="full",
         scenes=tuple(SceneSpec(seed=s, small=True) for s in range(1, 11)),
         objects_per_scene=2, min_objects=20, min_occlusion=MIN_OCCLUSION,
-        iterations=40, train_overrides={"extract_resolution": 64}, eval_max_points=100_000,
+        iterations=SUITE_ITERATIONS, train_overrides=dict(MATCHED_PLAIN_SDF), eval_max_points=100_000,
         sketch_views=2, sketch_seed=0, budget_s=3 * 3600,
-        description="10 small generated scenes, the 2 most occluded objects of each (20), every method, "
-                    "40 training iterations per object, meshes at 64^3"),
+        description=f"10 small generated scenes, the 2 most occluded objects of each (20), every method, "
+                    f"{SUITE_ITERATIONS} training iterations per object (fast preset), single-MLP ablation "
+                    f"at the cascade's size, meshes at 128^3"),
 }
 
 
