@@ -321,22 +321,29 @@ def _run_run(args: argparse.Namespace, reporter: Reporter) -> int:
                          baseline=not args.no_baseline, metrics=not args.no_metrics, resume=args.resume)
     summary = run_object(args.scene, args.object, args.work, _train_config(args), options, reporter)
     if summary.get("interrupted"):
-        _say(reporter, f"stopped at iteration {summary['iterations']}; continue with --resume")
-        return 130
+        return _say_stopped(reporter, summary, "continue with --resume")
     _say(reporter, f"wrote {summary['mesh']} ({summary['timings']['total_s']:.0f} s, "
                    f"peak memory {summary['peak_rss_mib']:.0f} MiB)")
-    _say_metrics(reporter, summary)
-    reporter.result(**summary)
-    return 0
+    return _say_metrics_and_result(reporter, summary)
 
 
-def _say_metrics(reporter: Reporter, summary: dict) -> None:
-    """One line per method and ground truth of a `run_object` summary."""
+def _say_stopped(reporter: Reporter, summary: dict, how_to_continue: str) -> int:
+    """An interrupted `run_object`: where it stopped and how to go on; exit status 130."""
+    _say(reporter, f"stopped at iteration {summary['iterations']}; {how_to_continue}")
+    return 130
+
+
+def _say_metrics_and_result(reporter: Reporter, summary: dict, footer: str | None = None) -> int:
+    """One line per method and ground truth of a `run_object` summary, then its result event."""
     from o2recon_core.evaluate import summary_line
 
     for method, by_gt in summary.get("metrics", {}).items():
         for kind, metrics in by_gt.items():
             _say(reporter, f"  {method:8s} vs gt/{kind:8s}: {summary_line(metrics)}")
+    if footer:
+        _say(reporter, footer)
+    reporter.result(**summary)
+    return 0
 
 
 def _add_demo(sub: argparse._SubParsersAction) -> None:
@@ -355,14 +362,11 @@ def _run_demo(args: argparse.Namespace, reporter: Reporter) -> int:
 
     summary = run_demo(args.out, args.seed, not args.full_size, _train_config(args), reporter)
     if summary.get("interrupted"):
-        _say(reporter, f"stopped at iteration {summary['iterations']}; run the same command again to continue")
-        return 130
+        return _say_stopped(reporter, summary, "run the same command again to continue")
     _say(reporter, f"\nobject {summary['object_id']} ({summary['label']}, {summary['occlusion']:.0%} hidden): "
                    f"{summary['timings']['total_s'] / 60:.1f} min, peak memory {summary['peak_rss_mib']:.0f} MiB")
-    _say_metrics(reporter, summary)
-    _say(reporter, f"mesh: {summary['mesh']}\nin-painting: {summary['contact_sheet']}\n"
-                   f"side by side: {summary['comparison']}")
-    reporter.result(**summary)
+    return _say_metrics_and_result(reporter, summary, f"mesh: {summary['mesh']}\nin-painting: "
+                                   f"{summary['contact_sheet']}\nside by side: {summary['comparison']}")
     return 0
 
 COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [

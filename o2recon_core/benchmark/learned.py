@@ -14,6 +14,7 @@ from typing import Any
 from o2recon_core.benchmark.methods import RunSettings, UnitInputs, Variant
 from o2recon_core.train.config import TrainConfig, make_config, schedule_for
 
+
 def train_config(variant: Variant, settings: RunSettings) -> TrainConfig:
     overrides: dict[str, Any] = {}
     if settings.iterations is not None:

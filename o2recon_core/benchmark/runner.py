@@ -234,9 +234,10 @@ def _start_isolated(out: Path, record: ObjectRecord, method: Method, settings: R
                     progress_mode: str, eval_max_points: int | None, threads: int | None) -> subprocess.Popen:
     """One unit's child process (its result lands in work/.../unit_result.json)."""
     spec_path = work_dir(out, record, method.name) / "unit_spec.json"
-    (spec_path.parent / "unit_result.json").unlink(missing_ok=True)
+    result_path = _unit_result_path(out, record, method)
+    result_path.unlink(missing_ok=True)
     write_json(spec_path, {"out": str(out), "record": record.to_json(), "method": method.name,
-                           "settings": settings.to_json(), "result": str(spec_path.parent / "unit_result.json"),
+                           "settings": settings.to_json(), "result": str(result_path),
                            "progress": progress_mode, "eval_max_points": eval_max_points})
     env = dict(os.environ)
     if threads is not None:  # parallel units share the cores instead of oversubscribing them
@@ -244,11 +245,15 @@ def _start_isolated(out: Path, record: ObjectRecord, method: Method, settings: R
     return subprocess.Popen([sys.executable, "-m", "o2recon_core.benchmark.unit", str(spec_path)], env=env)
 
 
-def _finish_isolated(out: Path, record: ObjectRecord, method: Method, status: int, usage: Any,
+def _unit_result_path(out: Path, record: ObjectRecord, method: Method) -> Path:
+    """Where a unit's child process writes its result."""
+    return work_dir(out, record, method.name) / "unit_result.json"
+
+
+def _finish_isolated(out: Path, record: ObjectRecord, method: Method, code: int, usage: Any,
                      process_s: float) -> dict:
-    """The child's result file, with its exit status, wall time and peak RSS (from os.wait4)."""
-    result_path = work_dir(out, record, method.name) / "unit_result.json"
-    code = os.waitstatus_to_exitcode(status)
+    """The child's result file, with its exit code, wall time and peak RSS (from os.wait4)."""
+    result_path = _unit_result_path(out, record, method)
     result = json.loads(result_path.read_text()) if result_path.is_file() else {
         "status": "failed", "error": f"unit process exited with status {code}"}
     result.update(process_s=process_s, peak_rss_mb=usage.ru_maxrss / 1024.0, memory="peak RSS of the unit process")
@@ -330,8 +335,9 @@ def run_units(records: list[ObjectRecord], method_names: list[str], settings: Ru
             if pid not in running:
                 continue
             record, method, started, proc = running.pop(pid)
-            proc.returncode = os.waitstatus_to_exitcode(status)
-            finish(record, method, _finish_isolated(out, record, method, status, usage, time.perf_counter() - started))
+            proc.returncode = os.waitstatus_to_exitcode(status)  # reaped here, not by Popen
+            finish(record, method, _finish_isolated(out, record, method, proc.returncode, usage,
+                                                    time.perf_counter() - started))
     except KeyboardInterrupt:
         for *_, proc in running.values():
             proc.terminate()

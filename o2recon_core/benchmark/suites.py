@@ -77,25 +77,22 @@ class Candidate(Protocol):
     usable: bool
 
 
+def _suite(name: str, scenes: tuple[SceneSpec, ...], budget_s: int, what: str) -> Suite:
+    """A suite with the settings both share: the 2 most occluded objects of each scene, every
+    one required, the suites' budget and single MLP, meshes at the preset's 128^3."""
+    return Suite(
+        name=name, scenes=scenes, objects_per_scene=2, min_objects=2 * len(scenes), min_occlusion=MIN_OCCLUSION,
+        iterations=SUITE_ITERATIONS, train_overrides=dict(MATCHED_PLAIN_SDF), eval_max_points=100_000,
+        sketch_views=2, sketch_seed=0, budget_s=budget_s,
+        description=f"{what}, every method, {SUITE_ITERATIONS} training iterations per object (fast preset), "
+                    f"single-MLP ablation at the cascade's size, meshes at 128^3")
+
+
 SUITES: dict[str, Suite] = {
-    "small": Suite(
-        name="small",
-        scenes=(SceneSpec(seed=0, small=True),),
-        objects_per_scene=2, min_objects=2, min_occlusion=MIN_OCCLUSION,
-        iterations=SUITE_ITERATIONS, train_overrides=dict(MATCHED_PLAIN_SDF), eval_max_points=100_000,
-        sketch_views=2, sketch_seed=0, budget_s=15 * 60,
-        description=f"1 small generated scene (160x120 depth, 26 frames), its 2 most occluded objects, "
-                    f"every method, {SUITE_ITERATIONS} training iterations per object (fast preset), "
-                    f"single-MLP ablation at the cascade's size, meshes at 128^3"),
-    "full": Suite(
-        name="full",
-        scenes=tuple(SceneSpec(seed=s, small=True) for s in range(1, 11)),
-        objects_per_scene=2, min_objects=20, min_occlusion=MIN_OCCLUSION,
-        iterations=SUITE_ITERATIONS, train_overrides=dict(MATCHED_PLAIN_SDF), eval_max_points=100_000,
-        sketch_views=2, sketch_seed=0, budget_s=3 * 3600,
-        description=f"10 small generated scenes, the 2 most occluded objects of each (20), every method, "
-                    f"{SUITE_ITERATIONS} training iterations per object (fast preset), single-MLP ablation "
-                    f"at the cascade's size, meshes at 128^3"),
+    "small": _suite("small", (SceneSpec(seed=0, small=True),), 15 * 60,
+                    "1 small generated scene (160x120 depth, 26 frames), its 2 most occluded objects"),
+    "full": _suite("full", tuple(SceneSpec(seed=s, small=True) for s in range(1, 11)), 3 * 3600,
+                   "10 small generated scenes, the 2 most occluded objects of each (20)"),
 }
 
 
