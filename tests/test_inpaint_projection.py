@@ -4,7 +4,8 @@ import numpy as np
 
 from o2recon_core import camera
 from o2recon_core.camera import Intrinsics
-from o2recon_core.inpaint.projection import NO_DEPTH, clean_projected, source_points, splat_points
+from o2recon_core.inpaint.projection import (NO_DEPTH, clean_projected, source_points, splat_points,
+                                             unsupported_by)
 
 K = Intrinsics(60.0, 60.0, 31.5, 23.5, 64, 48)
 TARGET = camera.look_at([0.0, -3.0, 1.0], [0.0, 0.0, 1.0])  # looks along +y; depth = y + 3
@@ -103,3 +104,25 @@ def test_surface_check_drops_points_lying_on_a_seen_surface_that_is_not_the_obje
     unflagged = splat_points(points, size, K, TARGET, floor_like, other_surface=not_object,
                              surface_points=np.zeros(len(points), bool))
     assert unflagged.hit.sum() == on_object.hit.sum()  # the check applies only to flagged points
+
+
+def test_sketch_consensus_flags_only_points_the_other_frame_sees_outside_its_sketch():
+    depth = np.full((48, 64), 3.0, np.float32)  # the source (TARGET) sees a plane at y = 0
+    region = np.zeros((48, 64), bool)
+    region[14:34, 12:52] = True  # sketched: x in about [-1, 1] m
+    other = camera.look_at([1.0, -3.0, 1.0], [0.0, 0.0, 1.0])
+    points, pix = camera.backproject_depth(depth, K, TARGET, region)
+    uv, _ = camera.project(points, K, other)
+    left = np.zeros((48, 64), bool)  # the other frame's sketch covers only the plane's x < 0 half
+    for (u, v), x in zip(np.round(uv).astype(int), points[:, 0]):
+        if x < 0 and 0 <= u < 64 and 0 <= v < 48:
+            left[v, u] = True
+    assert not unsupported_by(depth, region, K, TARGET, [(np.ones((48, 64), bool), other)]).any()
+    flagged = unsupported_by(depth, region, K, TARGET, [(left, other)])
+    x_of = np.zeros((48, 64))
+    x_of[pix[:, 0], pix[:, 1]] = points[:, 0]
+    assert flagged.any() and (flagged <= region).all()
+    assert not flagged[region & (x_of < 0)].any()  # supported: kept
+    assert flagged[region & (x_of > 0.05)].all()  # the other frame sees them, outside its sketch
+    behind = camera.look_at([0.0, 3.0, 1.0], [0.0, 6.0, 1.0])  # the plane is behind this camera
+    assert not unsupported_by(depth, region, K, TARGET, [(np.zeros((48, 64), bool), behind)]).any()

@@ -141,6 +141,23 @@ def test_free_space_check_helps(scene, tmp_path):
     assert means[True] > means[False], means
 
 
+def test_sketch_consensus_trims_spill_and_helps(scene, tmp_path):
+    views, amodal = scene
+    sketches = simulate_sketches(views, amodal, 2, seed=1)
+    ious, spill, dropped = {}, {}, {}
+    for consensus in (True, False):
+        work = tmp_path / str(consensus)
+        out = run_inpaint_stage(views, sketches, work, InpaintConfig(sketch_consensus=consensus), amodal=amodal)
+        report = json.loads((work / "inpaint" / "report.json").read_text())
+        ious[consensus] = report["iou"]["mean_unsketched"]["updated"]
+        dropped[consensus] = [d.get("consensus_dropped") for d in report["depth_inpainting"].values()]
+        spill[consensus] = sum(int((out.updated_masks[views.frame_ids.index(f)] & ~amodal[views.frame_ids.index(f)]).sum())
+                               for f in sketches)
+    assert spill[True] < spill[False], spill  # the sketched frames lose spill ...
+    assert ious[True] > ious[False], ious  # ... and so do the masks projected from them
+    assert sum(dropped[True]) > 0 and dropped[False] == [None, None], dropped  # reported when it ran
+
+
 def test_load_sketches_reads_pngs_and_names_bad_files(scene, tmp_path):
     views, _ = scene
     grid = views.intrinsics

@@ -116,6 +116,29 @@ def source_points(depth: np.ndarray, region: np.ndarray, K: Intrinsics, pose: np
     return points, z / K.fx
 
 
+def unsupported_by(depth: np.ndarray, region: np.ndarray, K: Intrinsics, pose: np.ndarray,
+                   supports: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """Pixels of `region` (with `depth`) that another sketched frame says are not the object.
+
+    Each support is (mask, pose) of another sketched frame: its sketch OR visible mask, dilated
+    by the tolerance. Every point of the object projects inside the object's whole silhouette in
+    that frame, which the sketch and the visible mask cover together, self-occluded points
+    included; a point that lands in that frame's image outside it is the sketch's spill. Points
+    behind that camera or outside its image are not judged.
+    """
+    points, pix = camera.backproject_depth(depth, K, pose, mask=region)
+    bad = np.zeros(len(points), bool)
+    for support, other_pose in supports:
+        uv, z = camera.project(points, K, other_pose)
+        u, v = np.round(uv[:, 0]), np.round(uv[:, 1])
+        judged = np.isfinite(z) & (z > 1e-6) & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
+        ju, jv = u[judged].astype(np.int64), v[judged].astype(np.int64)
+        bad[np.flatnonzero(judged)[~support[jv, ju]]] = True
+    out = np.zeros(region.shape, bool)
+    out[pix[bad, 0], pix[bad, 1]] = True
+    return out
+
+
 def clean_projected(hit: np.ndarray, zbuf: np.ndarray, visible: np.ndarray, sensor_depth: np.ndarray | None,
                     min_count: int, clean_sizes: tuple[int, ...], context_sizes: tuple[int, ...],
                     margin: float = 0.05, max_hole: int = 0, surface_check: bool = False) -> np.ndarray:

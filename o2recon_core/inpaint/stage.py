@@ -24,9 +24,9 @@ from o2recon_core.inpaint.contact_sheet import (AMODAL_COLOR, PROJECTED_COLOR, S
                                                 FrameTiles, outline, render_contact_sheet, tint)
 from o2recon_core.inpaint.depth import inpaint_depth
 from o2recon_core.inpaint.floor import below_floor, estimate_floor
-from o2recon_core.inpaint.morphology import mask_iou, scaled_kernel
+from o2recon_core.inpaint.morphology import dilate, mask_iou, scaled_kernel
 from o2recon_core.inpaint.projection import (NO_DEPTH, clean_projected, contradicted, source_points,
-                                             splat_points)
+                                             splat_points, unsupported_by)
 from o2recon_core.inpaint.prompts import color_prompt, depth_prompt
 from o2recon_core.progress import QUIET, Reporter
 from o2recon_core.views import ObjectViews
@@ -97,6 +97,25 @@ def _surface_pixels(config: InpaintConfig, floor: float | None, depth: np.ndarra
     return other
 
 
+def _keep_consensus(views: ObjectViews, sketches: dict[int, np.ndarray], masks: np.ndarray, depths: dict,
+                    config: InpaintConfig) -> None:
+    """Drop from each sketched frame's mask the pixels another sketched frame rules out (in place).
+
+    Judged against the other frames' own sketches (not their already-trimmed masks), so the
+    result does not depend on the order of the frames.
+    """
+    K, index = views.intrinsics, {f: i for i, f in enumerate(views.frame_ids)}
+    tolerance = _sizes((config.consensus_tolerance,), K.width, config.kernel_reference_width)
+    support = {f: (dilate(sketch | views.visible_masks[index[f]], tolerance), views.poses[index[f]])
+               for f, sketch in sketches.items()}
+    for frame in sketches:
+        i = index[frame]
+        others = [s for f, s in support.items() if f != frame]
+        spill = unsupported_by(depths[frame]["depth"], masks[i] & ~views.visible_masks[i], K, views.poses[i], others)
+        depths[frame]["consensus_dropped"] = int(spill.sum())
+        masks[i] &= ~spill
+
+
 def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend: Inpainter,
                    config: InpaintConfig, reporter: Reporter, timer: _Timer) -> tuple[np.ndarray, dict]:
     """Per frame the region to in-paint: the (depth-checked) sketch, or the cleaned projected mask."""
@@ -121,12 +140,16 @@ def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend:
         if floor is not None:  # spilled below the object's base, behind an occluder
             own &= ~below_floor(result.depth, own, K, views.poses[i], floor, config.floor_margin_m)
         masks[i] = own
-        points, size_m = source_points(result.depth, own | views.visible_masks[i], K, views.poses[i])
-        sources.append((points, size_m, _surface_flags(config, floor, points)))
         details["depth"][frame] = {"depth": result.depth, "valid_counts": result.valid_counts,
-                                   "chosen": result.chosen, "sketch_kept": int(own.sum()),
-                                   "sketch_pixels": int(sketch.sum())}
+                                   "chosen": result.chosen, "sketch_pixels": int(sketch.sum())}
         reporter.progress(f"{STAGE} depth", n + 1, len(sketches), message=f"frame {frame}")
+    if config.sketch_consensus and len(sketches) > 1:
+        _keep_consensus(views, sketches, masks, details["depth"], config)
+    for frame in sorted(sketches):
+        i, depth = index[frame], details["depth"][frame]["depth"]
+        details["depth"][frame]["sketch_kept"] = int(masks[i].sum())
+        points, size_m = source_points(depth, masks[i] | views.visible_masks[i], K, views.poses[i])
+        sources.append((points, size_m, _surface_flags(config, floor, points)))
     timer.lap("depth_inpainting")
     clean = _sizes(config.clean_dilations, W, ref)
     context = _sizes(config.context_dilations, W, ref)
