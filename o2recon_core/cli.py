@@ -186,6 +186,8 @@ def _add_inpaint(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--depth-samples", type=int, default=8, help="repeat-and-select samples per sketched frame")
     p.add_argument("--variant", choices=["v1", "v2", "v3"], default="v3",
                    help="v1: no in-painting, v2: + projected masks, v3: + colour in-painting (default)")
+    p.add_argument("--sketch-consensus", action="store_true",
+                   help="drop sketched pixels that the other sketched frames rule out (see docs/inpaint.md)")
     p.set_defaults(handler=_run_inpaint)
 
 
@@ -198,7 +200,8 @@ def _run_inpaint(args: argparse.Namespace, reporter: Reporter) -> int:
 
     config = InpaintConfig(backend=args.backend, model_path=args.model, seed=args.seed, device=args.device,
                            sketch_views=args.views, depth_samples=args.depth_samples,
-                           project_masks=args.variant != "v1", inpaint_color=args.variant == "v3")
+                           project_masks=args.variant != "v1", inpaint_color=args.variant == "v3",
+                           sketch_consensus=args.sketch_consensus)
     config.validate()
     scene = open_scene(args.scene)
     views = load_object_views(scene, args.object, on_progress=lambda s, t: reporter.progress("views", s, t))
@@ -303,6 +306,8 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--backend", choices=["classical", "diffusers"], default="classical")
     p.add_argument("--model", type=Path, default=None, help="Stable Diffusion in-painting folder (diffusers)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sketch-consensus", action="store_true",
+                   help="drop sketched pixels that the other sketched frames rule out (see docs/inpaint.md)")
     p.add_argument("--no-baseline", action="store_true", help="skip the TSDF baseline")
     p.add_argument("--no-metrics", action="store_true", help="skip scoring against the scene's ground truth")
     p.add_argument("--resume", action="store_true", help="reuse WORK's views and continue its checkpoint")
@@ -318,7 +323,8 @@ def _run_run(args: argparse.Namespace, reporter: Reporter) -> int:
         raise ConfigError("say how the hidden parts are marked: --sketch DIR, --simulate-sketch or --no-inpaint")
     options = RunOptions(sketch_dir=args.sketch, simulate_views=args.views if args.simulate_sketch else None,
                          inpaint=not args.no_inpaint, backend=args.backend, model_path=args.model, seed=args.seed,
-                         baseline=not args.no_baseline, metrics=not args.no_metrics, resume=args.resume)
+                         baseline=not args.no_baseline, metrics=not args.no_metrics, resume=args.resume,
+                         extra={"sketch_consensus": True} if args.sketch_consensus else {})
     summary = run_object(args.scene, args.object, args.work, _train_config(args), options, reporter)
     if summary.get("interrupted"):
         return _say_stopped(reporter, summary, "continue with --resume")

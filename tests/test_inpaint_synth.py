@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 
+from o2recon_core.cli import main
 from o2recon_core.inpaint import InpaintConfig, run_inpaint_stage, simulate_sketches
 from o2recon_core.objects import list_objects, load_object_views
 from o2recon_core.scan import open_scene
@@ -29,3 +30,15 @@ def test_updated_masks_beat_visible_masks_on_occluded_objects(small_scene, tmp_p
         updated.append(mean["updated"])
     assert len(visible) >= 2
     assert np.mean(updated) > np.mean(visible) + 0.03, (visible, updated)
+
+
+def test_inpaint_command_with_sketch_consensus(small_scene, tmp_path):
+    scene = open_scene(small_scene)
+    obj = max((o for o in list_objects(scene) if o.usable and o.occlusion is not None), key=lambda o: o.occlusion)
+    work = tmp_path / "w"
+    assert main(["--progress", "quiet", "inpaint", str(small_scene), "--object", str(obj.id), "--work", str(work),
+                 "--simulate-sketch", "--sketch-consensus"]) == 0
+    report = json.loads((work / "inpaint" / "report.json").read_text())
+    assert report["settings"]["sketch_consensus"] is True
+    assert sum(d["consensus_dropped"] for d in report["depth_inpainting"].values()) > 0
+    assert report["iou"]["mean_unsketched"]["updated"] > report["iou"]["mean_unsketched"]["visible"]

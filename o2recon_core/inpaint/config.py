@@ -41,9 +41,10 @@ class InpaintConfig:
     free_space_margin_m: float = 0.05  # plus 3 sigma of the depth sensor's noise at that depth
     floor_check: bool = True  # sketched points below the estimated floor (z-up world) are dropped
     floor_margin_m: float = 0.03
-    # sketched pixels whose in-painted point another sketch's frame sees outside that sketch
-    # (and outside the object) leave the mask: two loose sketches agree on the object, not on their spill
-    sketch_consensus: bool = True
+    # sketched pixels whose in-painted point another sketched frame sees outside its sketch (and
+    # outside the object) leave the mask. Off by default: it measured better masks but not better
+    # meshes on the generated chairs (docs/inpaint.md)
+    sketch_consensus: bool = False
     consensus_tolerance: int = 5  # px at kernel_reference_width: the other frame's mask is dilated by this
     depth_fill_dilations: tuple[int, ...] = (3, 3)
     majority_min_count: int = 5  # of 9 in a 3x3 window
