@@ -129,6 +129,49 @@ def ray_z_scale(directions: np.ndarray, cam_to_world: np.ndarray) -> np.ndarray:
     return directions @ cam_to_world[:3, 2]
 
 
+def level_forward(cam_to_world: np.ndarray) -> np.ndarray | None:
+    """The camera's viewing direction projected onto the floor plane (world z-up), unit; None when
+    the camera looks (almost) straight up or down."""
+    forward = np.array(cam_to_world[:3, 2], dtype=np.float64)
+    forward[2] = 0.0
+    norm = np.linalg.norm(forward)
+    return None if norm < 1e-3 else forward / norm
+
+
+def level_range(depth: np.ndarray, K: Intrinsics, cam_to_world: np.ndarray,
+                mask: np.ndarray | None = None) -> np.ndarray:
+    """Per pixel with depth (optionally inside `mask`), how far ahead of the camera its point lies
+    along `level_forward`; 0 elsewhere. Constant along every vertical line of the world, so a
+    vertical face seen from above keeps one value from top to bottom where z-depth does not."""
+    forward = level_forward(cam_to_world)
+    if forward is None:
+        raise ValueError("level range needs a camera that does not look straight up or down")
+    points, pix = backproject_depth(depth, K, cam_to_world, mask)
+    out = np.zeros(depth.shape, np.float32)
+    out[pix[:, 0], pix[:, 1]] = (points - cam_to_world[:3, 3]) @ forward
+    return out
+
+
+def depth_from_level_range(ranges: np.ndarray, K: Intrinsics, cam_to_world: np.ndarray,
+                           mask: np.ndarray | None = None) -> np.ndarray:
+    """Inverse of `level_range`: z-depth of the pixels (optionally inside `mask`) whose range is > 0."""
+    forward = level_forward(cam_to_world)
+    if forward is None:
+        raise ValueError("level range needs a camera that does not look straight up or down")
+    valid = np.asarray(ranges) > 0
+    if mask is not None:
+        valid &= np.asarray(mask, bool)
+    vv, uu = np.nonzero(valid)
+    _, dirs = camera_rays(K, cam_to_world, uu, vv)
+    ahead = dirs @ forward
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = ranges[vv, uu] / ahead * ray_z_scale(dirs, cam_to_world)
+    ok = (ahead > 1e-6) & np.isfinite(z) & (z > 0)
+    out = np.zeros(np.shape(ranges), np.float32)
+    out[vv[ok], uu[ok]] = z[ok]
+    return out
+
+
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
     """OpenCV camera-to-world matrix at `eye` looking at `target`, image-up towards world `up`."""
     eye, target, up = (np.asarray(a, dtype=np.float64) for a in (eye, target, up))

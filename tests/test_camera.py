@@ -88,6 +88,25 @@ def test_ray_z_scale_turns_distance_into_depth():
     np.testing.assert_allclose(z, t * camera.ray_z_scale(d, pose), rtol=1e-9)
 
 
+def test_level_range_is_constant_on_a_vertical_face_and_inverts():
+    K = Intrinsics(60.0, 60.0, 31.5, 23.5, 64, 48)
+    pose = camera.look_at([0.0, -3.0, 1.5], [0.0, 0.0, 0.5])  # looks down at a wall in the plane y = 0
+    u, v = camera.pixel_grid(K.width, K.height)
+    o, d = camera.camera_rays(K, pose, u.ravel(), v.ravel())
+    t = (0.0 - o[:, 1]) / d[:, 1]
+    depth = (t * camera.ray_z_scale(d, pose)).reshape(K.height, K.width).astype(np.float32)
+    assert depth[-1, 32] > depth[0, 32] + 0.5  # z-depth grows down the wall ...
+    ranges = camera.level_range(depth, K, pose)
+    np.testing.assert_allclose(ranges, 3.0, atol=1e-4)  # ... its level range does not
+    np.testing.assert_allclose(camera.depth_from_level_range(ranges, K, pose), depth, rtol=1e-5)
+    top = np.zeros(depth.shape, bool)
+    top[:5] = True
+    assert not camera.level_range(depth, K, pose, top)[5:].any()
+    assert camera.level_forward(camera.look_at([0, 0, 3], [0, 0.0001, 0])) is None
+    with pytest.raises(ValueError):
+        camera.level_range(depth, K, camera.look_at([0, 0, 3], [0, 0.0001, 0]))
+
+
 def test_blender_pose_round_trip():
     pose = random_pose(np.random.default_rng(3))
     np.testing.assert_allclose(camera.blender_to_opencv_pose(camera.opencv_to_blender_pose(pose)), pose)

@@ -14,7 +14,7 @@ from PIL import Image
 from o2recon_core import camera
 from o2recon_core.camera import Intrinsics
 from o2recon_core.inpaint import InpaintConfig, load_sketches, run_inpaint_stage, simulate_sketches
-from o2recon_core.errors import O2ReconError
+from o2recon_core.errors import ConfigError, O2ReconError
 from o2recon_core.views import ObjectViews
 
 K = Intrinsics(70.0, 70.0, 39.5, 29.5, 80, 60)
@@ -156,6 +156,35 @@ def test_sketch_consensus_trims_spill_and_helps(scene, tmp_path):
     assert spill[True] < spill[False], spill  # the sketched frames lose spill ...
     assert ious[True] > ious[False], ious  # ... and so do the masks projected from them
     assert sum(dropped[True]) > 0 and dropped[False] == [None, None], dropped  # reported when it ran
+
+
+def _object_depth(pose: np.ndarray) -> np.ndarray:
+    """z-depth of the object box alone (what in-painting should recover behind the wall)."""
+    u, v = camera.pixel_grid(K.width, K.height)
+    o, d = camera.camera_rays(K, pose, u.ravel(), v.ravel())
+    t = _ray_box(o, d, *BOXES[0][:2])
+    return np.where(np.isfinite(t), t * camera.ray_z_scale(d, pose), 0).reshape(K.height, K.width)
+
+
+def test_upright_depth_fill_keeps_the_hidden_front_vertical(scene, tmp_path):
+    views, amodal = scene
+    sketches = simulate_sketches(views, amodal, 2, seed=0)
+    errors = {}
+    for fill in ("depth", "upright"):
+        run_inpaint_stage(views, sketches, tmp_path / fill, InpaintConfig(depth_fill=fill), amodal=amodal)
+        errs = []
+        for frame in sketches:
+            i = views.frame_ids.index(frame)
+            mm = np.asarray(Image.open(tmp_path / fill / "inpaint" / "depth" / f"{frame}.png")) / 1000.0
+            truth = _object_depth(views.poses[i])
+            hidden = sketches[frame] & ~views.visible_masks[i] & (truth > 0) & (mm > 0)
+            errs.append(np.abs(mm - truth)[hidden])
+        errors[fill] = float(np.median(np.concatenate(errs)))
+    # the wall hides the box's lower front: a z-depth fill continues the visible top's depth,
+    # which is too near for a camera that looks down on it; the level-range fill is not
+    assert errors["upright"] < 0.8 * errors["depth"], errors
+    with pytest.raises(ConfigError):
+        InpaintConfig(depth_fill="flat").validate()
 
 
 def test_load_sketches_reads_pngs_and_names_bad_files(scene, tmp_path):

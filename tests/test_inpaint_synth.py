@@ -42,3 +42,23 @@ def test_inpaint_command_with_sketch_consensus(small_scene, tmp_path):
     assert report["settings"]["sketch_consensus"] is True
     assert sum(d["consensus_dropped"] for d in report["depth_inpainting"].values()) > 0
     assert report["iou"]["mean_unsketched"]["updated"] > report["iou"]["mean_unsketched"]["visible"]
+
+
+def test_depth_fill_selection_keeps_vertical_fronts_for_a_bookshelf_and_z_depth_for_a_chair(small_scene, tmp_path):
+    """Seed 0: the bookshelf (1) behind the sofa, the chair (4) behind the table (docs/inpaint.md)."""
+    scene = open_scene(small_scene)
+    for object_id, expected in ((1, "upright"), (4, "depth")):
+        views = load_object_views(scene, object_id)
+        amodal = amodal_masks(scene, object_id, views.frame_ids)
+        sketches = simulate_sketches(views, amodal, k=2, seed=0)
+        ious = {}
+        for fill in ("depth", "select"):
+            work = tmp_path / f"{object_id}-{fill}"
+            run_inpaint_stage(views, sketches, work, InpaintConfig(depth_fill=fill), amodal=amodal)
+            report = json.loads((work / "inpaint" / "report.json").read_text())
+            ious[fill] = report["iou"]["mean_unsketched"]["updated"]
+        assert report["depth_fill"]["chosen"] == expected, report["depth_fill"]
+        if expected == "upright":
+            assert ious["select"] > ious["depth"] + 0.02, ious
+        else:
+            assert ious["select"] == ious["depth"]

@@ -10,6 +10,7 @@ from o2recon_core.errors import ConfigError
 
 Backend = Literal["classical", "diffusers"]
 SurfaceCheck = Literal["off", "floor", "all"]
+DepthFill = Literal["depth", "upright", "select"]
 
 
 @dataclass
@@ -30,6 +31,10 @@ class InpaintConfig:
     device: str | None = None  # diffusers: 'cuda', 'cpu', ...; None picks CUDA when available
     sketch_views: int = 2  # K frames sketched by --simulate-sketch
     depth_samples: int = 8  # repeat-and-select: depth in-paintings per sketched frame
+    # what the depth in-painting fills: 'depth' z-depth (the paper), 'upright' the level range
+    # (vertical faces stay vertical, inpaint/depth.py), 'select' both, keeping for the object the
+    # one the other sketched frames contradict least (needs two sketches; else 'depth')
+    depth_fill: DepthFill = "select"
     project_masks: bool = True
     inpaint_color: bool = True
     free_space_check: bool = True  # depth tests in the projection (False: the release's plain splat)
@@ -45,7 +50,9 @@ class InpaintConfig:
     # outside the object) leave the mask. Off by default: it measured better masks but not better
     # meshes on the generated chairs (docs/inpaint.md)
     sketch_consensus: bool = False
-    consensus_tolerance: int = 5  # px at kernel_reference_width: the other frame's mask is dilated by this
+    # px at kernel_reference_width: another sketched frame's (sketch OR visible) mask is dilated by
+    # this before it judges a point (sketch consensus and depth_fill='select')
+    consensus_tolerance: int = 5
     depth_fill_dilations: tuple[int, ...] = (3, 3)
     majority_min_count: int = 5  # of 9 in a 3x3 window
     clean_dilations: tuple[int, ...] = (5, 5, 3)  # before subtracting the visible mask
@@ -68,6 +75,8 @@ class InpaintConfig:
             raise ConfigError("the diffusers backend needs --model PATH (a Stable Diffusion in-painting folder)")
         if self.surface_check not in ("off", "floor", "all"):
             raise ConfigError(f"surface_check must be 'off', 'floor' or 'all', not {self.surface_check!r}")
+        if self.depth_fill not in ("depth", "upright", "select"):
+            raise ConfigError(f"depth_fill must be 'depth', 'upright' or 'select', not {self.depth_fill!r}")
         if self.depth_samples < 1:
             raise ConfigError(f"depth_samples must be at least 1, not {self.depth_samples}")
         if self.sketch_views < 1:

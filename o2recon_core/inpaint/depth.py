@@ -8,14 +8,24 @@ the holes take the in-painted values.
 
 A deterministic backend (the classical fill) gives N identical samples; the N runs still happen,
 so the selection is the same code path for every backend, and the first sample wins ties.
+
+`inpaint_upright_depth` fills the same holes in another parametrisation: the level range
+(`camera.level_range`, distance ahead of the camera along the floor plane), which is constant
+down a vertical face where z-depth is not. A z-depth fill continues a cabinet's visible top at
+the top's depth, so the hidden lower front comes out too near a camera that looks down at it;
+a range fill keeps that front vertical.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import dataclasses
+
 import numpy as np
 
+from o2recon_core import camera
+from o2recon_core.camera import Intrinsics
 from o2recon_core.inpaint.backends import Inpainter
 from o2recon_core.inpaint.morphology import dilate
 
@@ -71,3 +81,14 @@ def inpaint_depth(depth: np.ndarray, visible: np.ndarray, sketch: np.ndarray, ba
     completed = grey_to_depth(outputs[chosen], full)
     out = np.where(object_depth > 0, object_depth, np.where(fill, completed, 0)).astype(np.float32)
     return DepthInpainting(out, fill, counts, chosen)
+
+
+def inpaint_upright_depth(depth: np.ndarray, visible: np.ndarray, sketch: np.ndarray, K: Intrinsics,
+                          pose: np.ndarray, backend: Inpainter, prompt: str, samples: int, seed: int,
+                          dilations: tuple[int, ...] = (3, 3)) -> DepthInpainting:
+    """`inpaint_depth` on the level range instead of z-depth (see the module docstring)."""
+    ranges = camera.level_range(depth, K, pose, visible)
+    result = inpaint_depth(ranges, visible, sketch, backend, prompt, samples, seed, dilations)
+    filled = camera.depth_from_level_range(result.depth, K, pose, ~visible)
+    out = np.where(visible & (depth > 0), depth, filled).astype(np.float32)
+    return dataclasses.replace(result, depth=out)

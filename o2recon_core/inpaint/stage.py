@@ -22,7 +22,7 @@ from o2recon_core.inpaint.backends import Inpainter, make_inpainter
 from o2recon_core.inpaint.config import InpaintConfig
 from o2recon_core.inpaint.contact_sheet import (AMODAL_COLOR, PROJECTED_COLOR, SKETCH_COLOR, VISIBLE_COLOR,
                                                 FrameTiles, outline, render_contact_sheet, tint)
-from o2recon_core.inpaint.depth import inpaint_depth
+from o2recon_core.inpaint.depth import DepthInpainting, inpaint_depth, inpaint_upright_depth
 from o2recon_core.inpaint.floor import below_floor, estimate_floor
 from o2recon_core.inpaint.morphology import dilate, mask_iou, scaled_kernel
 from o2recon_core.inpaint.projection import (NO_DEPTH, clean_projected, contradicted, source_points,
@@ -97,6 +97,62 @@ def _surface_pixels(config: InpaintConfig, floor: float | None, depth: np.ndarra
     return other
 
 
+def _depth_fills(views: ObjectViews, sketches: dict[int, np.ndarray], backend: Inpainter, config: InpaintConfig,
+                 reporter: Reporter) -> dict[int, dict[str, DepthInpainting]]:
+    """Per sketched frame, its depth in-painting in each parametrisation `config.depth_fill` asks for."""
+    K, index = views.intrinsics, {f: i for i, f in enumerate(views.frame_ids)}
+    level = all(camera.level_forward(views.poses[index[f]]) is not None for f in sketches)
+    names = {"depth": ["depth"], "upright": ["upright"], "select": ["depth", "upright"]}[config.depth_fill]
+    if not level:  # a camera looking straight down has no level range
+        names = ["depth"]
+    dilations = _sizes(config.depth_fill_dilations, K.width, config.kernel_reference_width)
+    prompt = depth_prompt(views.label)
+    fills: dict[int, dict[str, DepthInpainting]] = {}
+    step, total = 0, len(sketches) * len(names)
+    for n, (frame, sketch) in enumerate(sorted(sketches.items())):
+        i, seed = index[frame], config.seed + 1000 * n
+        args = (views.depths[i], views.visible_masks[i], sketch)
+        fills[frame] = {}
+        for name in names:
+            fills[frame][name] = (inpaint_depth(*args, backend, prompt, config.depth_samples, seed, dilations)
+                                  if name == "depth" else
+                                  inpaint_upright_depth(*args, K, views.poses[i], backend, prompt,
+                                                        config.depth_samples, seed, dilations))
+            step += 1
+            reporter.progress(f"{STAGE} depth", step, total, message=f"frame {frame} ({name})")
+    return fills
+
+
+def _choose_depth_fill(views: ObjectViews, sketches: dict[int, np.ndarray],
+                       fills: dict[int, dict[str, DepthInpainting]], config: InpaintConfig) -> dict:
+    """The parametrisation whose sketched points the other sketched frames contradict least.
+
+    Each candidate's hidden points (sketch minus visible, with depth) are projected into the
+    other sketched frames (`unsupported_by`); the share that lands outside those frames' sketch
+    and visible masks is its score. Ties, one sketch, or one candidate: the first ('depth').
+    """
+    names = list(next(iter(fills.values())))
+    if len(names) == 1 or len(sketches) < 2:
+        return {"chosen": names[0], "unsupported": None}
+    K, index = views.intrinsics, {f: i for i, f in enumerate(views.frame_ids)}
+    tolerance = _sizes((config.consensus_tolerance,), K.width, config.kernel_reference_width)
+    support = {f: (dilate(sketch | views.visible_masks[index[f]], tolerance), views.poses[index[f]])
+               for f, sketch in sketches.items()}
+    scores = {}
+    for name in names:
+        bad = total = 0
+        for frame, sketch in sketches.items():
+            i = index[frame]
+            depth = fills[frame][name].depth
+            hidden = sketch & ~views.visible_masks[i] & (depth > 0)
+            others = [s for f, s in support.items() if f != frame]
+            bad += int(unsupported_by(depth, hidden, K, views.poses[i], others).sum())
+            total += int(hidden.sum())
+        scores[name] = bad / max(total, 1)
+    chosen = min(names, key=lambda name: scores[name])  # min keeps the first of equals
+    return {"chosen": chosen, "unsupported": {k: round(v, 4) for k, v in scores.items()}}
+
+
 def _keep_consensus(views: ObjectViews, sketches: dict[int, np.ndarray], masks: np.ndarray, depths: dict,
                     config: InpaintConfig) -> None:
     """Drop from each sketched frame's mask the pixels another sketched frame rules out (in place).
@@ -127,12 +183,15 @@ def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend:
     floor = estimate_floor(views) if config.floor_check else None
     details: dict = {"depth": {}, "projection": {}, "floor_z": floor}
     sources = []
-    prompt = depth_prompt(views.label)
-    for n, (frame, sketch) in enumerate(sorted(sketches.items())):
+    fills = _depth_fills(views, sketches, backend, config, reporter)
+    details["depth_fill"] = _choose_depth_fill(views, sketches, fills, config)
+    if details["depth_fill"]["unsupported"]:
+        reporter.log("depth fill: " + details["depth_fill"]["chosen"] + " (share of sketched points the other "
+                     "sketches rule out: " + ", ".join(f"{k} {v:.3f}" for k, v in
+                                                       details["depth_fill"]["unsupported"].items()) + ")")
+    for frame, sketch in sorted(sketches.items()):
         i = index[frame]
-        result = inpaint_depth(views.depths[i], views.visible_masks[i], sketch, backend, prompt,
-                               config.depth_samples, config.seed + 1000 * n,
-                               _sizes(config.depth_fill_dilations, W, ref))
+        result = fills[frame][details["depth_fill"]["chosen"]]
         own = sketch.copy()
         if config.free_space_check:  # sketched pixels whose own sensor sees through them or another surface
             other = _surface_pixels(config, floor, result.depth, views.visible_masks[i], K, views.poses[i])
@@ -142,7 +201,6 @@ def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend:
         masks[i] = own
         details["depth"][frame] = {"depth": result.depth, "valid_counts": result.valid_counts,
                                    "chosen": result.chosen, "sketch_pixels": int(sketch.sum())}
-        reporter.progress(f"{STAGE} depth", n + 1, len(sketches), message=f"frame {frame}")
     if config.sketch_consensus and len(sketches) > 1:
         _keep_consensus(views, sketches, masks, details["depth"], config)
     for frame in sorted(sketches):
@@ -289,7 +347,7 @@ def run_inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work:
         "sketched_frames": sorted(sketches), "timings_s": timer.seconds,
         "total_s": round(sum(timer.seconds.values()), 3),
         "depth_inpainting": {f: {k: v for k, v in d.items() if k != "depth"} for f, d in details["depth"].items()},
-        "projection": details["projection"], "floor_z": details["floor_z"],
+        "depth_fill": details.get("depth_fill"), "projection": details["projection"], "floor_z": details["floor_z"],
         "pixels": {"visible": int(views.visible_masks.sum()), "updated": int(updated.sum())},
         "iou": {"frames": frame_ious, "mean_unsketched": summary},
         "settings": config.to_dict(),
