@@ -97,6 +97,16 @@ def _surface_pixels(config: InpaintConfig, floor: float | None, depth: np.ndarra
     return other
 
 
+def _sketch_supports(views: ObjectViews, sketches: dict[int, np.ndarray],
+                     config: InpaintConfig) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Per sketched frame, (its sketch OR visible mask grown by the tolerance, its pose): where that
+    frame says the object may be, for `unsupported_by`."""
+    index = {f: i for i, f in enumerate(views.frame_ids)}
+    tolerance = _sizes((config.consensus_tolerance,), views.intrinsics.width, config.kernel_reference_width)
+    return {f: (dilate(sketch | views.visible_masks[index[f]], tolerance), views.poses[index[f]])
+            for f, sketch in sketches.items()}
+
+
 def _depth_fills(views: ObjectViews, sketches: dict[int, np.ndarray], backend: Inpainter, config: InpaintConfig,
                  reporter: Reporter) -> dict[int, dict[str, DepthInpainting]]:
     """Per sketched frame, its depth in-painting in each parametrisation `config.depth_fill` asks for."""
@@ -135,9 +145,7 @@ def _choose_depth_fill(views: ObjectViews, sketches: dict[int, np.ndarray],
     if len(names) == 1 or len(sketches) < 2:
         return {"chosen": names[0], "unsupported": None}
     K, index = views.intrinsics, {f: i for i, f in enumerate(views.frame_ids)}
-    tolerance = _sizes((config.consensus_tolerance,), K.width, config.kernel_reference_width)
-    support = {f: (dilate(sketch | views.visible_masks[index[f]], tolerance), views.poses[index[f]])
-               for f, sketch in sketches.items()}
+    support = _sketch_supports(views, sketches, config)
     scores = {}
     for name in names:
         bad = total = 0
@@ -161,9 +169,7 @@ def _keep_consensus(views: ObjectViews, sketches: dict[int, np.ndarray], masks: 
     result does not depend on the order of the frames.
     """
     K, index = views.intrinsics, {f: i for i, f in enumerate(views.frame_ids)}
-    tolerance = _sizes((config.consensus_tolerance,), K.width, config.kernel_reference_width)
-    support = {f: (dilate(sketch | views.visible_masks[index[f]], tolerance), views.poses[index[f]])
-               for f, sketch in sketches.items()}
+    support = _sketch_supports(views, sketches, config)
     for frame in sketches:
         i = index[frame]
         others = [s for f, s in support.items() if f != frame]
