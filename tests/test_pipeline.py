@@ -54,11 +54,25 @@ def test_train_and_extract_commands(small_scene, tmp_path, capsys):
 
 @pytest.mark.acceptance
 def test_fast_preset_completes_the_hidden_part_better_than_the_baselines(small_scene, tmp_path):
-    """Acceptance: the full pipeline beats TSDF and the no-in-painting trainer on gt/complete."""
-    full = run_object(small_scene, OCCLUDED, tmp_path / "full", make_config("fast"), RunOptions(simulate_views=2))
-    plain = run_object(small_scene, OCCLUDED, tmp_path / "plain", make_config("fast"),
-                       RunOptions(inpaint=False, baseline=False))
-    ours, tsdf = full["metrics"]["o2recon"]["complete"], full["metrics"]["tsdf"]["complete"]
-    no_inpaint = plain["metrics"]["o2recon"]["complete"]
-    assert ours["fscore"] > max(tsdf["fscore"], no_inpaint["fscore"])
-    assert ours["chamfer_cm"] < min(tsdf["chamfer_cm"], no_inpaint["chamfer_cm"])
+    """Acceptance: the full pipeline beats TSDF and the no-in-painting trainer on gt/complete.
+
+    Over training seeds 0-2, because one run's F@5cm moves by up to 0.13 with the seed
+    (docs/reconstruction.md); measured means 0.524 / 6.09 cm against 0.511 / 9.08 (no
+    in-painting) and 0.522 / 9.14 (TSDF). Six fast trainings: about 15 minutes on 2 cores.
+    """
+    ours, plain, seen = [], [], []
+    for seed in range(3):
+        config = make_config("fast", [f"seed={seed}"])
+        full = run_object(small_scene, OCCLUDED, tmp_path / f"full{seed}", config,
+                          RunOptions(simulate_views=2, baseline=seed == 0))["metrics"]
+        if seed == 0:
+            tsdf = full["tsdf"]
+        ours.append(full["o2recon"]["complete"])
+        seen.append(full["o2recon"]["visible"]["recall"])
+        plain.append(run_object(small_scene, OCCLUDED, tmp_path / f"plain{seed}", config,
+                                RunOptions(inpaint=False, baseline=False))["metrics"]["o2recon"]["complete"])
+    mean = lambda runs, key: sum(r[key] for r in runs) / len(runs)  # noqa: E731
+    assert mean(ours, "fscore") > max(tsdf["complete"]["fscore"], mean(plain, "fscore"))
+    assert mean(ours, "chamfer_cm") < min(tsdf["complete"]["chamfer_cm"], mean(plain, "chamfer_cm"))
+    # against gt/visible the completed part counts as inaccurate; what was seen must stay covered
+    assert min(seen) > tsdf["visible"]["recall"] - 0.02
