@@ -37,6 +37,10 @@ class ObjectViews:
     center: np.ndarray  # (3,)
     scale: float
     info: dict = field(default_factory=dict)  # provenance: stage, backend, settings
+    #: (N, H, W) float32 metres, 0 = none: the in-painting stage's depth estimate for the pixels it
+    #: added to the masks. It only feeds the depth normal prior (the paper's normal estimator sees
+    #: those pixels too); the depth loss stays on the sensor depth of the original masks.
+    inpainted_depths: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.frame_ids)
@@ -49,8 +53,9 @@ class ObjectViews:
 
     def save(self, folder: str | Path) -> None:
         folder = Path(folder)
+        extra = {} if self.inpainted_depths is None else {"inpainted_depths": self.inpainted_depths}
         save_npz(folder / VIEWS_NPZ, poses=self.poses, colors=self.colors, depths=self.depths,
-                 visible_masks=self.visible_masks, updated_masks=self.updated_masks)
+                 visible_masks=self.visible_masks, updated_masks=self.updated_masks, **extra)
         meta = {
             "object_id": self.object_id, "label": self.label, "scene_path": self.scene_path,
             "frame_ids": [int(f) for f in self.frame_ids], "intrinsics": asdict(self.intrinsics),
@@ -77,4 +82,4 @@ class ObjectViews:
                    visible_masks=arrays["visible_masks"].astype(bool),
                    updated_masks=arrays["updated_masks"].astype(bool),
                    center=np.asarray(meta["center"], dtype=np.float64), scale=float(meta["scale"]),
-                   info=meta.get("info", {}))
+                   info=meta.get("info", {}), inpainted_depths=arrays.get("inpainted_depths"))

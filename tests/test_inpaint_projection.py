@@ -126,3 +126,26 @@ def test_sketch_consensus_flags_only_points_the_other_frame_sees_outside_its_ske
     assert flagged[region & (x_of > 0.05)].all()  # the other frame sees them, outside its sketch
     behind = camera.look_at([0.0, 3.0, 1.0], [0.0, 6.0, 1.0])  # the plane is behind this camera
     assert not unsupported_by(depth, region, K, TARGET, [(np.zeros((48, 64), bool), behind)]).any()
+
+
+def test_projected_depth_is_smoothed_from_the_splat_staircase_and_kept_to_the_region():
+    from o2recon_core.inpaint.projection import smooth_projected_depth
+
+    H, W = 40, 60
+    v, u = np.mgrid[0:H, 0:W].astype(np.float32)
+    plane = 2.0 + 0.01 * u + 0.005 * v
+    zbuf = np.full((H, W), NO_DEPTH, np.float32)
+    blocks = (v // 4) * 4, (u // 4) * 4  # one depth per 4x4 splat, as splatting leaves it
+    zbuf[5:35, 5:55] = (2.0 + 0.01 * blocks[1] + 0.005 * blocks[0])[5:35, 5:55]
+    region = np.zeros((H, W), bool)
+    region[10:30, 10:50] = True
+    out = smooth_projected_depth(zbuf, region, sigma_px=1.5)
+    assert (out[~region] == 0).all() and (out[region] > 0).all()
+    inner = region.copy()
+    inner[:, :] = False
+    inner[12:28, 12:48] = True
+    raw_step = np.abs(np.diff(zbuf[20, 12:48])).max()
+    smooth_step = np.abs(np.diff(out[20, 12:48])).max()
+    assert smooth_step < 0.5 * raw_step  # the staircase's jumps are spread out
+    assert np.abs(out[inner] - plane[inner]).max() < 0.03  # and it stays on the surface
+    assert not smooth_projected_depth(np.full((H, W), NO_DEPTH, np.float32), region).any()

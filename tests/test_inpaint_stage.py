@@ -106,6 +106,7 @@ def test_full_stage_improves_unsketched_masks_and_writes_the_work_folder(scene, 
     assert changed.any() and (changed <= out.updated_masks).all()
     loaded = ObjectViews.load(tmp_path)
     np.testing.assert_array_equal(loaded.updated_masks, out.updated_masks)
+    assert report["depth_fill"]["chosen"] == "depth" and loaded.inpainted_depths is None  # untrusted: not kept
     for sub in ("sketches", "depth"):
         assert sorted(int(p.stem) for p in (tmp_path / "inpaint" / sub).glob("*.png")) == sorted(sketches)
     assert len(list((tmp_path / "inpaint" / "updated").glob("*.png"))) == len(views)
@@ -183,6 +184,11 @@ def test_upright_depth_fill_keeps_the_hidden_front_vertical(scene, tmp_path):
     # the wall hides the box's lower front: a z-depth fill continues the visible top's depth,
     # which is too near for a camera that looks down on it; the level-range fill is not
     assert errors["upright"] < 0.8 * errors["depth"], errors
+    out = ObjectViews.load(tmp_path / "upright")  # its estimate behind the added pixels feeds the normal prior
+    added = out.updated_masks & ~views.visible_masks
+    hidden_depth = out.inpainted_depths
+    assert (hidden_depth[~added] == 0).all() and (hidden_depth[added] > 0).mean() > 0.5
+    assert 0.3 < np.median(hidden_depth[hidden_depth > 0]) < 10.0  # metres, a room's distances
     with pytest.raises(ConfigError):
         InpaintConfig(depth_fill="flat").validate()
 

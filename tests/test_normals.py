@@ -138,3 +138,26 @@ def test_torchscript_prior_errors_name_the_problem(tmp_path: Path):
 
 def test_default_prior_is_depth():
     assert isinstance(load_normal_prior(None), DepthNormalPrior)
+
+
+def test_depth_prior_reads_the_inpainted_depth_where_the_sensor_has_none(tmp_path: Path):
+    """The lower half of a plane is hidden (no sensor depth); the in-painting's depth estimate
+    there gives the same normals as the sensor would, and the estimate survives save/load."""
+    pose = camera.look_at([0.3, -2.0, 1.2], [0.0, 0.0, 0.5])
+    plane_n = np.array([0.2, -0.5, 1.0]) / np.linalg.norm([0.2, -0.5, 1.0])
+    depth, n_true = render_plane(pose, np.zeros(3), plane_n)
+    seen = depth.copy()
+    seen[K.height // 2:] = 0.0
+    views = make_views(seen[None], pose[None])
+    _, before = DepthNormalPrior().normals(views)
+    assert not before[0, K.height // 2 + 3:].any()
+    views.inpainted_depths = np.where(seen > 0, 0.0, depth)[None].astype(np.float32)
+    views.save(tmp_path)
+    loaded = ObjectViews.load(tmp_path)
+    np.testing.assert_array_equal(loaded.inpainted_depths, views.inpainted_depths)
+    normals, valid = DepthNormalPrior().normals(loaded)
+    hidden = valid[0].copy()
+    hidden[: K.height // 2] = False
+    assert hidden.sum() > 0.8 * (K.height // 2 - 2) * (K.width - 4)
+    assert angle_deg(normals[0][hidden], n_true[hidden]).max() < 0.5
+    assert (loaded.depths[0, K.height // 2:] == 0).all()  # the sensor depth itself is untouched

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from o2recon_core import camera
@@ -161,3 +162,23 @@ def clean_projected(hit: np.ndarray, zbuf: np.ndarray, visible: np.ndarray, sens
     if mask.any():
         mask |= fill_small_holes(mask | visible, max_hole) & ~visible
     return mask
+
+
+def smooth_projected_depth(zbuf: np.ndarray, region: np.ndarray, sigma_px: float = 1.5) -> np.ndarray:
+    """A smooth depth map (0 = none) over `region` from a splat z-buffer.
+
+    Splats are squares of one depth each, so the raw z-buffer is a staircase whose finite
+    differences would give staircase normals; a normalised Gaussian (pixels with no splat carry
+    no weight) turns it into a surface. Pixels of `region` farther than ~2 sigma from every
+    splat stay 0.
+    """
+    known = zbuf < NO_DEPTH
+    out = np.zeros(zbuf.shape, np.float32)
+    if not known.any() or not region.any():
+        return out
+    k = 2 * int(np.ceil(2 * sigma_px)) + 1
+    num = cv2.GaussianBlur(np.where(known, zbuf, 0).astype(np.float32), (k, k), sigma_px)
+    den = cv2.GaussianBlur(known.astype(np.float32), (k, k), sigma_px)
+    ok = region & (den > 0.05)
+    out[ok] = num[ok] / den[ok]
+    return out

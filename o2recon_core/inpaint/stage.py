@@ -25,8 +25,8 @@ from o2recon_core.inpaint.contact_sheet import (AMODAL_COLOR, PROJECTED_COLOR, S
 from o2recon_core.inpaint.depth import DepthInpainting, inpaint_depth, inpaint_upright_depth
 from o2recon_core.inpaint.floor import below_floor, estimate_floor
 from o2recon_core.inpaint.morphology import dilate, mask_iou, scaled_kernel
-from o2recon_core.inpaint.projection import (NO_DEPTH, clean_projected, contradicted, source_points,
-                                             splat_points, unsupported_by)
+from o2recon_core.inpaint.projection import (NO_DEPTH, clean_projected, contradicted, smooth_projected_depth,
+                                             source_points, splat_points, unsupported_by)
 from o2recon_core.inpaint.prompts import color_prompt, depth_prompt
 from o2recon_core.progress import QUIET, Reporter
 from o2recon_core.views import ObjectViews
@@ -179,13 +179,16 @@ def _keep_consensus(views: ObjectViews, sketches: dict[int, np.ndarray], masks: 
 
 
 def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend: Inpainter,
-                   config: InpaintConfig, reporter: Reporter, timer: _Timer) -> tuple[np.ndarray, dict]:
-    """Per frame the region to in-paint: the (depth-checked) sketch, or the cleaned projected mask."""
+                   config: InpaintConfig, reporter: Reporter, timer: _Timer) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Per frame the region to in-paint: the (depth-checked) sketch, or the cleaned projected mask;
+    and the depth estimated there (the in-painted depth of a sketched frame, the smoothed z-buffer
+    of the projected points elsewhere; 0 = none)."""
     K, W = views.intrinsics, views.intrinsics.width
     ref = config.kernel_reference_width
     margin = config.free_space_margin_m
     index = {f: i for i, f in enumerate(views.frame_ids)}
     masks = np.zeros_like(views.visible_masks)
+    depths = np.zeros(views.depths.shape, np.float32)
     floor = estimate_floor(views) if config.floor_check else None
     details: dict = {"depth": {}, "projection": {}, "floor_z": floor}
     sources = []
@@ -212,6 +215,7 @@ def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend:
     for frame in sorted(sketches):
         i, depth = index[frame], details["depth"][frame]["depth"]
         details["depth"][frame]["sketch_kept"] = int(masks[i].sum())
+        depths[i] = np.where(masks[i] & ~views.visible_masks[i], depth, 0.0)
         points, size_m = source_points(depth, masks[i] | views.visible_masks[i], K, views.poses[i])
         sources.append((points, size_m, _surface_flags(config, floor, points)))
     timer.lap("depth_inpainting")
@@ -233,10 +237,11 @@ def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend:
             stats["rejected"] += splat.rejected
         masks[i] = clean_projected(hit, zbuf, views.visible_masks[i], sensor, config.majority_min_count,
                                    clean, context, margin, max_hole, config.surface_check == "all")
+        depths[i] = smooth_projected_depth(zbuf, masks[i] & ~views.visible_masks[i])
         details["projection"][views.frame_ids[i]] = stats
         reporter.progress(f"{STAGE} masks", step + 1, len(targets), message=f"frame {views.frame_ids[i]}")
     timer.lap("mask_projection")
-    return masks, details
+    return masks, depths, details
 
 
 def _inpaint_colors(views: ObjectViews, masks: np.ndarray, backend: Inpainter, config: InpaintConfig,
@@ -293,6 +298,7 @@ def run_inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work:
     timer = _Timer()
     variant = variant_name(config)
     masks = np.zeros_like(views.visible_masks)
+    hidden_depths = np.zeros(views.depths.shape, np.float32)
     colors, kept = views.colors, np.zeros_like(masks)
     details: dict = {"depth": {}, "projection": {}, "floor_z": None}
     backend_name = "none"
@@ -302,7 +308,7 @@ def run_inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work:
         timer.lap("load_backend")
         reporter.log(f"in-painting {views.label!r} (object {views.object_id}) with the {backend.name} backend, "
                      f"{len(sketches)} sketched frame(s), variant {variant}")
-        masks, details = _inpaint_masks(views, sketches, backend, config, reporter, timer)
+        masks, hidden_depths, details = _inpaint_masks(views, sketches, backend, config, reporter, timer)
         if config.inpaint_color:
             colors, kept = _inpaint_colors(views, masks, backend, config, reporter)
             timer.lap("color_inpainting")
@@ -345,7 +351,13 @@ def run_inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work:
     info = {**views.info, "stage": STAGE,
             "inpaint": {"variant": variant, "backend": backend_name, "sketched_frames": sorted(sketches),
                         "settings": config.to_dict()}}
-    result = dataclasses.replace(views, colors=colors, updated_masks=updated, info=info)
+    # the depth estimate feeds the depth normal prior only where the level-range fill was kept:
+    # its fronts are vertical by construction, the prior the choice accepted; a z-depth fill's
+    # surfaces are tilted towards the camera, which no hidden face has reason to be
+    trusted = (details.get("depth_fill") or {}).get("chosen") == "upright"
+    hidden_depths = np.where(trusted & updated & ~views.visible_masks, hidden_depths, 0.0).astype(np.float32)
+    result = dataclasses.replace(views, colors=colors, updated_masks=updated,
+                                 inpainted_depths=hidden_depths if trusted else None, info=info)
     result.save(work)
     timer.lap("save_views")
     report = {

@@ -1,8 +1,8 @@
 """Normal priors: per-pixel surface normals that supervise the field's SDF gradient.
 
 Two sources behind one small protocol:
-- `DepthNormalPrior` (the default, no weights): normals from the sensor depth. It only knows
-  normals where the depth is valid, so in-painted regions (no depth) get no normal supervision.
+- `DepthNormalPrior` (the default, no weights): normals from the sensor depth, and in the
+  regions the in-painting added from the stage's depth estimate there (`inpainted_depths`).
 - `TorchScriptNormalPrior`: a learned monocular estimator loaded from a local TorchScript file.
   It sees the (in-painted) colour images, so it is the only source of normals for pixels without
   valid depth, e.g. the regions the in-painting filled in.
@@ -113,13 +113,21 @@ class DepthNormalPrior:
         return _face_camera(n, K).astype(np.float32), ok
 
     def normals(self, views: ObjectViews) -> tuple[np.ndarray, np.ndarray]:
-        """World normals where the sensor depth allows; nothing for in-painted (depth-less) pixels."""
+        """World normals of the object's own pixels: the sensor depth inside the visible masks, the
+        in-painting's depth estimate (`inpainted_depths`) where it added pixels. Elsewhere the
+        sensor sees the occluder or the background, whose normals are not the object's."""
+        depths = views.depths
+        mine = views.visible_masks
+        if views.inpainted_depths is not None:
+            estimated = views.inpainted_depths > 0
+            depths = np.where(estimated, views.inpainted_depths, depths)
+            mine = mine | estimated
         out = np.zeros((*views.depths.shape, 3), np.float32)
         valid = np.zeros(views.depths.shape, bool)
-        for i, (depth, pose) in enumerate(zip(views.depths, views.poses)):
+        for i, (depth, pose) in enumerate(zip(depths, views.poses)):
             n_cam, valid[i] = self.normals_from_depth(depth, views.intrinsics)
             out[i] = _to_world(n_cam, pose)
-        return out, valid
+        return out, valid & mine
 
 
 class TorchScriptNormalPrior:

@@ -98,15 +98,12 @@ class Trainer:
     def _normal_prior(self, prior: object | None) -> tuple[np.ndarray | None, np.ndarray | None]:
         if self.config.loss.normal <= 0:
             return None, None
-        from o2recon_core.train.normals import DepthNormalPrior, load_normal_prior
+        from o2recon_core.train.normals import load_normal_prior
 
         if prior is None:
             prior = load_normal_prior(Path(self.config.normal_model) if self.config.normal_model else None,
                                       self.device)
         normals, valid = prior.normals(self.views)  # world frame: independent of the normalisation
-        if isinstance(prior, DepthNormalPrior):
-            # sensor depth inside the in-painted region belongs to the occluder, not the object
-            valid = valid & self.views.visible_masks
         self.reporter.log(f"normal prior: {getattr(prior, 'name', type(prior).__name__)}, "
                           f"{int(valid.sum())} valid pixels")
         return normals, valid
