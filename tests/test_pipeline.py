@@ -7,6 +7,7 @@ import torch
 import trimesh
 
 from o2recon_core.cli import main
+from o2recon_core.synth import generate_scene
 from o2recon_core.pipeline import RunOptions, run_object
 from o2recon_core.train.config import make_config
 from o2recon_core.views import ObjectViews
@@ -75,4 +76,31 @@ def test_fast_preset_completes_the_hidden_part_better_than_the_baselines(small_s
     assert mean(ours, "fscore") > max(tsdf["complete"]["fscore"], mean(plain, "fscore"))
     assert mean(ours, "chamfer_cm") < min(tsdf["complete"]["chamfer_cm"], mean(plain, "chamfer_cm"))
     # against gt/visible the completed part counts as inaccurate; what was seen must stay covered
+    assert min(seen) > tsdf["visible"]["recall"] - 0.02
+
+
+@pytest.mark.acceptance
+def test_fast_preset_completes_a_cabinet_behind_a_sofa(tmp_path):
+    """Acceptance on the seed 1 scene's cabinet (id 1, 56% hidden behind a sofa), training seeds 0-1.
+
+    The in-painting keeps its level-range depth fill there and the normal prior uses it; measured
+    0.588 / 8.51 and 0.565 / 8.60 cm against 0.402 / 17.71 and 0.405 / 17.41 without in-painting
+    and TSDF 0.391 / 17.88 (docs/reconstruction.md). Four fast trainings: about 12 minutes.
+    """
+    scene = generate_scene(tmp_path / "scene1", seed=1, small=True, noise=True)
+    ours, plain, seen = [], [], []
+    for seed in range(2):
+        config = make_config("fast", [f"seed={seed}"])
+        full = run_object(scene, 1, tmp_path / f"full{seed}", config, RunOptions(simulate_views=2, baseline=seed == 0))
+        report = json.loads((tmp_path / f"full{seed}" / "inpaint" / "report.json").read_text())
+        assert report["depth_fill"]["chosen"] == "upright"
+        if seed == 0:
+            tsdf = full["metrics"]["tsdf"]
+        ours.append(full["metrics"]["o2recon"]["complete"])
+        seen.append(full["metrics"]["o2recon"]["visible"]["recall"])
+        plain.append(run_object(scene, 1, tmp_path / f"plain{seed}", config,
+                                RunOptions(inpaint=False, baseline=False))["metrics"]["o2recon"]["complete"])
+    for key, better in (("fscore", max), ("chamfer_cm", min)):
+        values = [r[key] for r in ours]
+        assert all(better(v, tsdf["complete"][key], *[p[key] for p in plain]) == v for v in values), (key, ours, plain)
     assert min(seen) > tsdf["visible"]["recall"] - 0.02
