@@ -38,8 +38,9 @@ class ObjectViews:
     scale: float
     info: dict = field(default_factory=dict)  # provenance: stage, backend, settings
     #: (N, H, W) float32 metres, 0 = none: the in-painting stage's depth estimate for the pixels it
-    #: added to the masks. It only feeds the depth normal prior (the paper's normal estimator sees
-    #: those pixels too); the depth loss stays on the sensor depth of the original masks.
+    #: added to the masks, kept only when its level-range depth fill was chosen (None otherwise).
+    #: It only feeds the depth normal prior (the paper's normal estimator sees those pixels too);
+    #: the depth loss stays on the sensor depth of the original masks.
     inpainted_depths: np.ndarray | None = None
 
     def __len__(self) -> int:

@@ -2,7 +2,8 @@
 
 Two sources behind one small protocol:
 - `DepthNormalPrior` (the default, no weights): normals from the sensor depth, and in the
-  regions the in-painting added from the stage's depth estimate there (`inpainted_depths`).
+  regions the in-painting added from the stage's depth estimate there (`inpainted_depths`, kept
+  by the stage only with its level-range fill, whose hidden fronts are vertical).
 - `TorchScriptNormalPrior`: a learned monocular estimator loaded from a local TorchScript file.
   It sees the (in-painted) colour images, so it is the only source of normals for pixels without
   valid depth, e.g. the regions the in-painting filled in.
