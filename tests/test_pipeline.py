@@ -59,7 +59,7 @@ def test_fast_preset_completes_the_hidden_part_better_than_the_baselines(small_s
 
     Over training seeds 0-2, because one run's F@5cm moves by up to 0.13 with the seed
     (docs/reconstruction.md); measured means 0.524 / 6.09 cm against 0.511 / 9.08 (no
-    in-painting) and 0.522 / 9.14 (TSDF). Six fast trainings: about 15 minutes on 2 cores.
+    in-painting) and 0.522 / 9.14 (TSDF). Six fast trainings, about 2.5 min each on a quiet 2-core machine.
     """
     ours, plain, seen = [], [], []
     for seed in range(3):
@@ -85,7 +85,7 @@ def test_fast_preset_completes_a_cabinet_behind_a_sofa(tmp_path):
 
     The in-painting keeps its level-range depth fill there and the normal prior uses it; measured
     0.588 / 8.51 and 0.565 / 8.60 cm against 0.402 / 17.71 and 0.405 / 17.41 without in-painting
-    and TSDF 0.391 / 17.88 (docs/reconstruction.md). Four fast trainings: about 12 minutes.
+    and TSDF 0.391 / 17.88 (docs/reconstruction.md). Four fast trainings: 22 min measured with a demo beside it.
     """
     scene = generate_scene(tmp_path / "scene1", seed=1, small=True, noise=True)
     ours, plain, seen = [], [], []
