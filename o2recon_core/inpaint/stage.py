@@ -179,16 +179,20 @@ def _keep_consensus(views: ObjectViews, sketches: dict[int, np.ndarray], masks: 
 
 
 def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend: Inpainter,
-                   config: InpaintConfig, reporter: Reporter, timer: _Timer) -> tuple[np.ndarray, np.ndarray, dict]:
+                   config: InpaintConfig, reporter: Reporter,
+                   timer: _Timer) -> tuple[np.ndarray, np.ndarray | None, dict]:
     """Per frame the region to in-paint: the (depth-checked) sketch, or the cleaned projected mask;
-    and the depth estimated there (the in-painted depth of a sketched frame, the smoothed z-buffer
-    of the projected points elsewhere; 0 = none)."""
+    and, when the level-range fill was kept, the depth estimated there (the in-painted depth of a
+    sketched frame, the smoothed z-buffer of the projected points elsewhere; 0 = none), else None.
+
+    Only the level-range estimate feeds the depth normal prior: its fronts are vertical by
+    construction, the prior the choice accepted; a z-depth fill's surfaces tilt towards the
+    camera, which no hidden face has reason to do."""
     K, W = views.intrinsics, views.intrinsics.width
     ref = config.kernel_reference_width
     margin = config.free_space_margin_m
     index = {f: i for i, f in enumerate(views.frame_ids)}
     masks = np.zeros_like(views.visible_masks)
-    depths = np.zeros(views.depths.shape, np.float32)
     floor = estimate_floor(views) if config.floor_check else None
     details: dict = {"depth": {}, "projection": {}, "floor_z": floor}
     sources = []
@@ -198,6 +202,7 @@ def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend:
         reporter.log("depth fill: " + details["depth_fill"]["chosen"] + " (share of sketched points the other "
                      "sketches rule out: " + ", ".join(f"{k} {v:.3f}" for k, v in
                                                        details["depth_fill"]["unsupported"].items()) + ")")
+    depths = np.zeros(views.depths.shape, np.float32) if details["depth_fill"]["chosen"] == "upright" else None
     for frame, sketch in sorted(sketches.items()):
         i = index[frame]
         result = fills[frame][details["depth_fill"]["chosen"]]
@@ -215,7 +220,8 @@ def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend:
     for frame in sorted(sketches):
         i, depth = index[frame], details["depth"][frame]["depth"]
         details["depth"][frame]["sketch_kept"] = int(masks[i].sum())
-        depths[i] = np.where(masks[i] & ~views.visible_masks[i], depth, 0.0)
+        if depths is not None:
+            depths[i] = np.where(masks[i] & ~views.visible_masks[i], depth, 0.0)
         points, size_m = source_points(depth, masks[i] | views.visible_masks[i], K, views.poses[i])
         sources.append((points, size_m, _surface_flags(config, floor, points)))
     timer.lap("depth_inpainting")
@@ -237,7 +243,8 @@ def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend:
             stats["rejected"] += splat.rejected
         masks[i] = clean_projected(hit, zbuf, views.visible_masks[i], sensor, config.majority_min_count,
                                    clean, context, margin, max_hole, config.surface_check == "all")
-        depths[i] = smooth_projected_depth(zbuf, masks[i] & ~views.visible_masks[i])
+        if depths is not None:
+            depths[i] = smooth_projected_depth(zbuf, masks[i] & ~views.visible_masks[i])
         details["projection"][views.frame_ids[i]] = stats
         reporter.progress(f"{STAGE} masks", step + 1, len(targets), message=f"frame {views.frame_ids[i]}")
     timer.lap("mask_projection")
@@ -298,9 +305,9 @@ def run_inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work:
     timer = _Timer()
     variant = variant_name(config)
     masks = np.zeros_like(views.visible_masks)
-    hidden_depths = np.zeros(views.depths.shape, np.float32)
+    hidden_depths = None
     colors, kept = views.colors, np.zeros_like(masks)
-    details: dict = {"depth": {}, "projection": {}, "floor_z": None}
+    details: dict = {"depth": {}, "depth_fill": None, "projection": {}, "floor_z": None}
     backend_name = "none"
     if config.project_masks and sketches:
         backend = make_inpainter(config)
@@ -351,13 +358,10 @@ def run_inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work:
     info = {**views.info, "stage": STAGE,
             "inpaint": {"variant": variant, "backend": backend_name, "sketched_frames": sorted(sketches),
                         "settings": config.to_dict()}}
-    # the depth estimate feeds the depth normal prior only where the level-range fill was kept:
-    # its fronts are vertical by construction, the prior the choice accepted; a z-depth fill's
-    # surfaces are tilted towards the camera, which no hidden face has reason to be
-    trusted = (details.get("depth_fill") or {}).get("chosen") == "upright"
-    hidden_depths = np.where(trusted & updated & ~views.visible_masks, hidden_depths, 0.0).astype(np.float32)
-    result = dataclasses.replace(views, colors=colors, updated_masks=updated,
-                                 inpainted_depths=hidden_depths if trusted else None, info=info)
+    if hidden_depths is not None:  # only behind the pixels the refinement kept
+        hidden_depths = np.where(updated & ~views.visible_masks, hidden_depths, 0.0).astype(np.float32)
+    result = dataclasses.replace(views, colors=colors, updated_masks=updated, inpainted_depths=hidden_depths,
+                                 info=info)
     result.save(work)
     timer.lap("save_views")
     report = {
@@ -365,7 +369,7 @@ def run_inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work:
         "sketched_frames": sorted(sketches), "timings_s": timer.seconds,
         "total_s": round(sum(timer.seconds.values()), 3),
         "depth_inpainting": {f: {k: v for k, v in d.items() if k != "depth"} for f, d in details["depth"].items()},
-        "depth_fill": details.get("depth_fill"), "projection": details["projection"], "floor_z": details["floor_z"],
+        "depth_fill": details["depth_fill"], "projection": details["projection"], "floor_z": details["floor_z"],
         "pixels": {"visible": int(views.visible_masks.sum()), "updated": int(updated.sum())},
         "iou": {"frames": frame_ious, "mean_unsketched": summary},
         "settings": config.to_dict(),
