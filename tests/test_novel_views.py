@@ -1,6 +1,8 @@
 """Novel views: pose sampling statistics, projected boxes, and a differentiable render of an
 analytic sphere."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import torch
 
@@ -69,7 +71,7 @@ class SoftSphere(torch.nn.Module):
         self.rgb = torch.nn.Parameter(torch.tensor([0.8, 0.1, 0.1]))
         self.calls: list[int] = []
 
-    def forward(self, origins: torch.Tensor, dirs: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward(self, origins: torch.Tensor, dirs: torch.Tensor) -> SimpleNamespace:
         self.calls.append(len(origins))
         oc = self.centre - origins
         t_mid = (oc * dirs).sum(-1, keepdim=True)
@@ -77,7 +79,7 @@ class SoftSphere(torch.nn.Module):
         weight = torch.sigmoid((self.radius - miss) / 0.005)
         t_hit = t_mid - torch.sqrt(torch.clamp(self.radius ** 2 - miss.unsqueeze(-1) ** 2, min=0))
         n = torch.nn.functional.normalize(origins + t_hit * dirs - self.centre, dim=-1)
-        return {"color": weight[:, None] * self.rgb, "normal": weight[:, None] * n, "weight": weight}
+        return SimpleNamespace(color=weight[:, None] * self.rgb, normal_sum=weight[:, None] * n, opacity=weight)
 
 
 def test_render_novel_view_centres_the_silhouette_and_is_differentiable():

@@ -1,4 +1,8 @@
-"""NeuS rendering of an analytic sphere: z-depth, normals, opacity, up-sampling, depth guidance."""
+"""NeuS rendering of an analytic sphere: z-depth, normals, opacity, up-sampling, depth guidance;
+and bit-for-bit agreement with outputs recorded before the renderer was split into sampler and
+compositor."""
+
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -7,7 +11,8 @@ import torch
 from o2recon_core.camera import Intrinsics, camera_rays, look_at, ray_z_scale
 from o2recon_core.field.color import ColorNetwork
 from o2recon_core.field.model import NeuSField, SingleVariance
-from o2recon_core.field.renderer import NeuSRenderer, sample_pdf
+from o2recon_core.render import NeuSRenderer
+from o2recon_core.render.sampler import sample_pdf
 
 R_SPHERE = 0.5
 
@@ -49,11 +54,11 @@ def test_sphere_depth_normal_and_opacity(renderer):
     core = hit & ((normal * -d).sum(-1) > 0.5)
     out = renderer.render(sphere_field(), o, d, z_scale=zs, guide_t=t, guide_valid=hit)
     assert core.sum() >= 9
-    torch.testing.assert_close(out["depth"][core], (t * zs)[core], atol=0.01, rtol=0)
-    assert ((out["normal"][core] * normal[core]).sum(-1) > 0.99).all()
-    assert (out["weight"][core] > 0.97).all()
-    assert (out["weight"][~hit] < 0.05).all()
-    assert out["sdf"].shape == out["t"].shape and out["gradient"].shape[0] == out["sdf"].numel()
+    torch.testing.assert_close(out.depth[core], (t * zs)[core], atol=0.01, rtol=0)
+    assert ((out.normal[core] * normal[core]).sum(-1) > 0.99).all()
+    assert (out.opacity[core] > 0.97).all()
+    assert (out.opacity[~hit] < 0.05).all()
+    assert out.sdf.shape == out.t.shape and out.gradient.shape[0] == out.sdf.numel()
 
 
 def test_rays_missing_the_bounding_sphere_are_empty_and_skipped():
@@ -61,9 +66,9 @@ def test_rays_missing_the_bounding_sphere_are_empty_and_skipped():
     o = torch.tensor([[0.0, -3.0, 0.0], [0.0, -3.0, 2.0]])
     d = torch.tensor([[0.0, 1.0, 0.0], [0.0, 1.0, 0.0]])
     out = renderer.render(sphere_field(), o, d)
-    assert out["hit_index"].tolist() == [0]
-    assert out["weight"][1] == 0 and out["weight"][0] > 0.97
-    assert out["t"].shape == (1, 8)
+    assert out.hit_index.tolist() == [0]
+    assert out.opacity[1] == 0 and out.opacity[0] > 0.97
+    assert out.t.shape == (1, 8)
 
 
 def test_depth_guidance_beats_sparse_uniform_sampling():
@@ -74,7 +79,7 @@ def test_depth_guidance_beats_sparse_uniform_sampling():
     err = {}
     for name, r in (("sparse", sparse), ("guided", guided)):
         out = r.render(sphere_field(), o, d, z_scale=zs, guide_t=t, guide_valid=hit)
-        err[name] = (out["depth"][hit] - (t * zs)[hit]).abs().mean()
+        err[name] = (out.depth[hit] - (t * zs)[hit]).abs().mean()
     assert err["guided"] < 0.5 * err["sparse"]
 
 
@@ -91,4 +96,66 @@ def test_perturbed_sampling_is_reproducible_with_a_generator():
     r = NeuSRenderer(n_samples=8, n_importance=4, up_sample_steps=1)
     a = r.render(sphere_field(), o, d, generator=torch.Generator().manual_seed(3))
     b = r.render(sphere_field(), o, d, generator=torch.Generator().manual_seed(3))
-    torch.testing.assert_close(a["t"], b["t"])
+    torch.testing.assert_close(a.t, b.t)
+
+
+class WavySDF(torch.nn.Module):
+    """A bumpy sphere with learnable parameters; elementwise operations only, so the recorded
+    values do not depend on the CPU's matrix kernels."""
+
+    feature_dims = 3
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.radius = torch.nn.Parameter(torch.tensor(0.45))
+        self.bump = torch.nn.Parameter(torch.tensor([0.05, -0.03, 0.04]))
+
+    def forward(self, x):
+        return x.norm(dim=-1) - self.radius + (self.bump * x * x).sum(-1), x * self.bump
+
+
+class TintColor(torch.nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.tint = torch.nn.Parameter(torch.tensor([0.3, -0.2, 0.5]))
+
+    def forward(self, x, view_dirs, gradients, features):
+        return torch.sigmoid(x * self.tint + view_dirs * 0.5 + features + gradients * 0.1)
+
+
+def reference_rays():
+    """6 x 5 rays from a wide camera (the outer ones miss the unit sphere), with the distance
+    to a sphere of radius 0.45 as the depth guide."""
+    pose = look_at(np.array([0.2, -1.6, 0.4]), np.zeros(3))
+    K = Intrinsics(3.0, 3.0, 2.5, 2.0, 6, 5)
+    u, v = np.meshgrid(np.arange(6), np.arange(5))
+    o, d = camera_rays(K, pose, u.ravel(), v.ravel())
+    b = (o * d).sum(1)
+    disc = b * b - ((o * o).sum(1) - 0.45 ** 2)
+    f = lambda a: torch.as_tensor(a, dtype=torch.float32)  # noqa: E731
+    return f(o), f(d), f(ray_z_scale(d, pose)), f(-b - np.sqrt(np.clip(disc, 0, None))), torch.as_tensor(disc > 0)
+
+
+REFERENCE = Path(__file__).parent / "data" / "renderer_reference.npz"
+RESULT_FIELDS = ("color", "depth", "normal", "normal_sum", "opacity", "hit_index", "sdf", "t", "gradient")
+
+
+@pytest.mark.parametrize("name, renderer, guided, ratio", [
+    ("guided", NeuSRenderer(n_samples=8, n_importance=8, up_sample_steps=2, n_depth_samples=4, depth_band=0.1,
+                            perturb=True), True, 0.4),
+    ("plain", NeuSRenderer(n_samples=6, n_importance=0, up_sample_steps=0, perturb=False), False, 1.0),
+])
+def test_outputs_and_gradients_match_the_recorded_reference_bit_for_bit(name, renderer, guided, ratio):
+    """The reference was recorded with the renderer of commit d4af832 (one function sampling and
+    compositing), before it was split into `render.sampler` and `render.compositor`."""
+    field = NeuSField(WavySDF(), TintColor(), SingleVariance(0.3))
+    o, d, zs, t, hit = reference_rays()
+    guide = {"guide_t": t, "guide_valid": hit, "z_scale": zs} if guided else {}
+    out = renderer.render(field, o, d, cos_anneal_ratio=ratio, generator=torch.Generator().manual_seed(7), **guide)
+    (out.color.sum() + out.depth.sum() + out.normal_sum.sum() + out.opacity.sum()
+     + out.gradient.norm(dim=-1).sum()).backward()
+    ref = np.load(REFERENCE)
+    for key in RESULT_FIELDS:
+        np.testing.assert_array_equal(getattr(out, key).detach().numpy(), ref[f"{name}/{key}"], err_msg=key)
+    for key, p in field.named_parameters():
+        np.testing.assert_array_equal(p.grad.numpy(), ref[f"{name}/grad/{key}"], err_msg=key)

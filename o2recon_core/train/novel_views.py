@@ -13,7 +13,7 @@ Image conventions, shared with the reference images in `semantic.py`:
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, Protocol
 
 import numpy as np
 import torch
@@ -28,7 +28,16 @@ CROP_ENLARGE = 1.2
 #: Pitch limit (rad) keeping the look-at away from the poles, where world up +z is degenerate.
 MAX_PITCH = np.pi / 2 - 0.05
 
-RenderRays = Callable[[torch.Tensor, torch.Tensor], dict[str, torch.Tensor]]
+
+class RayImages(Protocol):
+    """What `render_novel_view` needs of a renderer's output (`render.RenderResult` has it)."""
+
+    color: torch.Tensor  # (R, 3) weight-accumulated colour, sum_i w_i c_i
+    normal_sum: torch.Tensor  # (R, 3) weight-accumulated world normals, sum_i w_i n_i
+    opacity: torch.Tensor  # (R,) sum_i w_i
+
+
+RenderRays = Callable[[torch.Tensor, torch.Tensor], RayImages]
 
 
 def sample_novel_pose(rng: np.random.Generator, train_poses_norm: np.ndarray, bbox_radius: float,
@@ -111,9 +120,8 @@ def render_novel_view(render_rays: RenderRays, pose: np.ndarray, intrinsics: Int
 
     Only the object's projected box is rendered, on the `intrinsics` grid scaled by `scale`
     (the paper renders at 1/4). `render_rays(origins, dirs)` takes float32 (R, 3) tensors on
-    `device` (normalised coordinates, unit directions) and returns 'color' (R, 3), 'normal'
-    (R, 3) world normals and 'weight' (R,), colour and normal weight-accumulated
-    (sum_i w_i c_i, sum_i w_i n_i), weight = sum_i w_i. Colour is composited over white, normals
+    `device` (normalised coordinates, unit directions) and returns `RayImages` (colour and world
+    normals weight-accumulated, and the opacity). Colour is composited over white, normals
     are turned into camera space and coloured (see `normal_image`); the square crop around the
     silhouette (weight > 0.5) x1.2 (the whole box if the silhouette is empty) is resized to
     `size`. Gradients flow back into whatever `render_rays` depends on.
@@ -128,10 +136,10 @@ def render_novel_view(render_rays: RenderRays, pose: np.ndarray, intrinsics: Int
     out = render_rays(torch.as_tensor(origins, dtype=torch.float32, device=device),
                       torch.as_tensor(dirs, dtype=torch.float32, device=device))
     h, w = y1 - y0, x1 - x0
-    weight = out["weight"].reshape(h, w)
-    color = out["color"].reshape(h, w, 3) + (1 - weight.unsqueeze(-1)) * BACKGROUND
-    R = torch.as_tensor(pose[:3, :3], dtype=out["normal"].dtype, device=out["normal"].device)
-    normal = normal_image((out["normal"] @ R).reshape(h, w, 3), weight)  # world -> camera: n R
+    weight = out.opacity.reshape(h, w)
+    color = out.color.reshape(h, w, 3) + (1 - weight.unsqueeze(-1)) * BACKGROUND
+    R = torch.as_tensor(pose[:3, :3], dtype=out.normal_sum.dtype, device=out.normal_sum.device)
+    normal = normal_image((out.normal_sum @ R).reshape(h, w, 3), weight)  # world -> camera: n R
     images = torch.stack([color, normal]).permute(0, 3, 1, 2)
     box = square_box(weight.detach() > 0.5) or (0.0, 0.0, float(w), float(h))
     crops = square_crop(images, box, size)
