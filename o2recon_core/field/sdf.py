@@ -76,23 +76,26 @@ class CascadedSDF(nn.Module):
     """Coarse block (low frequencies, shallow) plus a fine block predicting SDF/feature residuals.
 
     Stage 1 trains the coarse block alone (`fine_enabled` False: the fine block is not even
-    evaluated); stage 2 adds ``f_fine([PE_high(x), coarse feature])`` to both outputs. The fine
-    block's last layer starts at zero (weights and bias) so switching stages leaves the surface
-    where stage 1 put it; the release uses a default-initialised last layer with zero bias, which
-    makes the SDF jump at the switch. `fine_enabled` is a buffer, so checkpoints carry the stage.
+    evaluated); stage 2 adds ``f_fine([fine_encoding(x), coarse feature])`` to both outputs. The
+    fine encoding is the paper's 6-band `PositionalEncoding` by default, or a `FeatureGrid` for
+    detail finer than its ~1/5-radius wavelength; the coarse block stays the smooth prior for what
+    no camera saw either way. The fine block's last layer starts at zero (weights and bias) so
+    switching stages leaves the surface where stage 1 put it; the release uses a
+    default-initialised last layer with zero bias, which makes the SDF jump at the switch.
+    `fine_enabled` is a buffer, so checkpoints carry the stage.
     """
 
-    def __init__(self, coarse_freqs: int = 3, fine_freqs: int = 6, hidden: int = 64, coarse_layers: int = 4,
-                 coarse_skip: tuple[int, ...] = (3,), fine_layers: int = 2, feature_dims: int = 64,
-                 radius: float = 0.5, use_weight_norm: bool = True) -> None:
+    def __init__(self, coarse_freqs: int = 3, fine_encoding: nn.Module | None = None, hidden: int = 64,
+                 coarse_layers: int = 4, coarse_skip: tuple[int, ...] = (3,), fine_layers: int = 2,
+                 feature_dims: int = 64, radius: float = 0.5, use_weight_norm: bool = True) -> None:
         super().__init__()
         self.feature_dims = feature_dims
         self.pe_low = PositionalEncoding(coarse_freqs)
-        self.pe_high = PositionalEncoding(fine_freqs)
+        self.fine_encoding = PositionalEncoding(6) if fine_encoding is None else fine_encoding
         self.coarse = GeometricMLP(self.pe_low.out_dims, hidden, coarse_layers, 1 + feature_dims, coarse_skip,
                                    radius, use_weight_norm)
         fine: list[nn.Module] = []
-        width = self.pe_high.out_dims + feature_dims
+        width = self.fine_encoding.out_dims + feature_dims
         for _ in range(fine_layers):
             fine += [_maybe_weight_norm(nn.Linear(width, hidden), use_weight_norm), nn.Softplus(beta=100)]
             width = hidden
@@ -113,7 +116,7 @@ class CascadedSDF(nn.Module):
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         out = self.coarse(self.pe_low(x))
         if bool(self.fine_enabled):
-            out = out + self.fine(torch.cat([self.pe_high(x), out[..., 1:]], dim=-1))
+            out = out + self.fine(torch.cat([self.fine_encoding(x), out[..., 1:]], dim=-1))
         return out[..., 0], out[..., 1:]
 
 
