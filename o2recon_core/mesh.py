@@ -75,17 +75,22 @@ def sdf_to_mesh(sdf_fn: Callable[[np.ndarray], np.ndarray], bbox_min: Sequence[f
 
     `sdf_fn` maps (N, 3) float64 points to N signed distances (any array-like of N values; a
     torch model wraps itself, e.g. ``lambda p: model(torch.from_numpy(p).float()).detach().numpy()``).
-    It is called on at most `chunk` points at a time so that a 512^3 grid fits in memory.
     """
     grid = make_grid(bbox_min, bbox_max, resolution)
+    return marching_cubes_volume(sample_volume(sdf_fn, grid, chunk), grid.origin, grid.voxel_size)
+
+
+def sample_volume(fn: Callable[[np.ndarray], np.ndarray], grid: Grid, chunk: int = 65536) -> np.ndarray:
+    """`fn` at every sample of `grid`, shaped `grid.shape` (float32). `fn` maps (N, 3) points to N
+    values and sees at most `chunk` points at a time, so that a 512^3 grid fits in memory."""
     volume = np.empty(grid.size, dtype=np.float32)
     for start in range(0, grid.size, chunk):
         pts = grid.points(start, start + chunk)
-        values = np.asarray(sdf_fn(pts), dtype=np.float32).reshape(-1)
+        values = np.asarray(fn(pts), dtype=np.float32).reshape(-1)
         if values.shape[0] != pts.shape[0]:
-            raise ValueError(f"sdf_fn returned {values.shape[0]} values for {pts.shape[0]} points")
+            raise ValueError(f"the sampled function returned {values.shape[0]} values for {pts.shape[0]} points")
         volume[start:start + len(pts)] = values
-    return marching_cubes_volume(volume.reshape(grid.shape), grid.origin, grid.voxel_size)
+    return volume.reshape(grid.shape)
 
 
 def marching_cubes_volume(volume: np.ndarray, bbox_min: Sequence[float], voxel_size: float,

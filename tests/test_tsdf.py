@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from recon_helpers import CENTER, RADIUS, sphere_views
 
-from o2recon_core.baselines.tsdf import fuse_object
+from o2recon_core.fusion.tsdf import fuse_object
 from o2recon_core.camera import backproject_depth
 from o2recon_core.cli import main
 from o2recon_core.errors import O2ReconError

@@ -90,7 +90,7 @@ class Variant:
 
 
 def _run_tsdf(inputs: UnitInputs) -> Path:
-    from o2recon_core.baselines.tsdf import fuse_object
+    from o2recon_core.fusion.tsdf import fuse_object
     from o2recon_core.mesh import export_mesh
 
     path = inputs.work / "mesh.ply"

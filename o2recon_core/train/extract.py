@@ -2,11 +2,15 @@
 
 Marching cubes over the bounding sphere's cube in normalised coordinates (the completed object
 may reach beyond the box of what was seen; the field is clipped to the sphere the renderer
-used), vertex colours from the colour branch looking along the flipped normal (the most frontal
-view a camera could have), back to world by ``x * scale + center`` (the normalisation stored in
-the checkpoint: the trainer re-fits it to the updated masks), floating fragments
-dropped, and, as in the paper, the faces that no training camera sees removed (the mesh itself
-is the only occluder, so completed surfaces behind other objects stay).
+used). Where the object's own depth saw the surface, the field's SDF is first replaced by the
+fused depth (`fusion/blend.py`: one level set, so no seam and no double surface), so the mesh
+keeps what the sensor saw to the precision of fusion and the field only completes the rest.
+Vertex colours come from the colour branch looking along the flipped normal (the most frontal
+view a camera could have), or from the frames themselves where the fusion saw the surface.
+Back to world by ``x * scale + center`` (the normalisation stored in the checkpoint: the
+trainer re-fits it to the updated masks), floating fragments dropped, and, as in the paper,
+the faces that no training camera sees removed (the mesh itself is the only occluder, so
+completed surfaces behind other objects stay).
 """
 
 from __future__ import annotations
@@ -20,14 +24,17 @@ import trimesh
 from o2recon_core import mesh as meshlib
 from o2recon_core.field.model import NeuSField
 from o2recon_core.field.sdf import sdf_and_gradient
+from o2recon_core.fusion.blend import keep_observed as keep_observed_sdf
+from o2recon_core.fusion.blend import observed_colors
+from o2recon_core.fusion.tsdf import fuse_views
 from o2recon_core.progress import QUIET, Reporter
-from o2recon_core.train.trainer import load_field
+from o2recon_core.train.checkpoint import load_field
 from o2recon_core.views import ObjectViews
 
 
-def field_mesh(field: NeuSField, radius: float, resolution: int, device: torch.device | str = "cpu",
-               chunk: int = 65536) -> trimesh.Trimesh:
-    """Zero level set of the field inside the sphere of `radius`, normalised coordinates, coloured."""
+def field_volume(field: NeuSField, grid: meshlib.Grid, radius: float, device: torch.device | str = "cpu",
+                 chunk: int = 65536) -> np.ndarray:
+    """The field's SDF on `grid` (normalised coordinates), clipped to the sphere of `radius`."""
 
     def sdf_fn(points: np.ndarray) -> np.ndarray:
         x = torch.as_tensor(points, dtype=torch.float32, device=device)
@@ -35,7 +42,15 @@ def field_mesh(field: NeuSField, radius: float, resolution: int, device: torch.d
             s = torch.maximum(field.sdf_only(x), x.norm(dim=-1) - radius)
         return s.cpu().numpy()
 
-    mesh = meshlib.sdf_to_mesh(sdf_fn, (-radius,) * 3, (radius,) * 3, resolution, chunk)
+    return meshlib.sample_volume(sdf_fn, grid, chunk)
+
+
+def field_mesh(field: NeuSField, radius: float, resolution: int, device: torch.device | str = "cpu",
+               chunk: int = 65536) -> trimesh.Trimesh:
+    """Zero level set of the field alone inside the sphere of `radius`, normalised coordinates, coloured."""
+    grid = meshlib.make_grid((-radius,) * 3, (radius,) * 3, resolution)
+    mesh = meshlib.marching_cubes_volume(field_volume(field, grid, radius, device, chunk), grid.origin,
+                                         grid.voxel_size)
     return meshlib.color_vertices(mesh, vertex_colors(field, np.asarray(mesh.vertices), device, chunk))
 
 
@@ -54,18 +69,33 @@ def vertex_colors(field: NeuSField, vertices: np.ndarray, device: torch.device |
 
 def extract_mesh(work: Path, out: Path | None = None, resolution: int | None = None,
                  keep_unseen: bool | None = None, device: torch.device | str = "cpu",
-                 reporter: Reporter = QUIET, views: ObjectViews | None = None) -> Path:
-    """Write the work folder's mesh (default `work/mesh.ply`); settings default to the trained config's."""
+                 reporter: Reporter = QUIET, views: ObjectViews | None = None,
+                 keep_observed: bool | None = None) -> Path:
+    """Write the work folder's mesh (default `work/mesh.ply`); settings default to the trained config's.
+
+    `keep_observed` False gives the field's own level set (no fused depth), for ablations."""
     work = Path(work)
     trained = load_field(work, device)
     field, cfg, iteration = trained.field, trained.config, trained.iteration
     views = views if views is not None else ObjectViews.load(work)
     res = resolution or cfg.extract_resolution
     keep = cfg.keep_unseen if keep_unseen is None else keep_unseen
+    observed = cfg.extract_observed if keep_observed is None else keep_observed
+    radius = cfg.renderer.radius
     reporter.progress("extract", 0, 3, message=f"marching cubes at {res}^3 (iteration {iteration})")
-    mesh = field_mesh(field, cfg.renderer.radius, res, device)
+    grid = meshlib.make_grid((-radius,) * 3, (radius,) * 3, res)
+    sdf = field_volume(field, grid, radius, device)
+    volume = fuse_views(views, cfg.fusion_voxel_m, free_space_m=cfg.fusion_free_space_m) if observed else None
+    if volume is not None:
+        sdf, share = keep_observed_sdf(sdf, grid, volume, trained.center, trained.scale)
+        reporter.log(f"kept the fused depth in {share:.1%} of the grid (observed space)")
+    mesh = meshlib.marching_cubes_volume(sdf, grid.origin, grid.voxel_size)
+    colors = vertex_colors(field, np.asarray(mesh.vertices), device)
     reporter.progress("extract", 1, 3, message="cleaning")
-    mesh = meshlib.keep_largest_components(meshlib.to_world(mesh, trained.center, trained.scale))
+    mesh = meshlib.to_world(mesh, trained.center, trained.scale)
+    if volume is not None:
+        colors = observed_colors(colors, mesh.vertices, volume)
+    mesh = meshlib.keep_largest_components(meshlib.color_vertices(mesh, colors))
     if not keep:
         mesh = meshlib.remove_unseen_faces(mesh, views.poses, views.intrinsics)
     path = meshlib.export_mesh(mesh, out or work / "mesh.ply")

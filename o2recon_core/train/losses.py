@@ -74,6 +74,12 @@ def free_space_loss(sdf: torch.Tensor, t: torch.Tensor, surface_t: torch.Tensor,
     return masked_mean(F.relu(truncation - sdf), front)
 
 
+def observed_sdf_loss(sdf: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """L1 between the field's SDF at samples and the fused distance there (`train/observed.py`),
+    where the fusion observed the sample; unlike `sdf_band_loss` it holds off the drawing ray."""
+    return masked_mean((sdf - target).abs(), valid)
+
+
 def linear_warmup(iteration: int, warmup_iters: int) -> float:
     """Weight factor ramping linearly from 0 to 1 over `warmup_iters`."""
     return 1.0 if warmup_iters <= 0 else min(1.0, iteration / warmup_iters)

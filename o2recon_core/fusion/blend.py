@@ -1,0 +1,77 @@
+"""One SDF from two: the fused depth where the object's own depth saw it, the field elsewhere.
+
+The trained field completes what nobody saw, but its surface is smoother and, with a handful of
+frequency bands, a few centimetres off the sensor's where there is data. Extraction therefore
+replaces the field's SDF by the fused distance (`fusion/tsdf.py`) inside observed space, before
+marching cubes runs once over the result: one level set, so there is no double surface, and the
+confidence that decides between the two ramps over a few voxels, so there is no seam.
+
+Per extraction sample, with ``t`` the fused distance in truncation units (-1..1), ``g`` it in
+the field's units and ``f`` the field:
+
+- in front of the observed surface (t >= 0) the fusion is trusted outright (``g``); where it is
+  truncated (observed empty space) the result is ``max(f, g)``, so the field cannot bulge into
+  space the sensor saw through;
+- behind it (t < 0) the fusion only knows that the object starts here, not how deep it goes:
+  it is trusted outright for the first half truncation (so that marching cubes interpolates
+  the crossing between fused values only), then its share falls as ``(2 (1 + t))^2`` to 0 at
+  one truncation, so that the field decides where a thin part's back lies;
+- space that at least two frames saw through (their depth, at any pixel, lies more than a
+  truncation behind it) is carved: the result is at least ``free * truncation`` there, so a
+  field that bulges where nothing was in the way loses the bulge, however far from the object's
+  own surface (up to `fusion_free_space_m`);
+- the confidence ``c`` mixes that with the field: ``c * observed + (1 - c) * f``. It counts the
+  frames that saw the voxel, up to `full_weight`, and falls to 0 over one fusion voxel at the
+  edge of observed space. At the edge of what was seen the count itself ramps down (fewer
+  frames see past an occluder's outline), so the two surfaces meet gradually. It is not
+  blurred: a blur would also reach across the thin band of fused voxels and let the field
+  shift the observed surface itself.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from o2recon_core.fusion.tsdf import TSDFVolume
+from o2recon_core.mesh import Grid
+
+FULL_WEIGHT = 3.0  # frames: below it the fusion is a noisy single look and shares with the field
+
+
+def observed_confidence(weight: np.ndarray, share: np.ndarray, full_weight: float = FULL_WEIGHT) -> np.ndarray:
+    """How far the fused distance is trusted at samples (0..1): frames that saw it, and 0 where
+    fewer than half of the neighbouring voxels were observed."""
+    return np.clip(weight / np.maximum(share, 1e-6) / full_weight, 0.0, 1.0) * np.clip(2.0 * share - 1.0, 0.0, 1.0)
+
+
+def keep_observed(field_sdf: np.ndarray, grid: Grid, volume: TSDFVolume, center: np.ndarray, scale: float,
+                  full_weight: float = FULL_WEIGHT, chunk: int = 1 << 20) -> tuple[np.ndarray, float]:
+    """The blended SDF on `grid` (normalised coordinates, ``x_world = x * scale + center``) and
+    the share of samples where the fusion had any say."""
+    t = np.zeros(grid.size, np.float32)
+    conf = np.zeros(grid.size, np.float32)
+    free = np.zeros(grid.size, np.float32)
+    for start in range(0, grid.size, chunk):
+        world = grid.points(start, start + chunk) * scale + np.asarray(center)
+        sdf_m, weight, share = volume.sample(world)
+        t[start:start + len(world)] = sdf_m / volume.truncation
+        conf[start:start + len(world)] = observed_confidence(weight, share, full_weight)
+        free[start:start + len(world)] = np.clip(2.0 * volume.free_share(world) - 1.0, 0.0, 1.0)
+    t, conf, free = t.reshape(grid.shape), conf.reshape(grid.shape), free.reshape(grid.shape)
+    f = np.asarray(field_sdf, dtype=np.float32)
+    trunc = np.float32(volume.truncation / scale)
+    g = t * trunc
+    alpha = np.square(np.clip(2.0 * (1.0 + t), 0.0, 1.0))
+    observed = np.where(t >= 0.999, np.maximum(f, g), np.where(t >= 0, g, alpha * g + (1 - alpha) * f))
+    blended = conf * observed + (1 - conf) * f
+    carved = np.where(free > 0, np.maximum(blended, free * trunc), blended)  # seen-through space holds no surface
+    return carved.astype(np.float32), float(((conf > 0) | (free > 0)).mean())
+
+
+def observed_colors(field_colors: np.ndarray, vertices_world: np.ndarray, volume: TSDFVolume,
+                    full_weight: float = FULL_WEIGHT) -> np.ndarray:
+    """Vertex colours: the frames' own colour where the fusion saw the surface, the field's elsewhere."""
+    _, weight, share = volume.sample(vertices_world)
+    conf = observed_confidence(weight, share, full_weight) * (volume.color_weight.max() > 0)
+    seen = volume.colors_at(vertices_world)
+    return conf[:, None] * seen + (1 - conf[:, None]) * np.asarray(field_colors, dtype=np.float64)

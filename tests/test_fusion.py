@@ -1,0 +1,92 @@
+"""The object's TSDF volume as a queryable SDF: lookups, training targets and the extraction blend."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from recon_helpers import CENTER, RADIUS, sphere_views
+
+from o2recon_core.fusion.blend import keep_observed, observed_colors
+from o2recon_core.fusion.tsdf import fuse_views
+from o2recon_core.mesh import make_grid, marching_cubes_volume
+from o2recon_core.train.observed import ObservedSDF
+
+
+@pytest.fixture(scope="module")
+def half_seen():
+    """A ball whose +x half no camera's visible mask shows (as behind an occluder), in front of
+    a background 2.5 m from every camera."""
+    v = sphere_views(n_views=8, width=96, height=72)
+    v.depths[~v.updated_masks] = 2.5
+    from o2recon_core.camera import backproject_depth
+
+    for i in range(len(v)):
+        points, vu = backproject_depth(v.depths[i], v.intrinsics, v.poses[i], v.updated_masks[i])
+        hidden = vu[points[:, 0] > CENTER[0]]
+        v.visible_masks[i, hidden[:, 0], hidden[:, 1]] = False
+    return v
+
+
+def test_the_volume_samples_the_signed_distance_to_what_was_seen(half_seen):
+    vol = fuse_views(half_seen, voxel_size=0.01)
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(500, 3))
+    d[:, 0] = -np.abs(d[:, 0])  # the seen half
+    d[:, 2] = np.clip(d[:, 2], -0.3, None)  # the ring of cameras looks down: skip the bottom
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    for offset in (-0.015, 0.0, 0.015):
+        sdf, weight, share = vol.sample(CENTER + d * (RADIUS + offset))
+        ok = share > 0.999
+        assert ok.mean() > 0.8 and (weight[ok] >= 1).all()
+        # projective distances: exact on the surface, larger than Euclidean off it (oblique rays)
+        if offset == 0:
+            assert np.median(np.abs(sdf[ok])) < 0.004
+        else:
+            assert 0.9 < np.median(sdf[ok] / offset) < 2.0
+    _, weight, share = vol.sample(CENTER + np.array([[RADIUS, 0, 0], [0, 0, 0]]) + [[0.0, 0, 0], [5, 5, 5]])
+    assert share[1] == 0 and weight[1] == 0  # far away: never observed
+
+
+def test_training_targets_are_the_volume_in_the_fields_frame(half_seen):
+    vol = fuse_views(half_seen, voxel_size=0.01)
+    center, scale = CENTER + [0.02, -0.01, 0.03], 0.7  # any normalisation
+    obs = ObservedSDF(vol, center, scale, "cpu")
+    rng = np.random.default_rng(1)
+    world = CENTER + rng.uniform(-1.1, 1.1, size=(2000, 3)) * RADIUS
+    target, valid = obs(torch.as_tensor((world - center) / scale, dtype=torch.float32))
+    sdf, _, share = vol.sample(world)
+    expect = (share > 0.999) & (np.abs(sdf) < 0.999 * vol.truncation)
+    assert expect.sum() > 100
+    agree = valid.numpy() == expect
+    assert agree.mean() > 0.99  # only float32 rounding at the band's edges may differ
+    both = valid.numpy() & expect
+    np.testing.assert_allclose(target.numpy()[both] * scale, sdf[both], atol=1e-4)
+
+
+def test_extraction_keeps_what_was_seen_and_completes_the_rest_without_a_double_surface(half_seen):
+    vol = fuse_views(half_seen, voxel_size=0.01, free_space_m=0.1)
+    center, scale = CENTER, 0.5
+    grid = make_grid((-1,) * 3, (1,) * 3, 81)
+    pts = grid.points()
+    # a field that is 4 cm too big all round: the completion a smooth field gives
+    field = (np.linalg.norm(pts, axis=1) - (RADIUS + 0.04) / scale).reshape(grid.shape)
+    blended, share = keep_observed(field, grid, vol, center, scale)
+    assert 0 < share < 0.5
+    mesh = marching_cubes_volume(blended, grid.origin, grid.voxel_size)
+    world = np.asarray(mesh.vertices) * scale + center
+    r = np.linalg.norm(world - CENTER, axis=1)
+    dirs = (world - CENTER) / r[:, None]
+    _, weight, share = vol.sample(CENTER + dirs * RADIUS)
+    seen = (weight >= 3) & (share == 1)  # directions where enough frames saw the true surface
+    hidden = world[:, 0] > CENTER[0] + 0.1
+    assert seen.sum() > 100 and hidden.sum() > 100
+    fused = np.asarray(vol.mesh().vertices)  # the baseline: what fusion alone makes of the views
+    fused_err = np.median(np.abs(np.linalg.norm(fused - CENTER, axis=1) - RADIUS))
+    assert np.median(np.abs(r[seen] - RADIUS)) < fused_err + 0.002  # the sensor's surface, not the field's
+    assert np.median(np.abs(r[hidden] - RADIUS - 0.04)) < 0.004  # the field's completion
+    assert (np.abs(r[seen] - RADIUS - 0.04) < 0.01).mean() < 0.002  # no second (field) surface there
+    assert mesh.body_count == 1 if hasattr(mesh, "body_count") else len(mesh.split(only_watertight=False)) == 1
+    # colours: the frames' own where seen, the field's (here black) elsewhere
+    col = observed_colors(np.zeros((len(world), 3)), world, vol)
+    assert col[seen].mean() > 0.2 and np.abs(col[hidden]).max() < 1e-6
