@@ -11,7 +11,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 from o2recon_core.errors import O2ReconError
 from o2recon_core.progress import Reporter
@@ -113,7 +113,7 @@ def _add_baseline_tsdf(sub: argparse._SubParsersAction) -> None:
 def _run_baseline_tsdf(args: argparse.Namespace, reporter: Reporter) -> int:
     import time
 
-    from o2recon_core.baselines.tsdf import fuse_object
+    from o2recon_core.fusion.tsdf import fuse_object
     from o2recon_core.mesh import export_mesh
     from o2recon_core.objects import load_object_views
     from o2recon_core.scan import open_scene
@@ -178,36 +178,69 @@ def _add_inpaint(sub: argparse._SubParsersAction) -> None:
     how.add_argument("--sketch", type=Path, help="folder of sketch PNGs named <frame id>.png")
     how.add_argument("--simulate-sketch", action="store_true",
                      help="simulate a user's sketches from amodal ground truth (generated scenes)")
-    p.add_argument("--views", type=int, default=2, help="frames to simulate sketches for (default 2)")
-    p.add_argument("--backend", choices=["classical", "diffusers"], default="classical")
-    p.add_argument("--model", type=Path, default=None, help="Stable Diffusion in-painting folder (diffusers)")
+    _add_inpaint_settings(p)
     p.add_argument("--device", default=None, help="torch device for diffusers (default: CUDA when available)")
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--depth-samples", type=int, default=8, help="repeat-and-select samples per sketched frame")
     p.add_argument("--variant", choices=["v1", "v2", "v3"], default="v3",
                    help="v1: no in-painting, v2: + projected masks, v3: + colour in-painting (default)")
-    p.add_argument("--sketch-consensus", action="store_true",
-                   help="drop sketched pixels that the other sketched frames rule out (see docs/inpaint.md)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="inpaint.KEY=VALUE",
+                   help="any in-painting setting, e.g. --set inpaint.depth_samples=4 (repeatable; wins over the flags)")
     p.set_defaults(handler=_run_inpaint)
 
 
+def _add_inpaint_settings(p: argparse.ArgumentParser) -> None:
+    """The in-painting flags of `inpaint` and `run` (see `_inpaint_flags`)."""
+    p.add_argument("--views", type=int, default=2, help="frames to simulate sketches for (default 2)")
+    p.add_argument("--backend", choices=["classical", "diffusers"], default="classical")
+    p.add_argument("--model", type=Path, default=None, help="Stable Diffusion in-painting folder (diffusers)")
+    p.add_argument("--seed", type=int, default=0, help="in-painting and sketch simulation seed (default 0)")
+    p.add_argument("--sketch-consensus", action="store_true",
+                   help="drop sketched pixels that the other sketched frames rule out (see docs/inpaint.md)")
+
+
+def _inpaint_flags(args: argparse.Namespace) -> dict[str, Any]:
+    """`_add_inpaint_settings`' flags as `inpaint.*` settings (applied before any --set)."""
+    flags: dict[str, Any] = {"inpaint.sketch_views": args.views, "inpaint.backend": args.backend,
+                             "inpaint.seed": args.seed}
+    if args.model is not None:
+        flags["inpaint.model_path"] = args.model
+    if args.sketch_consensus:
+        flags["inpaint.sketch_consensus"] = True
+    return flags
+
+
+def _inpaint_config(args: argparse.Namespace):
+    """The `inpaint` section of the settings tree: defaults, then the flags, then --set inpaint.*."""
+    from o2recon_core.errors import ConfigError
+    from o2recon_core.train.config import TrainConfig, apply_overrides
+
+    flags = {**_inpaint_flags(args), "inpaint.depth_samples": args.depth_samples,
+             "inpaint.project_masks": args.variant != "v1", "inpaint.inpaint_color": args.variant == "v3"}
+    if args.device is not None:
+        flags["inpaint.device"] = args.device
+    for item in args.overrides:
+        if not item.startswith("inpaint."):
+            raise ConfigError(f"--set {item!r}: `o2recon inpaint` takes in-painting settings only (inpaint.KEY=VALUE)")
+    config = TrainConfig()
+    apply_overrides(config, flags)
+    apply_overrides(config, list(args.overrides))
+    return config.inpaint
+
+
 def _run_inpaint(args: argparse.Namespace, reporter: Reporter) -> int:
-    from o2recon_core.inpaint import InpaintConfig, run_inpaint_stage
+    from o2recon_core.inpaint import run_inpaint_stage
     from o2recon_core.inpaint.sketch import sketches_for
     from o2recon_core.objects import load_object_views
     from o2recon_core.scan import open_scene
     from o2recon_core.scan.groundtruth import amodal_masks
 
-    config = InpaintConfig(backend=args.backend, model_path=args.model, seed=args.seed, device=args.device,
-                           sketch_views=args.views, depth_samples=args.depth_samples,
-                           project_masks=args.variant != "v1", inpaint_color=args.variant == "v3",
-                           sketch_consensus=args.sketch_consensus)
+    config = _inpaint_config(args)
     config.validate()
     scene = open_scene(args.scene)
     views = load_object_views(scene, args.object, on_progress=lambda s, t: reporter.progress("views", s, t))
     amodal = amodal_masks(scene, args.object, views.frame_ids)
-    sketches = sketches_for(views, amodal, args.sketch, args.views if args.simulate_sketch else None, args.seed,
-                            scene.color_intrinsics)
+    sketches = sketches_for(views, amodal, args.sketch, config.sketch_views if args.simulate_sketch else None,
+                            config.seed, scene.color_intrinsics)
     run_inpaint_stage(views, sketches, args.work, config, reporter, amodal)
     report = json.loads((args.work / "inpaint" / "report.json").read_text())
     line = f"wrote {args.work / 'inpaint'} (report.json, contact_sheet.png) and {args.work / 'views.npz'}"
@@ -231,13 +264,15 @@ def _add_train_settings(p: argparse.ArgumentParser) -> None:
                    help="TorchScript normal estimator (default: normals from the sensor depth)")
     p.add_argument("--no-cascade", action="store_true", help="a single SDF MLP instead of the cascade (ablation)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="any training setting, e.g. --set renderer.n_samples=24 (repeatable)")
+                   help="any setting, e.g. --set renderer.n_samples=24, or inpaint.depth_samples=4 for `run` "
+                        "(repeatable; wins over the flags)")
 
 
-def _train_config(args: argparse.Namespace):
+def _train_config(args: argparse.Namespace, flags: dict[str, Any] | None = None):
+    """The preset, then the flags (and `flags`, more of them as settings), then every --set."""
     from o2recon_core.train.config import apply_overrides, make_config, schedule_for
 
-    overrides: dict = {"device": args.device}
+    overrides: dict = {"device": args.device, **(flags or {})}
     if args.iters is not None:  # the preset's schedule, stretched or shrunk to N iterations
         overrides.update(schedule_for(args.preset, args.iters))
     if args.clip is not None:
@@ -277,6 +312,8 @@ def _add_extract(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=None, help="mesh to write (default WORK/mesh.ply)")
     p.add_argument("--resolution", type=int, default=None, help="marching-cubes grid (default: the preset's)")
     p.add_argument("--keep-unseen", action="store_true", help="keep faces no training camera sees")
+    p.add_argument("--field-only", action="store_true",
+                   help="the field's own surface, without keeping the fused depth where it was seen (ablation)")
     p.add_argument("--device", default="cpu")
     p.set_defaults(handler=_run_extract)
 
@@ -286,7 +323,7 @@ def _run_extract(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.train.trainer import resolve_device
 
     path = extract_mesh(args.work, args.out, args.resolution, True if args.keep_unseen else None,
-                        resolve_device(args.device), reporter)
+                        resolve_device(args.device), reporter, keep_observed=False if args.field_only else None)
     _say(reporter, f"wrote {path}")
     reporter.result(mesh=str(path))
     return 0
@@ -302,12 +339,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     how.add_argument("--simulate-sketch", action="store_true",
                      help="simulate a user's sketches from amodal ground truth (generated scenes)")
     how.add_argument("--no-inpaint", action="store_true", help="train on the original masks (ablation)")
-    p.add_argument("--views", type=int, default=2, help="frames to simulate sketches for (default 2)")
-    p.add_argument("--backend", choices=["classical", "diffusers"], default="classical")
-    p.add_argument("--model", type=Path, default=None, help="Stable Diffusion in-painting folder (diffusers)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--sketch-consensus", action="store_true",
-                   help="drop sketched pixels that the other sketched frames rule out (see docs/inpaint.md)")
+    _add_inpaint_settings(p)
     p.add_argument("--no-baseline", action="store_true", help="skip the TSDF baseline")
     p.add_argument("--no-metrics", action="store_true", help="skip scoring against the scene's ground truth")
     p.add_argument("--resume", action="store_true", help="reuse WORK's views and continue its checkpoint")
@@ -321,11 +353,11 @@ def _run_run(args: argparse.Namespace, reporter: Reporter) -> int:
 
     if not (args.sketch or args.simulate_sketch or args.no_inpaint or args.resume):
         raise ConfigError("say how the hidden parts are marked: --sketch DIR, --simulate-sketch or --no-inpaint")
-    options = RunOptions(sketch_dir=args.sketch, simulate_views=args.views if args.simulate_sketch else None,
-                         inpaint=not args.no_inpaint, backend=args.backend, model_path=args.model, seed=args.seed,
-                         baseline=not args.no_baseline, metrics=not args.no_metrics, resume=args.resume,
-                         extra={"sketch_consensus": True} if args.sketch_consensus else {})
-    summary = run_object(args.scene, args.object, args.work, _train_config(args), options, reporter)
+    options = RunOptions(sketch_dir=args.sketch, simulate_sketch=args.simulate_sketch, inpaint=not args.no_inpaint,
+                         baseline=not args.no_baseline, metrics=not args.no_metrics, resume=args.resume)
+    # --device runs the in-painting's diffusion model too
+    config = _train_config(args, {**_inpaint_flags(args), "inpaint.device": args.device})
+    summary = run_object(args.scene, args.object, args.work, config, options, reporter)
     if summary.get("interrupted"):
         return _say_stopped(reporter, summary, "continue with --resume")
     _say(reporter, f"wrote {summary['mesh']} ({summary['timings']['total_s']:.0f} s, "
@@ -356,9 +388,9 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="generate a scene, complete its most hidden object, score it (quick start)")
     p.add_argument("out", type=Path, help="folder for the scene, the work folder and comparison.png")
     p.add_argument("--seed", type=int, default=0, help="scene seed")
-    p.add_argument("--full-size", action="store_true",
-                   help="a scene at ScanNet's resolution (1296x968 colour, 640x480 depth) instead of the small one "
-                        "(324x242, 160x120): about twice the time")
+    p.add_argument("--small", action="store_true",
+                   help="a small scene (324x242 colour, 160x120 depth) instead of one at ScanNet's resolution "
+                        "(1296x968 colour, 640x480 depth): for a first look in a few minutes")
     _add_train_settings(p)
     p.set_defaults(handler=_run_demo)
 
@@ -366,7 +398,7 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
 def _run_demo(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.demo import run_demo
 
-    summary = run_demo(args.out, args.seed, not args.full_size, _train_config(args), reporter)
+    summary = run_demo(args.out, args.seed, args.small, _train_config(args), reporter)
     if summary.get("interrupted"):
         return _say_stopped(reporter, summary, "run the same command again to continue")
     _say(reporter, f"\nobject {summary['object_id']} ({summary['label']}, {summary['occlusion']:.0%} hidden): "

@@ -40,7 +40,7 @@ def run_demo(out: Path, seed: int, small: bool, config: TrainConfig, reporter: R
     from o2recon_core.pipeline import RunOptions, run_object
     from o2recon_core.scan import open_scene
     from o2recon_core.synth import generate_scene
-    from o2recon_core.train.trainer import checkpoint_path
+    from o2recon_core.train.checkpoint import checkpoint_path
 
     scene_dir = out / SCENE_DIR
     if not (scene_dir / "scene_meta.json").is_file():
@@ -51,7 +51,7 @@ def run_demo(out: Path, seed: int, small: bool, config: TrainConfig, reporter: R
     reporter.log(f"completing object {obj.id} ({obj.label}, {obj.occlusion:.0%} of its silhouette hidden)")
     work = out / f"object-{obj.id}"
     resume = checkpoint_path(work).is_file()  # an interrupted demo continues where it stopped
-    summary = run_object(scene_dir, obj.id, work, config, RunOptions(simulate_views=2, resume=resume), reporter)
+    summary = run_object(scene_dir, obj.id, work, config, RunOptions(simulate_sketch=True, resume=resume), reporter)
     if summary.get("interrupted"):
         return summary
     summary["occlusion"] = obj.occlusion

@@ -11,11 +11,11 @@ from __future__ import annotations
 import resource
 import time
 from dataclasses import dataclass
-from dataclasses import field as _field
 from pathlib import Path
 from typing import Any
 
 from o2recon_core.fileio import write_json
+from o2recon_core.inpaint.config import InpaintConfig
 from o2recon_core.progress import QUIET, Reporter
 from o2recon_core.train.config import TrainConfig
 from o2recon_core.views import ObjectViews
@@ -27,28 +27,25 @@ TSDF_PLY = "tsdf.ply"
 
 @dataclass
 class RunOptions:
-    """What `o2recon run` lets a user choose besides the training settings."""
+    """What `o2recon run` lets a user choose besides the settings (`TrainConfig`, whose `inpaint`
+    section configures the in-painting stage)."""
 
     sketch_dir: Path | None = None
-    simulate_views: int | None = None  # simulate sketches for this many frames (needs amodal gt)
+    simulate_sketch: bool = False  # simulate sketches for `inpaint.sketch_views` frames (needs amodal gt)
     inpaint: bool = True  # False: train on the original masks (the ablation without in-painting)
-    backend: str = "classical"
-    model_path: Path | None = None
-    seed: int = 0
     baseline: bool = True  # TSDF baseline for comparison when ground truth exists
     metrics: bool = True  # score against the scene's ground truth, where it has one
     resume: bool = False
-    extra: dict[str, Any] = _field(default_factory=dict)  # further InpaintConfig fields
 
 
 def _peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def prepare_views(scene_path: Path, object_id: int, work: Path, options: RunOptions, device: str,
+def prepare_views(scene_path: Path, object_id: int, work: Path, options: RunOptions, config: InpaintConfig,
                   reporter: Reporter = QUIET) -> tuple[ObjectViews, Any]:
     """Object views after the in-painting stage (or as seen, with `inpaint=False`), saved in `work`."""
-    from o2recon_core.inpaint import InpaintConfig, run_inpaint_stage
+    from o2recon_core.inpaint import run_inpaint_stage
     from o2recon_core.inpaint.sketch import sketches_for
     from o2recon_core.objects import load_object_views
     from o2recon_core.scan import open_scene
@@ -65,11 +62,9 @@ def prepare_views(scene_path: Path, object_id: int, work: Path, options: RunOpti
         views.info = {**views.info, "stage": "objects", "inpaint": {"variant": "none"}}
         views.save(work)
         return views, scene
-    config = InpaintConfig(backend=options.backend, model_path=options.model_path, seed=options.seed,
-                           device=device, sketch_views=options.simulate_views or 2, **options.extra)
     config.validate()
-    sketches = sketches_for(views, amodal, options.sketch_dir, options.simulate_views, options.seed,
-                            scene.color_intrinsics)
+    simulate = config.sketch_views if options.simulate_sketch else None
+    sketches = sketches_for(views, amodal, options.sketch_dir, simulate, config.seed, scene.color_intrinsics)
     return run_inpaint_stage(views, sketches, work, config, reporter, amodal), scene
 
 
@@ -90,7 +85,7 @@ def run_object(scene_path: str | Path, object_id: int, work: str | Path, config:
     Writes `work/views.*`, `work/inpaint/`, `work/train/`, `work/mesh.ply`, and with ground truth
     `work/tsdf.ply` and `work/metrics.json`.
     """
-    from o2recon_core.baselines.tsdf import fuse_object
+    from o2recon_core.fusion.tsdf import fuse_object
     from o2recon_core.mesh import export_mesh
     from o2recon_core.train.extract import extract_mesh
     from o2recon_core.train.trainer import Trainer
@@ -99,7 +94,7 @@ def run_object(scene_path: str | Path, object_id: int, work: str | Path, config:
     work = Path(work)
     timings: dict[str, float] = {}
     t0 = time.monotonic()
-    views, scene = prepare_views(Path(scene_path), object_id, work, options, config.device, reporter)
+    views, scene = prepare_views(Path(scene_path), object_id, work, options, config.inpaint, reporter)
     timings["views_and_inpaint_s"] = time.monotonic() - t0
 
     t = time.monotonic()

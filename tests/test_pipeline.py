@@ -1,4 +1,4 @@
-"""`run_object` and the `train` / `extract` / `run` commands on a generated scene."""
+"""`run_object` and the `train` / `extract` / `run` / `inpaint` commands on a generated scene."""
 
 import json
 
@@ -20,7 +20,7 @@ OCCLUDED = 4  # the generator's seed-0 chair, about half hidden
 @pytest.mark.slow
 def test_run_object_writes_mesh_metrics_and_baseline(small_scene, tmp_path):
     config = make_config("fast", TINY + ["schedule.iters=3"])
-    summary = run_object(small_scene, OCCLUDED, tmp_path, config, RunOptions(simulate_views=2))
+    summary = run_object(small_scene, OCCLUDED, tmp_path, config, RunOptions(simulate_sketch=True))
     assert summary["iterations"] == 3 and not summary["interrupted"]
     mesh = trimesh.load(summary["mesh"], process=False)
     assert len(mesh.faces) > 0
@@ -44,6 +44,14 @@ def test_train_and_extract_commands(small_scene, tmp_path, capsys):
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert any(e["event"] == "log" and "resumed" in e["message"] for e in lines)
     assert [e for e in lines if e["event"] == "result"][-1]["iteration"] == 4
+    views = ObjectViews.load(work)  # one mask pixel changes (as a re-run of in-painting would): no resume
+    views.updated_masks[0, 0, 0] = not views.updated_masks[0, 0, 0]
+    views.save(work)
+    assert main(["--progress", "quiet", "train", str(work), "--iters", "6", "--resume",
+                 *sum([["--set", s] for s in TINY], [])]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {work / 'train' / 'checkpoint.pt'}: cannot resume: the views' masks")
+    assert err.count("\n") == 1
     out = tmp_path / "m.obj"
     assert main(["--progress", "quiet", "extract", str(work), "--out", str(out), "--resolution", "24",
                  "--keep-unseen"]) == 0
@@ -51,6 +59,32 @@ def test_train_and_extract_commands(small_scene, tmp_path, capsys):
     assert main(["--progress", "quiet", "extract", str(tmp_path / "empty"), "--out", str(out)]) == 2
     if not torch.cuda.is_available():  # a clear error, not a crash, where there is no GPU
         assert main(["--progress", "quiet", "train", str(work), "--device", "cuda"]) == 2
+
+
+class _StageReached(Exception):
+    pass
+
+
+def test_inpaint_settings_reach_the_stage_from_run_and_inpaint(small_scene, tmp_path, monkeypatch, capsys):
+    import o2recon_core.inpaint as inpaint
+
+    def stage(views, sketches, work, config, reporter, amodal):
+        raise _StageReached(config)
+
+    monkeypatch.setattr(inpaint, "run_inpaint_stage", stage)
+    common = [str(small_scene), "--object", str(OCCLUDED), "--work", str(tmp_path), "--simulate-sketch",
+              "--views", "3", "--sketch-consensus"]
+    for command in (["run", *common, "--set", "renderer.n_samples=4"], ["inpaint", *common]):
+        with pytest.raises(_StageReached) as reached:
+            main(["--progress", "quiet", *command, "--set", "inpaint.depth_samples=2",
+                  "--set", "inpaint.sketch_views=1", "--set", "inpaint.model_path=/models/sd"])
+        config = reached.value.args[0]
+        assert config.depth_samples == 2 and config.sketch_consensus  # a --set and a flag
+        assert config.sketch_views == 1 and str(config.model_path) == "/models/sd"  # --set wins over --views
+    for command, bad, message in ((["run", *common], "inpaint.nope=1", "unknown setting 'inpaint.nope'"),
+                                  (["inpaint", *common], "renderer.n_samples=4", "in-painting settings only")):
+        assert main(["--progress", "quiet", *command, "--set", bad]) == 2
+        assert message in capsys.readouterr().err
 
 
 @pytest.mark.acceptance
@@ -65,7 +99,7 @@ def test_fast_preset_completes_the_hidden_part_better_than_the_baselines(small_s
     for seed in range(3):
         config = make_config("fast", [f"seed={seed}"])
         full = run_object(small_scene, OCCLUDED, tmp_path / f"full{seed}", config,
-                          RunOptions(simulate_views=2, baseline=seed == 0))["metrics"]
+                          RunOptions(simulate_sketch=True, baseline=seed == 0))["metrics"]
         if seed == 0:
             tsdf = full["tsdf"]
         ours.append(full["o2recon"]["complete"])
@@ -91,7 +125,8 @@ def test_fast_preset_completes_a_cabinet_behind_a_sofa(tmp_path):
     ours, plain, seen = [], [], []
     for seed in range(2):
         config = make_config("fast", [f"seed={seed}"])
-        full = run_object(scene, 1, tmp_path / f"full{seed}", config, RunOptions(simulate_views=2, baseline=seed == 0))
+        full = run_object(scene, 1, tmp_path / f"full{seed}", config,
+                          RunOptions(simulate_sketch=True, baseline=seed == 0))
         report = json.loads((tmp_path / f"full{seed}" / "inpaint" / "report.json").read_text())
         assert report["depth_fill"]["chosen"] == "upright"
         if seed == 0:

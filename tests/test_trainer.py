@@ -1,5 +1,7 @@
-"""Schedule, settings, checkpoint + resume determinism, interruption, mesh extraction in world."""
+"""Schedule, settings, checkpoint + resume determinism, stale resumes, interruption, mesh extraction
+in world."""
 
+import dataclasses
 import math
 import os
 import signal
@@ -13,10 +15,11 @@ from recon_helpers import CENTER, RADIUS, sphere_views
 
 from o2recon_core.errors import ConfigError, O2ReconError
 from o2recon_core.train.bounds import fit_bounding_sphere
+from o2recon_core.train.checkpoint import load_checkpoint_state
 from o2recon_core.train.config import RayConfig, config_from_dict, config_to_dict, make_config, schedule_for
 from o2recon_core.train.rays import RaySampler
 from o2recon_core.train.extract import extract_mesh, field_mesh
-from o2recon_core.train.trainer import Trainer, learning_rate, load_checkpoint_state, stage_at
+from o2recon_core.train.trainer import Trainer, learning_rate, stage_at
 
 TINY = {
     "rays.rays_per_iter": 16, "renderer.n_samples": 4, "renderer.n_depth_samples": 4,
@@ -66,21 +69,36 @@ def _state(trainer: Trainer):
     return {k: v.clone() for k, v in trainer.field.state_dict().items()}
 
 
-def test_resume_gives_the_same_state_as_training_straight(tmp_path):
+SMALL_GRID = {"field.sdf.fine": "grid", "field.sdf.grid_levels": 2, "field.sdf.grid_max_res": 24}
+
+
+@pytest.mark.parametrize("fine", [{}, SMALL_GRID], ids=["mlp", "grid"])
+def test_resume_gives_the_same_state_as_training_straight(tmp_path, fine):
     views = sphere_views(n_views=3, width=16, height=12)
-    straight = Trainer(views, tiny_config(5), tmp_path / "a")
+    straight = Trainer(views, tiny_config(5, **fine), tmp_path / "a")
     straight.train()
-    first = Trainer(views, tiny_config(2), tmp_path / "b")
+    first = Trainer(views, tiny_config(2, **fine), tmp_path / "b")
     first.train()
     assert load_checkpoint_state(tmp_path / "b" / "train" / "checkpoint.pt")["iteration"] == 2
-    resumed = Trainer(views, tiny_config(5), tmp_path / "b")
+    resumed = Trainer(views, tiny_config(5, **fine, **{"inpaint.depth_samples": 2}),  # not a training setting
+                      tmp_path / "b")
     result = resumed.train(resume=True)
     assert result.iteration == 5 and resumed.field.sdf.stage == 2
     a, b = _state(straight), _state(resumed)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     sa, sb = straight.optimizer.state_dict()["state"], resumed.optimizer.state_dict()["state"]
     assert all(torch.equal(sa[i]["exp_avg_sq"], sb[i]["exp_avg_sq"]) for i in sa)
+    assert len(sa) == len(list(straight.field.parameters()))  # the fine level trained after the resume too
     assert straight.rng.bit_generator.state == resumed.rng.bit_generator.state
+
+
+def test_the_grid_trains_at_a_scaled_learning_rate(tmp_path):
+    views = sphere_views(n_views=3, width=16, height=12)
+    trainer = Trainer(views, tiny_config(1, **SMALL_GRID, **{"field.grid_lr_scale": 20}), tmp_path)
+    trainer.step()
+    mlp, grid = trainer.optimizer.param_groups
+    assert grid["params"] == [trainer.field.sdf.fine_encoding.table]
+    assert math.isclose(mlp["lr"], learning_rate(trainer.config, 0)) and math.isclose(grid["lr"], 20 * mlp["lr"])
 
 
 def test_resume_refuses_a_different_network(tmp_path):
@@ -90,6 +108,21 @@ def test_resume_refuses_a_different_network(tmp_path):
         Trainer(views, tiny_config(2, **{"field.sdf.cascade": False, "field.sdf.plain_hidden": 16,
                                          "field.sdf.plain_layers": 2, "field.sdf.plain_skip": ""}),
                 tmp_path).train(resume=True)
+
+
+def test_resume_refuses_other_views_or_another_normalisation(tmp_path):
+    views = sphere_views(n_views=3, width=16, height=12)
+    Trainer(views, tiny_config(1), tmp_path).train()
+    one_pixel = dataclasses.replace(views, updated_masks=views.updated_masks.copy())
+    one_pixel.updated_masks[0, 0, 0] = not one_pixel.updated_masks[0, 0, 0]
+    fewer = dataclasses.replace(views, frame_ids=views.frame_ids[:2], poses=views.poses[:2],
+                                colors=views.colors[:2], depths=views.depths[:2],
+                                visible_masks=views.visible_masks[:2], updated_masks=views.updated_masks[:2])
+    for changed, extra, what in ((one_pixel, {}, "masks"), (fewer, {}, "on 3 frames .0, 1, 2., this run has 2 frames"),
+                                 (views, {"fit_bounds": False}, "normalisation")):
+        with pytest.raises(ConfigError, match=rf"checkpoint\.pt: cannot resume: .*{what}"):
+            Trainer(changed, tiny_config(2, **extra), tmp_path).train(resume=True)
+    assert load_checkpoint_state(tmp_path / "train" / "checkpoint.pt")["iteration"] == 1  # left as it was
 
 
 def test_sigterm_finishes_the_iteration_saves_and_stops(tmp_path):
@@ -114,7 +147,7 @@ def test_extract_untrained_sphere_lands_in_world_coordinates(tmp_path):
     views = sphere_views(n_views=4, width=24, height=18)
     trainer = Trainer(views, tiny_config(0), tmp_path)
     trainer.save_checkpoint()
-    out = extract_mesh(tmp_path, tmp_path / "m.ply", resolution=40, keep_unseen=True, views=views)
+    out = extract_mesh(tmp_path, tmp_path / "m.ply", resolution=40, keep_unseen=True, views=views, keep_observed=False)
     mesh = trimesh.load(out, process=False)
     normalised = field_mesh(trainer.field, 1.0, 40)
     center, scale = trainer.views.center, trainer.views.scale  # the fitted bounding sphere
@@ -124,7 +157,8 @@ def test_extract_untrained_sphere_lands_in_world_coordinates(tmp_path):
     assert abs(np.median(r) - 0.5 * scale) < 0.25 * 0.5 * scale
     assert np.linalg.norm(mesh.vertices.mean(0) - center) < 0.3 * scale
     assert mesh.visual.vertex_colors.shape == (len(mesh.vertices), 4)
-    culled = trimesh.load(extract_mesh(tmp_path, tmp_path / "c.ply", resolution=40, views=views), process=False)
+    culled = trimesh.load(extract_mesh(tmp_path, tmp_path / "c.ply", resolution=40, views=views, keep_observed=False),
+                          process=False)
     assert 0 < len(culled.faces) < len(mesh.faces)  # the far side / bottom no camera sees is gone
 
 

@@ -4,6 +4,9 @@ The defaults are the paper's (and the authors' release where the paper is silent
 table of dotted overrides on top of them, and so is every `--set key=value` from the command
 line, so `o2recon train WORK --preset fast --set renderer.n_samples=24` means what it says.
 Each config builds its component (`FieldConfig.build()` -> `NeuSField`, ...).
+
+The tree also holds the in-painting stage's settings (`inpaint`, an `InpaintConfig`), so one
+`--set inpaint.depth_samples=4` reaches a whole `o2recon run`; training itself ignores them.
 """
 
 from __future__ import annotations
@@ -12,20 +15,31 @@ import dataclasses
 import typing
 from dataclasses import dataclass
 from dataclasses import field as _field
+from pathlib import Path
 from typing import Any, Literal
 
 from o2recon_core.errors import ConfigError
 from o2recon_core.field.color import ColorNetwork
+from o2recon_core.field.encoding import PositionalEncoding
+from o2recon_core.field.grid import FeatureGrid
 from o2recon_core.field.model import NeuSField, SingleVariance
-from o2recon_core.field.renderer import NeuSRenderer
 from o2recon_core.field.sdf import CascadedSDF, PlainSDF
+from o2recon_core.inpaint.config import InpaintConfig
+from o2recon_core.render import NeuSRenderer
 
 
 @dataclass
 class SDFConfig:
     cascade: bool = True  # False: the ablation's single MLP
     coarse_freqs: int = 3  # 0.5x NeuS's 6 bands
+    # the cascade's fine block reads a 6-band encoding (the paper: no detail under ~1/5 of the
+    # object's radius) or a multi-resolution feature grid (field/grid.py)
+    fine: Literal["mlp", "grid"] = "mlp"
     fine_freqs: int = 6
+    grid_levels: int = 6
+    grid_min_res: int = 16  # vertices per axis over [-1, 1]; 128: ~1 cm cells on a 60 cm-radius chair
+    grid_max_res: int = 128
+    grid_features: int = 2  # per level; the default grid is 5.9 M parameters (23 MB)
     hidden: int = 64
     coarse_layers: int = 4
     coarse_skip: tuple[int, ...] = (3,)
@@ -49,12 +63,17 @@ class FieldConfig:
     variance_init: float = 0.3
     gradient: Literal["autograd", "finite_difference"] = "autograd"
     fd_eps: float = 5e-3  # finite-difference step (normalised units)
+    grid_lr_scale: float = 10.0  # the feature grid's learning rate relative to the schedule's
 
     def build(self) -> NeuSField:
         s = self.sdf
         if s.cascade:
-            sdf = CascadedSDF(s.coarse_freqs, s.fine_freqs, s.hidden, s.coarse_layers, tuple(s.coarse_skip),
+            fine = (FeatureGrid(s.grid_levels, s.grid_min_res, s.grid_max_res, s.grid_features) if s.fine == "grid"
+                    else PositionalEncoding(s.fine_freqs))
+            sdf = CascadedSDF(s.coarse_freqs, fine, s.hidden, s.coarse_layers, tuple(s.coarse_skip),
                               s.fine_layers, s.feature_dims, s.init_radius, s.weight_norm)
+        elif s.fine == "grid":
+            raise ConfigError("field.sdf.fine=grid is the cascade's fine block; it needs field.sdf.cascade=true")
         else:
             sdf = PlainSDF(s.plain_freqs, s.plain_hidden, s.plain_layers, tuple(s.plain_skip), s.feature_dims,
                            s.init_radius, s.weight_norm)
@@ -94,6 +113,9 @@ class LossConfig:
     normal_warmup: int = 20000  # linear ramp of the normal weight
     truncation: float = 0.16  # normalised units
     free_space_all_rays: bool = True  # free space in front of every observed depth, not only the object's
+    # observed-space SDF targets: the fused TSDF of the visible masks at every sample (train/observed.py);
+    # not in the paper (0 = off)
+    observed_sdf: float = 0.0
 
 
 @dataclass
@@ -129,6 +151,7 @@ class TrainConfig:
     loss: LossConfig = _field(default_factory=LossConfig)
     schedule: ScheduleConfig = _field(default_factory=ScheduleConfig)
     semantic: SemanticConfig = _field(default_factory=SemanticConfig)
+    inpaint: InpaintConfig = _field(default_factory=InpaintConfig)  # `o2recon run`'s in-painting stage
     normal_model: str | None = None  # None: normals from the sensor depth
     fit_bounds: bool = True  # re-normalise to the updated masks' bounding sphere (train/bounds.py)
     seed: int = 0
@@ -136,6 +159,10 @@ class TrainConfig:
     checkpoint_every: int = 1000
     log_every: int = 10
     extract_resolution: int = 512
+    # the mesh keeps the fused depth where the object's own depth saw the surface (fusion/blend.py)
+    extract_observed: bool = True
+    fusion_voxel_m: float = 0.01  # the object's TSDF (observed SDF targets, extraction); truncation 4 voxels
+    fusion_free_space_m: float = 0.15  # how far in front of the seen surface extraction knows space is empty
     keep_unseen: bool = False  # keep faces no training camera sees
 
 
@@ -237,13 +264,17 @@ def _coerce(key: str, value: Any, hint: Any) -> Any:
             return int(float(value)) if isinstance(value, str) else int(value)
         if hint is float:
             return float(value)
+        if hint is Path:
+            return Path(value)
         return str(value)
     except ValueError as exc:
         raise ConfigError(f"setting {key}={value!r}: {exc}") from exc
 
 
 def config_to_dict(cfg: TrainConfig) -> dict[str, Any]:
-    return dataclasses.asdict(cfg)
+    """Plain JSON values (paths as strings)."""
+    return dataclasses.asdict(cfg, dict_factory=lambda items: {k: str(v) if isinstance(v, Path) else v
+                                                               for k, v in items})
 
 
 def config_from_dict(data: dict[str, Any]) -> TrainConfig:

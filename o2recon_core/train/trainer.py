@@ -3,8 +3,8 @@
 One iteration = one ray batch from one image (plus, every `semantic.every` iterations after
 `semantic.start` and only with a CLIP model, a CLIP-supervised novel view). All state that
 decides the next iteration (field, Adam, the numpy and torch generators, the iteration) lives in
-the checkpoint, so stopping and resuming gives the same result as training straight through.
-Ctrl-C and SIGTERM finish the current iteration, save a checkpoint and then stop.
+the checkpoint (`checkpoint.py`), so stopping and resuming gives the same result as training
+straight through. Ctrl-C and SIGTERM finish the current iteration, save a checkpoint and then stop.
 """
 
 from __future__ import annotations
@@ -14,25 +14,28 @@ import signal
 import threading
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
 import torch
 
-from o2recon_core.errors import ConfigError, O2ReconError
+from o2recon_core.errors import ConfigError
+from o2recon_core.field.grid import param_groups
 from o2recon_core.field.model import NeuSField
-from o2recon_core.fileio import atomic_path, write_json
+from o2recon_core.fileio import write_json
 from o2recon_core.progress import QUIET, Reporter
+from o2recon_core.render import RenderResult
 from o2recon_core.train import losses as L
 from o2recon_core.train.bounds import fit_bounding_sphere
-from o2recon_core.train.config import TrainConfig, config_from_dict, config_to_dict
+from o2recon_core.train.checkpoint import (TRAIN_DIR, TrainingParts, checkpoint_path, resume_checkpoint,
+                                           save_checkpoint)
+from o2recon_core.train.config import TrainConfig, config_to_dict
+from o2recon_core.train.observed import ObservedSDF
 from o2recon_core.train.rays import RayBatch, RaySampler
 from o2recon_core.views import ObjectViews
 
-TRAIN_DIR = "train"
-CHECKPOINT = "checkpoint.pt"
 CONFIG_JSON = "config.json"
 
 
@@ -42,10 +45,6 @@ def resolve_device(name: str) -> torch.device:
     if name not in ("cpu",) and not name.startswith("cuda"):
         raise ConfigError(f"--device {name}: expected cpu or cuda[:N]")
     return torch.device(name)
-
-
-def checkpoint_path(work: Path) -> Path:
-    return Path(work) / TRAIN_DIR / CHECKPOINT
 
 
 def learning_rate(cfg: TrainConfig, iteration: int) -> float:
@@ -86,12 +85,16 @@ class Trainer:
         torch.manual_seed(config.seed)
         self.field: NeuSField = config.field.build().to(self.device)
         self.renderer = config.renderer.build(perturb=True)
-        self.optimizer = torch.optim.Adam(self.field.parameters(), lr=config.schedule.lr)
+        groups = param_groups(self.field, config.field.grid_lr_scale)
+        self.optimizer = torch.optim.Adam([group for group, _ in groups], lr=config.schedule.lr)
+        self.lr_scales = [scale for _, scale in groups]  # per optimiser group, on top of the schedule
         self.rng = np.random.default_rng(config.seed)
         self.generator = torch.Generator(self.device).manual_seed(config.seed)
         self.iteration = 0
         normals, valid = self._normal_prior(normal_prior)
         self.sampler = RaySampler(self.views, config.rays, normals, valid)
+        self.observed = (ObservedSDF.fuse(self.views, config.fusion_voxel_m, self.device)
+                         if config.loss.observed_sdf > 0 else None)
         self.semantic = _SemanticStep.create(self, reporter)
         self._stop = False
 
@@ -110,37 +113,42 @@ class Trainer:
 
     # --- one iteration ------------------------------------------------------------------------
 
-    def render_batch(self, batch: RayBatch) -> dict[str, torch.Tensor]:
+    def render_batch(self, batch: RayBatch) -> RenderResult:
         ratio = min(1.0, self.iteration / max(1, self.config.schedule.anneal_end))
         return self.renderer.render(self.field, batch.origins, batch.dirs, cos_anneal_ratio=ratio,
                                     guide_t=batch.guide_t, guide_valid=batch.depth_valid,
                                     z_scale=batch.z_scale, generator=self.generator)
 
-    def compute_losses(self, batch: RayBatch, out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def compute_losses(self, batch: RayBatch, out: RenderResult) -> dict[str, torch.Tensor]:
         w = self.config.loss
-        hit = out["hit_index"]
+        hit = out.hit_index
         surface_t = batch.guide_t[hit]
         free_rays = batch.depth > 0 if w.free_space_all_rays else batch.depth_valid
-        sdf_l = L.sdf_band_loss(out["sdf"], out["t"], surface_t, batch.depth_valid[hit], w.truncation)
-        free_l = L.free_space_loss(out["sdf"], out["t"], surface_t, free_rays[hit], w.truncation)
+        sdf_l = L.sdf_band_loss(out.sdf, out.t, surface_t, batch.depth_valid[hit], w.truncation)
+        free_l = L.free_space_loss(out.sdf, out.t, surface_t, free_rays[hit], w.truncation)
         terms = {
-            "color": (w.color, L.color_loss(out["color"], batch.color, batch.updated)),
-            "silhouette": (w.silhouette, L.silhouette_loss(out["weight"], batch.updated)),
-            "eikonal": (w.eikonal, L.eikonal_loss(out["gradient"])),
-            "depth": (w.depth, L.depth_loss(out["depth"], batch.depth, batch.depth_valid)),
+            "color": (w.color, L.color_loss(out.color, batch.color, batch.updated)),
+            "silhouette": (w.silhouette, L.silhouette_loss(out.opacity, batch.updated)),
+            "eikonal": (w.eikonal, L.eikonal_loss(out.gradient)),
+            "depth": (w.depth, L.depth_loss(out.depth, batch.depth, batch.depth_valid)),
             "sdf": (w.sdf, sdf_l),
             "free_space": (w.free_space, free_l),
             "normal": (w.normal * L.linear_warmup(self.iteration, w.normal_warmup),
-                       L.normal_loss(out["normal"], batch.normal, batch.updated & batch.normal_valid)),
+                       L.normal_loss(out.normal, batch.normal, batch.updated & batch.normal_valid)),
         }
+        if self.observed is not None:
+            pts = batch.origins[hit, None] + batch.dirs[hit, None] * out.t[..., None]
+            target, valid = self.observed(pts.reshape(-1, 3))
+            terms["observed_sdf"] = (w.observed_sdf, L.observed_sdf_loss(out.sdf.reshape(-1), target, valid))
         return {k: weight * value for k, (weight, value) in terms.items() if weight > 0}
 
     def step(self) -> dict[str, float]:
         """One optimisation step; returns the weighted loss terms and their total."""
         cfg = self.config
         self.field.sdf.set_stage(stage_at(cfg, self.iteration))
-        for group in self.optimizer.param_groups:
-            group["lr"] = learning_rate(cfg, self.iteration)
+        lr = learning_rate(cfg, self.iteration)
+        for group, scale in zip(self.optimizer.param_groups, self.lr_scales):
+            group["lr"] = lr * scale
         batch = self.sampler.sample(self.rng, self.device)
         terms = self.compute_losses(batch, self.render_batch(batch))
         if self.semantic is not None and self.semantic.due(self.iteration):
@@ -206,64 +214,15 @@ class Trainer:
 
     # --- checkpoints ----------------------------------------------------------------------------
 
+    def _parts(self) -> TrainingParts:
+        return TrainingParts(self.field, self.optimizer, self.rng, self.generator)
+
     def save_checkpoint(self, losses: dict[str, float] | None = None) -> Path:
-        path = checkpoint_path(self.work)
-        state = {
-            "iteration": self.iteration,
-            "field": self.field.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
-            "numpy_rng": self.rng.bit_generator.state,
-            "torch_generator": self.generator.get_state(),
-            "config": config_to_dict(self.config),
-            "center": [float(c) for c in self.views.center],
-            "scale": float(self.views.scale),
-            "losses": dict(losses or {}),
-        }
-        with atomic_path(path) as tmp:
-            torch.save(state, tmp)
-        return path
+        return save_checkpoint(checkpoint_path(self.work), self._parts(), self.iteration, self.config, self.views,
+                               losses)
 
     def load_checkpoint(self, path: Path) -> None:
-        state = load_checkpoint_state(path, self.device)
-        saved = config_from_dict(state["config"])
-        if saved.field != self.config.field:
-            raise ConfigError(f"{path}: the checkpoint's network settings differ from this run's "
-                              "(e.g. --no-cascade or field.* changed); train in a fresh work folder")
-        self.field.load_state_dict(state["field"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.rng.bit_generator.state = state["numpy_rng"]
-        self.generator.set_state(state["torch_generator"])
-        self.iteration = int(state["iteration"])
-
-
-def load_checkpoint_state(path: Path, device: torch.device | str = "cpu") -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise O2ReconError(f"{path}: no checkpoint; run `o2recon train` (or `o2recon run`) for this work folder first")
-    try:
-        return torch.load(path, map_location=device, weights_only=False)
-    except Exception as exc:  # a truncated or foreign file: say which
-        raise O2ReconError(f"{path}: unreadable checkpoint ({exc})") from exc
-
-
-@dataclass
-class TrainedField:
-    field: NeuSField
-    config: TrainConfig
-    iteration: int
-    center: np.ndarray  # the normalisation the field was trained in: x_world = x * scale + center
-    scale: float
-
-
-def load_field(work: Path, device: torch.device | str = "cpu") -> TrainedField:
-    """The trained field of a work folder (eval mode) with its config, iteration and normalisation."""
-    state = load_checkpoint_state(checkpoint_path(work), device)
-    cfg = config_from_dict(state["config"])
-    fld = cfg.field.build().to(device)
-    fld.load_state_dict(state["field"])
-    fld.eval()
-    return TrainedField(fld, cfg, int(state["iteration"]), np.asarray(state["center"], dtype=np.float64),
-                        float(state["scale"]))
+        self.iteration = resume_checkpoint(path, self._parts(), self.config, self.views, self.device)
 
 
 class _SemanticStep:
@@ -285,7 +244,9 @@ class _SemanticStep:
         # the views are normalised to the updated masks' bounding sphere: its cube is the object's box
         self.corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * r.radius
         self.radius = r.radius
-        self.renderer = type(trainer.renderer)(cfg.n_samples, 0, 0, 0, r.depth_band, r.radius, True)
+        # a novel view has no observed depth to guide samples: stratified ones only, no up-sampling
+        self.renderer = replace(trainer.renderer, n_samples=cfg.n_samples, n_importance=0, up_sample_steps=0,
+                                n_depth_samples=0)
 
     @classmethod
     def create(cls, trainer: Trainer, reporter: Reporter) -> "_SemanticStep | None":
@@ -310,9 +271,8 @@ class _SemanticStep:
         cfg = t.config.semantic
         pose = sample_novel_pose(t.rng, self.poses_norm, self.radius)
 
-        def render_rays(origins: torch.Tensor, dirs: torch.Tensor) -> dict[str, torch.Tensor]:
-            out = self.renderer.render(t.field, origins, dirs, generator=t.generator)
-            return {"color": out["color"], "normal": out["normal_sum"], "weight": out["weight"]}
+        def render_rays(origins: torch.Tensor, dirs: torch.Tensor) -> RenderResult:
+            return self.renderer.render(t.field, origins, dirs, generator=t.generator)
 
         color, normal = render_novel_view(render_rays, pose, t.views.intrinsics, self.corners, cfg.scale,
                                           cfg.size, t.device)

@@ -1,0 +1,146 @@
+"""The trainer's checkpoint, `WORK/train/checkpoint.pt`: writing it, resuming from it, and the
+trained field it holds (`load_field`, for mesh extraction).
+
+One torch file with everything that decides the next iteration (iteration, field, Adam, both
+random generators) and what it was trained on: the config, the views' normalisation (center,
+scale) and a fingerprint of the views (frame ids and a hash of their pixels). A resume that would
+continue on other views or another normalisation, e.g. after in-painting was re-run, is refused.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from o2recon_core.errors import ConfigError, O2ReconError
+from o2recon_core.field.model import NeuSField
+from o2recon_core.fileio import atomic_path
+from o2recon_core.train.config import TrainConfig, config_from_dict, config_to_dict
+from o2recon_core.views import ObjectViews
+
+TRAIN_DIR = "train"
+CHECKPOINT = "checkpoint.pt"
+
+
+def checkpoint_path(work: Path) -> Path:
+    return Path(work) / TRAIN_DIR / CHECKPOINT
+
+
+@dataclass
+class TrainingParts:
+    """What a checkpoint saves and a resume restores in place; with all of it, a resumed run
+    continues bit for bit as if it had never stopped."""
+
+    field: NeuSField
+    optimizer: torch.optim.Optimizer
+    rng: np.random.Generator
+    generator: torch.Generator
+
+
+def views_fingerprint(views: ObjectViews) -> dict[str, Any]:
+    """Frame ids and a hash of what training reads from the frames (poses, colours, depth, both
+    masks): cheap next to training, and different as soon as one mask pixel is."""
+    h = hashlib.blake2b(digest_size=16)
+    arrays = [views.poses, views.colors, views.depths, views.visible_masks, views.updated_masks]
+    if views.inpainted_depths is not None:
+        arrays.append(views.inpainted_depths)
+    for a in arrays:
+        a = np.asarray(a)
+        h.update(f"{a.shape}{a.dtype}".encode())
+        h.update(np.packbits(a).data if a.dtype == bool else np.ascontiguousarray(a).data)
+    return {"frame_ids": [int(f) for f in views.frame_ids], "digest": h.hexdigest()}
+
+
+def save_checkpoint(path: Path, parts: TrainingParts, iteration: int, config: TrainConfig, views: ObjectViews,
+                    losses: dict[str, float] | None = None) -> Path:
+    """Write the checkpoint atomically (an interrupted write leaves the previous one)."""
+    state = {
+        "iteration": iteration,
+        "field": parts.field.state_dict(),
+        "optimizer": parts.optimizer.state_dict(),
+        "numpy_rng": parts.rng.bit_generator.state,
+        "torch_generator": parts.generator.get_state(),
+        "config": config_to_dict(config),
+        "center": [float(c) for c in views.center],
+        "scale": float(views.scale),
+        "views": views_fingerprint(views),
+        "losses": dict(losses or {}),
+    }
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+    return Path(path)
+
+
+def resume_checkpoint(path: Path, parts: TrainingParts, config: TrainConfig, views: ObjectViews,
+                      device: torch.device | str = "cpu") -> int:
+    """Restore `parts` from the checkpoint and return its iteration, after checking that it was
+    trained with this run's network settings, on these views, in this normalisation."""
+    state = load_checkpoint_state(path, device)
+    problem = _resume_mismatch(state, config, views)
+    if problem:
+        raise ConfigError(f"{path}: cannot resume: {problem}; train in a fresh work folder or without --resume")
+    parts.field.load_state_dict(state["field"])
+    parts.optimizer.load_state_dict(state["optimizer"])
+    parts.rng.bit_generator.state = state["numpy_rng"]
+    parts.generator.set_state(state["torch_generator"])
+    return int(state["iteration"])
+
+
+def _resume_mismatch(state: dict, config: TrainConfig, views: ObjectViews) -> str | None:
+    """What differs between the checkpoint and this run (None: nothing that matters). Only the
+    network settings count among the config: the schedule, losses and in-painting may change."""
+    if config_from_dict(state["config"]).field != config.field:
+        return "the network settings differ from this run's (e.g. --no-cascade or field.* changed)"
+    saved = state.get("views")
+    if saved is None:
+        return "the checkpoint records no fingerprint of its views (an older version wrote it)"
+    now = views_fingerprint(views)
+    if saved["frame_ids"] != now["frame_ids"]:
+        return f"it was trained on {_frames(saved['frame_ids'])}, this run has {_frames(now['frame_ids'])}"
+    if saved["digest"] != now["digest"]:
+        return ("the views' masks, depth, colours or poses differ from the ones it was trained on "
+                "(e.g. in-painting was re-run)")
+    center, scale = np.asarray(state["center"]), float(state["scale"])
+    if not (np.allclose(center, views.center, rtol=0, atol=1e-6 * scale) and np.isclose(scale, views.scale, rtol=1e-6)):
+        return (f"its normalisation (center {np.round(center, 4).tolist()}, scale {scale:.4f}) differs from "
+                f"this run's ({np.round(views.center, 4).tolist()}, {views.scale:.4f}; e.g. fit_bounds changed)")
+    return None
+
+
+def _frames(ids: list[int]) -> str:
+    return f"{len(ids)} frames ({', '.join(map(str, ids[:6]))}{', ...' if len(ids) > 6 else ''})"
+
+
+def load_checkpoint_state(path: Path, device: torch.device | str = "cpu") -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise O2ReconError(f"{path}: no checkpoint; run `o2recon train` (or `o2recon run`) for this work folder first")
+    try:
+        return torch.load(path, map_location=device, weights_only=False)
+    except Exception as exc:  # a truncated or foreign file: say which
+        raise O2ReconError(f"{path}: unreadable checkpoint ({exc})") from exc
+
+
+@dataclass
+class TrainedField:
+    field: NeuSField
+    config: TrainConfig
+    iteration: int
+    center: np.ndarray  # the normalisation the field was trained in: x_world = x * scale + center
+    scale: float
+
+
+def load_field(work: Path, device: torch.device | str = "cpu") -> TrainedField:
+    """The trained field of a work folder (eval mode) with its config, iteration and normalisation."""
+    state = load_checkpoint_state(checkpoint_path(work), device)
+    cfg = config_from_dict(state["config"])
+    fld = cfg.field.build().to(device)
+    fld.load_state_dict(state["field"])
+    fld.eval()
+    return TrainedField(fld, cfg, int(state["iteration"]), np.asarray(state["center"], dtype=np.float64),
+                        float(state["scale"]))
