@@ -16,8 +16,8 @@ from o2recon_core.camera import Intrinsics
 from o2recon_core.cli import main
 from o2recon_core.synth import describe_scene, generate_scene, settings_for
 from o2recon_core.synth.groundtruth import bisect_to_size
-from o2recon_core.synth.layout import _fits, make_layout
-from o2recon_core.synth.shapes import Box, Cylinder
+from o2recon_core.synth.layout import _fits, _materials, make_layout
+from o2recon_core.synth.shapes import VARIANTS, Box, Cylinder, Furniture, Primitive, Variant
 from o2recon_core.synth.texture import Material
 
 MAT = Material((0.5, 0.5, 0.5), (0.2, 0.2, 0.2))
@@ -239,6 +239,122 @@ def test_layouts_are_collision_free_and_vary_with_the_seed():
         assert _fits(lay.objects, lay.room) and 6 <= len(lay.objects) <= 8
     assert len({tuple(o.category for o in lay.objects) for lay in layouts}) > 1
     assert len({round(lay.room.width, 6) for lay in layouts}) == len(layouts)
+
+
+def test_layouts_use_every_variant_and_record_it():
+    used: dict[str, set[str]] = {}
+    for seed in range(30):
+        objects = make_layout(np.random.default_rng(seed)).objects
+        assert (objects[3].category, objects[3].variant) == ("chair", "panel")  # behind the table: a solid back
+        for obj in objects:
+            used.setdefault(obj.category, set()).add(obj.variant)
+    assert used == {c: {v.name for v in vs} for c, vs in VARIANTS.items()}
+
+
+def test_scene_meta_names_each_objects_variant(small_scene: Path):
+    for obj in _meta(small_scene)["objects"]:
+        assert obj["variant"] in {v.name for v in VARIANTS[obj["category"]]}, obj
+
+
+def _built(category: str, variant: Variant, seed: int) -> Furniture:
+    rng = np.random.default_rng(seed)
+    return Furniture(category, variant.name, variant.build(rng, _materials(rng)), np.zeros(2), 0.0)
+
+
+def _each_variant(*names: str) -> pytest.MarkDecorator:
+    """Parametrize over (category, variant): every variant, or those with these names."""
+    pairs = [(c, v) for c, vs in VARIANTS.items() for v in vs if not names or v.name in names]
+    return pytest.mark.parametrize("category, variant", pairs, ids=[f"{c}-{v.name}" for c, v in pairs])
+
+
+@_each_variant()
+def test_every_variant_is_one_watertight_solid_of_few_faces(category: str, variant: Variant, tmp_path: Path):
+    for seed in range(3):
+        mesh = _built(category, variant, seed).mesh()
+        mesh.export(tmp_path / "m.ply")
+        back = trimesh.load(tmp_path / "m.ply")  # as gt/complete is read: vertices merged
+        assert back.is_watertight and back.is_volume and len(back.split(only_watertight=False)) == 1
+        assert len(back.faces) < 1500, len(back.faces)
+
+
+def _runs(hit: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """Lengths (metres) of the runs of hits and of the misses strictly between them, along a scan."""
+    runs = np.split(hit, np.flatnonzero(np.diff(hit.astype(int))) + 1)
+    lengths = np.array([len(r) * step for r in runs])
+    kinds = np.array([bool(r[0]) for r in runs])
+    idx, first, last = np.arange(len(runs)), np.argmax(kinds), len(runs) - 1 - np.argmax(kinds[::-1])
+    return lengths[kinds], lengths[~kinds & (idx > first) & (idx < last)]
+
+
+def _depth_along_y(parts: list[Primitive], points: np.ndarray) -> np.ndarray:
+    """How far rays along +y from `points` (N, 3), all at one y, travel before they hit a part (inf: through).
+
+    One origin 10 km in front casts them all: its rays to points within a metre of each other
+    are parallel to 1e-4 rad, well under the millimetre these tests resolve.
+    """
+    far = points.mean(axis=0) - np.array([0.0, 1e4, 0.0])
+    dirs = points - far
+    dist = np.linalg.norm(dirs, axis=1)
+    t = np.min([p.intersect(far, dirs / dist[:, None]) for p in parts], axis=0)
+    return t - dist
+
+
+def _scan_x(obj: Furniture, z: float, step: float = 0.001) -> np.ndarray:
+    """Hit mask of a horizontal row of rays along +y at height z, across the object's width."""
+    (x0, y0, _), (x1, _, _) = obj.bounds()
+    xs = np.arange(x0 - 0.01, x1 + 0.01, step)
+    row = np.stack([xs, np.full_like(xs, y0 - 0.1), np.full_like(xs, z)], axis=1)
+    return np.isfinite(_depth_along_y(obj.local_parts, row))
+
+
+@_each_variant("slatted", "spindle")
+def test_bar_backed_chairs_have_thin_legs_and_3_to_5_bars_with_gaps(category: str, variant: Variant):
+    for seed in range(6):
+        chair = _built(category, variant, seed)
+        legs, _ = _runs(_scan_x(chair, 0.05), 0.001)  # the front legs hide the back ones
+        assert len(legs) == 2 and np.all((legs >= 0.024) & (legs <= 0.041)), legs
+        top = chair.bounds()[1, 2]
+        bars, gaps = _runs(_scan_x(chair, top - 0.15), 0.001)  # through the back, under the top rail
+        assert 5 <= len(bars) <= 7, bars  # two posts and 3-5 slats or spindles
+        assert np.all((bars[1:-1] >= 0.019) & (bars[1:-1] <= 0.031)), bars
+        assert np.all((gaps >= 0.029) & (gaps <= 0.061)), gaps
+
+
+@_each_variant("thin legs")
+def test_thin_leg_tables_have_legs_of_2_5_to_4_cm(category: str, variant: Variant):
+    for seed in range(6):
+        legs, _ = _runs(_scan_x(_built(category, variant, seed), 0.3), 0.001)
+        assert len(legs) == 2 and np.all((legs >= 0.024) & (legs <= 0.041)), legs
+
+
+@_each_variant("books", "open")
+def test_bookshelves_have_open_compartments_25_to_35_cm_deep(category: str, variant: Variant):
+    for seed in range(6):
+        shelf = _built(category, variant, seed)
+        (x0, y0, _), (x1, _, z1) = shelf.bounds()
+        grid = np.stack(np.meshgrid(np.arange(x0 + 0.05, x1 - 0.05, 0.02), [y0 - 0.1], np.arange(0.1, z1 - 0.05, 0.02)),
+                        -1).reshape(-1, 3)
+        depth = _depth_along_y(shelf.local_parts, grid) - 0.1  # behind the front of the side panels
+        assert np.all(np.isfinite(depth))  # a back panel closes every compartment
+        assert 0.25 - 0.001 <= depth.max() <= 0.35 + 0.001
+        assert np.mean(depth > 0.2) > (0.4 if variant.name == "open" else 0.25)  # not a solid box
+
+
+@_each_variant("drawers")
+def test_drawer_fronts_are_proud_with_gaps_and_handles(category: str, variant: Variant):
+    for seed in range(6):
+        chest = _built(category, variant, seed)
+        (x0, y0, _), (_, _, z1) = chest.bounds()
+        zs = np.arange(0.1, z1 - 0.005, 0.0005)
+        column = np.stack([np.full_like(zs, x0 + 0.04), np.full_like(zs, y0 - 0.1), zs], 1)  # left of the handles
+        depth = _depth_along_y(chest.local_parts, column) - 0.1
+        front = depth.min()  # the handles stand out most: this is how far the fronts lie behind them
+        assert 0.0099 < front < 0.0201
+        recess = depth - front  # 0 on a front, the body behind it elsewhere
+        _, gaps = _runs(recess < 0.005, 0.0005)
+        assert 2 <= len(gaps) <= 4 and np.all((gaps >= 0.0095) & (gaps <= 0.0205)), gaps
+        body = recess[recess > 0.005]
+        assert np.all((body > 0.0099) & (body < 0.0181)), body  # fronts 1-1.8 cm proud of the body
 
 
 @pytest.mark.parametrize("prim", [

@@ -105,7 +105,7 @@ def generate_scene(out: Path, seed: int, small: bool = False, noise: bool = True
             writer.mesh("visible", oid, visible.visible_mesh(oid))
         label_id = LABEL_ID[obj.category]
         objects.append({
-            "id": oid, "label": obj.category, "label_id": label_id, "category": obj.category,
+            "id": oid, "label": obj.category, "label_id": label_id, "category": obj.category, "variant": obj.variant,
             "nyu40class": _nyu40class(label_id),
             "world_box": obj.bounds().tolist(), "position": obj.position.tolist(), "yaw": float(obj.yaw),
             "occlusion": round(occlusion.ratio(oid), 4), "seen_surface": round(visible.seen_fraction(oid), 4),

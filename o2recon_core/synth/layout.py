@@ -1,10 +1,10 @@
 """The room (floor, walls, ceiling) and where the furniture stands.
 
 The layout is a seeded template built for occlusion, the way real rooms hide things: a
-bookshelf or cabinet against the back wall behind a sofa, a chair behind a table or desk, an
-armchair in a corner behind an ottoman, optionally a second chair at the table's end, a lamp
-beside the sofa and a cabinet by the right wall (cut by the frame border). The camera path (trajectory.py) stays near
-the front wall, so the backs of objects are never seen.
+bookshelf or cabinet against the back wall behind a sofa, a solid-backed chair behind a table
+or desk, an armchair in a corner behind an ottoman, optionally a second chair (any back) at the
+table's end, a lamp beside the sofa and a cabinet by the right wall (cut by the frame border).
+The camera path (trajectory.py) stays near the front wall, so the backs of objects are never seen.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from o2recon_core.synth.shapes import BUILDERS, Box, Furniture, place
+from o2recon_core.synth.shapes import Box, Furniture, build
 from o2recon_core.synth.texture import Material
 
 FLOOR, WALL, CEILING = "floor", "wall", "ceiling"
@@ -131,9 +131,15 @@ def _room(rng: np.random.Generator) -> Room:
 
 # --- placement --------------------------------------------------------------------------------
 
-def _make(rng: np.random.Generator, category: str, yaw: float) -> Furniture:
-    """A new piece of furniture at the origin (moved into place by `_moved`)."""
-    return Furniture(category, BUILDERS[category](rng, _materials(rng)), np.zeros(2), yaw)
+def _make(rng: np.random.Generator, category: str, yaw: float, only: tuple[str, ...] | None = None) -> Furniture:
+    """A new piece of furniture at the origin (moved into place by `_moved`), of any variant or one in `only`.
+
+    Its shape and materials come from a stream of their own, so a builder that draws more or
+    fewer numbers (a new variant) moves no other object of the layout.
+    """
+    own = np.random.default_rng(int(rng.integers(1 << 62)))
+    variant, parts = build(category, own, _materials(own), only)
+    return Furniture(category, variant, parts, np.zeros(2), yaw)
 
 
 def _half_depth(obj: Furniture) -> float:
@@ -192,7 +198,9 @@ def _template(rng: np.random.Generator, room: Room) -> list[Furniture]:
     top_x, top_y = W * float(rng.uniform(0.48, 0.56)), D * float(rng.uniform(0.4, 0.46))
     top = _moved(top, top_x, top_y)
     objs.append(top)
-    chair = _make(rng, "chair", float(rng.normal(0, 0.15)))
+    # a solid back: above a table, a slatted or spindle back never fills the share of the frame
+    # an object needs to be reconstructed (objects.ObjectSelection.min_pixels_at_full_res)
+    chair = _make(rng, "chair", float(rng.normal(0, 0.15)), only=("panel",))
     chair = _moved(chair, top_x + float(rng.uniform(-0.2, 0.2)),
                    top_y + _half_depth(top) + _half_depth(chair) + float(rng.uniform(0.06, 0.14)))
     objs.append(chair)

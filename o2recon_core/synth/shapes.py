@@ -4,6 +4,8 @@ Each primitive answers what the ray caster needs (ray hits, normals, texture coo
 screen-space bound) and what the ground truth needs (a closed triangle mesh). Furniture is
 built in an object frame (origin on the floor at the footprint centre, front facing -y) and
 placed with `place`; the object's complete surface is the union of its parts' meshes.
+Each category has one or more `VARIANTS` (a slatted chair, an open bookshelf, a chest of
+drawers...) so that scenes hold the thin structure real furniture has; `build` picks one.
 """
 
 from __future__ import annotations
@@ -147,13 +149,14 @@ Primitive = Box | Cylinder
 
 @dataclass
 class Furniture:
-    """One object instance: its category, parts in the object frame, and where it stands.
+    """One object instance: its category and variant, parts in the object frame, and where it stands.
 
     The union mesh is built in the object frame and moved afterwards: parts that are coplanar
     there stay exactly coplanar, so the boolean union stays watertight after vertex merging.
     """
 
     category: str
+    variant: str  # which of the category's VARIANTS built it
     local_parts: list[Primitive]
     position: np.ndarray  # (x, y) of the footprint centre
     yaw: float  # 0: front towards -y
@@ -206,7 +209,20 @@ def _legs(w: float, d: float, inset: float, h: float, size: float, mat: Material
     return [_box(x, y, 0.0, size, size, h + 0.002, mat) for x in xs for y in ys]
 
 
-def chair(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
+def _rails(xs: float, ys: float, z: float, height: float, thick: float, mat: Material,
+           front_back: bool = True) -> list[Primitive]:
+    """Bars between legs at (+-xs, +-ys): along both sides, and front and back unless told not.
+
+    The bars end on the leg axes, so each end lies inside a leg; the front and back bars are
+    1 mm smaller all round, so no face of theirs is coplanar with a side bar's.
+    """
+    parts: list[Primitive] = [_box(sx * xs, 0, z, thick, 2 * ys, height, mat) for sx in (-1, 1)]
+    if front_back:
+        parts += [_box(0, sy * ys, z + 0.001, 2 * xs, thick - 0.002, height - 0.002, mat) for sy in (-1, 1)]
+    return parts
+
+
+def panel_chair(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
     w, d, seat_h = rng.uniform(0.42, 0.5), rng.uniform(0.42, 0.5), rng.uniform(0.43, 0.48)
     back_h = rng.uniform(0.4, 0.5)
     t = 0.05
@@ -214,6 +230,47 @@ def chair(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
     parts.append(_box(0, 0, seat_h - t, w, d, t, m["seat"]))
     parts.append(_box(0, d / 2 - 0.025, seat_h - 0.001, w, 0.05, back_h, m["seat"]))
     return parts
+
+
+def _bar_back_chair(rng: np.random.Generator, m: dict[str, Material], round_: bool) -> list[Primitive]:
+    """Thin legs (2.5-4 cm), maybe stretchers, and a back of 3-5 bars (2-3 cm, gaps 3-6 cm) under a top rail.
+
+    Square bars are slats, round ones spindles. The gaps are chosen so that the back, posts
+    included, is never wider than the seat; with few bars it is narrower, as on real chairs.
+    """
+    w, d, seat_h = rng.uniform(0.42, 0.5), rng.uniform(0.42, 0.48), rng.uniform(0.43, 0.48)
+    t, leg, inset = rng.uniform(0.03, 0.04), rng.uniform(0.025, 0.04), rng.uniform(0.02, 0.03)
+    frame = m["frame"]
+    parts = _legs(w, d, inset, seat_h - t, leg, frame, round_)
+    if rng.random() < 0.5:
+        xs, ys = w / 2 - inset, d / 2 - inset
+        parts += _rails(xs, ys, rng.uniform(0.12, 0.2), 0.018, 0.7 * leg, frame, front_back=bool(rng.random() < 0.5))
+    parts.append(_box(0, 0, seat_h - t, w, d, t, m["seat"]))
+    n, bar = int(rng.integers(3, 6)), rng.uniform(0.02, 0.03)
+    post = rng.uniform(0.036, 0.042) if round_ else rng.uniform(0.03, 0.04)
+    gap = rng.uniform(0.03, min(0.06, (w - 2 * post - n * bar) / (n + 1)))
+    back_w = n * bar + (n + 1) * gap + 2 * post
+    back_h, rail_h = rng.uniform(0.38, 0.48), rng.uniform(0.05, 0.08)
+    rail_t = bar + 0.004 if round_ else 0.022  # thicker than a spindle, thinner than a post
+    y, top = d / 2 - post / 2, seat_h + back_h
+    for sx in (-1, 1):  # posts stand 1 cm above the rail
+        x = sx * (back_w - post) / 2
+        parts.append(_cyl(x, y, seat_h - 0.001, top + 0.01, post / 2, frame) if round_
+                     else _box(x, y, seat_h - 0.001, post, post, back_h + 0.011, frame))
+    parts.append(_box(0, y, top - rail_h, back_w - post, rail_t, rail_h, frame))
+    for i in range(n):
+        x = -back_w / 2 + post + gap + bar / 2 + i * (bar + gap)
+        parts.append(_cyl(x, y, seat_h - 0.001, top - rail_h + 0.001, bar / 2, frame) if round_
+                     else _box(x, y, seat_h - 0.001, bar, 0.015, back_h - rail_h + 0.002, frame))
+    return parts
+
+
+def slatted_chair(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
+    return _bar_back_chair(rng, m, round_=False)
+
+
+def spindle_chair(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
+    return _bar_back_chair(rng, m, round_=True)
 
 
 def armchair(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
@@ -244,15 +301,29 @@ def sofa(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
     return parts
 
 
-def table(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
-    h = rng.uniform(0.72, 0.76)
-    if rng.random() < 0.35:  # round pedestal table
-        r = rng.uniform(0.45, 0.55)
-        return [_cyl(0, 0, 0.0, 0.03, 0.28, m["frame"]), _cyl(0, 0, 0.029, h - 0.035, 0.05, m["frame"]),
-                _cyl(0, 0, h - 0.036, h, r, m["top"])]
-    w, d = rng.uniform(1.1, 1.4), rng.uniform(0.7, 0.85)
+def pedestal_table(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
+    h, r = rng.uniform(0.72, 0.76), rng.uniform(0.45, 0.55)
+    return [_cyl(0, 0, 0.0, 0.03, 0.28, m["frame"]), _cyl(0, 0, 0.029, h - 0.035, 0.05, m["frame"]),
+            _cyl(0, 0, h - 0.036, h, r, m["top"])]
+
+
+def block_leg_table(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
+    h, w, d = rng.uniform(0.72, 0.76), rng.uniform(1.1, 1.4), rng.uniform(0.7, 0.85)
     parts = _legs(w, d, 0.06, h - 0.04, 0.06, m["frame"], round_=False)
     parts.append(_box(0, 0, h - 0.04, w, d, 0.04, m["top"]))
+    return parts
+
+
+def thin_leg_table(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
+    """Legs of 2.5-4 cm (square or round) under a thin top, usually with an apron of rails below it."""
+    h, w, d = rng.uniform(0.72, 0.76), rng.uniform(1.1, 1.4), rng.uniform(0.7, 0.85)
+    top_t, leg, inset = rng.uniform(0.025, 0.04), rng.uniform(0.025, 0.04), rng.uniform(0.04, 0.07)
+    under = h - top_t
+    parts = _legs(w, d, inset, under, leg, m["frame"], round_=bool(rng.random() < 0.5))
+    if rng.random() < 0.6:
+        apron = rng.uniform(0.06, 0.09)
+        parts += _rails(w / 2 - inset, d / 2 - inset, under - apron, apron + 0.001, 0.8 * leg, m["frame"])
+    parts.append(_box(0, 0, under, w, d, top_t, m["top"]))
     return parts
 
 
@@ -271,32 +342,103 @@ def desk(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
     return parts
 
 
-def cabinet(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
+_PLINTH = 0.08  # cabinet plinth height, metres
+
+
+def _carcass(rng: np.random.Generator, m: dict[str, Material]) -> tuple[float, float, float, list[Primitive]]:
+    """A cabinet's size (w, d, h) and its plinth and body; the body's front face is at y = -d / 2 + 0.01."""
     w, d, h = rng.uniform(0.8, 1.0), rng.uniform(0.42, 0.5), rng.uniform(0.95, 1.5)
-    parts = [_box(0, 0.005, 0.0, w - 0.04, d - 0.03, 0.08, m["frame"]),
-             _box(0, 0, 0.079, w, d - 0.02, h - 0.079, m["body"])]
+    return w, d, h, [_box(0, 0.005, 0.0, w - 0.04, d - 0.03, _PLINTH, m["frame"]),
+                     _box(0, 0, _PLINTH - 0.001, w, d - 0.02, h - _PLINTH + 0.001, m["body"])]
+
+
+def door_cabinet(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
+    w, d, h, parts = _carcass(rng, m)
     for sx in (-1, 1):  # two doors with handles
         parts.append(_box(sx * w / 4, -d / 2 + 0.006, 0.1, w / 2 - 0.02, 0.015, h - 0.13, m["accent"]))
         parts.append(_box(sx * 0.05, -d / 2 - 0.014, h * 0.55, 0.02, 0.03, 0.14, m["frame"]))
     return parts
 
 
-def bookshelf(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
-    w, d, h = rng.uniform(0.8, 1.0), rng.uniform(0.3, 0.36), rng.uniform(1.7, 1.95)
-    t = 0.025
-    parts = [_box(sx * (w - t) / 2, 0, 0.0, t, d, h, m["frame"]) for sx in (-1, 1)]
-    parts.append(_box(0, d / 2 - 0.005, 0.0, w - 2 * t + 0.002, 0.01, h, m["frame"]))
-    n_shelves = 5
-    pitch = (h - t) / n_shelves
-    for i in range(n_shelves + 1):
-        parts.append(_box(0, 0, i * pitch, w - 2 * t + 0.002, d - 0.01, t, m["frame"]))
-    for i in range(n_shelves):  # a row of books on most shelves
-        if rng.random() < 0.8:
-            bw = rng.uniform(0.4, 0.85) * (w - 2 * t)
-            bh = rng.uniform(0.55, 0.85) * (pitch - t)
-            x0 = -w / 2 + t + rng.uniform(0, (w - 2 * t) - bw)
-            parts.append(_box(x0 + bw / 2, 0.0, i * pitch + t - 0.001, bw, d * 0.75, bh + 0.001, m["books"]))
+def drawer_cabinet(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
+    """A chest of drawers: 3-5 rows (two columns on some wide ones) of fronts 1-1.8 cm proud of the
+    body with 1-2 cm gaps between them, each with a bar handle 1-2 cm proud of the front."""
+    w, d, h, parts = _carcass(rng, m)
+    rows = int(np.clip(round((h - _PLINTH) / rng.uniform(0.2, 0.3)), 3, 5))
+    cols = 2 if w > 0.9 and rng.random() < 0.5 else 1
+    gap, proud, margin = rng.uniform(0.01, 0.02), rng.uniform(0.01, 0.018), 0.015
+    fw = (w - 2 * margin - (cols - 1) * gap) / cols
+    fh = (h - _PLINTH - 2 * margin - (rows - 1) * gap) / rows
+    face = -d / 2 + 0.01 - proud  # the fronts' outer face; they reach 3 mm into the body
+    hw, hh, hp = min(rng.uniform(0.1, 0.16), fw - 0.08), rng.uniform(0.012, 0.02), rng.uniform(0.01, 0.02)
+    for i in range(rows):
+        z = _PLINTH + margin + i * (fh + gap)
+        for j in range(cols):
+            x = -w / 2 + margin + fw / 2 + j * (fw + gap)
+            parts.append(_box(x, face + (proud + 0.003) / 2, z, fw, proud + 0.003, fh, m["accent"]))
+            parts.append(_box(x, face - hp / 2 + 0.0005, z + 0.6 * fh, hw, hp + 0.001, hh, m["frame"]))
     return parts
+
+
+Cell = tuple[float, float, float, float, float, float]  # a shelf compartment: x0, x1, z0, z1, y0, y1
+
+
+def _shelf_unit(rng: np.random.Generator, m: dict[str, Material], columns: int) -> tuple[list[Primitive], list[Cell]]:
+    """Side panels, a back panel, a recessed kick plate and ~2 cm boards: open compartments 25-35 cm deep.
+
+    Returns the parts and each compartment (`Cell`): its opening and how far back it goes
+    (y0: the boards' front edge, y1: the back panel's front face). Boards, back panel and
+    divider reach 1 mm into what holds them, so the union has no faces that only touch.
+    """
+    w, h, cavity = rng.uniform(0.8, 1.0), rng.uniform(1.7, 1.95), rng.uniform(0.25, 0.35)
+    side, board, back = rng.uniform(0.018, 0.025), rng.uniform(0.018, 0.022), rng.uniform(0.006, 0.012)
+    kick = rng.uniform(0.04, 0.08)
+    d = cavity + back
+    y0, y1 = -d / 2 + 0.003, d / 2 - back
+    inner, frame = w - 2 * side + 0.002, m["frame"]
+    yc, depth = (y0 + y1 + 0.001) / 2, y1 + 0.001 - y0  # boards: from y0 into the back panel
+    parts: list[Primitive] = [_box(sx * (w - side) / 2, 0, 0.0, side, d, h, frame) for sx in (-1, 1)]
+    parts.append(_box(0, d / 2 - back / 2, kick + 0.001, inner, back, h - kick - 0.002, frame))
+    parts.append(_box(0, -d / 2 + 0.024, 0.0, inner, 0.018, kick + 0.001, frame))
+    rows = int(np.clip(round((h - kick - board) / rng.uniform(0.3, 0.38)), 4, 6))
+    pitch = (h - kick - board) / rows
+    parts += [_box(0, yc, kick + i * pitch, inner, depth, board, frame) for i in range(rows + 1)]
+    half = w / 2 - side
+    spans = [(-half, half)] if columns == 1 else [(-half, -board / 2), (board / 2, half)]
+    if columns == 2:
+        parts.append(_box(0, yc, kick + board - 0.001, board, depth, h - kick - 2 * board + 0.002, frame))
+    cells = [(x0, x1, kick + i * pitch + board, kick + (i + 1) * pitch, y0, y1)
+             for i in range(rows) for x0, x1 in spans]
+    return parts, cells
+
+
+def _books(rng: np.random.Generator, cells: list[Cell], share: float, mat: Material) -> list[Primitive]:
+    """In a `share` of the compartments, a row of books 15-24 cm deep, pushed back or standing near the front.
+
+    Real books are shallower than the shelf, so the compartment's depth stays visible in front
+    of or behind them.
+    """
+    parts: list[Primitive] = []
+    for x0, x1, z0, z1, y0, y1 in cells:
+        if rng.random() >= share:
+            continue
+        bw, bh, bd = rng.uniform(0.3, 0.85) * (x1 - x0), rng.uniform(0.55, 0.85) * (z1 - z0), rng.uniform(0.15, 0.24)
+        x = x0 + 0.002 + rng.uniform(0.0, x1 - x0 - bw - 0.004) + bw / 2
+        y = y1 + 0.001 - bd / 2 if rng.random() < 0.6 else y0 + 0.02 + bd / 2
+        parts.append(_box(x, y, z0 - 0.001, bw, bd, bh + 0.001, mat))
+    return parts
+
+
+def bookshelf(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
+    """One column of compartments, books in most of them."""
+    parts, cells = _shelf_unit(rng, m, columns=1)
+    return parts + _books(rng, cells, 0.8, m["books"])
+
+
+def open_bookshelf(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
+    """One or two columns of compartments, most of them empty: the cavities are the point."""
+    parts, cells = _shelf_unit(rng, m, columns=int(rng.integers(1, 3)))
+    return parts + _books(rng, cells, 0.35, m["books"])
 
 
 def lamp(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
@@ -307,20 +449,49 @@ def lamp(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
             _cyl(0, 0, h - shade_h, h, shade_r, m["shade"])]
 
 
-def ottoman(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
-    h = rng.uniform(0.38, 0.45)
-    if rng.random() < 0.5:
-        return [_cyl(0, 0, 0.0, h, rng.uniform(0.27, 0.33), m["cushion"])]
-    s = rng.uniform(0.5, 0.65)
+def round_ottoman(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
+    return [_cyl(0, 0, 0.0, rng.uniform(0.38, 0.45), rng.uniform(0.27, 0.33), m["cushion"])]
+
+
+def legged_ottoman(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
+    h, s = rng.uniform(0.38, 0.45), rng.uniform(0.5, 0.65)
     return _legs(s, s, 0.04, 0.05, 0.04, m["frame"], round_=True) + [_box(0, 0, 0.049, s, s, h - 0.049, m["cushion"])]
 
 
 Builder = Callable[[np.random.Generator, dict[str, Material]], list[Primitive]]
 
-BUILDERS: dict[str, Builder] = {
-    "chair": chair, "armchair": armchair, "sofa": sofa, "table": table, "desk": desk,
-    "cabinet": cabinet, "bookshelf": bookshelf, "lamp": lamp, "ottoman": ottoman,
+
+@dataclass(frozen=True)
+class Variant:
+    """One way of building a category; `weight` is its share of the category's objects."""
+
+    name: str
+    weight: float
+    build: Builder
+
+
+VARIANTS: dict[str, tuple[Variant, ...]] = {
+    "chair": (Variant("panel", 0.3, panel_chair), Variant("slatted", 0.35, slatted_chair),
+              Variant("spindle", 0.35, spindle_chair)),
+    "armchair": (Variant("upholstered", 1.0, armchair),),
+    "sofa": (Variant("upholstered", 1.0, sofa),),
+    "table": (Variant("pedestal", 0.3, pedestal_table), Variant("block legs", 0.2, block_leg_table),
+              Variant("thin legs", 0.5, thin_leg_table)),
+    "desk": (Variant("drawer unit", 1.0, desk),),
+    "cabinet": (Variant("doors", 0.5, door_cabinet), Variant("drawers", 0.5, drawer_cabinet)),
+    "bookshelf": (Variant("books", 0.5, bookshelf), Variant("open", 0.5, open_bookshelf)),
+    "lamp": (Variant("floor", 1.0, lamp),),
+    "ottoman": (Variant("round", 0.5, round_ottoman), Variant("legged", 0.5, legged_ottoman)),
 }
+
+
+def build(category: str, rng: np.random.Generator, m: dict[str, Material],
+          only: tuple[str, ...] | None = None) -> tuple[str, list[Primitive]]:
+    """A seeded pick among the category's variants (or those named in `only`), built: (name, object-frame parts)."""
+    variants = tuple(v for v in VARIANTS[category] if only is None or v.name in only)
+    weights = np.array([v.weight for v in variants])
+    variant = variants[int(rng.choice(len(variants), p=weights / weights.sum()))]
+    return variant.name, variant.build(rng, m)
 
 
 def place(parts: list[Primitive], x: float, y: float, yaw: float) -> list[Primitive]:
