@@ -136,19 +136,23 @@ def _run_baseline_tsdf(args: argparse.Namespace, reporter: Reporter) -> int:
 def _add_benchmark(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("benchmark", help="run a fixed suite of generated scenes through every method; "
                                          "results.json, results.md, results.png")
-    p.add_argument("--suite", choices=["small", "full"], default="small")
+    p.add_argument("--suite", choices=["small", "full", "fidelity"], default="small",
+                   help="small, full: the ablation ladder on small scenes; fidelity: the default pipeline "
+                        "against TSDF on full-size scenes, with issue 11's checks (docs/benchmark.md)")
     p.add_argument("--out", type=Path, required=True, help="results folder; re-running resumes it")
     p.add_argument("--methods", nargs="+", default=None,
-                   help="subset of: tsdf v1 v2 v3 v4 full (default: all)")
+                   help="any of: tsdf v1 v2 v3 v4 full o2recon (default: the suite's; small and full: "
+                        "all but o2recon, fidelity: tsdf o2recon)")
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     p.add_argument("--preset", choices=["fast", "paper"], default="fast")
     p.add_argument("--iterations", type=int, default=None,
-                   help="training iterations per object (default: the suite's budget)")
+                   help="training iterations per object (default: the suite's budget; fidelity: the preset's own)")
     p.add_argument("--clip", type=Path, default=None,
                    help="CLIP model folder; without it `full` is reported as not run")
     p.add_argument("--force", action="store_true", help="re-run units that already finished")
     p.add_argument("--jobs", type=int, default=1,
-                   help="units run at once, each with cores/jobs threads (default 1; 2 on a 2-core CPU)")
+                   help="units run at once, each with cores/jobs threads (default 1, which the fidelity "
+                        "suite's cost checks assume; 2 for small and full on a 2-core CPU)")
     p.add_argument("--report-only", action="store_true",
                    help="run nothing: write the reports from the units finished so far")
     p.set_defaults(handler=_run_benchmark)
@@ -156,13 +160,18 @@ def _add_benchmark(sub: argparse._SubParsersAction) -> None:
 
 def _run_benchmark(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.benchmark import run_benchmark
-    from o2recon_core.benchmark.methods import DEFAULT_METHODS, RunSettings
+    from o2recon_core.benchmark.acceptance import summary_lines
+    from o2recon_core.benchmark.methods import RunSettings
 
     settings = RunSettings(preset=args.preset, iterations=args.iterations, device=args.device,
                            clip_path=args.clip)
-    results = run_benchmark(args.suite, args.out, list(args.methods or DEFAULT_METHODS), settings, reporter,
+    results = run_benchmark(args.suite, args.out, args.methods, settings, reporter,
                             force=args.force, report_only=args.report_only, jobs=args.jobs)
-    reporter.result(results=str(args.out / "results.json"), run=results["run"])
+    if "comparison" in results:
+        for line in summary_lines(results["comparison"]):
+            _say(reporter, line)
+    reporter.result(results=str(args.out / "results.json"), run=results["run"],
+                    **({"passed": results["comparison"]["passed"]} if "comparison" in results else {}))
     return 1 if results["run"]["failed"] else 0
 
 

@@ -1,14 +1,16 @@
-"""Benchmark: fixed suites, resume, reports and figure, and `full` without a CLIP model.
+"""Benchmark: fixed suites, resume, reports and figure, `full` without a CLIP model, and the
+fidelity suite: its picks, its `o2recon` method (the default `o2recon run`) and its checks.
 
 The units here run in-process on hand-made prepared objects (a box seen from a few cameras)
-with a fake method registered by the test: no scene generation and no training, so this file
-stays within a few seconds.
+with a fake method registered by the test, and the checks run on made-up results: no scene
+generation and no training, so this file stays within a few seconds. One end-to-end run on a
+small scene with a few iterations is marked slow.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -17,11 +19,13 @@ import trimesh
 from PIL import Image
 
 from o2recon_core.benchmark import methods as registry
+from o2recon_core.benchmark import run_benchmark
+from o2recon_core.benchmark.acceptance import Rules, check_lines, compare, summary_lines
 from o2recon_core.benchmark.figures import write_figure
 from o2recon_core.benchmark.methods import Method, RunSettings, UnitInputs
 from o2recon_core.benchmark.report import collect, markdown
 from o2recon_core.benchmark.runner import ObjectRecord, run_units, unit_path
-from o2recon_core.benchmark.suites import SUITES, get_suite, pick_objects
+from o2recon_core.benchmark.suites import MIN_OCCLUSION, SUITES, SceneSpec, get_suite, pick_objects
 from o2recon_core.camera import Intrinsics, look_at
 from o2recon_core.errors import ConfigError
 from o2recon_core.fileio import save_npz
@@ -48,7 +52,7 @@ def test_suites_are_fixed_and_pick_deterministically() -> None:
     assert picks[0] == picks[1] == [6, 1]  # 7 lacks ground truth, 3 is unusable, 1 before 4 on a tie
     with pytest.raises(ConfigError):
         get_suite("medium")
-    assert set(SUITES) == {"small", "full"}
+    assert set(SUITES) == {"small", "full", "fidelity"}
 
 
 def _prepared_object(out: Path, object_id: int) -> ObjectRecord:
@@ -180,3 +184,168 @@ def test_parallel_isolated_units_each_report_their_own_process(tmp_path: Path) -
     assert all(u["status"] == "ok" and u["peak_rss_mb"] > 50 and 0 <= u["complete"]["fscore"] <= 1 for u in units)
     again = run_units(records, ["tsdf"], RunSettings(), tmp_path, QUIET, jobs=2)
     assert (again.ran, again.skipped) == (0, 2)
+
+
+# --- fidelity suite ------------------------------------------------------------------------------
+
+def test_fidelity_suite_is_full_size_and_picks_the_two_most_occluded_per_scene() -> None:
+    from o2recon_core.inpaint.config import InpaintConfig
+
+    suite = get_suite("fidelity")
+    assert [s.seed for s in suite.scenes] == [0, 1, 2, 3, 4] and suite.scenes[0].name == "synth-000"
+    assert all(not s.small and s.noise for s in suite.scenes)
+    assert (suite.objects_per_scene, suite.min_objects, suite.min_occlusion) == (2, 10, MIN_OCCLUSION)
+    assert len(suite.scenes) * suite.objects_per_scene >= suite.min_objects
+    assert suite.methods == ("tsdf", "o2recon") and (suite.rules.baseline, suite.rules.candidate) == suite.methods
+    # the default pipeline untouched: the preset's own budget, no suite settings, evaluate's sampling,
+    # and the shared sketches are the ones `o2recon run --simulate-sketch` simulates for itself
+    assert suite.iterations is None and suite.train_overrides == {} and suite.eval_max_points is None
+    assert (suite.sketch_views, suite.sketch_seed) == (InpaintConfig().sketch_views, InpaintConfig().seed)
+    assert get_suite("small").methods == registry.DEFAULT_METHODS and "o2recon" not in registry.DEFAULT_METHODS
+    candidates = [_Summary(1, 0.49), _Summary(2, 0.19), _Summary(3, 0.9, usable=False), _Summary(4, 0.52),
+                  _Summary(5, 0.24), _Summary(6, None)]
+    assert pick_objects(suite, candidates, {1, 2, 3, 4, 5, 6}) == [4, 1]
+    assert pick_objects(suite, candidates, {2, 5}) == [5]  # 2 is under the occlusion threshold
+
+
+def test_o2recon_method_trains_what_o2recon_run_trains(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The method and `o2recon run --simulate-sketch` reach `run_object` with equal settings."""
+    import o2recon_core.pipeline as pipeline
+    from o2recon_core.cli import main
+
+    calls: list[tuple] = []
+
+    def fake_run_object(scene, object_id, work, config, options, reporter):
+        calls.append((Path(scene), object_id, config, options))
+        return {"iterations": config.schedule.iters, "interrupted": False, "mesh": str(Path(work) / "mesh.ply"),
+                "timings": {"total_s": 1.0}, "peak_rss_mib": 1.0}
+
+    monkeypatch.setattr(pipeline, "run_object", fake_run_object)
+    for extra, settings in (([], RunSettings()), (["--iters", "30", "--set", "rays.rays_per_iter=32"],
+                                                   RunSettings(iterations=30, train_overrides={"rays.rays_per_iter": "32"}))):
+        assert main(["--progress", "quiet", "run", str(tmp_path / "scene"), "--object", "4", "--work",
+                     str(tmp_path / "w"), "--simulate-sketch", *extra]) == 0
+        inputs = UnitInputs(folder=tmp_path / "prepared", scene=tmp_path / "scene", object_id=4, work=tmp_path / "w",
+                            settings=settings, reporter=QUIET)
+        assert registry.METHODS["o2recon"].run(inputs) == tmp_path / "w" / "mesh.ply"
+        assert not {"views", "sketches", "amodal"} & set(vars(inputs))  # the prepared object was never read
+        (_, _, cli_config, cli_options), (scene, object_id, config, options) = calls[-2:]
+        assert config == cli_config and (scene, object_id) == (tmp_path / "scene", 4)
+        assert (options.simulate_sketch, options.inpaint, options.sketch_dir, options.resume) == (True, True, None, False)
+        assert (cli_options.simulate_sketch, cli_options.inpaint, cli_options.sketch_dir) == (True, True, None)
+    default = calls[0][2]
+    assert default.schedule.iters == 2000 and default.field.sdf.cascade and default.semantic.clip_path is None
+    assert calls[2][2].schedule.iters == 30 and calls[2][2].rays.rays_per_iter == 32
+
+
+def _unit(recall: float = 0.9, vis_comp: float = 1.0, f5: float = 0.55, chamfer: float = 10.0,
+          time_s: float = 2.0, rss: float | None = 300.0) -> dict:
+    """A finished unit with the figures the checks read."""
+    return {"status": "ok", "time_s": time_s, "peak_rss_mb": rss,
+            "visible": {"at": {"2": {"recall": recall}}, "completion_cm": vis_comp},
+            "complete": {"at": {"2": {"fscore": f5 - 0.2}, "5": {"fscore": f5}, "10": {"fscore": f5 + 0.1}},
+                         "chamfer_cm": chamfer}}
+
+
+#: o2recon's figures in `_passing_results`: every rule met with room to spare.
+_CANDIDATE = {"recall": 0.89, "vis_comp": 1.15, "f5": 0.64, "chamfer": 7.0, "time_s": 250.0, "rss": 1500.0}
+
+
+def _passing_results() -> tuple[list[dict], dict[str, dict[str, dict]]]:
+    """10 objects of 3 categories on which o2recon meets every rule, on object s/0 exactly."""
+    objects = [{"key": f"s/{i}", "label": ("chair", "cabinet", "bookshelf")[i % 3], "occlusion": 0.5}
+               for i in range(10)]
+    finished = {"tsdf": {o["key"]: _unit() for o in objects},
+                "o2recon": {o["key"]: _unit(**_CANDIDATE) for o in objects}}
+    finished["o2recon"]["s/0"] = _unit(recall=0.88, vis_comp=1.2, f5=0.64, chamfer=7.0, time_s=300.0, rss=1900.0)
+    return objects, finished
+
+
+def _broken(name: str, **figures: float | None):
+    """A case where check `name` must fail: o2recon's unit of s/3 with `figures` (none: removed)."""
+    def change(finished: dict) -> None:
+        if figures:
+            finished["o2recon"]["s/3"] = _unit(**{**_CANDIDATE, **figures})
+        else:
+            del finished["o2recon"]["s/3"]
+    return pytest.param(name, change, id="-".join([name.replace(" ", "-"), *figures]))
+
+
+def test_fidelity_checks_pass_on_results_that_meet_every_rule() -> None:
+    objects, finished = _passing_results()
+    comparison = compare(objects, finished, Rules("tsdf", "o2recon"), min_objects=10)
+    assert comparison["passed"], check_lines(comparison)
+    assert [c["name"] for c in comparison["checks"]] == [
+        "fidelity recall@2cm", "fidelity completion", "completion F@5cm", "completion Chamfer",
+        "cost time", "cost memory", "objects"]
+    lines = check_lines(comparison)
+    assert lines[0].startswith("PASS fidelity recall@2cm: 10/10 objects within 0.02 of tsdf (gt/visible)")
+    assert "mean 0.640 against tsdf's 0.550" in lines[2] and lines[-1] == "PASS: 7 of 7 checks of o2recon against tsdf passed"
+    means = comparison["means"]["o2recon"]["complete_chamfer_cm"]
+    assert (means["mean"], means["min"], means["max"]) == pytest.approx((7.0, 7.0, 7.0))
+    assert comparison["means"]["o2recon"]["time_s"]["max"] == 300.0
+    assert comparison["categories"]["chair"]["n"] == 4 and set(comparison["categories"]) == {"chair", "cabinet", "bookshelf"}
+    assert comparison["objects"][0]["o2recon"]["complete_f10"] == pytest.approx(0.74)
+    assert any("F@5cm" in line and "0.550 ± 0.000" in line for line in summary_lines(comparison))
+
+
+@pytest.mark.parametrize("name, change", [
+    _broken("fidelity recall@2cm", recall=0.875),
+    _broken("fidelity completion", vis_comp=1.21),
+    _broken("completion F@5cm", f5=0.10),
+    _broken("completion Chamfer", chamfer=45.0),
+    _broken("cost time", time_s=301.0),
+    _broken("cost memory", rss=1910.0),
+    _broken("cost memory", rss=None),
+    _broken("objects"),
+])
+def test_fidelity_checks_fail_where_one_rule_is_broken(name: str, change) -> None:
+    objects, finished = _passing_results()
+    change(finished)
+    comparison = compare(objects, finished, Rules("tsdf", "o2recon"), min_objects=10)
+    failed = [c["name"] for c in comparison["checks"] if not c["passed"]]
+    assert failed == [name] and not comparison["passed"]
+    check = next(c for c in comparison["checks"] if c["name"] == name)
+    assert check["failing"] in ([], ["s/3"])
+    assert f"FAIL {name}: " in "\n".join(check_lines(comparison))
+
+
+def test_fidelity_objects_check_needs_several_categories() -> None:
+    objects, finished = _passing_results()
+    for obj in objects:
+        obj["label"] = "chair" if obj["key"] < "s/5" else "cabinet"
+    comparison = compare(objects, finished, Rules("tsdf", "o2recon"), min_objects=10)
+    assert [c["name"] for c in comparison["checks"] if not c["passed"]] == ["objects"]
+    assert "2 categories (at least 3): cabinet, chair" in comparison["checks"][-1]["detail"]
+
+
+@pytest.mark.slow
+def test_fidelity_suite_end_to_end_on_a_small_scene(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The fidelity suite's path on one small scene, its most occluded object, 3 iterations:
+    scene generated once, units in their own processes, resumed, the report's acceptance section."""
+    from o2recon_core.benchmark import suites
+
+    tiny = replace(get_suite("fidelity"), name="tiny", scenes=(SceneSpec(seed=0, small=True),), objects_per_scene=1,
+                   min_objects=1, iterations=3, eval_max_points=20_000,
+                   train_overrides={"rays.rays_per_iter": "32", "renderer.n_samples": "4",
+                                    "renderer.n_depth_samples": "4", "renderer.n_importance": "0",
+                                    "checkpoint_every": "0", "extract_resolution": "32"})
+    monkeypatch.setitem(suites.SUITES, "tiny", tiny)
+    results = run_benchmark("tiny", tmp_path, None, RunSettings(), QUIET)
+    assert (results["run"]["ran"], results["run"]["failed"]) == (2, 0) and results["run"]["jobs"] == 1
+    assert set(results["machine"]["load_average"]) == {"start", "end"}
+    comparison = results["comparison"]
+    assert len(comparison["objects"]) == 1
+    row = comparison["objects"][0]
+    assert row["key"].startswith("synth-small-000/") and row["label"] == results["objects"][0]["label"]
+    assert row["o2recon"]["peak_rss_mib"] > 100 and 0 <= row["o2recon"]["visible_recall_2cm"] <= 1
+    scene, object_id = row["key"].split("/")
+    report = json.loads((tmp_path / "work" / scene / object_id / "o2recon" / "inpaint" / "report.json").read_text())
+    with np.load(tmp_path / "objects" / scene / object_id / "sketches.npz") as shared:
+        assert report["sketched_frames"] == sorted(int(k) for k in shared.files)  # the pipeline's own = the shared
+    text = (tmp_path / "results.md").read_text()
+    assert "## Acceptance: `o2recon` against `tsdf`" in text and f"| {row['key']} | {row['label']} |" in text
+    assert (tmp_path / "results.png").is_file()
+    again = run_benchmark("tiny", tmp_path, None, RunSettings(), QUIET)
+    assert (again["run"]["ran"], again["run"]["skipped"]) == (0, 2)
+    assert again["comparison"]["objects"] == comparison["objects"]

@@ -23,16 +23,18 @@ def _previous_runs(out: Path) -> list[dict]:
         return []
 
 
-def run_benchmark(suite_name: str, out: Path, methods: list[str], settings: RunSettings, reporter: Reporter,
+def run_benchmark(suite_name: str, out: Path, methods: list[str] | None, settings: RunSettings, reporter: Reporter,
                   force: bool = False, isolate: bool = True, report_only: bool = False, jobs: int = 1) -> dict:
-    """Run the suite's unfinished units (none with `report_only`) and write the reports; returns
-    results.json's content."""
+    """Run the suite's unfinished units (none with `report_only`) of `methods` (None: the suite's)
+    and write the reports; returns results.json's content."""
     from o2recon_core.benchmark.figures import write_figure
+    from o2recon_core.benchmark.provenance import load_average
     from o2recon_core.benchmark.report import collect, write_reports
     from o2recon_core.benchmark.runner import run_suite
 
-    start = time.monotonic()
+    start, load_start = time.monotonic(), load_average()
     suite = get_suite(suite_name)
+    methods = list(methods or suite.methods)
     if settings.clip_path is not None:
         from o2recon_core.train.semantic import check_clip_folder
 
@@ -46,8 +48,10 @@ def run_benchmark(suite_name: str, out: Path, methods: list[str], settings: RunS
     summary = run_suite(suite, methods, settings, out, reporter, force=force, isolate=isolate,
                         report_only=report_only, jobs=jobs)
     results = collect(out, suite, summary.records, summary.methods, summary.not_run, settings)
+    load = {"start": load_start, "end": load_average()}
+    results["machine"]["load_average"] = load
     results["run"] = {"date": results["date"], "command": results["command"], "ran": summary.ran,
-                      "skipped": summary.skipped, "failed": summary.failed,
+                      "skipped": summary.skipped, "failed": summary.failed, "jobs": jobs, "load_average": load,
                       "wall_s": round(time.monotonic() - start, 1)}
     results["runs"] = _previous_runs(out) + [results["run"]]  # every invocation that built this folder
     write_reports(out, results)

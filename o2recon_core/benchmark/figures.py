@@ -4,8 +4,8 @@ No GPU, no OpenGL, no plotting library: meshes are sampled into points (trimesh)
 with a z-buffer from one fixed viewpoint per object (azimuth -60 deg, elevation 30 deg, looking
 at the centre of the complete ground truth, z-up), Lambert-shaded by the sampled face normals.
 The input column shows the fused visible depth points, shaded by distance. Columns: input
-(visible points), TSDF, ours (the most complete variant that ran: full, else v4, v3, ...),
-complete ground truth.
+(visible points), TSDF, ours (the default pipeline `o2recon` where it ran, else the most
+complete variant: full, v4, v3, ...), complete ground truth.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from o2recon_core.fileio import atomic_path
 CELL = 220
 BAR_PANEL = (330, 250)
 BG = (255, 255, 255)
-OURS_ORDER = ("full", "v4", "v3", "v2", "v1")
+OURS_ORDER = ("o2recon", "full", "v4", "v3", "v2", "v1")
 COLUMN_COLOURS = {"input": (120, 120, 120), "tsdf": (70, 120, 200), "ours": (230, 130, 40), "gt": (80, 160, 90)}
 METHOD_COLOURS = [(70, 120, 200), (170, 170, 170), (150, 150, 210), (120, 190, 200), (240, 170, 80),
                   (230, 110, 40), (200, 60, 60)]

@@ -1,9 +1,10 @@
-"""The learned methods v1..full: in-painting stage (per variant) -> trainer -> mesh extraction.
+"""The learned methods: v1..full (in-painting stage per variant -> trainer -> mesh extraction)
+and `o2recon` (the default `o2recon run` pipeline, `pipeline.run_object`).
 
 The iteration budget of a suite is applied with `train.config.schedule_for`, which scales every
 iteration-counted setting of the preset's schedule, so a short run keeps the preset's shape:
 the cascade's fine block still trains for the second half, the semantic step still starts
-after a fifth of the run.
+after a fifth of the run. Without a budget (the fidelity suite) the preset runs as it is.
 """
 
 from __future__ import annotations
@@ -15,16 +16,27 @@ from o2recon_core.benchmark.methods import RunSettings, UnitInputs, Variant
 from o2recon_core.train.config import TrainConfig, make_config, schedule_for
 
 
-def train_config(variant: Variant, settings: RunSettings) -> TrainConfig:
+def _config(settings: RunSettings, switches: dict[str, Any]) -> TrainConfig:
+    """The run's preset at its budget, then the suite's settings, then the method's `switches`."""
     overrides: dict[str, Any] = {}
     if settings.iterations is not None:
         overrides.update(schedule_for(settings.preset, settings.iterations))
     overrides.update(settings.train_overrides)
-    overrides.update({
+    overrides.update(switches)
+    return make_config(settings.preset, overrides)
+
+
+def train_config(variant: Variant, settings: RunSettings) -> TrainConfig:
+    return _config(settings, {
         "field.sdf.cascade": variant.cascade, "device": settings.device, "seed": settings.seed,
         "semantic.clip_path": str(settings.clip_path) if variant.semantic else None,
     })
-    return make_config(settings.preset, overrides)
+
+
+def pipeline_config(settings: RunSettings) -> TrainConfig:
+    """What `o2recon run --simulate-sketch --preset P [--iters N] [--set K=V ...] --device D` runs
+    with: the in-painting's defaults, no CLIP (so no semantic loss), the cascade."""
+    return _config(settings, {"device": settings.device, "inpaint.device": settings.device})
 
 
 def reconstruct(inputs: UnitInputs, variant: Variant) -> Path:
@@ -46,3 +58,19 @@ def reconstruct(inputs: UnitInputs, variant: Variant) -> Path:
     inputs.reporter.log(f"trained {result.iteration} iterations in {result.seconds:.0f} s")
     return extract_mesh(inputs.work, inputs.work / "mesh.ply", device=settings.device,
                         reporter=inputs.reporter, views=views)
+
+
+def run_pipeline(inputs: UnitInputs) -> Path:
+    """`o2recon run SCENE --object ID --simulate-sketch` through the code `o2recon run` calls: views
+    reloaded from the scene, sketches simulated, in-painting, training, default extraction. Its
+    own TSDF baseline and scoring are off: `tsdf` is a method and the runner scores every mesh."""
+    from o2recon_core.errors import O2ReconError
+    from o2recon_core.pipeline import RunOptions, run_object
+
+    summary = run_object(inputs.scene, inputs.object_id, inputs.work, pipeline_config(inputs.settings),
+                         RunOptions(simulate_sketch=True, baseline=False, metrics=False), inputs.reporter)
+    if summary.get("interrupted"):
+        raise O2ReconError(f"training stopped at iteration {summary['iterations']}")
+    inputs.reporter.log(f"trained {summary['iterations']} iterations; stages "
+                        + ", ".join(f"{k} {v:.0f}" for k, v in summary["timings"].items()))
+    return Path(summary["mesh"])

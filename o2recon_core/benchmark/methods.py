@@ -9,14 +9,21 @@ Methods are the paper's ablation ladder (Table 3) plus the visible-only baseline
     v4    + cascaded SDF
     full  + semantic (CLIP) consistency loss; needs a CLIP model folder (--clip PATH)
 
+and the product itself:
+
+    o2recon  the default `o2recon run --simulate-sketch` pipeline (`pipeline.run_object`), no CLIP
+
 Every method of a run gets the same `UnitInputs`: the same views, the same simulated sketches
-(drawn once per object with a fixed seed), the same settings. `register` adds a method (the
-tests use it for a fake one).
+(drawn once per object with a fixed seed), the same settings. `o2recon` reads none of them: it
+reloads the object from the scene and simulates its sketches itself, as `o2recon run` does (with
+the in-painting's default count and seed, every suite's, they are the shared ones). `register`
+adds a method (the tests use it for a fake one).
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Callable
 
@@ -53,14 +60,31 @@ class RunSettings:
 
 @dataclass
 class UnitInputs:
-    """One object as every method sees it."""
+    """One object as every method sees it. The prepared arrays are read on first use, so a method
+    that reloads the object from the scene (`o2recon`) holds no second copy in its peak memory."""
 
-    views: ObjectViews
-    sketches: dict[int, np.ndarray]  # view index -> sketched (hidden-part) mask, shared by all methods
-    amodal: np.ndarray | None  # (N, H, W) amodal gt: the in-painting stage reports mask IoU with it, never trains on it
+    folder: Path  # the prepared object: views/, sketches.npz, amodal.npz
+    scene: Path  # the generated scene it comes from
+    object_id: int
     work: Path  # the method's own folder for this object
     settings: RunSettings
     reporter: Reporter
+
+    @cached_property
+    def views(self) -> ObjectViews:
+        return ObjectViews.load(self.folder / "views")
+
+    @cached_property
+    def sketches(self) -> dict[int, np.ndarray]:
+        """Frame id -> sketched (hidden-part) mask, shared by all methods."""
+        with np.load(self.folder / "sketches.npz") as data:
+            return {int(k): data[k] for k in data.files}
+
+    @cached_property
+    def amodal(self) -> np.ndarray:
+        """(N, H, W) amodal gt: the in-painting stage reports mask IoU with it, never trains on it."""
+        with np.load(self.folder / "amodal.npz") as data:
+            return data["amodal"]
 
 
 MethodFn = Callable[[UnitInputs], Path]
@@ -106,6 +130,12 @@ def _learned(variant: Variant) -> MethodFn:
     return run
 
 
+def _run_pipeline(inputs: UnitInputs) -> Path:
+    from o2recon_core.benchmark.learned import run_pipeline
+
+    return run_pipeline(inputs)
+
+
 METHODS: dict[str, Method] = {}
 
 
@@ -124,6 +154,8 @@ def _register_defaults() -> None:
     ]
     for name, summary, variant in ladder:
         register(Method(name, summary, _learned(variant), needs_clip=variant.semantic, details=asdict(variant)))
+    register(Method("o2recon", "the default `o2recon run --simulate-sketch` pipeline", _run_pipeline,
+                    details={"pipeline": "pipeline.run_object", "semantic": False}))
 
 
 _register_defaults()

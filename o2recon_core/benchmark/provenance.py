@@ -31,6 +31,14 @@ def machine_info() -> dict:
     return {"cpu": cpu, "cores": cores, "ram_gb": ram_gb, "os": platform.platform()}
 
 
+def load_average() -> list[float] | None:
+    """The 1, 5 and 15-minute load averages: whether others shared the machine while it measured."""
+    try:
+        return [round(v, 2) for v in os.getloadavg()]
+    except OSError:  # not on every platform
+        return None
+
+
 def versions() -> dict:
     import torch
 

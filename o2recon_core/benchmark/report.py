@@ -4,7 +4,8 @@ results.json holds every figure (per object, per method, both ground truths), th
 machine, the versions, the settings and the date. results.md lays the averages out like the
 paper's Table 1 (methods x {complete GT, visible GT} x {F@5cm, Acc, Comp, CD}) and its ablation
 table (v1..v4, full against complete GT, with the paper's numbers beside them), then time and
-memory and the per-object figures.
+memory and the per-object figures. A suite with acceptance rules (fidelity) starts with them:
+PASS/FAIL per check, both methods per object, their means with spread and per category.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from o2recon_core.benchmark.acceptance import FIGURES, check_lines, compare, format_figure, spread_text
 from o2recon_core.benchmark.methods import METHODS, RunSettings
 from o2recon_core.benchmark.provenance import machine_info, versions
 from o2recon_core.benchmark.runner import ObjectRecord, is_finished, read_unit
@@ -66,13 +68,16 @@ def collect(out: Path, suite: Suite, records: list[ObjectRecord], methods: list[
             "time_s": _mean([u["time_s"] for u in done]),
             "peak_rss_mb": max((u["peak_rss_mb"] for u in done if u.get("peak_rss_mb") is not None), default=None),
         }
-    return {
+    results = {
         "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "suite": suite.to_json(), "settings": settings.to_json(), "machine": machine_info(),
         "versions": versions(), "command": " ".join(["o2recon", *sys.argv[1:]]) if sys.argv else None,
         "methods": {m: {"summary": METHODS[m].summary, **METHODS[m].details} for m in methods if m in METHODS},
         "not_run": not_run, "objects": objects, "averaged_over": common, "averages": averages,
     }
+    if suite.rules is not None:
+        results["comparison"] = compare(objects, finished, suite.rules, suite.min_objects)
+    return results
 
 
 def _fmt(value: float | None, metric: str) -> str:
@@ -85,17 +90,57 @@ def _row(cells: list[str]) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
+def _pair_cells(figures: dict, pair: tuple[str, str]) -> list[str]:
+    """One "baseline / candidate" cell per figure."""
+    return [" / ".join(format_figure(k, figures[m][k]) for m in pair) for k in FIGURES]
+
+
+def _comparison(comp: dict) -> list[str]:
+    """The acceptance section: the checks, then both methods per object, their means, per category."""
+    pair = (comp["rules"]["baseline"], comp["rules"]["candidate"])
+    titles = [title for title, _ in FIGURES.values()]
+    lines = [f"## Acceptance: `{pair[1]}` against `{pair[0]}`", "",
+             *[f"- {line}" for line in check_lines(comp)], "",
+             f"### Per object (cells: {pair[0]} / {pair[1]})", "",
+             "gt/visible: recall@2cm and completion (GT -> mesh mean distance); gt/complete: F-scores and "
+             "Chamfer; time = the method alone, peak RSS = the unit's process (method and scoring).", "",
+             _row(["Object", "category", "occlusion", *titles]), _row(["---"] * (3 + len(titles)))]
+    for row in comp["objects"]:
+        lines.append(_row([row["key"], row["label"], f"{row['occlusion']:.2f}", *_pair_cells(row, pair)]))
+    lines += ["", f"### Means over the {len(comp['objects'])} objects: mean ± std (min–max)", "",
+              _row(["figure", *pair]), _row(["---"] * 3)]
+    for key, title in zip(FIGURES, titles):
+        lines.append(_row([title, *[spread_text(key, comp["means"][m][key]) for m in pair]]))
+    lines += ["", f"### Per category (means; cells: {pair[0]} / {pair[1]})", "",
+              _row(["category", "n", *titles]), _row(["---"] * (2 + len(titles)))]
+    for label, cat in comp["categories"].items():
+        lines.append(_row([label, str(cat["n"]), *_pair_cells(cat, pair)]))
+    return lines + [""]
+
+
+def _load(run: dict) -> str:
+    """"load 1.2 at start, 2.3 at end" (1-minute load averages), or nothing where unknown."""
+    load = run.get("load_average") or {}
+    if not load.get("start") or not load.get("end"):
+        return ""
+    return f" · load {load['start'][0]:.1f} at start, {load['end'][0]:.1f} at end"
+
+
 def markdown(results: dict) -> str:
     avg, suite, m = results["averages"], results["suite"], results["machine"]
     methods = list(avg)
+    iterations = results["settings"]["iterations"] or "the preset's"
     lines = [f"# o2recon benchmark: suite `{suite['name']}`", "",
-             f"{results['date']} · {m['cpu']}, {m['cores']} cores, {m['ram_gb']} GB RAM · "
-             f"python {results['versions']['python']}, torch {results['versions']['torch']} · "
-             f"preset `{results['settings']['preset']}`, {suite['iterations'] or 'preset'} iterations, "
+             f"{results['date']} · {m['cpu']}, {m['cores']} cores, {m['ram_gb']} GB RAM"
+             f"{_load(results.get('run', {}))} · "
+             f"python {results['versions']['python']}, torch {results['versions']['torch']}, "
+             f"commit {results['versions']['git_commit']} · "
+             f"preset `{results['settings']['preset']}`, {iterations} iterations, "
              f"device `{results['settings']['device']}`", "",
              f"{suite['description']}. Objects with occlusion >= {suite['min_occlusion']}; "
              f"{len(results['objects'])} objects; averages over the {len(results['averaged_over'])} objects "
              "that every method run has finished (n). Distances in cm, F-score at 5 cm.", "",
+             *(_comparison(results["comparison"]) if "comparison" in results else []),
              "## Reconstruction (layout of the paper's Table 1)", "",
              _row(["Method", *[f"{gt} {METRIC_TITLES[k]}" for gt in GROUND_TRUTHS for k in METRICS], "n"]),
              _row(["---"] * (2 + len(GROUND_TRUTHS) * len(METRICS)))]

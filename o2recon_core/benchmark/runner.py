@@ -41,7 +41,6 @@ from o2recon_core.camera import backproject_depth
 from o2recon_core.errors import O2ReconError
 from o2recon_core.fileio import save_npz, write_json
 from o2recon_core.progress import Reporter
-from o2recon_core.views import ObjectViews
 
 #: Points kept of the fused visible depth, for the figure's "input" column.
 VISIBLE_POINTS = 20_000
@@ -65,6 +64,10 @@ class ObjectRecord:
 
     def to_json(self) -> dict:
         return asdict(self)
+
+
+def scene_dir(out: Path, scene: str) -> Path:
+    return out / "scenes" / scene
 
 
 def unit_path(out: Path, record: ObjectRecord, method: str) -> Path:
@@ -99,10 +102,10 @@ def _ensure_scene(spec: SceneSpec, out: Path, reporter: Reporter) -> Path:
     """Generate the scene once; a half-generated folder never takes the final name."""
     from o2recon_core.synth import generate_scene
 
-    final = out / "scenes" / spec.name
+    final = scene_dir(out, spec.name)
     if (final / "scene_meta.json").is_file():
         return final
-    tmp = out / "scenes" / f".{spec.name}.partial"
+    tmp = scene_dir(out, f".{spec.name}.partial")
     shutil.rmtree(tmp, ignore_errors=True)
     reporter.log(f"generating scene {spec.name} (seed {spec.seed}, small={spec.small}, noise={spec.noise})")
     generate_scene(tmp, seed=spec.seed, small=spec.small, noise=spec.noise)
@@ -199,15 +202,10 @@ def prepare_suite(suite: Suite, out: Path, reporter: Reporter) -> list[ObjectRec
 
 def load_inputs(out: Path, record: ObjectRecord, method: str, settings: RunSettings,
                 reporter: Reporter) -> UnitInputs:
-    folder = out / record.folder
-    with np.load(folder / "sketches.npz") as data:
-        sketches = {int(k): data[k] for k in data.files}
-    with np.load(folder / "amodal.npz") as data:
-        amodal = data["amodal"]
     work = work_dir(out, record, method)
     work.mkdir(parents=True, exist_ok=True)
-    return UnitInputs(views=ObjectViews.load(folder / "views"), sketches=sketches, amodal=amodal, work=work,
-                      settings=settings, reporter=reporter)
+    return UnitInputs(folder=out / record.folder, scene=scene_dir(out, record.scene), object_id=record.object_id,
+                      work=work, settings=settings, reporter=reporter)
 
 
 def execute_unit(out: Path, record: ObjectRecord, method: Method, settings: RunSettings,
@@ -312,6 +310,12 @@ def run_units(records: list[ObjectRecord], method_names: list[str], settings: Ru
         if result["status"] != "ok":
             failed += 1
             reporter.log(f"{record.key} {method.name} failed: {result.get('error')}")
+        else:
+            rss = result.get("peak_rss_mb")
+            reporter.log(f"{record.key} {method.name}: {result['time_s']:.1f} s"
+                         + ("" if rss is None else f", peak RSS {rss:.0f} MiB")
+                         + f"; gt/complete F@5cm {result['complete']['fscore']:.3f}, "
+                           f"CD {result['complete']['chamfer_cm']:.2f} cm")
         reporter.progress("benchmark", skipped + ran, total)
 
     if not isolate:

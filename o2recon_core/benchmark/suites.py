@@ -9,6 +9,10 @@ Object rule: objects that are `usable` (enough frames), have both ground-truth m
 at least `min_occlusion` hidden (the fraction of the amodal silhouette not visible, summed over
 all frames, from `list_objects`); the most occluded come first, ties by id; at most
 `objects_per_scene` per scene.
+
+`small` and `full` run the ablation ladder at the suites' budget; `fidelity` runs the default
+`o2recon run` pipeline against TSDF on full-size scenes and checks issue 11's rules
+(`acceptance.py`).
 """
 
 from __future__ import annotations
@@ -16,7 +20,10 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from typing import Any, Protocol
 
+from o2recon_core.benchmark.acceptance import Rules
+from o2recon_core.benchmark.methods import DEFAULT_METHODS
 from o2recon_core.errors import ConfigError
+from o2recon_core.inpaint.config import InpaintConfig
 
 #: Occlusion threshold of both suites: at least a fifth of the object hidden.
 MIN_OCCLUSION = 0.2
@@ -64,6 +71,8 @@ class Suite:
     sketch_seed: int
     budget_s: int  # the wall-clock the suite is designed to fit on a 2-core CPU machine
     description: str
+    methods: tuple[str, ...] = DEFAULT_METHODS  # what runs without --methods
+    rules: Rules | None = None  # the acceptance checks its report ends with (None: none)
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -88,11 +97,28 @@ def _suite(name: str, scenes: tuple[SceneSpec, ...], budget_s: int, what: str) -
                     f"single-MLP ablation at the cascade's size, meshes at 128^3")
 
 
+#: `o2recon run`'s own in-painting defaults: the fidelity suite's shared sketches are the ones the
+#: default pipeline simulates for itself (same frames count, same seed).
+_DEFAULT_INPAINT = InpaintConfig()
+
+#: Issue 11: the default pipeline, untouched (fast preset at its 2000 iterations, default
+#: in-painting and extraction, `o2recon evaluate`'s sampling), against TSDF on full-size scenes.
+FIDELITY = Suite(
+    name="fidelity", scenes=tuple(SceneSpec(seed=s, small=False) for s in range(5)), objects_per_scene=2,
+    min_objects=10, min_occlusion=MIN_OCCLUSION, iterations=None, train_overrides={}, eval_max_points=None,
+    sketch_views=_DEFAULT_INPAINT.sketch_views, sketch_seed=_DEFAULT_INPAINT.seed, budget_s=90 * 60,
+    description="5 full-size generated scenes (seeds 0-4; 640x480 depth, 1296x968 colour, 80 frames), the 2 most "
+                "occluded objects of each (10); the default `o2recon run` pipeline (`o2recon`: fast preset at its "
+                "own 2000 iterations, default in-painting with 2 simulated sketches, default extraction) against "
+                "`tsdf`, one unit at a time, scored with `o2recon evaluate`'s sampling",
+    methods=("tsdf", "o2recon"), rules=Rules(baseline="tsdf", candidate="o2recon"))
+
 SUITES: dict[str, Suite] = {
     "small": _suite("small", (SceneSpec(seed=0, small=True),), 15 * 60,
                     "1 small generated scene (160x120 depth, 26 frames), its 2 most occluded objects"),
     "full": _suite("full", tuple(SceneSpec(seed=s, small=True) for s in range(1, 11)), 3 * 3600,
                    "10 small generated scenes, the 2 most occluded objects of each (20)"),
+    "fidelity": FIDELITY,
 }
 
 
