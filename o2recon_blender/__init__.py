@@ -1,26 +1,20 @@
-"""O2-Recon for Blender: import a scan, sketch hidden parts, complete objects, place them."""
+"""O2-Recon for Blender: import a scan, sketch hidden parts, complete objects, place them.
+
+Two sub-packages, as in glTF-Blender-IO: `io` needs no bpy (the job runner, the PLY reader, the
+survey of a scan, run folders) and is tested without Blender; `blender` holds everything that
+touches bpy. Importing this package imports neither: `register` loads the Blender side.
+"""
 
 from __future__ import annotations
 
-import bpy
-
-from . import core_path  # noqa: F401  (before anything imports o2recon_core)
-from . import complete, import_scan, paint, place, preferences, properties, ui
-
-_MODULES = (preferences, properties, import_scan, paint, complete, place, ui)
-
 
 def register() -> None:
-    for module in _MODULES:
-        for cls in getattr(module, "CLASSES", ()):
-            bpy.utils.register_class(cls)
-        if hasattr(module, "register"):
-            module.register()
+    from . import blender
+
+    blender.register()
 
 
 def unregister() -> None:
-    for module in reversed(_MODULES):
-        if hasattr(module, "unregister"):
-            module.unregister()
-        for cls in reversed(getattr(module, "CLASSES", ())):
-            bpy.utils.unregister_class(cls)
+    from . import blender
+
+    blender.unregister()

@@ -20,6 +20,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import trimesh
 
 bpy = pytest.importorskip("bpy")
 import mathutils  # noqa: E402  (after bpy)
@@ -28,6 +29,9 @@ from bpy_extras.object_utils import world_to_camera_view  # noqa: E402
 from o2recon_core.camera import project, unproject  # noqa: E402
 from o2recon_core.inpaint.sketch import load_sketches  # noqa: E402
 from o2recon_core.scan import open_scene  # noqa: E402
+from o2recon_blender.io import staging  # noqa: E402
+from o2recon_blender.io.ply import read_ply  # noqa: E402
+from o2recon_blender.io.survey import context_cloud, spread  # noqa: E402
 
 pytestmark = pytest.mark.blender
 
@@ -36,18 +40,31 @@ REPO_MODULE = "o2r_test"
 ADDON = f"bl_ext.{REPO_MODULE}.o2recon"
 
 FAKE_CORE = textwrap.dedent('''\
-    """Stands in for `python -m o2recon_core --progress json run ...` (any other use: the real Python)."""
-    import json, os, sys, time
+    """Stands in for `python -m o2recon_core --progress json run ...` (any other use: the real Python).
+    Like the core's trainer, SIGTERM makes it save a checkpoint (after FAKE_CORE_STOP_S) and exit,
+    and `--resume` continues from that checkpoint."""
+    import json, os, signal, sys, time
     if sys.argv[1] != "-m":
         os.execv(sys.executable, [sys.executable] + sys.argv[1:])
     args = sys.argv[sys.argv.index("run") + 1:]
     opt = lambda name, default=None: args[args.index(name) + 1] if name in args else default
     work, oid, steps = opt("--work"), int(opt("--object")), int(opt("--iters", "5"))
     emit = lambda **e: print(json.dumps(e), flush=True)
+    stop = []
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
     if oid == 999:
         emit(event="error", message="object 999: not in this scan (fake core)")
         sys.exit(2)
-    for step in range(1, steps + 1):
+    checkpoint = os.path.join(work, "train", "checkpoint.pt")
+    start = int(open(checkpoint).read()) if "--resume" in args and os.path.exists(checkpoint) else 0
+    for step in range(start + 1, steps + 1):
+        if stop:
+            time.sleep(float(os.environ.get("FAKE_CORE_STOP_S", "0")))
+            os.makedirs(os.path.dirname(checkpoint), exist_ok=True)
+            with open(checkpoint, "w") as fh:
+                fh.write(str(step - 1))
+            emit(event="log", message=f"stopped at iteration {step - 1}")
+            sys.exit(130)
         emit(event="progress", stage="train", step=step, total=steps, losses={"total": 1.0 / step}, eta_s=0.1)
         time.sleep(float(os.environ.get("FAKE_CORE_STEP_S", "0.01")))
     os.makedirs(work, exist_ok=True)
@@ -61,8 +78,8 @@ FAKE_CORE = textwrap.dedent('''\
                  "element face 8\\nproperty list uchar int vertex_indices\\nend_header\\n")
         fh.writelines(f"{x} {y} {z} 200 100 50\\n" for x, y, z in verts)
         fh.writelines(f"3 {a} {b} {c}\\n" for a, b, c in faces)
-    with open(os.path.join(work, "views.json"), "w") as fh:
-        json.dump({"object_id": oid, "center": center, "scale": 0.3}, fh)
+    with open(os.path.join(work, "views.json"), "w") as fh:  # the visible part's centre, not the mesh's
+        json.dump({"object_id": oid, "center": [1.0, 2.0, 0.35], "scale": 0.3, "resumed_from": start}, fh)
     emit(event="result", mesh=os.path.join(work, "mesh.ply"))
 ''')
 
@@ -85,7 +102,7 @@ def addon(tmp_path_factory: pytest.TempPathFactory):
     addon_prefs = prefs.addons[ADDON].preferences
     addon_prefs.work_dir = str(work)
     addon_prefs.python_path = str(fake)
-    mod = lambda name: importlib.import_module(f"{ADDON}.o2recon_blender.{name}")  # noqa: E731
+    mod = lambda name: importlib.import_module(f"{ADDON}.o2recon_blender.blender.{name}")  # noqa: E731
     yield SimpleNamespace(work=work, fake=fake, import_scan=mod("import_scan"), paint=mod("paint"),
                           complete=mod("complete"), place=mod("place"), preferences=mod("preferences"))
     if addon_utils.check(ADDON)[1]:
@@ -167,7 +184,7 @@ def test_sens_import_packs_the_colour_frames(addon, small_scene: Path, tmp_path:
 def test_camera_conversion_with_unequal_focal_lengths(addon, fx: float, fy: float):
     from o2recon_core.camera import Intrinsics, look_at
 
-    convert = importlib.import_module(f"{ADDON}.o2recon_blender.convert")
+    convert = importlib.import_module(f"{ADDON}.o2recon_blender.blender.convert")
     scene = bpy.data.scenes.new("fx-fy")
     K = Intrinsics(fx, fy, 300.2, 250.7, 640, 480)
     pose = look_at(np.array([1.0, -2.0, 1.5]), np.array([0.2, 0.1, 0.6]))
@@ -215,6 +232,17 @@ def test_point_cloud_hides_one_objects_points(addon, scan):
     assert rendered_points() == before - (ids == oid).sum()
     assert bpy.ops.o2recon.toggle_points(object_id=oid) == {"FINISHED"}
     assert rendered_points() == before
+
+
+def test_scan_points_keep_the_photos_colours(addon, scan):
+    """The cloud's colours read back as the frames' sRGB bytes, also on the rendered points."""
+    _, expected, _ = context_cloud(scan.scene, spread(scan.scene.frame_ids, 6), 4)
+    points = scan.state.points
+    got = _srgb_colors(points.data)[:, :3]
+    assert got.shape == expected.shape and np.abs(got - expected).mean() < 0.01
+    dg = bpy.context.evaluated_depsgraph_get()
+    geometry = points.evaluated_get(dg).evaluated_geometry()
+    assert geometry.pointcloud.attributes["Col"].data_type == "BYTE_COLOR"
 
 
 def _disk(h: int, w: int, cx: float, cy: float, r: float) -> np.ndarray:
@@ -279,6 +307,12 @@ def _result_world_vertices(obj) -> np.ndarray:
     return co.reshape(-1, 3) @ M[:3, :3].T + M[:3, 3]
 
 
+def _srgb_colors(mesh) -> np.ndarray:
+    colors = np.zeros(len(mesh.vertices) * 4, np.float32)
+    mesh.color_attributes["Col"].data.foreach_get("color_srgb", colors)
+    return colors.reshape(-1, 4)
+
+
 def test_completion_places_the_result_at_its_centre(addon, scan):
     state, complete, place = scan.state, addon.complete, addon.place
     oid = _usable(scan)
@@ -287,19 +321,60 @@ def test_completion_places_the_result_at_its_centre(addon, scan):
     assert bpy.ops.o2recon.complete() == {"FINISHED"}  # background: blocks until placed
     obj = place.placed_object(oid)
     assert obj is not None and obj.users_collection[0].name == "O2-Recon objects"
-    np.testing.assert_allclose(obj.location, [1.0, 2.0, 0.5], atol=1e-6)
-    world = _result_world_vertices(obj)
-    np.testing.assert_allclose(world.mean(axis=0), [1.0, 2.0, 0.5], atol=1e-5)
-    assert abs(world[:, 0].max() - 1.2) < 1e-5 and len(obj.data.polygons) == 8
+    obj_dir = addon.preferences.settings(bpy.context).object_dir(state.scan_name, oid)
+    ply = read_ply(obj_dir / "result" / "mesh.ply")
+    centre = (ply.vertices.min(0) + ply.vertices.max(0)) / 2  # the completed mesh's middle, not views.json's
+    np.testing.assert_allclose(obj.location, centre, atol=1e-6)
+    np.testing.assert_allclose(_result_world_vertices(obj), ply.vertices, atol=1e-5)  # where the scan saw it
+    assert len(obj.data.polygons) == 8
     nodes = obj.active_material.node_tree.nodes
     assert any(n.type == "VERTEX_COLOR" and n.layer_name == "Col" for n in nodes)
-    colors = np.zeros(len(obj.data.vertices) * 4, np.float32)
-    obj.data.color_attributes["Col"].data.foreach_get("color", colors)
-    np.testing.assert_allclose(colors.reshape(-1, 4)[0, :3], [200 / 255, 100 / 255, 50 / 255], atol=1e-6)
+    assert np.abs(_srgb_colors(obj.data) - ply.colors).mean() < 0.01  # the PLY's sRGB bytes, not washed out
     item = state.item(oid)
     assert item.status == "done" and state.job_percent == 100.0
-    obj_dir = addon.preferences.settings(bpy.context).object_dir(state.scan_name, oid)
     assert (obj_dir / "result" / "mesh.ply").is_file() and not list(obj_dir.glob(".run-*"))
+
+
+def test_a_new_result_keeps_the_artists_transform(addon, scan, tmp_path: Path):
+    """Refreshing a moved and turned object: every new vertex goes where the old transform puts
+    the scan's position, and the origin is the new mesh's middle."""
+    place, oid = addon.place, 777
+    first, second = tmp_path / "first", tmp_path / "second"
+    vertices = np.array([[0, 0, 0], [1, 0, 0], [0, 2, 0], [0, 0, 3]], np.float64) + [1.0, -1.0, 0.5]
+    faces = [[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]]
+    for folder, verts in ((first, vertices), (second, vertices * 1.5 + [0.3, 0.0, -0.2])):
+        folder.mkdir()
+        trimesh.Trimesh(verts, faces, process=False).export(folder / "mesh.ply")
+    obj = place.place_result(bpy.context.scene, oid, "test", first)
+    np.testing.assert_allclose(obj.location, [1.5, 0.0, 2.0], atol=1e-6)
+    obj.rotation_euler = (0.3, -0.5, 1.1)
+    obj.location = (4.0, 5.0, 6.0)
+    bpy.context.view_layer.update()
+    artist = np.array(obj.matrix_world) @ np.linalg.inv(np.array(mathutils.Matrix.Translation((1.5, 0.0, 2.0))))
+    new = read_ply(second / "mesh.ply").vertices
+    place.place_result(bpy.context.scene, oid, "test", second)
+    bpy.context.view_layer.update()
+    expected = new @ artist[:3, :3].T + artist[:3, 3]
+    np.testing.assert_allclose(_result_world_vertices(obj), expected, atol=1e-4)
+    np.testing.assert_allclose(obj["o2r_origin"], (new.min(0) + new.max(0)) / 2, atol=1e-6)
+    bpy.data.objects.remove(obj)
+
+
+def test_preview_lifts_completed_objects_above_their_old_place_and_frames_them(addon, scan):
+    preview = importlib.import_module(f"{ADDON}.o2recon_blender.blender.preview")
+    obj = addon.place.placed_object(_usable(scan))
+    scene = bpy.context.scene
+    cam = preview.preview_camera(scene, [obj])
+    before = np.array(obj.matrix_world)
+    top = max(c.z for c in preview.world_corners(obj))
+    cameras = len(bpy.data.cameras)
+    with preview.lifted([obj]):
+        corners = preview.world_corners(obj)
+        assert min(c.z for c in corners) > top  # above where it stood, so above what hid it
+        with preview.widened(scene, cam, corners) as wide:
+            assert preview.in_frame(scene, wide, corners) and wide.data.lens <= cam.data.lens
+    np.testing.assert_array_equal(np.array(obj.matrix_world), before)
+    assert len(bpy.data.cameras) == cameras
 
 
 def test_core_errors_reach_the_user_as_one_sentence(addon, scan):
@@ -314,7 +389,26 @@ def test_core_errors_reach_the_user_as_one_sentence(addon, scan):
     state.objects.remove(len(state.objects) - 1)
 
 
-def test_cancel_keeps_the_earlier_result_and_places_nothing(addon, scan, monkeypatch):
+def _first_progress(job, step: int = 1, timeout: float = 240.0) -> None:
+    """Read the job's events (outside the queue) until a training step >= `step` is reported."""
+    deadline = time.monotonic() + timeout
+    while job.running and time.monotonic() < deadline:
+        if any(e.kind == "progress" and e.data.get("stage") == "train" and e.data.get("step", 0) >= step
+               for e in job.events()):
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"no training step {step} before the job ended: {job.error}")
+
+
+def _tick_until_idle(complete, timeout: float = 60.0) -> None:
+    """What the UI's timer does, ticked by hand (timers never fire headless)."""
+    deadline = time.monotonic() + timeout
+    while complete._tick() is not None:
+        assert time.monotonic() < deadline, "the queue did not finish"
+        time.sleep(0.02)
+
+
+def test_cancel_returns_at_once_keeps_the_checkpoint_and_complete_resumes(addon, scan, monkeypatch):
     state, complete, place = scan.state, addon.complete, addon.place
     oid = _usable(scan)
     s = addon.preferences.settings(bpy.context)
@@ -325,23 +419,58 @@ def test_cancel_keeps_the_earlier_result_and_places_nothing(addon, scan, monkeyp
     obj = place.placed_object(oid)
     obj.location = (3.0, 3.0, 3.0)  # the artist moved it
     mesh_before = obj.data.name
-    result = s.object_dir(state.scan_name, oid) / "result" / "mesh.ply"
-    before = result.read_bytes()
-    monkeypatch.setenv("FAKE_CORE_STEP_S", "0.5")
+    obj_dir = s.object_dir(state.scan_name, oid)
+    before = (obj_dir / "result" / "mesh.ply").read_bytes()
+    monkeypatch.setenv("FAKE_CORE_STEP_S", "0.1")
+    monkeypatch.setenv("FAKE_CORE_STOP_S", "1.5")  # a slow training step to finish before it stops
+    state.iters = 40
     complete.QUEUE.submit(complete.requests_for(bpy.context, [oid], s)[:1] * 2, s)  # one running, one queued
     job = complete.QUEUE.job
-    while job.running and not any(e.kind == "progress" for e in job.events()):
-        time.sleep(0.02)
+    _first_progress(job, step=3)
+    started = time.monotonic()
     complete.QUEUE.cancel()
-    assert not complete.QUEUE.busy and job.cancelled and job.returncode != 0
-    assert not list(result.parent.parent.glob(".run-*"))
-    assert result.read_bytes() == before
+    assert time.monotonic() - started < 0.5 and job.running  # the UI thread did not wait for the core
+    _tick_until_idle(complete)
+    assert job.cancelled and job.returncode == 130 and state.item(oid).status == "stopped"
+    run = complete.stopped_run(bpy.context, oid)
+    assert run is not None and int((run / "train" / "checkpoint.pt").read_text()) >= 3
+    assert (obj_dir / "result" / "mesh.ply").read_bytes() == before  # nothing placed, nothing replaced
     assert obj.data.name == mesh_before and tuple(obj.location) == (3.0, 3.0, 3.0)
-    assert state.item(oid).status == "cancelled"
+
+    monkeypatch.setenv("FAKE_CORE_STEP_S", "0.01")
+    state.active_object = next(i for i, o in enumerate(state.objects) if o.object_id == oid)
+    for o in state.objects:
+        o.selected = False
+    assert bpy.ops.o2recon.complete() == {"FINISHED"}  # resumes by default
+    resumed = json.loads((obj_dir / "result" / "views.json").read_text())["resumed_from"]
+    assert resumed >= 3 and state.item(oid).status == "done" and staging.runs(obj_dir) == []
+    assert obj.data.name != mesh_before and np.allclose(obj.location, (3.0, 3.0, 3.0))
+
+
+def test_complete_resumes_a_crashed_run_and_removes_other_leftovers(addon, scan):
+    """Run folders left by a crash: the one with a checkpoint is resumed (or discarded when starting
+    over), the others removed."""
+    state = scan.state
+    oid = _usable(scan)
+    obj_dir = addon.preferences.settings(bpy.context).object_dir(state.scan_name, oid)
+    state.active_object = next(i for i, o in enumerate(state.objects) if o.object_id == oid)
+    state.simulate_sketch, state.iters = True, 5
+    for resume in (True, False):
+        (obj_dir / ".run-1" / "inpaint").mkdir(parents=True)  # died before training: nothing to resume
+        (obj_dir / ".run-2" / "train").mkdir(parents=True)
+        (obj_dir / ".run-2" / "train" / "checkpoint.pt").write_text("4")
+        assert addon.complete.stopped_run(bpy.context, oid) == obj_dir / ".run-2"
+        assert bpy.ops.o2recon.complete(resume=resume) == {"FINISHED"}
+        assert staging.runs(obj_dir) == []
+        assert json.loads((obj_dir / "result" / "views.json").read_text())["resumed_from"] == (4 if resume else 0)
+    (obj_dir / ".run-3" / "train").mkdir(parents=True)
+    (obj_dir / ".run-3" / "train" / "checkpoint.pt").write_text("1")
+    assert bpy.ops.o2recon.discard_run() == {"FINISHED"} and staging.runs(obj_dir) == []
 
 
 def test_cancelling_the_real_core_leaves_no_result(addon, scan):
-    """The real core, stopped at its first progress line: nothing placed, nothing left behind."""
+    """The real core, stopped at its first progress line (before training): nothing placed, nothing
+    left behind."""
     state, complete, place = scan.state, addon.complete, addon.place
     s = addon.preferences.Settings(python=sys.executable, work_dir=addon.work / "real")
     oid = next(o.object_id for o in state.objects if o.usable and place.placed_object(o.object_id) is None)
@@ -354,9 +483,34 @@ def test_cancelling_the_real_core_leaves_no_result(addon, scan):
         time.sleep(0.1)
     assert job.running, f"the core ended before its first progress line: {job.error}"
     complete.QUEUE.cancel()
+    complete.QUEUE.run_blocking()
     obj_dir = s.object_dir(state.scan_name, oid)
     assert job.cancelled and not complete.QUEUE.busy and state.item(oid).status == "cancelled"
     assert list(obj_dir.iterdir()) == [] and place.placed_object(oid) is None
+
+
+@pytest.mark.slow  # about two minutes on a loaded 2-core machine: the real core, stopped and resumed
+def test_the_real_core_stopped_in_training_resumes_from_its_checkpoint(addon, scan, monkeypatch):
+    state, complete, place = scan.state, addon.complete, addon.place
+    s = addon.preferences.Settings(python=sys.executable, work_dir=addon.work / "real-resume")
+    oid = next(o.object_id for o in state.objects if o.usable and place.placed_object(o.object_id) is None)
+    state.simulate_sketch, state.iters = True, 40
+    overrides = ("extract_resolution=32",)
+    complete.QUEUE.submit(complete.requests_for(bpy.context, [oid], s, overrides=overrides), s)
+    job = complete.QUEUE.job
+    _first_progress(job, step=10)
+    complete.QUEUE.cancel()
+    complete.QUEUE.run_blocking()
+    assert job.returncode == 130 and state.item(oid).status == "stopped", job.error
+    run = staging.resumable_run(s.object_dir(state.scan_name, oid))
+    assert run is not None
+    logs: list[str] = []
+    handle = complete.QUEUE.handle
+    monkeypatch.setattr(complete.QUEUE, "handle", lambda e: (logs.append(str(e.data.get("message", ""))), handle(e)))
+    complete.QUEUE.submit(complete.requests_for(bpy.context, [oid], s, overrides=overrides), s)
+    complete.QUEUE.run_blocking()
+    assert state.item(oid).status == "done", state.last_error
+    assert any("resumed from" in line for line in logs) and place.placed_object(oid) is not None
 
 
 def test_timer_path_queues_several_objects_and_shows_progress(addon, scan, monkeypatch):
@@ -405,12 +559,15 @@ class _CheckingLayout:
 
 
 def test_panels_draw_with_existing_properties_and_operators(addon, scan):
-    ui = importlib.import_module(f"{ADDON}.o2recon_blender.ui")
+    ui = importlib.import_module(f"{ADDON}.o2recon_blender.blender.ui")
     state = scan.state
     state.active_object = next(i for i, o in enumerate(state.objects) if o.object_id == _usable(scan))
     assert bpy.ops.o2recon.list_frames() == {"FINISHED"}
     state.job_running, state.job_stage, state.job_percent, state.job_eta = True, "train", 40.0, "12 s"
     state.last_error = "x" * 100
+    stopped = addon.preferences.settings(bpy.context).object_dir(state.scan_name, _usable(scan)) / ".run-9"
+    (stopped / "train").mkdir(parents=True)
+    (stopped / staging.CHECKPOINT).write_text("1")  # a stopped run: the panel offers to discard it
     calls: list = []
     for panel in (ui.O2RECON_PT_scan, ui.O2RECON_PT_sketch, ui.O2RECON_PT_complete, ui.O2RECON_PT_place):
         panel.draw(SimpleNamespace(layout=_CheckingLayout(calls)), bpy.context)
@@ -426,8 +583,9 @@ def test_panels_draw_with_existing_properties_and_operators(addon, scan):
             return getattr(prefs, name)
 
     type(prefs).draw(DrawnPrefs(), bpy.context)
-    assert calls.count("operator") == 9 and "progress" in calls  # 8 in the panels, Check in preferences
+    assert calls.count("operator") == 10 and "progress" in calls  # 9 in the panels, Check in preferences
     state.job_running, state.last_error = False, ""
+    staging.clean_runs(stopped.parent)
 
 
 def test_interpreter_check_runs_outside_blender(addon):
@@ -449,7 +607,8 @@ def test_extension_validates_and_builds(tmp_path: Path):
 
     (archive,) = tmp_path.glob("o2recon-*.zip")
     names = zipfile.ZipFile(archive).namelist()
-    assert "blender_manifest.toml" in names and "o2recon_blender/complete.py" in names
+    assert "blender_manifest.toml" in names and "o2recon_blender/blender/complete.py" in names
+    assert "o2recon_blender/io/jobs.py" in names
     assert "o2recon_core/scan/export.py" in names  # the core ships with the add-on for its subprocess
     assert not [n for n in names if n.startswith(("tests/", ".venv/", "docs/", "benchmarks/")) or "__pycache__" in n]
 

@@ -9,9 +9,12 @@ process must not have imported torch at the end (checked inside that process).
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
@@ -51,38 +54,92 @@ REOPEN = textwrap.dedent("""\
         out.append({"name": obj.name, "id": obj["o2r_object_id"], "result": obj["o2r_result"],
                     "location": list(obj.location), "min": world.min(0).tolist(), "max": world.max(0).tolist(),
                     "faces": len(obj.data.polygons), "colors": "Col" in obj.data.color_attributes})
-    print("OBJECTS", json.dumps(out))
+    images = {c.data.background_images[0].image for c in bpy.data.objects if c.type == "CAMERA" and "o2r_frame" in c}
+    print("OBJECTS", json.dumps({"objects": out, "backgrounds": [
+        {"packed": i.packed_file is not None, "file": bpy.path.abspath(i.filepath)} for i in images]}))
 """)
 
 
-def _reopen(blend: Path) -> list[dict]:
+def _reopen(blend: Path) -> dict:
     proc = subprocess.run([sys.executable, "-c", REOPEN, str(blend)], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(proc.stdout.split("OBJECTS", 1)[1])
 
 
-def test_run_py_with_a_fake_core_saves_every_object(small_scene: Path, tmp_path: Path):
-    """The headless flow for two objects, fast: a stand-in core (see test_blender_addon.py)."""
+def _fake_core(tmp_path: Path) -> Path:
+    """A stand-in core interpreter (see test_blender_addon.py)."""
     from test_blender_addon import FAKE_CORE
 
     fake = tmp_path / "python"
     fake.write_text(f"#!{sys.executable}\n" + FAKE_CORE)
     fake.chmod(0o755)
+    return fake
+
+
+def _run_py(*args: str) -> subprocess.CompletedProcess:
+    """run.py in a fresh interpreter that reports whether it imported torch."""
+    return subprocess.run([sys.executable, "-c", RUN_AND_CHECK_TORCH, str(REPO / "run.py"), *args],
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_run_py_with_a_fake_core_saves_every_object(small_scene: Path, tmp_path: Path):
+    """The headless flow for two objects, fast; the camera backgrounds link the scan's frames."""
+    fake = _fake_core(tmp_path)
     ids = [o.id for o in list_objects(open_scene(small_scene)) if o.usable][:2]
     out = tmp_path / "fake.blend"
-    proc = subprocess.run(
-        [sys.executable, "-c", RUN_AND_CHECK_TORCH, str(REPO / "run.py"), str(small_scene), "--objects",
-         *map(str, ids), "--simulate-sketch", "--out", str(out), "--python", str(fake), "--hide-points"],
-        capture_output=True, text=True, timeout=300)
+    proc = _run_py(str(small_scene), "--objects", *map(str, ids), "--simulate-sketch", "--out", str(out),
+                   "--python", str(fake), "--hide-points")
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "TORCH_IN_BLENDER False" in proc.stdout
-    placed = _reopen(out)
+    saved = _reopen(out)
+    placed = saved["objects"]
     assert sorted(p["id"] for p in placed) == ids
     assert all(np.allclose(p["location"], [1.0, 2.0, 0.5]) for p in placed)
+    backgrounds = saved["backgrounds"]
+    assert len(backgrounds) >= 2 and not any(b["packed"] for b in backgrounds)
+    assert all(Path(b["file"]).resolve().parent == (small_scene / "color").resolve() for b in backgrounds)
     bad = subprocess.run([sys.executable, str(REPO / "run.py"), str(small_scene), "--objects", "12345",
                           "--simulate-sketch", "--out", str(tmp_path / "bad.blend"), "--python", str(fake)],
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "no object(s) [12345]" in bad.stderr
+
+
+def test_run_py_packs_images_when_asked(small_scene: Path, tmp_path: Path):
+    oid = next(o.id for o in list_objects(open_scene(small_scene)) if o.usable)
+    sizes = {}
+    for pack in (False, True):
+        out = tmp_path / f"pack-{pack}.blend"
+        proc = _run_py(str(small_scene), "--objects", str(oid), "--simulate-sketch", "--out", str(out),
+                       "--python", str(_fake_core(tmp_path)), *(["--pack-images"] if pack else []))
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+        backgrounds = _reopen(out)["backgrounds"]
+        assert len(backgrounds) >= 2 and all(b["packed"] == pack for b in backgrounds)
+        sizes[pack] = out.stat().st_size
+    frames = sum(p.stat().st_size for p in (small_scene / "color").iterdir())
+    assert sizes[True] > sizes[False] + 0.1 * frames, sizes  # the packed frames are in the file
+
+
+def test_ctrl_c_keeps_the_checkpoint_and_the_next_run_resumes(small_scene: Path, tmp_path: Path):
+    oid = next(o.id for o in list_objects(open_scene(small_scene)) if o.usable)
+    out, work = tmp_path / "stopped.blend", tmp_path / "work"
+    argv = [sys.executable, str(REPO / "run.py"), str(small_scene), "--objects", str(oid), "--simulate-sketch",
+            "--out", str(out), "--work", str(work), "--python", str(_fake_core(tmp_path)), "--iters", "200"]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "FAKE_CORE_STEP_S": "0.05"})
+    deadline = time.monotonic() + 240
+    while not list(work.glob(f"*/{oid}")):  # made just before the core starts
+        assert time.monotonic() < deadline and proc.poll() is None, "run.py never started the core"
+        time.sleep(0.1)
+    time.sleep(2.0)  # some steps into training
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode != 0 and "KeyboardInterrupt" in err
+    (run,) = work.glob("*/*/.run-*")
+    assert int((run / "train" / "checkpoint.pt").read_text()) > 0 and not out.exists()
+    again = subprocess.run(argv, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+    assert f"resuming the stopped run in {run}" in again.stdout
+    assert json.loads((run.parent / "result" / "views.json").read_text())["resumed_from"] > 0
 
 
 @pytest.mark.slow  # ~95 s on a loaded 2-core machine: the core trains, meshes and evaluates
@@ -92,21 +149,20 @@ def test_run_py_completes_places_and_saves(small_scene: Path, tmp_path: Path):
     out, preview = tmp_path / "scene.blend", tmp_path / "preview.png"
     proc = subprocess.run(
         [sys.executable, "-c", RUN_AND_CHECK_TORCH, str(REPO / "run.py"), str(small_scene), "--objects",
-         str(target.id), "--simulate-sketch", "--out", str(out), "--iters", "30", "--set", "extract_resolution=64", "--render", str(preview)],
-        capture_output=True, text=True, timeout=900)
+         str(target.id), "--simulate-sketch", "--out", str(out), "--iters", "30", "--set", "extract_resolution=64",
+         "--render", str(preview)], capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "TORCH_IN_BLENDER False" in proc.stdout
-    assert preview.stat().st_size > 1000
+    assert preview.stat().st_size > 1000 and preview.with_name("preview-lifted.png").stat().st_size > 1000
 
-    (placed,) = _reopen(out)
+    (placed,) = _reopen(out)["objects"]
     assert placed["id"] == target.id and placed["faces"] > 0 and placed["colors"]
     result = Path(placed["result"])
-    center = np.array(json.loads((result / "views.json").read_text())["center"])
-    np.testing.assert_allclose(placed["location"], center, atol=1e-5)  # origin at the object's centre
-
-    from o2recon_blender.ply import read_ply
+    from o2recon_blender.io.ply import read_ply
 
     mesh = read_ply(result / "mesh.ply")  # placed where the core put it, in world coordinates
+    center = (mesh.vertices.min(0) + mesh.vertices.max(0)) / 2
+    np.testing.assert_allclose(placed["location"], center, atol=1e-5)  # origin at the completed mesh's middle
     np.testing.assert_allclose(placed["min"], mesh.vertices.min(0), atol=1e-4)
     np.testing.assert_allclose(placed["max"], mesh.vertices.max(0), atol=1e-4)
     gt = read_ply(small_scene / "gt" / "complete" / f"{target.id}.ply").vertices

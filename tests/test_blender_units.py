@@ -1,22 +1,45 @@
-"""The add-on's pieces that need no Blender scene: PLY reading, the job runner, occlusion estimate."""
+"""The add-on's `io` package, without Blender: PLY reading, the job runner, run folders, the
+occlusion estimate, and that nothing in it imports bpy."""
 
 from __future__ import annotations
 
+import ast
+import os
+import signal
+import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+import trimesh
 
-pytest.importorskip("bpy")
-trimesh = pytest.importorskip("trimesh")
+from o2recon_blender.io import staging
+from o2recon_blender.io.jobs import CoreJob, parse_line
+from o2recon_blender.io.ply import PlyError, read_ply
+from o2recon_blender.io.survey import outline_occlusion
 
-from o2recon_blender.jobs import CoreJob, parse_line  # noqa: E402
-from o2recon_blender.ply import PlyError, read_ply  # noqa: E402
-from o2recon_blender.survey import outline_occlusion  # noqa: E402
+REPO = Path(__file__).resolve().parents[1]
 
-pytestmark = pytest.mark.blender
+NO_BPY = textwrap.dedent("""\
+    import importlib, pkgutil, sys
+    import o2recon_blender.io as io
+    names = [m.name for m in pkgutil.walk_packages(io.__path__, io.__name__ + ".")]
+    for name in names:
+        importlib.import_module(name)
+    print(sorted(names), "bpy" in sys.modules)
+""")
+
+
+def test_io_package_never_imports_bpy(tmp_path: Path):
+    """Every io module imports with a `bpy` on the path that fails when imported."""
+    (tmp_path / "bpy.py").write_text("raise ImportError('o2recon_blender.io imported bpy')\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(REPO)])}
+    proc = subprocess.run([sys.executable, "-c", NO_BPY], capture_output=True, text=True, env=env, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "o2recon_blender.io.jobs" in proc.stdout and proc.stdout.strip().endswith("False")
 
 
 @pytest.mark.parametrize("encoding", ["binary", "ascii"])
@@ -68,6 +91,80 @@ def test_job_reports_a_crash_by_its_last_stderr_line(tmp_path: Path):
 def test_job_that_cannot_start_is_an_error_not_an_exception(tmp_path: Path):
     job = CoreJob([str(tmp_path / "missing-python"), "-m", "o2recon_core"]).start()
     assert job.wait(timeout=10) == -1 and "cannot start" in job.error
+
+
+def _events_until(job: CoreJob, kind: str, timeout: float = 30.0) -> list:
+    deadline, seen = time.monotonic() + timeout, []
+    while not any(e.kind == kind for e in seen):
+        assert time.monotonic() < deadline, f"no {kind} event: {seen}"
+        seen += job.events()
+        time.sleep(0.01)
+    return seen
+
+
+def test_cancel_returns_at_once_and_kills_a_child_that_ignores_it(tmp_path: Path):
+    script = tmp_path / "stubborn.py"
+    script.write_text(textwrap.dedent("""\
+        import json, signal, time
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        print(json.dumps({"event": "log", "message": "ready"}), flush=True)
+        time.sleep(60)
+    """))
+    job = CoreJob([sys.executable, str(script)]).start()
+    _events_until(job, "log")
+    started = time.monotonic()
+    job.cancel(grace_s=1.0)
+    assert time.monotonic() - started < 0.2 and job.running
+    assert job.wait(timeout=10) == -signal.SIGKILL and time.monotonic() - started >= 1.0
+    assert job.cancelled and job.error is None
+
+
+UTF8_PARENT = textwrap.dedent("""\
+    import locale, sys
+    from o2recon_blender.io.jobs import CoreJob
+    job = CoreJob([sys.executable, sys.argv[1]]).start()
+    events = []
+    job.wait(on_event=events.append, timeout=20)
+    print(ascii([locale.getpreferredencoding(False), [e.data["message"] for e in events if e.kind == "log"], job.error]))
+""")
+
+
+def test_pipes_are_utf8_under_the_c_locale(tmp_path: Path):
+    """A parent and a child in the plain C locale (no UTF-8 mode): accents pass both pipes intact."""
+    child = tmp_path / "child.py"
+    child.write_text(textwrap.dedent("""\
+        import json, sys
+        print(json.dumps({"event": "log", "message": "K\u00fcche \u2713"}, ensure_ascii=False), flush=True)
+        print("Fehler: \u00bbK\u00fcche.ply\u00ab fehlt", file=sys.stderr)
+        sys.exit(1)
+    """))
+    env = {**os.environ, "LANG": "C", "LC_ALL": "C", "PYTHONUTF8": "0", "PYTHONCOERCECLOCALE": "0",
+           "PYTHONPATH": str(REPO)}
+    proc = subprocess.run([sys.executable, "-c", UTF8_PARENT, str(child)], capture_output=True, env=env, timeout=60)
+    assert proc.returncode == 0, proc.stderr.decode(errors="replace")
+    encoding, logs, error = ast.literal_eval(proc.stdout.decode().strip())
+    assert encoding.lower() not in ("utf-8", "utf8")  # the test means something: the locale is not UTF-8
+    assert logs == ["K\u00fcche \u2713"] and error == "Fehler: \u00bbK\u00fcche.ply\u00ab fehlt"
+
+
+def test_run_folders_resume_the_newest_checkpoint(tmp_path: Path):
+    from o2recon_core.train.checkpoint import checkpoint_path
+
+    assert checkpoint_path(tmp_path) == tmp_path / staging.CHECKPOINT  # the core's layout, pinned
+    older, newer, bare = (tmp_path / f"{staging.PREFIX}{n}" for n in (3, 1, 2))
+    for run, mtime in ((older, 1000), (newer, 2000)):
+        (run / staging.CHECKPOINT).parent.mkdir(parents=True)
+        (run / staging.CHECKPOINT).write_bytes(b"")
+        os.utime(run / staging.CHECKPOINT, (mtime, mtime))
+    bare.mkdir()
+    assert staging.resumable_run(tmp_path) == newer
+    assert not staging.keep_if_resumable(bare) and not bare.exists() and staging.keep_if_resumable(older)
+    staging.clean_runs(tmp_path, keep=newer)
+    assert staging.runs(tmp_path) == [newer]
+    result = tmp_path / "result"
+    staging.promote(newer, result)
+    assert staging.runs(tmp_path) == [] and (result / staging.CHECKPOINT).is_file()
+    assert staging.resumable_run(tmp_path / "missing") is None
 
 
 def test_outline_occlusion_sees_a_nearer_occluder():

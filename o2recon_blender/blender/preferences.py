@@ -12,10 +12,11 @@ from pathlib import Path
 
 import bpy
 
-from .jobs import check_interpreter
+from ..io.jobs import check_interpreter
 
-#: The add-on's module name (`bl_ext.<repo>.o2recon` as an extension; the package above this one).
-ADDON_ID = __package__.rpartition(".")[0] or __package__
+#: The add-on's module name: `bl_ext.<repo>.o2recon` as an extension (two packages above this one),
+#: `o2recon_blender` when a script imports the checkout's package directly.
+ADDON_ID = __package__.rsplit(".", 2)[0]
 
 _checked: dict[str, tuple[bool, str]] = {}
 

@@ -1,24 +1,26 @@
-"""Complete objects: a queue of core runs, their progress on the panel, cancel, placement.
+"""Complete objects: a queue of core runs, their progress on the panel, cancel, resume, placement.
 
 Each object runs `python -m o2recon_core --progress json run ...` in a subprocess of the
-configured interpreter, into a fresh staging folder `<object>/.run-*`. Only when the core exits
-cleanly *and* reported its result is the staging folder renamed to `<object>/result` and the
-mesh placed; a cancel or an error deletes the staging folder, so earlier results and the scene
-stay as they were. In the UI a `bpy.app.timers` callback drains the job's events; in background
-mode (where timers never fire) `run_blocking` follows the same path synchronously.
+configured interpreter, in a run folder `<object>/.run-*` (see `staging`). Only when the core
+exits cleanly *and* reported its result does the run folder become `<object>/result` and the
+mesh get placed, so a cancel or an error leaves earlier results and the scene as they were. A
+run that stopped after training began keeps its folder with the core's checkpoint, and the next
+Complete offers to continue it with `--resume` (or to start over). Cancel never waits: it
+signals the core, and its exit arrives through the same events. In the UI a `bpy.app.timers`
+callback drains them; in background mode (where timers never fire) `run_blocking` follows the
+same path synchronously.
 """
 
 from __future__ import annotations
 
-import shutil
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 import bpy
 
-from .jobs import CoreJob, JobEvent
+from ..io import staging
+from ..io.jobs import CoreJob, JobEvent
 from .place import place_result, ResultError
 from .preferences import Settings, interpreter_status, settings
 
@@ -36,6 +38,7 @@ class Request:
     preset: str = "fast"
     iters: int = 0
     overrides: tuple[str, ...] = ()  # the core's `--set KEY=VALUE` training settings
+    resume_from: Path | None = None  # a stopped run folder to continue from its checkpoint
 
 
 def core_argv(python: str, request: Request, work: Path, s: Settings) -> list[str]:
@@ -47,20 +50,13 @@ def core_argv(python: str, request: Request, work: Path, s: Settings) -> list[st
         argv += ["--iters", str(request.iters)]
     for override in request.overrides:
         argv += ["--set", override]
+    if request.resume_from is not None:
+        argv.append("--resume")
     if s.inpaint_model:
         argv += ["--backend", "diffusers", "--model", s.inpaint_model]
     if s.clip_model:
         argv += ["--clip", s.clip_model]
     return argv
-
-
-def promote(staging: Path, result: Path) -> None:
-    """Replace `result` by `staging` with renames only, so a reader never sees a mixture."""
-    old = result.with_name(f".old-{result.name}-{time.time_ns()}")
-    if result.exists():
-        result.rename(old)
-    staging.rename(result)
-    shutil.rmtree(old, ignore_errors=True)
 
 
 def _percent(data: dict) -> float:
@@ -82,7 +78,7 @@ class CompletionQueue:
         self.pending: list[Request] = []
         self.current: Request | None = None
         self.job: CoreJob | None = None
-        self.staging: Path | None = None
+        self.run_dir: Path | None = None
         self.settings: Settings | None = None
         self.on_placed: Callable[[Request, bpy.types.Object], None] | None = None
 
@@ -107,13 +103,14 @@ class CompletionQueue:
 
     def _start_next(self) -> None:
         if not self.pending:
-            self.current = self.job = self.staging = None
+            self.current = self.job = self.run_dir = None
             return
         request = self.current = self.pending.pop(0)
         s = self.settings
         request.object_dir.mkdir(parents=True, exist_ok=True)
-        self.staging = request.object_dir / f".run-{time.time_ns()}"
-        self.job = CoreJob(core_argv(s.python, request, self.staging, s)).start()
+        staging.clean_runs(request.object_dir, keep=request.resume_from)  # leftovers, or the run not resumed
+        self.run_dir = request.resume_from or staging.new_run(request.object_dir)
+        self.job = CoreJob(core_argv(s.python, request, self.run_dir, s)).start()
         state = self._state(request)
         if state is not None:
             state.job_running, state.job_object_id = True, request.object_id
@@ -141,31 +138,34 @@ class CompletionQueue:
             state.job_message = str(event.data.get("message", ""))[:200]
 
     def _finish(self) -> None:
-        request, job, staging = self.current, self.job, self.staging
+        request, job, run = self.current, self.job, self.run_dir
         state = self._state(request)
         item = state.item(request.object_id) if state is not None else None
-        ok = job.returncode == 0 and not job.cancelled and job.result is not None and (staging / "mesh.ply").is_file()
+        ok = job.returncode == 0 and not job.cancelled and job.result is not None and (run / "mesh.ply").is_file()
         status, error = "done", ""
         if ok:
             result_dir = request.object_dir / "result"
             scene = bpy.data.scenes.get(request.scene_name)
             try:
-                promote(staging, result_dir)
+                staging.promote(run, result_dir)
                 obj = place_result(scene, request.object_id, request.label, result_dir)
                 if self.on_placed is not None:
                     self.on_placed(request, obj)
             except (ResultError, ValueError, OSError) as exc:
                 status, error = "failed", str(exc)
         else:
-            shutil.rmtree(staging, ignore_errors=True)
-            status = "cancelled" if job.cancelled else "failed"
+            kept = staging.keep_if_resumable(run)
+            status = ("stopped" if kept else "cancelled") if job.cancelled else "failed"
             if not job.cancelled:
                 error = job.error or f"object {request.object_id}: the core finished without a result"
+                error += "; its checkpoint is kept: Complete resumes it" if kept else ""
         if state is not None:
             if item is not None:
                 item.status = status
             if error:
                 state.last_error = f"{request.label} {request.object_id}: {error}"
+            if status == "stopped":
+                state.job_message = f"{request.label} {request.object_id}: stopped; Complete resumes it"
             state.job_running = False
             state.job_stage = status
             state.job_percent = 100.0 if status == "done" else state.job_percent
@@ -179,12 +179,19 @@ class CompletionQueue:
         return self.busy
 
     def run_blocking(self) -> None:
-        """Run the whole queue synchronously (background mode, headless scripts)."""
-        while self.job is not None:
-            self.job.wait(on_event=self.handle)  # its exit event finishes it and starts the next
+        """Run the whole queue synchronously (background mode, headless scripts). Ctrl-C stops
+        the core the way Cancel does, so its checkpoint is kept for the next run."""
+        try:
+            while self.job is not None:
+                self.job.wait(on_event=self.handle)  # its exit event finishes it and starts the next
+        except KeyboardInterrupt:
+            self.cancel()
+            self.run_blocking()
+            raise
 
     def cancel(self) -> None:
-        """Stop the running job, drop the queue; the staging folder is removed on its exit event."""
+        """Signal the running job and drop the queue, without waiting: the job's exit event
+        (drained by the timer, or `run_blocking`) keeps or removes its run folder."""
         for r in self.pending:
             state = self._state(r)
             item = state.item(r.object_id) if state is not None else None
@@ -193,8 +200,12 @@ class CompletionQueue:
         self.pending.clear()
         if self.job is not None:
             self.job.cancel()
-            if not bpy.app.timers.is_registered(_tick):
-                self.run_blocking()
+
+    def forget(self) -> None:
+        """Unregistering: stop the job and drop the queue's state. Nobody drains its exit any
+        more, so its run folder stays, and the next Complete resumes or removes it."""
+        self.cancel()
+        self.current = self.job = self.run_dir = None
 
 
 QUEUE = CompletionQueue()
@@ -214,10 +225,11 @@ def _tick() -> float | None:
     return POLL_S if more else None
 
 
-def requests_for(context: bpy.types.Context, object_ids: list[int], s: Settings,
-                 sketch_root: Path | None = None, overrides: tuple[str, ...] = ()) -> list[Request]:
+def requests_for(context: bpy.types.Context, object_ids: list[int], s: Settings, sketch_root: Path | None = None,
+                 overrides: tuple[str, ...] = (), resume: bool = True) -> list[Request]:
     """One request per object; sketches from `s`'s work folder unless `sketch_root` is given
-    (`<root>/<object>/` when it exists, else `<root>` itself for a single object)."""
+    (`<root>/<object>/` when it exists, else `<root>` itself for a single object). With `resume`,
+    an object with a stopped run continues it; without, it starts over (and the run is removed)."""
     state = context.scene.o2recon
     out = []
     for oid in object_ids:
@@ -228,8 +240,10 @@ def requests_for(context: bpy.types.Context, object_ids: list[int], s: Settings,
             sketch_dir = sketch_root / str(oid) if (sketch_root / str(oid)).is_dir() else sketch_root
         else:
             sketch_dir = s.sketch_dir(state.scan_name, oid)
-        out.append(Request(context.scene.name, state.scan_path, oid, item.label if item else "object",
-                           s.object_dir(state.scan_name, oid), sketch_dir, state.preset, state.iters, overrides))
+        object_dir = s.object_dir(state.scan_name, oid)
+        out.append(Request(context.scene.name, state.scan_path, oid, item.label if item else "object", object_dir,
+                           sketch_dir, state.preset, state.iters, overrides,
+                           staging.resumable_run(object_dir) if resume else None))
     return out
 
 
@@ -248,19 +262,46 @@ def check_ready(requests: list[Request], s: Settings) -> str | None:
                             "preferences, or pass run.py --python)")
 
 
+def stopped_run(context: bpy.types.Context, object_id: int) -> Path | None:
+    """The object's stopped run that Complete would resume (not the one running now)."""
+    state = context.scene.o2recon
+    run = staging.resumable_run(settings(context).object_dir(state.scan_name, object_id))
+    return None if run is not None and run == QUEUE.run_dir else run
+
+
 class O2RECON_OT_complete(bpy.types.Operator):
     """Complete the ticked objects (or the active one) with the core, in the background"""
 
     bl_idname = "o2recon.complete"
     bl_label = "Complete Objects"
 
-    def execute(self, context: bpy.types.Context) -> set[str]:
+    resume: bpy.props.BoolProperty(name="Resume Stopped Runs", default=True, options={"SKIP_SAVE"},
+                                   description="Continue stopped runs from their checkpoints; off: start over "
+                                               "and discard them")
+
+    def _ids(self, context: bpy.types.Context) -> list[int]:
         state = context.scene.o2recon
         ids = [o.object_id for o in state.objects if o.selected and not (QUEUE.busy and o.status in ("queued", "running"))]
         if not ids and state.active_item() is not None:
             ids = [state.active_item().object_id]
+        return ids
+
+    def invoke(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
+        """Ask first when some of the objects have a stopped run to resume."""
+        if any(stopped_run(context, oid) is not None for oid in self._ids(context)):
+            return context.window_manager.invoke_props_dialog(self)
+        return self.execute(context)
+
+    def draw(self, context: bpy.types.Context) -> None:
+        stopped = [oid for oid in self._ids(context) if stopped_run(context, oid) is not None]
+        self.layout.label(text=f"Object(s) {', '.join(map(str, stopped))} stopped before finishing")
+        self.layout.prop(self, "resume")
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        state = context.scene.o2recon
+        ids = self._ids(context)
         s = settings(context)
-        requests = requests_for(context, ids, s)
+        requests = requests_for(context, ids, s, resume=self.resume)
         problem = check_ready(requests, s)
         if problem:
             self.report({"ERROR"}, problem)
@@ -279,7 +320,8 @@ class O2RECON_OT_complete(bpy.types.Operator):
 
 
 class O2RECON_OT_cancel(bpy.types.Operator):
-    """Stop the running completion and drop the queue; the scene and earlier results stay as they were"""
+    """Stop the running completion and drop the queue; the scene and earlier results stay as they were, and a
+    run stopped during training keeps its checkpoint for Complete to resume"""
 
     bl_idname = "o2recon.cancel"
     bl_label = "Cancel"
@@ -290,14 +332,32 @@ class O2RECON_OT_cancel(bpy.types.Operator):
 
     def execute(self, context: bpy.types.Context) -> set[str]:
         QUEUE.cancel()
-        self.report({"INFO"}, "Completion cancelled")
+        self.report({"INFO"}, "Stopping the completion")
         return {"FINISHED"}
 
 
-CLASSES = (O2RECON_OT_complete, O2RECON_OT_cancel)
+class O2RECON_OT_discard_run(bpy.types.Operator):
+    """Delete the chosen object's stopped run, so Complete starts it over"""
+
+    bl_idname = "o2recon.discard_run"
+    bl_label = "Discard Stopped Run"
+
+    @classmethod
+    def poll(cls, context: bpy.types.Context) -> bool:
+        item = context.scene.o2recon.active_item()
+        return item is not None and stopped_run(context, item.object_id) is not None
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        state = context.scene.o2recon
+        object_dir = settings(context).object_dir(state.scan_name, state.active_item().object_id)
+        staging.clean_runs(object_dir, keep=QUEUE.run_dir)
+        return {"FINISHED"}
+
+
+CLASSES = (O2RECON_OT_complete, O2RECON_OT_cancel, O2RECON_OT_discard_run)
 
 
 def unregister() -> None:
     if bpy.app.timers.is_registered(_tick):
         bpy.app.timers.unregister(_tick)
-    QUEUE.cancel()  # with the timer gone this waits for the child and removes its staging folder
+    QUEUE.forget()

@@ -17,15 +17,16 @@ from bpy_extras.io_utils import ImportHelper
 from o2recon_core.errors import O2ReconError
 from o2recon_core.objects import list_objects, load_object_views
 from o2recon_core.scan import Scene, open_scene
+from o2recon_core.scan.export import ExportSource
 from o2recon_core.views import ObjectViews
 
 from . import convert
+from .materials import add_color_attribute, color_attribute_material
 from .preferences import settings
-from .survey import context_cloud, object_frames, spread
+from ..io.survey import context_cloud, object_frames, spread
 
 HIDDEN_ATTR = "o2r_hidden"
 INSTANCE_ATTR = "instance"
-COLOR_ATTR = "Col"
 POINT_RADIUS = 0.008
 
 _scenes: dict[str, Scene] = {}
@@ -59,13 +60,16 @@ def scan_root(path: str | Path) -> Path:
     return p.parent
 
 
-def _frame_image(scene: Scene, frame_id: int) -> bpy.types.Image:
-    files = getattr(scene.source, "color_files", {})
-    path = files.get(frame_id)
-    if path is not None and Path(path).is_file():
-        return bpy.data.images.load(str(path), check_existing=True)
-    rgb = scene.color(frame_id)
-    return image_from_rgb(f"{scene.name} colour {frame_id}", rgb)
+def _frame_image(scene: Scene, frame_id: int, pack: bool) -> bpy.types.Image:
+    """The frame's colour image: the export folder's file, linked (packed only when asked, since
+    packing copies every frame into the .blend), or decoded and packed for a .sens, which has no
+    image files to link."""
+    if isinstance(scene.source, ExportSource):
+        image = bpy.data.images.load(str(scene.source.files["color"][frame_id]), check_existing=True)
+        if pack and image.packed_file is None:
+            image.pack()
+        return image
+    return image_from_rgb(f"{scene.name} colour {frame_id}", scene.color(frame_id))
 
 
 def image_from_rgb(name: str, rgb: np.ndarray) -> bpy.types.Image:
@@ -91,7 +95,7 @@ def _collection(name: str, parent: bpy.types.Collection) -> bpy.types.Collection
 
 
 def add_cameras(scene: Scene, frame_ids: list[int], coll: bpy.types.Collection,
-                render: bpy.types.RenderSettings) -> list[bpy.types.Object]:
+                render: bpy.types.RenderSettings, pack_images: bool) -> list[bpy.types.Object]:
     cams = []
     for fid in frame_ids:
         data = bpy.data.cameras.new(f"{scene.name} frame {fid}")
@@ -99,7 +103,7 @@ def add_cameras(scene: Scene, frame_ids: list[int], coll: bpy.types.Collection,
         data.clip_start, data.clip_end = 0.05, 50.0
         data.show_background_images = True
         bg = data.background_images.new()
-        bg.image = _frame_image(scene, fid)
+        bg.image = _frame_image(scene, fid, pack_images)
         obj = bpy.data.objects.new(f"Frame {fid}", data)
         obj["o2r_frame"] = int(fid)
         convert.apply_pose(obj, scene.poses[fid])
@@ -137,39 +141,12 @@ def _points_node_group() -> bpy.types.NodeTree:
     return group
 
 
-def color_attribute_material(name: str, emission: bool = False, attribute: str = COLOR_ATTR) -> bpy.types.Material:
-    """A material showing the mesh's colour attribute: lit (results) or as captured (scan points,
-    whose colours already hold the room's light)."""
-    mat = bpy.data.materials.get(name)
-    if mat is not None:
-        return mat
-    mat = bpy.data.materials.new(name)
-    if mat.node_tree is None:  # Blender < 5 creates materials without nodes
-        mat.use_nodes = True
-    tree = mat.node_tree
-    attr = tree.nodes.new("ShaderNodeVertexColor")
-    attr.layer_name = attribute
-    bsdf = next(n for n in tree.nodes if n.type == "BSDF_PRINCIPLED")
-    if emission:
-        shader = tree.nodes.new("ShaderNodeEmission")
-        tree.links.new(attr.outputs["Color"], shader.inputs["Color"])
-        output = next(n for n in tree.nodes if n.type == "OUTPUT_MATERIAL")
-        tree.links.new(shader.outputs["Emission"], output.inputs["Surface"])
-        tree.nodes.remove(bsdf)
-    else:
-        tree.links.new(attr.outputs["Color"], bsdf.inputs["Base Color"])
-        bsdf.inputs["Roughness"].default_value = 0.8
-    return mat
-
-
 def add_points(name: str, points: np.ndarray, colors: np.ndarray, ids: np.ndarray,
                coll: bpy.types.Collection, radius: float = POINT_RADIUS) -> bpy.types.Object:
     mesh = bpy.data.meshes.new(name)
     mesh.vertices.add(len(points))
     mesh.vertices.foreach_set("co", points.astype(np.float32).ravel())
-    rgba = np.ones((len(points), 4), np.float32)
-    rgba[:, :3] = colors
-    mesh.color_attributes.new(COLOR_ATTR, "FLOAT_COLOR", "POINT").data.foreach_set("color", rgba.ravel())
+    add_color_attribute(mesh, colors)
     mesh.attributes.new(INSTANCE_ATTR, "INT", "POINT").data.foreach_set("value", ids.astype(np.int32))
     mesh.attributes.new(HIDDEN_ATTR, "BOOLEAN", "POINT")
     mesh.update()
@@ -214,15 +191,16 @@ def point_radius(scene: Scene, frame_id: int, stride: int) -> float:
 
 
 def import_scan(context: bpy.types.Context, path: str | Path, frame_step: int = 10, cloud_frames: int = 6,
-                cloud_stride: int = 4) -> bpy.types.Collection:
-    """Open the scan and build its collection; fills the scene's object list. Raises O2ReconError."""
+                cloud_stride: int = 4, pack_images: bool = False) -> bpy.types.Collection:
+    """Open the scan and build its collection; fills the scene's object list. Raises O2ReconError.
+    `pack_images` stores the camera backgrounds in the .blend (else they link the scan's files)."""
     root = scan_root(path)
     scene = cached_scene(root)
     if not scene.frame_ids:
         raise O2ReconError(f"{root}: no usable frames ({len(scene.skipped)} skipped)")
     coll = _collection(f"O2-Recon scan {scene.name}", context.scene.collection)
     cams = add_cameras(scene, scene.frame_ids[::max(1, frame_step)], _collection(f"{scene.name} cameras", coll),
-                       context.scene.render)
+                       context.scene.render, pack_images)
     context.scene.camera = cams[0]
     cloud_ids = spread(scene.frame_ids, cloud_frames)
     pts, cols, ids = context_cloud(scene, cloud_ids, cloud_stride)
@@ -273,10 +251,14 @@ class IMPORT_SCENE_OT_o2recon_scan(bpy.types.Operator, ImportHelper):
                                         description="Frames back-projected into the context point cloud")
     cloud_stride: bpy.props.IntProperty(name="Cloud Stride", default=4, min=1,
                                         description="Keep every n-th depth pixel in each direction")
+    pack_images: bpy.props.BoolProperty(name="Pack Images", default=False,
+                                        description="Store the camera background frames inside the .blend "
+                                                    "(a bigger file that no longer needs the scan folder)")
 
     def execute(self, context: bpy.types.Context) -> set[str]:
         try:
-            coll = import_scan(context, self.filepath, self.frame_step, self.cloud_frames, self.cloud_stride)
+            coll = import_scan(context, self.filepath, self.frame_step, self.cloud_frames, self.cloud_stride,
+                               self.pack_images)
         except O2ReconError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}

@@ -1,39 +1,31 @@
-"""Bring a finished result into the scene: one object per completed mesh, origin at its centre.
+"""Bring a finished result into the scan: one object per completed mesh, origin at its middle.
 
-The core writes `mesh.ply` in world coordinates and `views.json` with the normalisation centre;
-the mesh is stored relative to that centre and the object sits at it, so rotating and moving the
-object turns it about its own middle while it starts exactly where the scan saw it.
+The core writes `mesh.ply` in world coordinates. The object's origin is the middle of the
+completed mesh (its bounding-box centre; `views.json`'s centre is only the visible part's), and
+the mesh is stored relative to it, so the object turns about its own middle while it starts
+exactly where the scan saw it.
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import bpy
+import mathutils
 import numpy as np
 
-from .import_scan import COLOR_ATTR, color_attribute_material, hidden_instances, set_points_hidden
-from .ply import read_ply
+from .import_scan import hidden_instances, set_points_hidden
+from .materials import add_color_attribute, color_attribute_material
+from ..io.ply import read_ply
 
 COLLECTION = "O2-Recon objects"
 MATERIAL = "O2-Recon object colours"
 ID_PROP = "o2r_object_id"
+ORIGIN_PROP = "o2r_origin"  # where the scan put the origin (world), to keep the artist's move on refresh
 
 
 class ResultError(ValueError):
     """A result folder is incomplete or unreadable; the message names the file."""
-
-
-def read_center(result_dir: Path) -> np.ndarray:
-    path = result_dir / "views.json"
-    try:
-        center = np.asarray(json.loads(path.read_text())["center"], dtype=np.float64)
-    except (OSError, ValueError, KeyError) as exc:
-        raise ResultError(f"{path}: no object centre ({exc})") from exc
-    if center.shape != (3,):
-        raise ResultError(f"{path}: centre must have three numbers")
-    return center
 
 
 def mesh_from_arrays(name: str, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None) -> bpy.types.Mesh:
@@ -46,7 +38,7 @@ def mesh_from_arrays(name: str, vertices: np.ndarray, faces: np.ndarray, colors:
     mesh.polygons.foreach_set("loop_start", (np.arange(len(faces)) * 3).astype(np.int32))
     mesh.polygons.foreach_set("loop_total", np.full(len(faces), 3, np.int32))
     if colors is not None:
-        mesh.color_attributes.new(COLOR_ATTR, "FLOAT_COLOR", "POINT").data.foreach_set("color", colors.ravel())
+        add_color_attribute(mesh, colors)
     mesh.update(calc_edges=True)
     mesh.materials.append(color_attribute_material(MATERIAL))
     return mesh
@@ -68,26 +60,34 @@ def placed_object(object_id: int) -> bpy.types.Object | None:
     return next((o for o in coll.objects if o.get(ID_PROP) == int(object_id)), None)
 
 
+def bounds_centre(vertices: np.ndarray) -> np.ndarray:
+    return (vertices.min(axis=0) + vertices.max(axis=0)) / 2.0
+
+
 def place_result(scene: bpy.types.Scene, object_id: int, label: str, result_dir: str | Path) -> bpy.types.Object:
-    """Create (or refresh, keeping the artist's transform) the object for a finished result."""
+    """Create the object for a finished result, or refresh its mesh keeping the artist's move:
+    the new mesh's vertices land where the old transform would have put them."""
     result_dir = Path(result_dir)
-    center = read_center(result_dir)
     ply = read_ply(result_dir / "mesh.ply")
     if len(ply.faces) == 0:
         raise ResultError(f"{result_dir / 'mesh.ply'}: the mesh has no faces")
+    origin = bounds_centre(ply.vertices)
     name = f"{label} {int(object_id)}"
-    mesh = mesh_from_arrays(name, ply.vertices - center, ply.faces, ply.colors)
+    mesh = mesh_from_arrays(name, ply.vertices - origin, ply.faces, ply.colors)
     obj = placed_object(object_id)
     if obj is None:
         obj = bpy.data.objects.new(name, mesh)
         obj[ID_PROP] = int(object_id)
-        obj.location = center.tolist()
+        obj.location = origin.tolist()
         objects_collection(scene).objects.link(obj)
     else:
+        old_origin = np.asarray(obj.get(ORIGIN_PROP, origin), dtype=np.float64)
+        obj.matrix_world = obj.matrix_world @ mathutils.Matrix.Translation((origin - old_origin).tolist())
         old = obj.data
         obj.data = mesh
         if old.users == 0:
             bpy.data.meshes.remove(old)
+    obj[ORIGIN_PROP] = origin.tolist()
     obj["o2r_result"] = str(result_dir)
     return obj
 

@@ -16,7 +16,7 @@ class O2ReconObjectItem(bpy.types.PropertyGroup):
                              default=-1.0)
     usable: BoolProperty(name="Usable", description="Seen in enough frames to be reconstructed")
     selected: BoolProperty(name="Complete", description="Queue this object when completing")
-    status: StringProperty(name="Status", description="queued, running, done, failed or cancelled")
+    status: StringProperty(name="Status", description="queued, running, done, stopped (can resume), failed or cancelled")
 
 
 class O2ReconFrameItem(bpy.types.PropertyGroup):

@@ -1,9 +1,12 @@
 """Run the core in a plain subprocess and follow its JSON progress lines.
 
 No bpy here: the UI drains `CoreJob.events()` from a `bpy.app.timers` callback, and headless
-runs (where timers never fire) call `CoreJob.wait()` instead. The Blender process never imports
-torch; everything heavy happens in the child interpreter. Not `multiprocessing`: its spawned
-children re-import `__main__`, which crashes under Blender.
+runs (where timers never fire) call `CoreJob.wait()` instead. Nothing else here blocks the
+caller: `cancel` only sends the signal, and the exit arrives as an event like any other. The
+Blender process never imports torch; everything heavy happens in the child interpreter. Not
+`multiprocessing`: its spawned children re-import `__main__`, which crashes under Blender.
+The pipes are UTF-8 both ways whatever the locale (the child is told so too), so a path or
+message with accents never kills the reader thread.
 """
 
 from __future__ import annotations
@@ -32,11 +35,12 @@ class JobEvent:
 
 def core_env(extra: dict[str, str] | None = None) -> dict[str, str]:
     """The child's environment: the shipped core first on PYTHONPATH (the core the add-on was
-    built with, even if another is installed), unbuffered output."""
+    built with, even if another is installed), unbuffered UTF-8 output."""
     env = dict(os.environ)
     if (CORE_ROOT / "o2recon_core").is_dir():
         env["PYTHONPATH"] = os.pathsep.join(p for p in (str(CORE_ROOT), env.get("PYTHONPATH", "")) if p)
     env["PYTHONUNBUFFERED"] = "1"
+    env["PYTHONIOENCODING"] = "utf-8"
     env.update(extra or {})
     return env
 
@@ -46,8 +50,8 @@ def check_interpreter(python: str, modules: Sequence[str] = ("o2recon_core", "to
     """Can `python` import `modules`? Asked in a subprocess so Blender itself never imports torch."""
     code = "import importlib, sys\nfor m in sys.argv[1:]: importlib.import_module(m)\nprint('ok')"
     try:
-        proc = subprocess.run([python, "-c", code, *modules], capture_output=True, text=True,
-                              timeout=timeout, env=core_env())
+        proc = subprocess.run([python, "-c", code, *modules], capture_output=True, encoding="utf-8",
+                              errors="replace", timeout=timeout, env=core_env())
     except (OSError, subprocess.TimeoutExpired) as exc:
         return False, f"{python}: cannot run ({exc})"
     if proc.returncode == 0 and proc.stdout.strip().endswith("ok"):
@@ -71,6 +75,7 @@ class CoreJob:
         self._queue: "queue.Queue[JobEvent]" = queue.Queue()
         self._stderr_tail: deque[str] = deque(maxlen=20)
         self._threads: list[threading.Thread] = []
+        self._exited = threading.Event()
 
     def start(self) -> "CoreJob":
         kwargs: dict[str, Any] = {}
@@ -80,8 +85,8 @@ class CoreJob:
             kwargs["creationflags"] = subprocess.CREATE_NEW_PROCESS_GROUP  # type: ignore[attr-defined]
         try:
             self.proc = subprocess.Popen(self.argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                         stdin=subprocess.DEVNULL, text=True, bufsize=1, env=self.env,
-                                         cwd=self.cwd, **kwargs)
+                                         stdin=subprocess.DEVNULL, encoding="utf-8", errors="replace",
+                                         bufsize=1, env=self.env, cwd=self.cwd, **kwargs)
         except OSError as exc:
             self.error = f"cannot start {self.argv[0]}: {exc}"
             self.returncode = -1
@@ -106,6 +111,7 @@ class CoreJob:
                 self._queue.put(event)
         self._threads[1].join()
         code = self.proc.wait()
+        self._exited.set()
         self._queue.put(JobEvent("exit", {"returncode": code}))
 
     def _read_stderr(self) -> None:
@@ -154,23 +160,29 @@ class CoreJob:
                 on_event(event)
         return self.returncode
 
-    def cancel(self, grace_s: float = 5.0) -> None:
-        """Stop the child (its process group on POSIX); the core's atomic writes leave no partial files."""
+    def cancel(self, grace_s: float = 30.0) -> None:
+        """Ask the child to stop and return at once. SIGTERM reaches its whole process group
+        (POSIX): the core's trainer finishes its iteration, saves a checkpoint and exits; a
+        watchdog thread kills the group if it still runs after `grace_s`. On Windows this is
+        `terminate` (a hard stop: the last periodic checkpoint survives)."""
         if self.proc is None or self.proc.poll() is not None:
             return
         self.cancelled = True
+        self._stop(hard=False)
+        threading.Thread(target=self._kill_after, args=(grace_s,), daemon=True).start()
+
+    def _kill_after(self, grace_s: float) -> None:
+        if not self._exited.wait(grace_s):
+            self._stop(hard=True)
+
+    def _stop(self, hard: bool) -> None:
+        """SIGTERM, or SIGKILL when `hard`, to the child's process group (terminate/kill on Windows)."""
+        assert self.proc is not None
         try:
             if os.name == "posix":
-                os.killpg(self.proc.pid, signal.SIGTERM)
+                os.killpg(self.proc.pid, signal.SIGKILL if hard else signal.SIGTERM)
             else:
-                self.proc.terminate()
-            self.proc.wait(timeout=grace_s)
-        except subprocess.TimeoutExpired:
-            if os.name == "posix":
-                os.killpg(self.proc.pid, signal.SIGKILL)
-            else:
-                self.proc.kill()
-            self.proc.wait()
+                (self.proc.kill if hard else self.proc.terminate)()
         except ProcessLookupError:
             pass
 

@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 
 #: The folder that holds `o2recon_core` in the extension or the checkout.
-CORE_ROOT = Path(__file__).resolve().parent.parent
+CORE_ROOT = Path(__file__).resolve().parents[2]
 
 
 #: Modules the numpy-only parts of the core need, and the pip package providing each.
