@@ -22,7 +22,11 @@ class InpaintConfig:
     visible masks OR cleaned projected masks, colours unchanged); both True is the full stage.
 
     Kernel sizes are the release's, for a 640 px wide depth grid; `kernel_reference_width` scales
-    them to the views' grid (None: use them as given).
+    them to the views' grid (None: use them as given). The default scales them as if the
+    release's sizes were meant for a 2560 px grid, which leaves every clean-up kernel at one
+    pixel on both the small (160 px) and the full-size (640 px) scenes: at 640 px the release's
+    own sizes (reference 640) made the projected masks looser than the object on every object
+    measured (docs/inpaint.md), and the small scenes had always run with one-pixel kernels.
     """
 
     backend: Backend = "classical"
@@ -57,7 +61,7 @@ class InpaintConfig:
     majority_min_count: int = 5  # of 9 in a 3x3 window
     clean_dilations: tuple[int, ...] = (5, 5, 3)  # before subtracting the visible mask
     context_dilations: tuple[int, ...] = (5, 5, 3)  # after subtracting it
-    kernel_reference_width: int | None = 640
+    kernel_reference_width: int | None = 2560
     max_hole_fraction: float = 0.0005  # enclosed holes up to this fraction of the image get filled
     max_splat: int = 7  # largest splat footprint (px) when the target camera is closer
     dark_threshold: int = 10  # in-painted pixels darker than this (grey) leave the mask
