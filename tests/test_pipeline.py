@@ -139,3 +139,20 @@ def test_fast_preset_completes_a_cabinet_behind_a_sofa(tmp_path):
         values = [r[key] for r in ours]
         assert all(better(v, tsdf["complete"][key], *[p[key] for p in plain]) == v for v in values), (key, ours, plain)
     assert min(seen) > tsdf["visible"]["recall"] - 0.02
+
+
+@pytest.mark.acceptance
+def test_completion_keeps_what_the_sensor_saw_on_a_chest_of_drawers(tmp_path):
+    """Acceptance, issue 11's fidelity rule on a thin-structure object at ScanNet's resolution:
+    the full-size seed 0 scene's chest of drawers (id 1, drawer fronts 1-1.8 cm proud with 1-2 cm
+    gaps and bar handles, about half hidden behind a sofa). Against gt/visible the default
+    pipeline's mesh keeps TSDF fusion's recall@2cm (within 0.02) and its completion distance
+    (within 0.2 cm). One full-size scene (~4 min of CPU) and one fast training."""
+    scene = generate_scene(tmp_path / "scene", seed=0, small=False, noise=True)
+    meta = json.loads((scene / "scene_meta.json").read_text())
+    drawers = next(o for o in meta["objects"] if o["id"] == 1)
+    assert drawers["label"] == "cabinet" and drawers["variant"] == "drawers" and drawers["occlusion"] > 0.4
+    metrics = run_object(scene, 1, tmp_path / "work", make_config("fast"), RunOptions(simulate_sketch=True))["metrics"]
+    ours, tsdf = metrics["o2recon"]["visible"], metrics["tsdf"]["visible"]
+    assert ours["at"]["2"]["recall"] >= tsdf["at"]["2"]["recall"] - 0.02, (ours["at"]["2"], tsdf["at"]["2"])
+    assert ours["completion_cm"] <= tsdf["completion_cm"] + 0.2, (ours["completion_cm"], tsdf["completion_cm"])
