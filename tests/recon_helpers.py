@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from o2recon_core.camera import Intrinsics, camera_rays, look_at, ray_z_scale
+from o2recon_core.camera import Intrinsics, backproject_depth, camera_rays, look_at, ray_z_scale
 from o2recon_core.views import ObjectViews
 
 CENTER = np.array([1.0, 2.0, 0.5])
@@ -43,3 +43,13 @@ def sphere_views(n_views: int = 6, width: int = 32, height: int = 24, distance: 
                        poses=np.stack(poses), colors=np.stack(colors), depths=np.stack(depths),
                        visible_masks=visible, updated_masks=masks_a, center=CENTER.copy(),
                        scale=float(RADIUS * np.sqrt(3.0)))
+
+
+def hide_positive_x(views: ObjectViews) -> ObjectViews:
+    """Drop the sphere's +x half from every visible mask (as behind an occluder), in place; the
+    updated masks keep the whole sphere."""
+    for i in range(len(views)):
+        points, vu = backproject_depth(views.depths[i], views.intrinsics, views.poses[i], views.updated_masks[i])
+        hidden = vu[points[:, 0] > CENTER[0]]
+        views.visible_masks[i, hidden[:, 0], hidden[:, 1]] = False
+    return views

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from recon_helpers import CENTER, RADIUS, sphere_views
+from recon_helpers import CENTER, RADIUS, hide_positive_x, sphere_views
 
 from o2recon_core.fusion.blend import keep_observed, observed_colors
 from o2recon_core.fusion.tsdf import fuse_views
@@ -19,13 +19,7 @@ def half_seen():
     a background 2.5 m from every camera."""
     v = sphere_views(n_views=8, width=96, height=72)
     v.depths[~v.updated_masks] = 2.5
-    from o2recon_core.camera import backproject_depth
-
-    for i in range(len(v)):
-        points, vu = backproject_depth(v.depths[i], v.intrinsics, v.poses[i], v.updated_masks[i])
-        hidden = vu[points[:, 0] > CENTER[0]]
-        v.visible_masks[i, hidden[:, 0], hidden[:, 1]] = False
-    return v
+    return hide_positive_x(v)
 
 
 def test_the_volume_samples_the_signed_distance_to_what_was_seen(half_seen):
@@ -86,7 +80,7 @@ def test_extraction_keeps_what_was_seen_and_completes_the_rest_without_a_double_
     assert np.median(np.abs(r[seen] - RADIUS)) < fused_err + 0.002  # the sensor's surface, not the field's
     assert np.median(np.abs(r[hidden] - RADIUS - 0.04)) < 0.004  # the field's completion
     assert (np.abs(r[seen] - RADIUS - 0.04) < 0.01).mean() < 0.002  # no second (field) surface there
-    assert mesh.body_count == 1 if hasattr(mesh, "body_count") else len(mesh.split(only_watertight=False)) == 1
+    assert len(mesh.split(only_watertight=False)) == 1  # one surface: the fused patch and the completion joined
     # colours: the frames' own where seen, the field's (here black) elsewhere
     col = observed_colors(np.zeros((len(world), 3)), world, vol)
     assert col[seen].mean() > 0.2 and np.abs(col[hidden]).max() < 1e-6

@@ -4,10 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from recon_helpers import CENTER, RADIUS, sphere_views
+from recon_helpers import CENTER, RADIUS, hide_positive_x, sphere_views
 
 from o2recon_core.fusion.tsdf import fuse_object
-from o2recon_core.camera import backproject_depth
 from o2recon_core.cli import main
 from o2recon_core.errors import O2ReconError
 from o2recon_core.evaluate import load_points, sample_surface, score
@@ -18,12 +17,7 @@ from o2recon_core.scan import open_scene
 @pytest.fixture(scope="module")
 def views():
     """Updated masks show the whole sphere; visible masks lose its +x half, as behind an occluder."""
-    v = sphere_views(n_views=8, width=80, height=60)
-    for i in range(len(v)):
-        points, vu = backproject_depth(v.depths[i], v.intrinsics, v.poses[i], v.updated_masks[i])
-        hidden = vu[points[:, 0] > CENTER[0]]
-        v.visible_masks[i, hidden[:, 0], hidden[:, 1]] = False
-    return v
+    return hide_positive_x(sphere_views(n_views=8, width=80, height=60))
 
 
 def test_fused_sphere_lies_on_the_sphere_in_world_coordinates(views):
