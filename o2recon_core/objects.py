@@ -7,7 +7,8 @@ by k-means over camera poses (position + viewing direction), one per cluster. Sm
 frames than a real ScanNet sequence) ask for a fraction of their frames instead of 20: see
 `ObjectSelection.min_frames_for`.
 
-Only numpy and OpenCV are imported: the Blender add-on lists objects in its own process.
+Only numpy and OpenCV are imported: the Blender add-on cleans masks with `clean_mask` in its own
+process (listing and frame selection run in the core's `objects` subprocess).
 """
 
 from __future__ import annotations
@@ -92,6 +93,9 @@ class ObjectSummary:
     visible_px: int  # cleaned-mask pixels over those frames, on the depth grid
     occlusion: float | None  # fraction of the amodal silhouette hidden, None without ground truth
     usable: bool  # seen in enough frames to be reconstructed
+    #: The frames `load_object_views` trains on (empty when not usable): listed here so the add-on
+    #: offers exactly these for sketching instead of running its own, possibly different, k-means.
+    views: list[int] = field(default_factory=list)
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -223,12 +227,21 @@ def list_objects(scene: Scene, selection: ObjectSelection | None = None,
     for oid in sorted(survey.seen | set(survey.amodal_px)):
         frames = survey.frame_pixels.get(oid, {})
         amodal = survey.amodal_px.get(oid, 0)
+        usable = len(frames) >= need
         summaries.append(ObjectSummary(
             id=int(oid), label=_label_of(scene, survey.label_votes.get(oid)), frames=len(frames),
             visible_px=int(sum(frames.values())),
             occlusion=survey.hidden_px[oid] / amodal if amodal else None,
-            usable=len(frames) >= need))
+            usable=usable, views=_chosen_frames(scene, frames, selection) if usable else []))
     return summaries
+
+
+def _chosen_frames(scene: Scene, frames: dict[int, int], selection: ObjectSelection) -> list[int]:
+    """The training frames among an object's passing frames: one selection for every caller."""
+    candidates = sorted(frames)
+    picked = select_views(np.stack([scene.poses[f] for f in candidates]), selection.num_views(len(candidates)),
+                          selection.seed)
+    return [candidates[i] for i in picked]
 
 
 def select_views(poses: np.ndarray, count: int, seed: int = 0) -> list[int]:
@@ -288,10 +301,7 @@ def load_object_views(scene: Scene, object_id: int, selection: ObjectSelection |
         raise ConfigError(
             f"{scene.path}: object {object_id} covers >= {selection.min_pixels(K.width, K.height)} px in only "
             f"{len(frames)} frame(s); {need} are needed (ObjectSelection.min_frames / min_pixels_at_full_res)")
-    candidates = sorted(frames)
-    picked = select_views(np.stack([scene.poses[f] for f in candidates]), selection.num_views(len(candidates)),
-                          selection.seed)
-    frame_ids = [candidates[i] for i in picked]
+    frame_ids = _chosen_frames(scene, frames, selection)
 
     K = scene.depth_intrinsics
     colors = np.zeros((len(frame_ids), K.height, K.width, 3), np.uint8)
@@ -319,7 +329,7 @@ def load_object_views(scene: Scene, object_id: int, selection: ObjectSelection |
         scene_path=str(scene.path), frame_ids=frame_ids, intrinsics=K,
         poses=np.stack([scene.poses[f] for f in frame_ids]), colors=colors, depths=depths,
         visible_masks=masks, updated_masks=masks.copy(), center=center, scale=scale,
-        info={"stage": "objects", "candidate_frames": len(candidates), "flying_depth_px": dropped,
+        info={"stage": "objects", "candidate_frames": len(frames), "flying_depth_px": dropped,
               "selection": selection.to_json()})
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import importlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -27,7 +28,9 @@ import mathutils  # noqa: E402  (after bpy)
 from bpy_extras.object_utils import world_to_camera_view  # noqa: E402
 
 from o2recon_core.camera import project, unproject  # noqa: E402
+from o2recon_core.errors import O2ReconError  # noqa: E402
 from o2recon_core.inpaint.sketch import load_sketches  # noqa: E402
+from o2recon_core.objects import list_objects, load_object_views  # noqa: E402
 from o2recon_core.scan import open_scene  # noqa: E402
 from o2recon_blender.io import staging  # noqa: E402
 from o2recon_blender.io.ply import read_ply  # noqa: E402
@@ -40,11 +43,11 @@ REPO_MODULE = "o2r_test"
 ADDON = f"bl_ext.{REPO_MODULE}.o2recon"
 
 FAKE_CORE = textwrap.dedent('''\
-    """Stands in for `python -m o2recon_core --progress json run ...` (any other use: the real Python).
-    Like the core's trainer, SIGTERM makes it save a checkpoint (after FAKE_CORE_STOP_S) and exit,
+    """Stands in for `python -m o2recon_core --progress json run ...` (any other use, such as the
+    import's `objects` listing: the real Python). Like the core's trainer, SIGTERM makes it save a checkpoint (after FAKE_CORE_STOP_S) and exit,
     and `--resume` continues from that checkpoint."""
     import json, os, signal, sys, time
-    if sys.argv[1] != "-m":
+    if "run" not in sys.argv[1:]:
         os.execv(sys.executable, [sys.executable] + sys.argv[1:])
     args = sys.argv[sys.argv.index("run") + 1:]
     opt = lambda name, default=None: args[args.index(name) + 1] if name in args else default
@@ -209,9 +212,123 @@ def test_objects_listed_and_frames_most_hidden_first(addon, scan):
     assert bpy.ops.o2recon.list_frames() == {"FINISHED"}
     hidden = [f.hidden for f in state.frames]
     assert len(hidden) >= 5 and hidden == sorted(hidden, reverse=True)
-    views = addon.import_scan.cached_views(state.scan_path, _usable(scan))
+    views = load_object_views(scan.scene, _usable(scan))  # what the core trains on
     assert {f.frame_id for f in state.frames} == set(views.frame_ids)
     assert all(f.exact for f in state.frames)  # the generated scene has amodal ground truth
+
+
+def test_frames_offered_are_the_cores_selection_and_add_on_has_no_kmeans(addon, scan):
+    """Every usable object's views come from the core's listing, equal to what `run` selects."""
+    for item in scan.state.objects:
+        assert bool(item.view_ids()) == item.usable
+        if item.usable:
+            assert item.view_ids() == load_object_views(scan.scene, item.object_id).frame_ids
+    for source in (REPO / "o2recon_blender").rglob("*.py"):
+        text = source.read_text()
+        assert "kmeans" not in text and "select_views" not in text and "load_object_views" not in text, source
+
+
+def test_listing_runs_in_a_subprocess_and_a_timer_fills_the_list(addon, scan):
+    """The UI path: start returns while the core surveys the frames; polling fills the objects."""
+    mod = addon.import_scan
+    state = bpy.context.scene.o2recon
+    state.last_error = ""
+    t0 = time.monotonic()
+    listing = mod.ObjectListing.start(bpy.context, Path(state.scan_path), block=False)
+    returned_s = time.monotonic() - t0
+    assert listing.job.running and state.listing and len(state.objects) == 0 and returned_s < 0.5
+    assert bpy.app.timers.is_registered(listing.timer)
+    bpy.app.timers.unregister(listing.timer)  # timers never fire in background mode: poll by hand
+    deadline = time.monotonic() + 120
+    while mod._poll(listing) is not None:
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    assert not state.listing and state.listing_percent == 100.0 and state.last_error == ""
+    assert [o.object_id for o in state.objects] == [o.id for o in list_objects(scan.scene)]
+
+
+def test_a_new_import_cancels_the_listing_it_replaces(addon, scan):
+    mod = addon.import_scan
+    state = bpy.context.scene.o2recon
+    first = mod.ObjectListing.start(bpy.context, Path(state.scan_path), block=False)
+    bpy.app.timers.unregister(first.timer)
+    second = mod.ObjectListing.start(bpy.context, Path(state.scan_path), block=True)
+    first.job.wait(on_event=first.handle, timeout=60)
+    assert first.job.cancelled and second.job.returncode == 0
+    assert not state.listing and any(o.usable for o in state.objects)
+
+
+def test_a_failed_listing_says_why_headless_and_in_the_panel(addon, scan, tmp_path):
+    mod, state = addon.import_scan, bpy.context.scene.o2recon
+    prefs = bpy.context.preferences.addons[ADDON].preferences
+    prefs.python_path = str(tmp_path / "no-python")
+    try:
+        with pytest.raises(O2ReconError, match="listing objects failed: cannot start"):
+            mod.ObjectListing.start(bpy.context, Path(state.scan_path), block=True)
+        listing = mod.ObjectListing.start(bpy.context, Path(state.scan_path), block=False)
+        bpy.app.timers.unregister(listing.timer)
+        assert mod._poll(listing) is None
+        assert not state.listing and "cannot start" in state.last_error and len(state.objects) == 0
+    finally:
+        prefs.python_path = str(addon.fake)
+        state.last_error = ""
+        mod.ObjectListing.start(bpy.context, Path(state.scan_path), block=True)  # the list back for later tests
+    assert any(o.usable for o in state.objects)
+
+
+def _many_frames(src: Path, dst: Path, count: int) -> Path:
+    """An export folder of `count` frames made of `src`'s, linked in turn under new numbers, each
+    pose shifted a millimetre per lap (so poses differ) and without ground truth (as a real scan)."""
+    kinds = ("color", "depth", "instance-filt", "label-filt")
+    frames = {kind: sorted((src / kind).iterdir(), key=lambda f: int(f.stem)) for kind in kinds}
+    shutil.copytree(src / "intrinsic", dst / "intrinsic")
+    shutil.copy(src / "scannetv2-labels.combined.tsv", dst)
+    for kind in (*kinds, "pose"):
+        (dst / kind).mkdir()
+    n = len(frames["color"])
+    for i in range(count):
+        for kind in kinds:
+            f = frames[kind][i % n]
+            (dst / kind / f"{i}{f.suffix}").symlink_to(f)
+        pose = np.loadtxt(src / "pose" / f"{frames['color'][i % n].stem}.txt")
+        pose[0, 3] += 0.001 * (i // n)
+        np.savetxt(dst / "pose" / f"{i}.txt", pose)
+    return dst
+
+
+def test_a_2000_frame_import_returns_at_once_and_the_core_lists_it(addon, small_scene, tmp_path):
+    """The UI path on a long scan: the import returns while the core surveys every frame in a
+    subprocess, and no timer tick blocks the UI for long. Prints the numbers in docs/blender.md."""
+    root = _many_frames(small_scene, tmp_path / "long", 2000)
+    scene = bpy.data.scenes.new("long scan")  # leaves the shared scan's scene as it is
+    mod, state = addon.import_scan, scene.o2recon
+    t0 = time.monotonic()
+    with bpy.context.temp_override(scene=scene):
+        coll = mod.import_scan(bpy.context, root, frame_step=10, block=False)
+    call_s = time.monotonic() - t0
+    listing = mod.ObjectListing.running[scene.name]
+    assert state.listing and listing.job.running
+    bpy.app.timers.unregister(listing.timer)  # timers never fire in background mode: tick by hand
+    ticks, percents = [], []
+    while True:
+        t = time.monotonic()
+        more = mod._poll(listing)
+        ticks.append(time.monotonic() - t)
+        percents.append(state.listing_percent)
+        if more is None:
+            break
+        assert time.monotonic() - t0 < 600
+        time.sleep(mod.POLL_S)
+    list_s = time.monotonic() - t0
+    print(f"\n2000 frames: import call {call_s:.2f} s, object list after {list_s:.1f} s, "
+          f"{len(ticks)} ticks, longest {1000 * max(ticks):.1f} ms")
+    assert state.last_error == "" and any(o.usable for o in state.objects)
+    long_scan = open_scene(root)
+    assert sum(1 for c in coll.all_objects if c.type == "CAMERA") == len(long_scan.frame_ids[::10])
+    assert max(ticks) < 0.2 and any(0 < p < 100 for p in percents)
+    usable = next(o for o in state.objects if o.usable)
+    assert usable.view_ids() == load_object_views(long_scan, usable.object_id).frame_ids
+    bpy.data.scenes.remove(scene)
 
 
 def test_point_cloud_hides_one_objects_points(addon, scan):
@@ -255,7 +372,7 @@ def test_sketch_round_trips_to_the_core(addon, scan):
     oid = _usable(scan)
     state.active_object = next(i for i, o in enumerate(state.objects) if o.object_id == oid)
     assert bpy.ops.o2recon.list_frames() == {"FINISHED"}
-    views = addon.import_scan.cached_views(state.scan_path, oid)
+    views = load_object_views(scan.scene, oid)
     fid = views.frame_ids[0]
     base_img, sketch_img = paint.sketch_images(bpy.context, oid, fid)
     rgba = paint.image_rgba(sketch_img).copy()

@@ -90,7 +90,9 @@ def test_job_reports_a_crash_by_its_last_stderr_line(tmp_path: Path):
 
 def test_job_that_cannot_start_is_an_error_not_an_exception(tmp_path: Path):
     job = CoreJob([str(tmp_path / "missing-python"), "-m", "o2recon_core"]).start()
-    assert job.wait(timeout=10) == -1 and "cannot start" in job.error
+    seen: list[str] = []
+    assert job.wait(on_event=lambda e: seen.append(e.kind), timeout=10) == -1 and "cannot start" in job.error
+    assert seen == ["error", "exit"]  # a blocking caller (run_blocking, the import) hears the failure
 
 
 def _events_until(job: CoreJob, kind: str, timeout: float = 30.0) -> list:

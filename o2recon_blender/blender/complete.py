@@ -23,6 +23,7 @@ from ..io import staging
 from ..io.jobs import CoreJob, JobEvent
 from .place import place_result, ResultError
 from .preferences import Settings, interpreter_status, settings
+from .properties import tag_redraw
 
 POLL_S = 0.25
 
@@ -211,17 +212,9 @@ class CompletionQueue:
 QUEUE = CompletionQueue()
 
 
-def _tag_redraw() -> None:
-    wm = bpy.context.window_manager
-    for window in wm.windows if wm is not None else ():
-        for area in window.screen.areas:
-            if area.type == "VIEW_3D":
-                area.tag_redraw()
-
-
 def _tick() -> float | None:
     more = QUEUE.drain()
-    _tag_redraw()
+    tag_redraw()
     return POLL_S if more else None
 
 

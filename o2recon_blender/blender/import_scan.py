@@ -4,10 +4,17 @@ Cameras reproduce the scan's colour-camera projection (tested against `camera.pr
 point cloud carries a colour attribute and the instance id of every point, and a Geometry Nodes
 modifier turns it into renderable points, leaving out those flagged `o2r_hidden` (see
 `set_points_hidden`) so a completed object can be moved away from its original points.
+
+The object list needs a pass over every frame (thousands on a ScanNet scan), so it comes from
+`python -m o2recon_core objects` in a subprocess (`ObjectListing`): the import builds cameras
+and cloud, starts it and returns; a timer fills the list when it ends (headless: it blocks).
+The core's result also names each object's training frames, which the panel offers for
+sketching, so panel and core never disagree about them.
 """
 
 from __future__ import annotations
 
+from functools import partial
 from pathlib import Path
 
 import bpy
@@ -15,22 +22,22 @@ import numpy as np
 from bpy_extras.io_utils import ImportHelper
 
 from o2recon_core.errors import O2ReconError
-from o2recon_core.objects import list_objects, load_object_views
 from o2recon_core.scan import Scene, open_scene
 from o2recon_core.scan.export import ExportSource
-from o2recon_core.views import ObjectViews
 
 from . import convert
 from .materials import add_color_attribute, color_attribute_material
 from .preferences import settings
+from .properties import O2ReconSceneState, tag_redraw
+from ..io.jobs import CoreJob, JobEvent
 from ..io.survey import context_cloud, object_frames, spread
 
 HIDDEN_ATTR = "o2r_hidden"
 INSTANCE_ATTR = "instance"
 POINT_RADIUS = 0.008
+POLL_S = 0.25
 
 _scenes: dict[str, Scene] = {}
-_views: dict[tuple[str, int], ObjectViews] = {}
 
 
 def cached_scene(path: str | Path) -> Scene:
@@ -39,14 +46,6 @@ def cached_scene(path: str | Path) -> Scene:
     if key not in _scenes:
         _scenes[key] = open_scene(key)
     return _scenes[key]
-
-
-def cached_views(path: str | Path, object_id: int) -> ObjectViews:
-    """The object's training views as the core selects them (sketches must use these frames)."""
-    key = (str(Path(path).resolve()), int(object_id))
-    if key not in _views:
-        _views[key] = load_object_views(cached_scene(path), int(object_id))
-    return _views[key]
 
 
 def scan_root(path: str | Path) -> Path:
@@ -190,9 +189,103 @@ def point_radius(scene: Scene, frame_id: int, stride: int) -> float:
     return 0.45 * stride * float(np.median(valid)) / scene.depth_intrinsics.fx if valid.size else POINT_RADIUS
 
 
+def objects_argv(python: str, root: str | Path) -> list[str]:
+    """The core's listing: every object, with the frames it trains on, and progress as JSON lines."""
+    return [python, "-m", "o2recon_core", "--progress", "json", "objects", str(root)]
+
+
+class ObjectListing:
+    """The core's `objects` run for one bpy scene; its result fills that scene's object list.
+
+    The scene is looked up by name on every event (its data may be replaced meanwhile); a new
+    import into the same scene cancels the listing still running there.
+    """
+
+    running: dict[str, "ObjectListing"] = {}
+
+    def __init__(self, scene_name: str, root: Path, python: str) -> None:
+        self.scene_name, self.root = scene_name, root
+        self.job = CoreJob(objects_argv(python, root))
+        self.timer = partial(_poll, self)  # kept: unregistering a timer needs the same object
+        self.failure: str | None = None  # why no list came, once the job has ended
+
+    @classmethod
+    def start(cls, context: bpy.types.Context, root: Path, block: bool | None = None) -> "ObjectListing":
+        """Start listing. It blocks, raising O2ReconError on failure, when `block` (by default
+        in background mode, where timers never fire); else a timer follows it."""
+        name = context.scene.name
+        if name in cls.running:
+            cls.running.pop(name).job.cancel()  # its exit then touches no state (see `handle`)
+        listing = cls.running[name] = cls(name, root, settings(context).python)
+        state = context.scene.o2recon
+        state.objects.clear()
+        state.frames.clear()
+        state.frames_object_id = -1
+        state.listing, state.listing_percent = True, 0.0
+        listing.job.start()
+        if bpy.app.background if block is None else block:
+            listing.job.wait(on_event=listing.handle)
+            if listing.failure is not None:
+                raise O2ReconError(listing.failure)
+        else:
+            bpy.app.timers.register(listing.timer, first_interval=POLL_S)
+        return listing
+
+    @classmethod
+    def stop_all(cls) -> None:
+        """Unregistering: cancel every listing and its timer (the scene state is going away)."""
+        for listing in cls.running.values():
+            listing.job.cancel()
+            if bpy.app.timers.is_registered(listing.timer):
+                bpy.app.timers.unregister(listing.timer)
+        cls.running.clear()
+
+    def handle(self, event: JobEvent) -> None:
+        scene = bpy.data.scenes.get(self.scene_name)
+        state = scene.o2recon if scene is not None else None
+        if event.kind == "exit":
+            current = self.running.get(self.scene_name) is self
+            if current:
+                del self.running[self.scene_name]
+            if current and state is not None:
+                self._finish(state)
+        elif state is None:
+            self.job.cancel()
+        elif event.kind == "progress" and event.data.get("total"):
+            state.listing_percent = 100.0 * float(event.data["step"]) / float(event.data["total"])
+
+    def _finish(self, state: O2ReconSceneState) -> None:
+        state.listing = False
+        if self.job.error is not None or self.job.result is None:
+            self.failure = state.last_error = f"{self.root}: listing objects failed: {self.job.error or 'no result'}"
+            return
+        fill_objects(state, self.job.result["objects"])
+
+
+def _poll(listing: ObjectListing) -> float | None:
+    for event in listing.job.events():
+        listing.handle(event)
+    tag_redraw()
+    return None if listing.job.returncode is not None else POLL_S
+
+
+def fill_objects(state: O2ReconSceneState, objects: list[dict]) -> None:
+    """The panel's object list from the core's `objects` result (see `ObjectSummary.to_json`)."""
+    state.objects.clear()
+    for summary in objects:
+        item = state.objects.add()
+        item.object_id, item.label, item.frames = summary["id"], summary["label"], summary["frames"]
+        item.visible_px, item.usable = summary["visible_px"], summary["usable"]
+        item.occlusion = -1.0 if summary["occlusion"] is None else summary["occlusion"]
+        item.views = " ".join(str(f) for f in summary.get("views", []))
+    usable = [i for i, o in enumerate(state.objects) if o.usable]
+    state.active_object = usable[0] if usable else 0
+
+
 def import_scan(context: bpy.types.Context, path: str | Path, frame_step: int = 10, cloud_frames: int = 6,
-                cloud_stride: int = 4, pack_images: bool = False) -> bpy.types.Collection:
-    """Open the scan and build its collection; fills the scene's object list. Raises O2ReconError.
+                cloud_stride: int = 4, pack_images: bool = False, block: bool | None = None) -> bpy.types.Collection:
+    """Open the scan, build its collection and start listing its objects (`ObjectListing`; with
+    `block`, by default in background mode, the list is filled on return). Raises O2ReconError.
     `pack_images` stores the camera backgrounds in the .blend (else they link the scan's files)."""
     root = scan_root(path)
     scene = cached_scene(root)
@@ -207,16 +300,7 @@ def import_scan(context: bpy.types.Context, path: str | Path, frame_step: int = 
     state = context.scene.o2recon
     state.points = add_points(f"{scene.name} points", pts, cols, ids, coll, point_radius(scene, cloud_ids[0], cloud_stride))
     state.scan_path, state.scan_name = str(root), scene.name
-    state.objects.clear()
-    state.frames.clear()
-    state.frames_object_id = -1
-    for summary in list_objects(scene):
-        item = state.objects.add()
-        item.object_id, item.label, item.frames = summary.id, summary.label, summary.frames
-        item.visible_px, item.usable = summary.visible_px, summary.usable
-        item.occlusion = -1.0 if summary.occlusion is None else summary.occlusion
-    usable = [i for i, o in enumerate(state.objects) if o.usable]
-    state.active_object = usable[0] if usable else 0
+    ObjectListing.start(context, root, block)
     return coll
 
 
@@ -228,8 +312,7 @@ def refresh_frames(context: bpy.types.Context, sketch_dir: Path | None) -> None:
     state.frames_object_id = -1
     if item is None or not item.usable:
         return
-    views = cached_views(state.scan_path, item.object_id)
-    for info in object_frames(cached_scene(state.scan_path), views):
+    for info in object_frames(cached_scene(state.scan_path), item.object_id, item.view_ids()):
         f = state.frames.add()
         f.frame_id, f.visible_px, f.hidden, f.exact = info.frame_id, info.visible_px, info.hidden, info.exact
         f.sketched = sketch_dir is not None and (sketch_dir / f"{info.frame_id}.png").is_file()
@@ -263,7 +346,8 @@ class IMPORT_SCENE_OT_o2recon_scan(bpy.types.Operator, ImportHelper):
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
         state = context.scene.o2recon
-        self.report({"INFO"}, f"Imported {coll.name}: {len(state.objects)} objects")
+        self.report({"INFO"}, f"Imported {coll.name}: listing objects" if state.listing else
+                    f"Imported {coll.name}: {len(state.objects)} objects")
         return {"FINISHED"}
 
 
@@ -300,3 +384,4 @@ def register() -> None:
 
 def unregister() -> None:
     bpy.types.TOPBAR_MT_file_import.remove(menu_import)
+    ObjectListing.stop_all()

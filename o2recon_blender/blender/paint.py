@@ -17,7 +17,9 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from .import_scan import cached_views, image_from_rgb
+from o2recon_core.objects import clean_mask
+
+from .import_scan import cached_scene, image_from_rgb
 from .preferences import settings
 
 STROKE = np.array([1.0, 0.0, 1.0], np.float32)  # magenta: rare in scans, distinct from the tint
@@ -94,11 +96,11 @@ def sketch_images(context: bpy.types.Context, object_id: int, frame_id: int) -> 
     """(base, sketch) images for a frame. An open sketch keeps its (maybe unsaved) strokes; a new
     one starts from the saved PNG when there is one."""
     state = context.scene.o2recon
-    views = cached_views(state.scan_path, object_id)
-    if frame_id not in views.frame_ids:
+    item = state.item(object_id)
+    if item is None or frame_id not in item.view_ids():
         raise ValueError(f"frame {frame_id} is not one of object {object_id}'s views")
-    i = views.frame_ids.index(frame_id)
-    base = base_rgb(views.colors[i], views.visible_masks[i])
+    frame = cached_scene(state.scan_path).rgbd(frame_id)
+    base = base_rgb(frame.color, clean_mask(frame.instance == object_id))
     base_name, sketch_name = _names(state.scan_name, object_id, frame_id)
     base_image = image_from_rgb(base_name, base)
     existing = bpy.data.images.get(sketch_name)

@@ -17,6 +17,11 @@ class O2ReconObjectItem(bpy.types.PropertyGroup):
     usable: BoolProperty(name="Usable", description="Seen in enough frames to be reconstructed")
     selected: BoolProperty(name="Complete", description="Queue this object when completing")
     status: StringProperty(name="Status", description="queued, running, done, stopped (can resume), failed or cancelled")
+    views: StringProperty(name="Views", description="The core's training frames for this object, space-separated")
+
+    def view_ids(self) -> list[int]:
+        """The frames the core trains on (and accepts sketches for), as the core chose them."""
+        return [int(v) for v in self.views.split()]
 
 
 class O2ReconFrameItem(bpy.types.PropertyGroup):
@@ -36,6 +41,8 @@ class O2ReconSceneState(bpy.types.PropertyGroup):
     frames_object_id: IntProperty(name="Frames Of", default=-1, description="Object the frame list belongs to")
     active_frame: IntProperty(name="Frame", default=0)
     points: PointerProperty(name="Points", type=bpy.types.Object)
+    listing: BoolProperty(name="Listing Objects", description="The core is surveying the scan's frames")
+    listing_percent: FloatProperty(name="Listing", subtype="PERCENTAGE", min=0.0, max=100.0)
     preset: bpy.props.EnumProperty(name="Preset", items=[("fast", "Fast", "Minutes on a CPU"),
                                                          ("paper", "Paper", "The paper's schedule (hours, GPU)")])
     iters: IntProperty(name="Iterations", default=0, min=0, description="Override the preset's iterations (0: keep)")
@@ -55,6 +62,15 @@ class O2ReconSceneState(bpy.types.PropertyGroup):
 
     def item(self, object_id: int) -> O2ReconObjectItem | None:
         return next((o for o in self.objects if o.object_id == object_id), None)
+
+
+def tag_redraw() -> None:
+    """Redraw the 3D views: a timer changing this state does not redraw the panels itself."""
+    wm = bpy.context.window_manager
+    for window in wm.windows if wm is not None else ():
+        for area in window.screen.areas:
+            if area.type == "VIEW_3D":
+                area.tag_redraw()
 
 
 CLASSES = (O2ReconObjectItem, O2ReconFrameItem, O2ReconSceneState)

@@ -62,6 +62,8 @@ class O2RECON_PT_scan(_Panel, bpy.types.Panel):
             layout.label(text="No scan imported")
             return
         layout.label(text=state.scan_name, icon="SCENE_DATA")
+        if state.listing:
+            layout.progress(factor=state.listing_percent / 100.0, text=f"Listing objects {state.listing_percent:.0f}%")
         layout.template_list("O2RECON_UL_objects", "", state, "objects", state, "active_object", rows=6)
 
 

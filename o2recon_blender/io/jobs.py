@@ -87,10 +87,8 @@ class CoreJob:
             self.proc = subprocess.Popen(self.argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                          stdin=subprocess.DEVNULL, encoding="utf-8", errors="replace",
                                          bufsize=1, env=self.env, cwd=self.cwd, **kwargs)
-        except OSError as exc:
-            self.error = f"cannot start {self.argv[0]}: {exc}"
-            self.returncode = -1
-            self._queue.put(JobEvent("error", {"message": self.error}))
+        except OSError as exc:  # reported through the queue like any exit, so `wait` hands both on
+            self._queue.put(JobEvent("error", {"message": f"cannot start {self.argv[0]}: {exc}"}))
             self._queue.put(JobEvent("exit", {"returncode": -1}))
             return self
         self._threads = [threading.Thread(target=self._read_stdout, daemon=True),

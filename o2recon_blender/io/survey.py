@@ -15,9 +15,9 @@ import cv2
 import numpy as np
 
 from o2recon_core.camera import backproject_depth
+from o2recon_core.objects import clean_mask
 from o2recon_core.scan.groundtruth import amodal_dir, amodal_mask
 from o2recon_core.scan.scene import Scene
-from o2recon_core.views import ObjectViews
 
 #: Something this much nearer than the object next to its outline is taken to hide it (metres).
 OCCLUDER_MARGIN_M = 0.03
@@ -45,18 +45,20 @@ def outline_occlusion(mask: np.ndarray, depth: np.ndarray) -> float:
     return float((nearer.sum() + border.sum()) / total) if total else 0.0
 
 
-def object_frames(scene: Scene, views: ObjectViews) -> list[FrameInfo]:
-    """The object's training views (the only frames the core accepts sketches for), most hidden first."""
-    folder = amodal_dir(scene, views.object_id)
+def object_frames(scene: Scene, object_id: int, frame_ids: list[int]) -> list[FrameInfo]:
+    """The object's training views (`frame_ids`, the core's selection: the only frames it accepts
+    sketches for), most hidden first. Reads just those frames, so it is quick on any scan."""
+    folder = amodal_dir(scene, object_id)
     out = []
-    for i, fid in enumerate(views.frame_ids):
-        mask = views.visible_masks[i]
+    for fid in frame_ids:
+        frame = scene.rgbd(fid)
+        mask = clean_mask(frame.instance == object_id)
         px = int(mask.sum())
         if folder is not None:
-            amodal = amodal_mask(scene, views.object_id, fid, folder) | mask
+            amodal = amodal_mask(scene, object_id, fid, folder) | mask
             out.append(FrameInfo(fid, px, 1.0 - px / max(1, int(amodal.sum())), True))
         else:
-            out.append(FrameInfo(fid, px, outline_occlusion(mask, views.depths[i]), False))
+            out.append(FrameInfo(fid, px, outline_occlusion(mask, frame.depth), False))
     out.sort(key=lambda f: (-f.hidden, f.frame_id))
     return out
 
