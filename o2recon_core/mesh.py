@@ -140,17 +140,25 @@ def _keep_faces(mesh: trimesh.Trimesh, keep: np.ndarray) -> trimesh.Trimesh:
     return out
 
 
-def keep_largest_components(mesh: trimesh.Trimesh, min_fraction: float = 0.05) -> trimesh.Trimesh:
+def keep_largest_components(mesh: trimesh.Trimesh, min_fraction: float = 0.05,
+                            protected: np.ndarray | None = None) -> trimesh.Trimesh:
     """Drop floating fragments: keep face-connected parts with >= min_fraction of the largest's faces.
 
     Relative to the largest part (not to the total) so that an object made of a few similar
-    pieces, such as a table top and its legs cut apart by occlusion, keeps all of them.
+    pieces, such as a table top and its legs cut apart by occlusion, keeps all of them. A part
+    with a `protected` vertex (bool per vertex, e.g. on a surface the sensor saw) is kept
+    whatever its size.
     """
     if len(mesh.faces) == 0:
         return mesh.copy()
     labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(mesh.faces))
     counts = np.bincount(labels)
-    return _keep_faces(mesh, counts[labels] >= min_fraction * counts.max())
+    keep = counts[labels] >= min_fraction * counts.max()
+    if protected is not None:
+        held = np.zeros(len(counts), bool)
+        held[labels[np.asarray(protected)[mesh.faces].any(axis=1)]] = True
+        keep |= held[labels]
+    return _keep_faces(mesh, keep)
 
 
 def _rasterize_first_hits(vertices: np.ndarray, faces: np.ndarray, K: Intrinsics, pose: np.ndarray,

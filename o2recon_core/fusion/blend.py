@@ -68,6 +68,13 @@ def keep_observed(field_sdf: np.ndarray, grid: Grid, volume: TSDFVolume, center:
     return carved.astype(np.float32), float(((conf > 0) | (free > 0)).mean())
 
 
+def observed_vertices(vertices_world: np.ndarray, volume: TSDFVolume, full_weight: float = FULL_WEIGHT) -> np.ndarray:
+    """Vertices (bool) on the fused surface itself: fully trusted fusion, within a quarter
+    truncation of its zero crossing."""
+    sdf_m, weight, share = volume.sample(vertices_world)
+    return (observed_confidence(weight, share, full_weight) >= 1.0) & (np.abs(sdf_m) < 0.25 * volume.truncation)
+
+
 def observed_colors(field_colors: np.ndarray, vertices_world: np.ndarray, volume: TSDFVolume,
                     full_weight: float = FULL_WEIGHT) -> np.ndarray:
     """Vertex colours: the frames' own colour where the fusion saw the surface, the field's elsewhere."""
