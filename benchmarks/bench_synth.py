@@ -2,10 +2,12 @@
 
     .venv/bin/python benchmarks/bench_synth.py [--seed 0] [--skip-default]
 
-Prints, per scene: wall and CPU seconds, frames, seconds per frame, MB written, and the share
-of the time spent in the stages (ray casting, shading, noise, visibility ground truth, file
+Prints, per scene: wall and CPU seconds, frames, seconds per frame, MB written, and the CPU
+seconds spent in the stages (ray casting, shading, noise, visibility ground truth, file
 writing), measured by wrapping those functions. Other processes on the machine distort wall
-times: the load average is printed with them.
+times (the load average is printed with them), CPU times much less: compare those. To check
+that a speed-up changed no scene, generate one before and after and run
+`benchmarks/compare_outputs.py BEFORE AFTER`.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ STAGES: dict[str, tuple[type, str]] = {
 
 @contextmanager
 def stage_timers() -> Iterator[dict[str, float]]:
-    """Temporarily wrap the stage functions to sum their wall time."""
+    """Temporarily wrap the stage functions to sum their CPU time."""
     totals: dict[str, float] = defaultdict(float)
     saved = []
     for name, (cls, attr) in STAGES.items():
@@ -48,11 +50,11 @@ def stage_timers() -> Iterator[dict[str, float]]:
         saved.append((cls, attr, original))
 
         def timed(*args, _orig=original, _name=name, **kwargs):
-            t = time.perf_counter()
+            t = time.process_time()
             try:
                 return _orig(*args, **kwargs)
             finally:
-                totals[_name] += time.perf_counter() - t
+                totals[_name] += time.process_time() - t
 
         setattr(cls, attr, timed)
     try:
@@ -78,7 +80,7 @@ def bench(seed: int, small: bool) -> None:
     print(f"{name:8s} colour {cfg.color.width}x{cfg.color.height} depth {cfg.depth.width}x{cfg.depth.height}: "
           f"{wall:.1f} s wall, {cpu:.1f} s CPU, {cfg.n_frames} frames, {wall / cfg.n_frames:.2f} s/frame, "
           f"{mb:.1f} MB written (load average {os.getloadavg()[0]:.1f})")
-    print("         " + ", ".join(f"{k} {v:.1f} s" for k, v in totals.items()))
+    print("         CPU: " + ", ".join(f"{k} {v:.1f} s" for k, v in totals.items()))
 
 
 def main() -> None:

@@ -9,7 +9,10 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import struct
 import tempfile
+import zipfile
+import zlib
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -56,20 +59,54 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
+#: zlib level of PNGs and .npz archives: the fastest. Per-frame images and view stacks are written
+#: in hot loops; level 1 is 2-4x faster than the default 6 for files ~10% larger, and the decoded
+#: data is the same.
+ZLIB_LEVEL = 1
+_PNG_COLOUR_TYPES = {2: 4, 3: 2, 4: 6}  # channels -> PNG colour type (grey+alpha, RGB, RGBA)
+
+
+def _png_chunk(tag: bytes, payload: bytes) -> bytes:
+    return struct.pack(">I", len(payload)) + tag + payload + struct.pack(">I", zlib.crc32(tag + payload))
+
+
+def _png(arr: np.ndarray) -> bytes:
+    """A PNG of an (H, W) grey or (H, W, C) grey+alpha, RGB or RGBA image, 8- or 16-bit, rows
+    unfiltered, at `ZLIB_LEVEL`.
+
+    Pillow tries all five PNG row filters on every row, which costs more than the compression:
+    unfiltered, label images, masks and depth maps are 2-3x faster to write and no larger, and
+    colour images 1.5-3x faster for files ~20% larger.
+    """
+    h, w = arr.shape[:2]
+    rows = np.empty((h, 1 + arr[0].nbytes), np.uint8)  # each row: filter type 0, then big-endian samples
+    rows[:, 0] = 0
+    rows[:, 1:] = arr.astype(arr.dtype.newbyteorder(">"), copy=False).view(np.uint8).reshape(h, -1)
+    colour_type = 0 if arr.ndim == 2 else _PNG_COLOUR_TYPES[arr.shape[2]]
+    header = struct.pack(">IIBBBBB", w, h, 8 * arr.itemsize, colour_type, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", header) +
+            _png_chunk(b"IDAT", zlib.compress(rows, ZLIB_LEVEL)) + _png_chunk(b"IEND", b""))
+
+
 def write_image(path: str | Path, array: np.ndarray) -> None:
     """Write a PNG (or JPEG by suffix): uint8 grey/RGB, uint16 grey (depth in mm), or bool masks."""
     arr = np.asarray(array)
     if arr.dtype == bool:
-        arr = arr.astype(np.uint8) * 255
+        arr = arr.view(np.uint8) * np.uint8(255)
     if arr.dtype not in (np.uint8, np.uint16):
         raise TypeError(f"{path}: images are written from uint8 or uint16 arrays, not {arr.dtype}")
-    image = Image.fromarray(arr)
-    fmt = "JPEG" if Path(path).suffix.lower() in (".jpg", ".jpeg") else "PNG"
-    with atomic_path(path) as tmp:
-        image.save(tmp, format=fmt, **({"quality": 95} if fmt == "JPEG" else {}))
+    if Path(path).suffix.lower() in (".jpg", ".jpeg"):
+        with atomic_path(path) as tmp:
+            Image.fromarray(arr).save(tmp, format="JPEG", quality=95)
+    elif arr.ndim == 2 or (arr.ndim == 3 and arr.shape[2] in _PNG_COLOUR_TYPES):
+        write_bytes(path, _png(arr))
+    else:
+        raise ValueError(f"{path}: PNGs are written from (H, W) or (H, W, 2/3/4) arrays, not {arr.shape}")
 
 
 def save_npz(path: str | Path, **arrays: np.ndarray) -> None:
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
+    """`np.savez_compressed`'s format (`np.load` reads it) at `ZLIB_LEVEL`, which numpy does not expose."""
+    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED, compresslevel=ZLIB_LEVEL) as zf:
+        for name, array in arrays.items():
+            with zf.open(f"{name}.npy", "w", force_zip64=True) as fh:
+                np.lib.format.write_array(fh, np.asanyarray(array), allow_pickle=False)

@@ -74,6 +74,25 @@ def test_export_layout_and_formats(small_scene: Path):
     assert all(np.all(np.isneginf(poses[f])) for f in invalid)
 
 
+@pytest.mark.parametrize("shape, dtype", [((5, 7), np.uint8), ((5, 7), np.uint16), ((5, 7), bool),
+                                          ((5, 7, 3), np.uint8), ((5, 7, 4), np.uint8), ((1, 1), np.uint16)])
+def test_written_pngs_decode_to_the_arrays(shape: tuple[int, ...], dtype: type, tmp_path: Path):
+    """fileio writes PNGs itself (unfiltered): Pillow and OpenCV must read back the same pixels."""
+    import cv2
+
+    from o2recon_core.fileio import write_image
+
+    arr = np.random.default_rng(0).integers(0, np.iinfo(np.uint16).max, shape).astype(dtype)
+    write_image(tmp_path / "x.png", arr)
+    expected = arr.astype(np.uint8) * 255 if dtype is bool else arr
+    assert _img(tmp_path / "x.png").dtype == expected.dtype
+    assert np.array_equal(_img(tmp_path / "x.png"), expected)
+    read = cv2.imread(str(tmp_path / "x.png"), cv2.IMREAD_UNCHANGED)
+    if read.ndim == 3:  # BGR(A) -> RGB(A)
+        read = read[..., [2, 1, 0, 3][:shape[2]]]
+    assert np.array_equal(read, expected)
+
+
 def test_labels_tsv_names_every_label_and_objects_are_varied(small_scene: Path):
     with open(small_scene / "scannetv2-labels.combined.tsv", newline="") as fh:
         rows = list(csv.DictReader(fh, delimiter="\t"))

@@ -58,13 +58,17 @@ class VisibleSurface:
         self.seen = np.zeros(len(self.owner), bool)
 
     def observe(self, renderer: Renderer, K: Intrinsics, pose: np.ndarray, depth_range: tuple[float, float]) -> None:
-        todo = np.nonzero(~self.seen)[0]  # a face seen once stays seen
-        pts = self.centroids[todo]
+        todo = np.flatnonzero(~self.seen)  # a face seen once stays seen
+        pts, nrm = self.centroids.take(todo, axis=0), self.normals.take(todo, axis=0)
         uv, z = project(pts, K, pose)
-        facing = np.sum(self.normals[todo] * (pose[:3, 3] - pts), axis=1) > 0
+        cam = pose[:3, 3]
+        facing = nrm[:, 0] * (cam[0] - pts[:, 0])  # n . (camera - centroid), summed as np.sum sums (x + y) + z
+        for k in (1, 2):
+            facing += nrm[:, k] * (cam[k] - pts[:, k])
+        facing = facing > 0
         inside = (uv[:, 0] > -0.5) & (uv[:, 0] < K.width - 0.5) & (uv[:, 1] > -0.5) & (uv[:, 1] < K.height - 0.5)
         cand = np.nonzero(facing & inside & (z >= depth_range[0]) & (z <= depth_range[1]))[0]
-        self.seen[todo[cand]] = renderer.unoccluded(K, pose, pts[cand])
+        self.seen[todo[cand]] = renderer.unoccluded(K, pose, pts.take(cand, axis=0))
 
     def _seen_faces(self, obj_id: int) -> np.ndarray:
         return self.seen[self.owner == obj_id]
@@ -89,8 +93,9 @@ class Occlusion:
     frames: dict[int, int] = field(default_factory=dict)  # frames where the object is visible at all
 
     def observe(self, instance: np.ndarray, amodal: dict[int, np.ndarray]) -> None:
+        counts = np.bincount(instance.ravel(), minlength=max(amodal, default=0) + 1)
         for obj_id, mask in amodal.items():
-            vis = int(np.count_nonzero(instance == obj_id))
+            vis = int(counts[obj_id])
             self.visible_px[obj_id] = self.visible_px.get(obj_id, 0) + vis
             self.amodal_px[obj_id] = self.amodal_px.get(obj_id, 0) + int(np.count_nonzero(mask))
             self.frames[obj_id] = self.frames.get(obj_id, 0) + int(vis > 0)

@@ -18,6 +18,7 @@ from o2recon_core.synth.shapes import Box, Furniture, build
 from o2recon_core.synth.texture import Material
 
 FLOOR, WALL, CEILING = "floor", "wall", "ceiling"
+FACE_SURFACES = (WALL, WALL, WALL, WALL, FLOOR, CEILING)  # per room face index (-x +x -y +y -z +z)
 
 
 @dataclass(frozen=True)
@@ -37,22 +38,20 @@ class Room:
 
     def intersect(self, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Distance to the room's shell along each ray and which face it hits (0..5: -x +x -y +y -z +z)."""
-        t = np.full(len(dirs), np.inf)
-        face = np.zeros(len(dirs), np.int64)
+        size = self.size
         for axis in range(3):
-            d = dirs[:, axis]
-            d = np.where(np.abs(d) < 1e-12, 1e-12, d)
+            d = dirs[:, axis].copy()
+            d[np.abs(d) < 1e-12] = 1e-12
             positive = d > 0
-            t_axis = (np.where(positive, self.size[axis], 0.0) - origin[axis]) / d
+            t_axis = np.where(positive, size[axis] - origin[axis], 0.0 - origin[axis])
+            t_axis /= d
+            if axis == 0:  # the first face is closer than none: all of them (|d| >= 1e-12, so t is finite)
+                t, face = t_axis, positive.astype(np.int64)
+                continue
             closer = t_axis < t
-            t = np.where(closer, t_axis, t)
-            face = np.where(closer, 2 * axis + positive, face)
+            np.copyto(t, t_axis, where=closer)
+            np.copyto(face, positive + 2 * axis, where=closer)
         return t, face
-
-    @staticmethod
-    def surface(face: np.ndarray) -> np.ndarray:
-        """Surface name per face index: floor, ceiling or wall."""
-        return np.where(face == 4, FLOOR, np.where(face == 5, CEILING, WALL))
 
     @staticmethod
     def normals(face: np.ndarray) -> np.ndarray:
@@ -62,12 +61,12 @@ class Room:
         return n
 
     @staticmethod
-    def texture_coords(points: np.ndarray, face: np.ndarray) -> np.ndarray:
-        """In-plane coordinates of each face's surface (the two axes other than its normal)."""
-        axis = face // 2
-        u = np.where(axis == 0, points[:, 1], points[:, 0])
-        v = np.where(axis == 2, points[:, 1], points[:, 2])
-        return np.stack([u, v, np.zeros(len(points))], axis=1)
+    def texture_coords(points: np.ndarray, face: int) -> np.ndarray:
+        """In-plane coordinates of points on one face (the two axes other than its normal), and 0."""
+        u, v = ((1, 2), (0, 2), (0, 1))[face // 2]
+        uvw = np.zeros_like(points)
+        uvw[:, 0], uvw[:, 1] = points[:, u], points[:, v]
+        return uvw
 
     def material(self, surface: str) -> Material:
         return {FLOOR: self.floor, WALL: self.wall, CEILING: self.ceiling}[surface]

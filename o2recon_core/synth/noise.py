@@ -82,9 +82,12 @@ class ColorNoise:
         return asdict(self)
 
     def apply(self, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        noise = rng.standard_normal(image.shape, dtype=np.float32) * np.float32(self.sigma)
-        out = image.astype(np.float32) * np.float32(rng.uniform(*self.gain)) + noise
-        return np.clip(np.round(out), 0, 255).astype(np.uint8)
+        noise = rng.standard_normal(image.shape, dtype=np.float32)
+        noise *= np.float32(self.sigma)
+        out = image.astype(np.float32)
+        out *= np.float32(rng.uniform(*self.gain))
+        out += noise  # in place: a full-size frame is 15 MB per float32 temporary
+        return np.clip(np.round(out, out=out), 0, 255, out=out).astype(np.uint8)
 
 
 def depth_to_millimetres(depth_m: np.ndarray) -> np.ndarray:

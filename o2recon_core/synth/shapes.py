@@ -20,6 +20,8 @@ import trimesh
 from o2recon_core.synth.texture import Material
 
 _EPS = 1e-6
+_FACE_NORMALS = np.zeros((6, 3))  # a box's one-hot local normals: -x +x -y +y -z +z
+_FACE_NORMALS[np.arange(6), np.arange(6) // 2] = np.tile([-1.0, 1.0], 3)
 MESH_CHORD_ERROR = 3e-4  # metres: how far a cylinder's facets may lie inside the true surface
 
 
@@ -44,30 +46,50 @@ class Box:
         R = _rot_z(self.yaw)
         return R.T @ (origin - self.center), dirs @ R  # dirs @ R == (R.T @ d.T).T
 
+    def _offsets(self, points: np.ndarray) -> np.ndarray:
+        """points - center, per coordinate (numpy broadcasts an (N, 3) array against a 3-vector
+        several times slower)."""
+        rel = np.empty_like(points)
+        for k in range(3):
+            np.subtract(points[:, k], self.center[k], out=rel[:, k])
+        return rel
+
     def intersect(self, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
-        """Distance along each unit ray to the first hit in front of `origin`, inf where none."""
+        """Distance along each unit ray to the first hit in front of `origin`, inf where none.
+
+        Slab test, one axis at a time on 1-D arrays (the same operations as on (N, 3) arrays).
+        """
         o, d = self._local(origin, dirs)
-        d = np.where(np.abs(d) < 1e-12, 1e-12, d)
-        inv = 1.0 / d
-        t1 = (-self.half - o) * inv
-        t2 = (self.half - o) * inv
-        lo, hi = np.minimum(t1, t2), np.maximum(t1, t2)
-        t_near = np.maximum(np.maximum(lo[:, 0], lo[:, 1]), lo[:, 2])
-        t_far = np.minimum(np.minimum(hi[:, 0], hi[:, 1]), hi[:, 2])
+        slabs = []
+        for k in range(3):
+            dk = d[:, k]  # d is ours to change
+            dk[np.abs(dk) < 1e-12] = 1e-12
+            inv = np.divide(1.0, dk)
+            t1 = (-self.half[k] - o[k]) * inv
+            t2 = np.multiply(inv, self.half[k] - o[k], out=inv)
+            slabs.append((np.minimum(t1, t2), np.maximum(t1, t2, out=t1)))
+        (lo0, hi0), (lo1, hi1), (lo2, hi2) = slabs
+        t_near = np.maximum(np.maximum(lo0, lo1, out=lo0), lo2, out=lo0)
+        t_far = np.minimum(np.minimum(hi0, hi1, out=hi0), hi2, out=hi0)
         hit = (t_far >= t_near) & (t_near > _EPS)
         return np.where(hit, t_near, np.inf)
 
     def local_coords(self, points: np.ndarray) -> np.ndarray:
         """Box-frame coordinates from the min corner (metres): the texture space."""
-        return (points - self.center) @ _rot_z(self.yaw) + self.half
+        local = self._offsets(points) @ _rot_z(self.yaw)
+        for k in range(3):
+            local[:, k] += self.half[k]
+        return local
 
     def normals(self, points: np.ndarray) -> np.ndarray:
-        local = (points - self.center) @ _rot_z(self.yaw)
-        rel = np.abs(local) / self.half
-        axis = rel.argmax(axis=1)
-        n_local = np.zeros_like(points)
-        n_local[np.arange(len(points)), axis] = np.sign(local[np.arange(len(points)), axis])
-        return n_local @ _rot_z(self.yaw).T
+        """The normal of the face each point is nearest to (relative to the half extents): one of
+        six, looked up, as the one-hot local normal turned to the world would give."""
+        local = self._offsets(points) @ _rot_z(self.yaw)
+        l0, l1, l2 = local[:, 0], local[:, 1], local[:, 2]
+        r0, r1, r2 = (np.abs(c) / h for c, h in zip((l0, l1, l2), self.half))
+        axis = np.where(r0 >= r1, np.where(r0 >= r2, 0, 2), np.where(r1 >= r2, 1, 2))  # argmax: first of equals
+        positive = np.where(axis == 0, l0, np.where(axis == 1, l1, l2)) > 0
+        return (_FACE_NORMALS @ _rot_z(self.yaw).T).take(2 * axis + positive, axis=0)
 
     def corners(self) -> np.ndarray:
         signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)

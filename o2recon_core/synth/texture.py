@@ -42,25 +42,73 @@ def _hash(ix: np.ndarray | float, iy: np.ndarray | float, iz: np.ndarray | float
     """Deterministic pseudo-random value in [0, 1) per integer lattice point (broadcasting)."""
     m = _LATTICE - 1
     ix, iy, iz = (np.asarray(a).astype(np.int64) & m for a in (ix, iy, iz))
-    return _lattice(seed)[ix, iy, iz]
+    return _lattice(seed).ravel().take((ix * _LATTICE + iy) * _LATTICE + iz)  # take: cheaper than 3-D indexing
+
+
+@lru_cache(maxsize=64)
+def _wrapped(seed: int) -> np.ndarray:
+    """The lattice with its first plane repeated after the last along each axis, raveled: the corner
+    after cell i is at i + 1, never wrapped, so every corner of a cell is one constant offset away."""
+    return np.pad(_lattice(seed), ((0, 1),) * 3, mode="wrap").ravel()
+
+
+_W = _LATTICE + 1  # side of the wrapped table
+_CORNERS = {(dx, dy, dz): (dx * _W + dy) * _W + dz for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)}
+
+
+def _axis(coord: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One coordinate's lattice cell (wrapped) and smoothstep weight (f * f) * (3 - 2 f) of its fraction."""
+    base = np.floor(coord)
+    w = np.subtract(coord, base)
+    ramp = np.multiply(w, -2.0)
+    ramp += 3.0
+    w *= w
+    w *= ramp
+    cell = base.astype(np.int64)
+    cell &= _LATTICE - 1
+    return cell, w
 
 
 def value_noise(p: np.ndarray, seed: int) -> np.ndarray:
-    """Smooth 3-D value noise in [0, 1] at points (N, 3) given in lattice units."""
-    base = np.floor(p)
-    f = p - base
-    f = f * f * (3.0 - 2.0 * f)
-    i = base.astype(np.int64)
-    table = _lattice(seed)
-    m = _LATTICE - 1
-    ix, iy, iz = i[:, 0] & m, i[:, 1] & m, i[:, 2] & m
-    ix1, iy1, iz1 = (ix + 1) & m, (iy + 1) & m, (iz + 1) & m
-    fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
-    c00 = table[ix, iy, iz] * (1 - fx) + table[ix1, iy, iz] * fx
-    c10 = table[ix, iy1, iz] * (1 - fx) + table[ix1, iy1, iz] * fx
-    c01 = table[ix, iy, iz1] * (1 - fx) + table[ix1, iy, iz1] * fx
-    c11 = table[ix, iy1, iz1] * (1 - fx) + table[ix1, iy1, iz1] * fx
-    return (c00 * (1 - fy) + c10 * fy) * (1 - fz) + (c01 * (1 - fy) + c11 * fy) * fz
+    """Smooth 3-D value noise in [0, 1] at points (N, 3) given in lattice units.
+
+    One coordinate at a time, in place, and each corner one `take` from a view of the wrapped
+    table shifted by the corner's offset: the hot loop of shading, several times cheaper than
+    3-D fancy indexing and (N, 3) temporaries. Where every z is 0 (the room's faces, whose third
+    texture coordinate is 0) the upper corners' weight is exactly 0 and they are skipped. The
+    result is the same to the bit as the plain trilinear formula.
+    """
+    (ix, wx), (iy, wy) = _axis(p[:, 0]), _axis(p[:, 1])
+    cell = ix * (_W * _W)
+    cell += iy * _W
+    flat = not p[:, 2].any()
+    if not flat:
+        iz, wz = _axis(p[:, 2])
+        cell += iz
+    table = _wrapped(seed)
+    vx, vy = 1 - wx, 1 - wy
+
+    def bilinear(dz: int) -> np.ndarray:
+        def corner(dx: int, dy: int) -> np.ndarray:
+            return table[_CORNERS[dx, dy, dz]:].take(cell)
+
+        c0 = corner(0, 0) * vx
+        c0 += corner(1, 0) * wx
+        c1 = corner(0, 1) * vx
+        c1 += corner(1, 1) * wx
+        c0 *= vy
+        c1 *= wy
+        c0 += c1
+        return c0
+
+    lower = bilinear(0)
+    if flat:
+        return lower
+    lower *= 1 - wz
+    upper = bilinear(1)
+    upper *= wz
+    lower += upper
+    return lower
 
 
 def albedo(material: Material, uvw: np.ndarray) -> np.ndarray:
@@ -91,5 +139,10 @@ def albedo(material: Material, uvw: np.ndarray) -> np.ndarray:
         grout = (np.abs(fu - np.round(fu)) < 0.03) | (np.abs(fv - np.round(fv)) < 0.03)
         tile = (np.floor(fu) + np.floor(fv)) % 2
         mix = np.where(grout, 1.0, 0.25 * tile + 0.2 * grain)
-    mix = np.clip(mix, 0.0, 1.0)[:, None]
-    return np.clip(base * (1.0 - mix) + accent * mix, 0.0, 1.0)
+    mix = np.clip(mix, 0.0, 1.0)
+    rest = 1.0 - mix
+    colour = np.empty((len(mix), 3))
+    for k in range(3):  # base * (1 - mix) + accent * mix, per channel: faster than broadcasting (N, 1) by (3,)
+        np.multiply(rest, base[k], out=colour[:, k])
+        colour[:, k] += accent[k] * mix
+    return np.clip(colour, 0.0, 1.0, out=colour)
