@@ -7,7 +7,7 @@ import pytest
 import torch
 from recon_helpers import CENTER, RADIUS, hide_positive_x, sphere_views
 
-from o2recon_core.fusion.blend import keep_observed, observed_colors
+from o2recon_core.fusion.blend import keep_observed, vertex_observation
 from o2recon_core.fusion.tsdf import fuse_views
 from o2recon_core.mesh import make_grid, marching_cubes_volume
 from o2recon_core.train.observed import ObservedSDF
@@ -82,5 +82,5 @@ def test_extraction_keeps_what_was_seen_and_completes_the_rest_without_a_double_
     assert (np.abs(r[seen] - RADIUS - 0.04) < 0.01).mean() < 0.002  # no second (field) surface there
     assert len(mesh.split(only_watertight=False)) == 1  # one surface: the fused patch and the completion joined
     # colours: the frames' own where seen, the field's (here black) elsewhere
-    col = observed_colors(np.zeros((len(world), 3)), world, vol)
+    col, _ = vertex_observation(np.zeros((len(world), 3)), world, vol)
     assert col[seen].mean() > 0.2 and np.abs(col[hidden]).max() < 1e-6

@@ -68,17 +68,15 @@ def keep_observed(field_sdf: np.ndarray, grid: Grid, volume: TSDFVolume, center:
     return carved.astype(np.float32), float(((conf > 0) | (free > 0)).mean())
 
 
-def observed_vertices(vertices_world: np.ndarray, volume: TSDFVolume, full_weight: float = FULL_WEIGHT) -> np.ndarray:
-    """Vertices (bool) on the fused surface itself: fully trusted fusion, within a quarter
-    truncation of its zero crossing."""
+def vertex_observation(field_colors: np.ndarray, vertices_world: np.ndarray, volume: TSDFVolume,
+                       full_weight: float = FULL_WEIGHT) -> tuple[np.ndarray, np.ndarray]:
+    """One look-up at the mesh's vertices gives both what extraction needs of the fusion there:
+    the vertex colours (the frames' own where the fusion saw the surface, the field's elsewhere)
+    and which vertices lie on the fused surface itself (fully trusted, within a quarter
+    truncation of its zero crossing), whose parts are data and never dropped as fragments."""
     sdf_m, weight, share = volume.sample(vertices_world)
-    return (observed_confidence(weight, share, full_weight) >= 1.0) & (np.abs(sdf_m) < 0.25 * volume.truncation)
-
-
-def observed_colors(field_colors: np.ndarray, vertices_world: np.ndarray, volume: TSDFVolume,
-                    full_weight: float = FULL_WEIGHT) -> np.ndarray:
-    """Vertex colours: the frames' own colour where the fusion saw the surface, the field's elsewhere."""
-    _, weight, share = volume.sample(vertices_world)
-    conf = observed_confidence(weight, share, full_weight) * (volume.color_weight.max() > 0)
-    seen = volume.colors_at(vertices_world)
-    return conf[:, None] * seen + (1 - conf[:, None]) * np.asarray(field_colors, dtype=np.float64)
+    conf = observed_confidence(weight, share, full_weight)
+    on_surface = (conf >= 1.0) & (np.abs(sdf_m) < 0.25 * volume.truncation)
+    conf = conf * (volume.color_weight.max() > 0)
+    colors = conf[:, None] * volume.colors_at(vertices_world) + (1 - conf[:, None]) * np.asarray(field_colors, dtype=np.float64)
+    return colors, on_surface

@@ -12,6 +12,7 @@ surface. Voxels no frame observed have weight 0: unknown, never closed off by a 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import trimesh
@@ -25,6 +26,8 @@ from o2recon_core.views import ObjectViews
 #: Truncation in voxels when none is given: wide enough to average sensor noise of a few mm at
 #: 1 cm voxels, narrow enough that thin parts (a 2 cm table top) keep a front and a back.
 DEFAULT_TRUNCATION_VOXELS = 4.0
+#: Frames that must have seen through a voxel before it counts as empty (one could be a stray pixel).
+FREE_MIN_FRAMES = 2
 MAX_VOXELS = 16_000_000
 
 
@@ -54,17 +57,27 @@ class TSDFVolume:
         in metres, frame weight, and the (trilinear) share of the 8 neighbouring voxels that were
         observed (1 = fully inside observed space, 0 = none: distance and weight are then 0)."""
         coords = self._voxel_coords(points_world)
-        observed = (self.weight > 0).astype(np.float32)
-        share = map_coordinates(observed, coords, order=1, mode="constant", cval=0.0)
+        share = map_coordinates(self.observed, coords, order=1, mode="constant", cval=0.0)
         safe = np.maximum(share, 1e-6)
         sdf = map_coordinates(self.tsdf, coords, order=1, mode="constant", cval=0.0) / safe * self.truncation
         weight = map_coordinates(self.weight, coords, order=1, mode="constant", cval=0.0)
         return np.where(share > 0, sdf, 0.0), weight, share
 
-    def free_share(self, points_world: np.ndarray, min_frames: int = 2) -> np.ndarray:
-        """Trilinear share (0..1) of the neighbouring voxels that `min_frames` frames saw through."""
-        seen_through = (self.free >= min_frames).astype(np.float32)
-        return map_coordinates(seen_through, self._voxel_coords(points_world), order=1, mode="constant", cval=0.0)
+    def free_share(self, points_world: np.ndarray) -> np.ndarray:
+        """Trilinear share (0..1) of the neighbouring voxels that `FREE_MIN_FRAMES` frames saw through."""
+        return map_coordinates(self.seen_through, self._voxel_coords(points_world), order=1, mode="constant",
+                               cval=0.0)
+
+    @cached_property
+    def observed(self) -> np.ndarray:
+        """grid.shape float32: 1 where a frame observed the voxel. Built once, not per look-up
+        (extraction samples the volume in chunks)."""
+        return (self.weight > 0).astype(np.float32)
+
+    @cached_property
+    def seen_through(self) -> np.ndarray:
+        """grid.shape float32: 1 where `FREE_MIN_FRAMES` frames saw through the voxel."""
+        return (self.free >= FREE_MIN_FRAMES).astype(np.float32)
 
     def colors_at(self, points_world: np.ndarray) -> np.ndarray:
         """Observed colour (N, 3) in [0, 1] at world points; 0.5 grey where no frame saw colour.

@@ -25,7 +25,7 @@ from o2recon_core import mesh as meshlib
 from o2recon_core.field.model import NeuSField
 from o2recon_core.field.sdf import sdf_and_gradient
 from o2recon_core.fusion.blend import keep_observed as keep_observed_sdf
-from o2recon_core.fusion.blend import observed_colors, observed_vertices
+from o2recon_core.fusion.blend import vertex_observation
 from o2recon_core.fusion.tsdf import fuse_views
 from o2recon_core.progress import QUIET, Reporter
 from o2recon_core.train.checkpoint import load_field
@@ -95,8 +95,7 @@ def extract_mesh(work: Path, out: Path | None = None, resolution: int | None = N
     mesh = meshlib.to_world(mesh, trained.center, trained.scale)
     seen = None
     if volume is not None:
-        colors = observed_colors(colors, mesh.vertices, volume)
-        seen = observed_vertices(mesh.vertices, volume)  # fused pieces are data, never fragments
+        colors, seen = vertex_observation(colors, mesh.vertices, volume)
     mesh = meshlib.keep_largest_components(meshlib.color_vertices(mesh, colors), protected=seen)
     if not keep:
         mesh = meshlib.remove_unseen_faces(mesh, views.poses, views.intrinsics)

@@ -22,9 +22,8 @@ class ObservedSDF:
 
     def __init__(self, volume: TSDFVolume, center: np.ndarray, scale: float, device: torch.device | str) -> None:
         g = volume.grid
-        observed = (volume.weight > 0).astype(np.float32)
         # (1, 2, nx, ny, nz): grid_sample reads the last three dims as (D, H, W) = (x, y, z)
-        channels = np.stack([volume.tsdf, observed])[None]
+        channels = np.stack([volume.tsdf, volume.observed])[None]
         self.volume = torch.as_tensor(channels, dtype=torch.float32, device=device)
         extent = (np.array(g.shape) - 1) * g.voxel_size
         # normalised point -> grid_sample coordinate in [-1, 1] (align_corners=True), per axis
