@@ -39,6 +39,9 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--small", action="store_true", help="smaller images and fewer frames (seconds)")
     p.add_argument("--no-noise", action="store_true", help="perfect depth (no sensor-noise model)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="processes rendering frames (default: every core at full size, 1 with --small); "
+                        "the files are the same whatever the number")
     p.set_defaults(handler=_run_synth)
 
 
@@ -48,7 +51,8 @@ def _run_synth(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.synth import describe_scene, generate_scene
 
     start = time.monotonic()
-    out = generate_scene(args.out, seed=args.seed, small=args.small, noise=not args.no_noise, reporter=reporter)
+    out = generate_scene(args.out, seed=args.seed, small=args.small, noise=not args.no_noise, reporter=reporter,
+                         workers=args.workers)
     text = describe_scene(out, seconds=time.monotonic() - start)
     _say(reporter, text)
     return 0

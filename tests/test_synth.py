@@ -244,8 +244,9 @@ def test_noise_changes_depth_like_a_structured_light_sensor(small_scene: Path, s
     assert 0 < near_err < 0.02 and far_err > 2 * near_err  # error grows ~ z^2
 
 
-def test_same_seed_same_files(small_scene: Path, tmp_path: Path):
-    again = generate_scene(tmp_path / "again", seed=0, small=True, noise=True)
+def test_same_seed_same_files_whatever_the_frame_workers(small_scene: Path, tmp_path: Path):
+    # the fixture rendered its frames in one process; two workers must write the same bytes
+    again = generate_scene(tmp_path / "again", seed=0, small=True, noise=True, workers=2)
     files = sorted(p.relative_to(small_scene) for p in small_scene.rglob("*") if p.is_file())
     assert files == sorted(p.relative_to(again) for p in again.rglob("*") if p.is_file())
     for rel in files:

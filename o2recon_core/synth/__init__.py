@@ -9,41 +9,18 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
-import numpy as np
-
-from o2recon_core.camera import Intrinsics
 from o2recon_core.progress import QUIET, Reporter
-from o2recon_core.synth.groundtruth import Occlusion, VisibleSurface
+from o2recon_core.synth.frames import ScenePlan, default_workers, render_frames
 from o2recon_core.synth.labels import LABEL_ID, LABELS
-from o2recon_core.synth.layout import Layout, make_layout
-from o2recon_core.synth.noise import ColorNoise, DepthNoise, depth_to_millimetres
-from o2recon_core.synth.render import Renderer
-from o2recon_core.synth.trajectory import camera_path, invalid_frames
+from o2recon_core.synth.layout import Layout
+from o2recon_core.synth.noise import ColorNoise, DepthNoise
+from o2recon_core.synth.settings import SynthSettings, settings_for
 from o2recon_core.synth.writer import META, SceneWriter
 
 __all__ = ["generate_scene", "describe_scene", "SynthSettings", "settings_for"]
-
-COLOR_K = Intrinsics(1170.19, 1170.19, 647.75, 483.75, 1296, 968)
-DEPTH_K = Intrinsics(577.870605, 577.870605, 319.5, 239.5, 640, 480)
-
-
-@dataclass(frozen=True)
-class SynthSettings:
-    color: Intrinsics
-    depth: Intrinsics
-    n_frames: int
-    n_invalid_poses: int
-    gt_face_size: float  # edge length of the faces whose visibility is tested, metres
-
-
-def settings_for(small: bool) -> SynthSettings:
-    """ScanNet resolutions by default; --small: 1/4 colour, 1/4 depth, ~1/3 of the frames."""
-    if small:
-        return SynthSettings(COLOR_K.scaled(324, 242), DEPTH_K.scaled(160, 120), 26, 2, 0.05)
-    return SynthSettings(COLOR_K, DEPTH_K, 80, 4, 0.025)
 
 
 def _nyu40class(label_id: int) -> str:
@@ -51,55 +28,29 @@ def _nyu40class(label_id: int) -> str:
 
 
 def generate_scene(out: Path, seed: int, small: bool = False, noise: bool = True,
-                   reporter: Reporter = QUIET) -> Path:
+                   reporter: Reporter = QUIET, workers: int | None = None) -> Path:
     """Render a scene into `out` (ScanNet export layout + `gt/` + scene_meta.json) and return `out`.
 
-    Same seed, same files. The geometry and camera path do not depend on `noise`: a clean and
-    a noisy scene of one seed differ only by the sensor model.
+    Same seed, same files, whatever `workers` (processes rendering frames; default: every core
+    for a full-size scene, one for a small one). The geometry and camera path do not depend on
+    `noise`: a clean and a noisy scene of one seed differ only by the sensor model.
     """
     start = time.monotonic()
     out = Path(out)
-    cfg = settings_for(small)
-    layout_ss, path_ss, noise_ss = np.random.SeedSequence(seed).spawn(3)
-    layout = make_layout(np.random.default_rng(layout_ss))
-    path_rng = np.random.default_rng(path_ss)
-    poses = camera_path(path_rng, layout.room, cfg.n_frames)
-    invalid = set(invalid_frames(path_rng, cfg.n_frames, cfg.n_invalid_poses))
-    frame_rngs = [np.random.default_rng(s) for s in noise_ss.spawn(cfg.n_frames)]
-    depth_noise, color_noise = DepthNoise(), ColorNoise()
-
+    plan = ScenePlan.from_seed(seed, small, noise)
+    cfg = plan.settings
     writer = SceneWriter(out)
     writer.intrinsics(cfg.color, cfg.depth)
     writer.labels()
-    renderer = Renderer(layout)
-    complete = {obj.instance_id: obj.mesh() for obj in layout.objects}
+    complete = plan.complete_meshes()
     for obj_id, mesh in complete.items():
         writer.mesh("complete", obj_id, mesh)
-    visible = VisibleSurface(complete, cfg.gt_face_size)
-    occlusion = Occlusion()
-    depth_range = (depth_noise.min_range_m, depth_noise.max_range_m)
-
-    for i, pose in enumerate(poses):
-        hits_c = renderer.cast(cfg.color, pose, amodal=True)
-        hits_d = renderer.cast(cfg.depth, pose)
-        color = renderer.shade(hits_c)
-        depth = hits_d.depth
-        if noise:
-            depth = depth_noise.apply(depth, hits_d.view_cosine, frame_rngs[i])
-            color = color_noise.apply(color, frame_rngs[i])
-        written_pose = np.full((4, 4), -np.inf) if i in invalid else pose
-        writer.frame(i, color, depth_to_millimetres(depth), written_pose, hits_c.instance, hits_c.label)
-        amodal = hits_c.amodal or {}
-        for obj_id, mask in amodal.items():
-            if mask.any():
-                writer.amodal(obj_id, i, mask)
-        if i not in invalid:
-            occlusion.observe(hits_c.instance, amodal)
-            visible.observe(renderer, cfg.depth, pose, depth_range)
-        reporter.progress("synth", i + 1, cfg.n_frames, message=f"frame {i}")
+    visible, occlusion = render_frames(
+        plan, out, complete, default_workers(small) if workers is None else workers,
+        lambda done, total: reporter.progress("synth", done, total))
 
     objects = []
-    for obj in layout.objects:
+    for obj in plan.layout.objects:
         oid = obj.instance_id
         if visible.seen_fraction(oid) > 0:  # no file for an object no frame saw (an empty PLY loads as a Scene)
             writer.mesh("visible", oid, visible.visible_mesh(oid))
@@ -111,7 +62,7 @@ def generate_scene(out: Path, seed: int, small: bool = False, noise: bool = True
             "occlusion": round(occlusion.ratio(oid), 4), "seen_surface": round(visible.seen_fraction(oid), 4),
             "frames_visible": occlusion.frames.get(oid, 0),
         })
-    writer.meta(_meta(seed, small, noise, cfg, layout, objects, sorted(invalid), depth_noise, color_noise))
+    writer.meta(_meta(seed, small, noise, cfg, plan.layout, objects, sorted(plan.invalid), DepthNoise(), ColorNoise()))
     reporter.result(scene=str(out), frames=cfg.n_frames, objects=objects, seconds=round(time.monotonic() - start, 2))
     return out
 

@@ -70,6 +70,10 @@ class VisibleSurface:
         cand = np.nonzero(facing & inside & (z >= depth_range[0]) & (z <= depth_range[1]))[0]
         self.seen[todo[cand]] = renderer.unoccluded(K, pose, pts.take(cand, axis=0))
 
+    def merge(self, seen: np.ndarray) -> None:
+        """Add the faces another process's frames saw (same scene, same face order)."""
+        self.seen |= seen
+
     def _seen_faces(self, obj_id: int) -> np.ndarray:
         return self.seen[self.owner == obj_id]
 
@@ -99,6 +103,13 @@ class Occlusion:
             self.visible_px[obj_id] = self.visible_px.get(obj_id, 0) + vis
             self.amodal_px[obj_id] = self.amodal_px.get(obj_id, 0) + int(np.count_nonzero(mask))
             self.frames[obj_id] = self.frames.get(obj_id, 0) + int(vis > 0)
+
+    def merge(self, other: "Occlusion") -> None:
+        """Add another set of frames' counts."""
+        for mine, theirs in ((self.visible_px, other.visible_px), (self.amodal_px, other.amodal_px),
+                             (self.frames, other.frames)):
+            for obj_id, count in theirs.items():
+                mine[obj_id] = mine.get(obj_id, 0) + count
 
     def ratio(self, obj_id: int) -> float:
         """Fraction of the object's in-image silhouette that other things hide (0 = never hidden)."""

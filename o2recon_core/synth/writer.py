@@ -37,9 +37,11 @@ def _k4(K: Intrinsics) -> np.ndarray:
 
 
 class SceneWriter:
-    def __init__(self, out: Path) -> None:
+    def __init__(self, out: Path, prepare: bool = True) -> None:
+        """`prepare=False`: write into a folder another writer prepared (a frame worker)."""
         self.out = Path(out)
-        self._prepare()
+        if prepare:
+            self._prepare()
 
     def _prepare(self) -> None:
         """Refuse a non-empty folder that is not an earlier generated scene; clear an earlier one."""
