@@ -1,7 +1,7 @@
 """Headless O2-Recon in Blender: import a scan, complete objects, place them, save a .blend.
 
     blender -b -P run.py -- SCENE --objects ID [ID ...] (--sketch-dir DIR | --simulate-sketch)
-                            --out OUT.blend [--preset fast|paper] [--iters N] [--render PREVIEW.png]
+                            --out OUT.blend [--preset fast|extended|paper] [--iters N] [--render PREVIEW.png]
                             [--pack-images] [--fresh]
     python run.py SCENE ...            (the same, where the bpy module is installed)
 
@@ -35,7 +35,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                      help="sketch PNGs <frame>.png: DIR/<object>/ per object, or DIR itself for one object")
     how.add_argument("--simulate-sketch", action="store_true", help="sketches from ground truth (generated scenes)")
     p.add_argument("--out", type=Path, required=True, help=".blend to write")
-    p.add_argument("--preset", choices=["fast", "paper"], default="fast")
+    p.add_argument("--preset", choices=["fast", "extended", "paper"], default="fast")
     p.add_argument("--iters", type=int, default=0, help="override the preset's iterations")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="a core training setting, e.g. --set extract_resolution=64 (repeatable)")

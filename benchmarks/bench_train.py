@@ -35,7 +35,7 @@ def bench_field(points: int, repeats: int) -> None:
     """Forward + loss backward through SDF, gradient and colour, as one training step does."""
     for cascade in (True, False):
         for method in ("autograd", "finite_difference"):
-            cfg = make_config("paper", {"field.gradient": method, "field.sdf.cascade": cascade})
+            cfg = make_config("extended", {"field.gradient": method, "field.sdf.cascade": cascade})
             fld = cfg.field.build()
             fld.sdf.set_stage(2)
             x = torch.rand(points, 3) * 2 - 1
@@ -70,7 +70,7 @@ def seconds_per_iter(views: ObjectViews, preset: str, iters: int, overrides: dic
 
 
 def bench_presets(views: ObjectViews, iters: int) -> None:
-    for preset in ("fast", "paper"):
+    for preset in ("fast", "extended"):
         dt, _ = seconds_per_iter(views, preset, iters)
         full = make_config(preset).schedule.iters
         print(f"preset {preset:6s}: {dt:6.3f} s/iter -> {full} iters ~ {dt * full / 60:7.1f} min")

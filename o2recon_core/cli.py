@@ -16,6 +16,9 @@ from typing import Any, Callable, Sequence
 from o2recon_core.errors import O2ReconError
 from o2recon_core.progress import Reporter
 
+#: `train.config.PRESETS`' names (not imported: the CLI starts without torch; a test compares them)
+PRESET_NAMES = ("fast", "extended", "paper")
+
 Handler = Callable[[argparse.Namespace, Reporter], int]
 
 
@@ -141,10 +144,11 @@ def _add_benchmark(sub: argparse._SubParsersAction) -> None:
                         "against TSDF on full-size scenes, with issue 11's checks (docs/benchmark.md)")
     p.add_argument("--out", type=Path, required=True, help="results folder; re-running resumes it")
     p.add_argument("--methods", nargs="+", default=None,
-                   help="any of: tsdf v1 v2 v3 v4 full o2recon (default: the suite's; small and full: "
-                        "all but o2recon, fidelity: tsdf o2recon)")
+                   help="any of: tsdf v1 v2 v3 v4 full o2recon, and NAME@rough for v2-full and o2recon on "
+                        "rough sketches (default: the suite's; small and full: all but o2recon, "
+                        "fidelity: tsdf o2recon o2recon@rough)")
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
-    p.add_argument("--preset", choices=["fast", "paper"], default="fast")
+    p.add_argument("--preset", choices=PRESET_NAMES, default="fast")
     p.add_argument("--iterations", type=int, default=None,
                    help="training iterations per object (default: the suite's budget; fidelity: the preset's own)")
     p.add_argument("--clip", type=Path, default=None,
@@ -185,8 +189,7 @@ def _add_inpaint(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--work", type=Path, required=True, help="the object's work folder")
     how = p.add_mutually_exclusive_group(required=True)
     how.add_argument("--sketch", type=Path, help="folder of sketch PNGs named <frame id>.png")
-    how.add_argument("--simulate-sketch", action="store_true",
-                     help="simulate a user's sketches from amodal ground truth (generated scenes)")
+    _add_simulate_sketch(how)
     _add_inpaint_settings(p)
     p.add_argument("--device", default=None, help="torch device for diffusers (default: CUDA when available)")
     p.add_argument("--depth-samples", type=int, default=8, help="repeat-and-select samples per sketched frame")
@@ -195,6 +198,13 @@ def _add_inpaint(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="inpaint.KEY=VALUE",
                    help="any in-painting setting, e.g. --set inpaint.depth_samples=4 (repeatable; wins over the flags)")
     p.set_defaults(handler=_run_inpaint)
+
+
+def _add_simulate_sketch(group: argparse._MutuallyExclusiveGroup) -> None:
+    """`--simulate-sketch [tidy|rough]` of `inpaint` and `run`; plain, it keeps inpaint.sketch_level."""
+    group.add_argument("--simulate-sketch", nargs="?", const=True, default=False, choices=("tidy", "rough"),
+                       metavar="LEVEL", help="simulate a user's sketches from amodal ground truth (generated "
+                                             "scenes): tidy (default) or rough (docs/inpaint.md)")
 
 
 def _add_inpaint_settings(p: argparse.ArgumentParser) -> None:
@@ -215,6 +225,8 @@ def _inpaint_flags(args: argparse.Namespace) -> dict[str, Any]:
         flags["inpaint.model_path"] = args.model
     if args.sketch_consensus:
         flags["inpaint.sketch_consensus"] = True
+    if isinstance(args.simulate_sketch, str):
+        flags["inpaint.sketch_level"] = args.simulate_sketch
     return flags
 
 
@@ -249,7 +261,7 @@ def _run_inpaint(args: argparse.Namespace, reporter: Reporter) -> int:
     views = load_object_views(scene, args.object, on_progress=lambda s, t: reporter.progress("views", s, t))
     amodal = amodal_masks(scene, args.object, views.frame_ids)
     sketches = sketches_for(views, amodal, args.sketch, config.sketch_views if args.simulate_sketch else None,
-                            config.seed, scene.color_intrinsics)
+                            config.seed, scene.color_intrinsics, config.sketch_level)
     run_inpaint_stage(views, sketches, args.work, config, reporter, amodal)
     report = json.loads((args.work / "inpaint" / "report.json").read_text())
     line = f"wrote {args.work / 'inpaint'} (report.json, contact_sheet.png) and {args.work / 'views.npz'}"
@@ -263,8 +275,9 @@ def _run_inpaint(args: argparse.Namespace, reporter: Reporter) -> int:
 # --- reconstruction: train, extract, run -----------------------------------------------------
 
 def _add_train_settings(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", choices=["fast", "paper"], default="fast",
-                   help="fast: minutes on a CPU (default); paper: the paper's 50k iterations (GPU hours)")
+    p.add_argument("--preset", choices=PRESET_NAMES, default="fast",
+                   help="fast: minutes on a CPU (default); extended: fast's losses at the paper's 50k iterations "
+                        "(GPU hours); paper: the paper's losses and schedule exactly (docs/reconstruction.md)")
     p.add_argument("--iters", type=int, default=None,
                    help="training iterations (default: the preset's); the schedule scales with it")
     p.add_argument("--device", default="cpu", help="cpu or cuda[:N] (default cpu)")
@@ -345,8 +358,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--work", type=Path, required=True, help="the object's work folder")
     how = p.add_mutually_exclusive_group()
     how.add_argument("--sketch", type=Path, help="folder of sketch PNGs named <frame id>.png")
-    how.add_argument("--simulate-sketch", action="store_true",
-                     help="simulate a user's sketches from amodal ground truth (generated scenes)")
+    _add_simulate_sketch(how)
     how.add_argument("--no-inpaint", action="store_true", help="train on the original masks (ablation)")
     _add_inpaint_settings(p)
     p.add_argument("--no-baseline", action="store_true", help="skip the TSDF baseline")
@@ -362,8 +374,8 @@ def _run_run(args: argparse.Namespace, reporter: Reporter) -> int:
 
     if not (args.sketch or args.simulate_sketch or args.no_inpaint or args.resume):
         raise ConfigError("say how the hidden parts are marked: --sketch DIR, --simulate-sketch or --no-inpaint")
-    options = RunOptions(sketch_dir=args.sketch, simulate_sketch=args.simulate_sketch, inpaint=not args.no_inpaint,
-                         baseline=not args.no_baseline, metrics=not args.no_metrics, resume=args.resume)
+    options = RunOptions(sketch_dir=args.sketch, simulate_sketch=bool(args.simulate_sketch),
+                         inpaint=not args.no_inpaint, baseline=not args.no_baseline, metrics=not args.no_metrics, resume=args.resume)
     # --device runs the in-painting's diffusion model too
     config = _train_config(args, {**_inpaint_flags(args), "inpaint.device": args.device})
     summary = run_object(args.scene, args.object, args.work, config, options, reporter)

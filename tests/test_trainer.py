@@ -33,22 +33,57 @@ def tiny_config(iters: int, **extra):
 
 
 def test_learning_rate_schedules():
-    cfg = make_config("paper")
+    cfg = make_config("extended")
     assert math.isclose(learning_rate(cfg, 0), 2e-4 / 5000)
     assert math.isclose(learning_rate(cfg, 10000), 2e-4)
     assert math.isclose(learning_rate(cfg, 20000), 1e-4) and math.isclose(learning_rate(cfg, 45000), 5e-5)
-    cos = make_config("paper", {"schedule.decay": "cosine"})
+    cos = make_config("extended", {"schedule.decay": "cosine"})
     assert math.isclose(learning_rate(cos, 5000), 2e-4)
     assert math.isclose(learning_rate(cos, 50000), 2e-4 * 0.05)
     assert stage_at(cfg, 19999) == 1 and stage_at(cfg, 20000) == 2
-    assert stage_at(make_config("paper", ["field.sdf.cascade=false"]), 30000) == 1
+    assert stage_at(make_config("extended", ["field.sdf.cascade=false"]), 30000) == 1
+    paper = make_config("paper")  # "initial learning rate 2e-4, x0.5 every 20k": no warm-up
+    assert [learning_rate(paper, i) for i in (0, 19999, 20000, 40000)] == [2e-4, 2e-4, 1e-4, 5e-5]
+
+
+def test_paper_preset_is_the_papers_losses_and_schedule(tmp_path):
+    from o2recon_core.cli import PRESET_NAMES
+    from o2recon_core.train.config import PRESETS, TrainConfig
+
+    assert set(PRESET_NAMES) == set(PRESETS)
+    paper, extended = make_config("paper"), make_config("extended")
+    assert dataclasses.replace(extended, preset="x") == dataclasses.replace(TrainConfig(), preset="x")
+    w = paper.loss  # the paper's weights: colour, normal, depth 1, eikonal 0.1, silhouette 5, no depth SDF terms
+    assert (w.color, w.normal, w.depth, w.eikonal, w.silhouette, w.sdf, w.free_space, w.observed_sdf) == (
+        1.0, 1.0, 1.0, 0.1, 5.0, 0.0, 0.0, 0.0)
+    assert (w.normal_warmup, w.depth_normals) == (0, False)
+    assert (paper.schedule.warmup_iters, paper.schedule.decay) == (0, "step")
+    s = paper.schedule
+    assert (s.iters, s.stage1_iters, s.lr, s.step_every, s.step_gamma) == (50000, 20000, 2e-4, 20000, 0.5)
+    assert (paper.semantic.start, paper.semantic.every, paper.semantic.weight, paper.rays.rays_per_iter) == (
+        10000, 5, 1.0, 512)
+    # only the losses and the schedule differ from `extended`
+    differ = {k for k, v in config_to_dict(paper)["loss"].items() if config_to_dict(extended)["loss"][k] != v}
+    assert differ == {"sdf", "free_space", "normal_warmup", "depth_normals"}
+    for section in ("field", "renderer", "rays", "semantic", "inpaint"):
+        assert getattr(paper, section) == getattr(extended, section)
+    # without a normal model `paper` trains no normal term; `fast` (unchanged) trains it from depth
+    views = sphere_views(n_views=3, width=16, height=12)
+    small = {**TINY, "schedule.iters": 1}
+    terms = Trainer(views, make_config("paper", small), tmp_path / "p").step()
+    assert {"color", "silhouette", "eikonal", "depth"} <= set(terms)
+    assert not {"normal", "sdf", "free_space"} & set(terms)
+    fast_terms = Trainer(views, tiny_config(1, **{"loss.normal_warmup": 0}), tmp_path / "f").step()
+    assert {"normal", "sdf", "free_space"} <= set(fast_terms)
 
 
 def test_schedule_scales_with_the_budget():
     o = schedule_for("fast", 500)
     assert o["schedule.iters"] == 500 and o["schedule.stage1_iters"] == 250 and o["schedule.step_every"] == 200
     assert make_config("fast", o).semantic.start == 100
-    assert schedule_for("paper", 50000)["schedule.stage1_iters"] == 20000
+    assert schedule_for("extended", 50000)["schedule.stage1_iters"] == 20000
+    assert schedule_for("paper", 5000)["schedule.stage1_iters"] == 2000 and "schedule.warmup_iters" not in \
+        schedule_for("paper", 5000)
 
 
 def test_settings_overrides_and_round_trip():
@@ -181,15 +216,33 @@ def test_extract_without_checkpoint_is_a_clear_error(tmp_path):
 
 
 def test_semantic_step_with_a_tiny_clip(tmp_path):
+    """The semantic term itself reaches the weights: the same seeded run without it ends elsewhere,
+    and the semantic loss alone has a gradient in both the colour network and the SDF."""
     from tiny_clip import build_tiny_clip
 
     clip = build_tiny_clip(tmp_path / "clip")
     views = sphere_views(n_views=3, width=16, height=12)
-    cfg = tiny_config(2, **{"semantic.clip_path": str(clip), "semantic.start": 1, "semantic.every": 1,
-                            "semantic.scale": 1.0, "semantic.size": 32, "semantic.n_samples": 4})
-    trainer = Trainer(views, cfg, tmp_path / "w")
-    assert "semantic" not in trainer.step()  # before `start`
-    before = {k: v.clone() for k, v in trainer.field.color.state_dict().items()}
-    logged = trainer.step()
-    assert math.isfinite(logged["semantic"]) and 0.0 <= logged["semantic"] <= 4.0
-    assert any(not torch.equal(before[k], v) for k, v in trainer.field.color.state_dict().items())
+    semantic = {"semantic.clip_path": str(clip), "semantic.start": 1, "semantic.every": 1,
+                "semantic.scale": 1.0, "semantic.size": 32, "semantic.n_samples": 4}
+    trainers = {name: Trainer(views, tiny_config(2, **semantic, **{"semantic.weight": weight}), tmp_path / name)
+                for name, weight in (("with", 1.0), ("without", 0.0))}
+    assert trainers["without"].semantic is None
+    for trainer in trainers.values():
+        assert "semantic" not in trainer.step()  # before `start`: both runs are the same run
+    weights = {name: t.field.state_dict() for name, t in trainers.items()}
+    assert all(torch.equal(weights["with"][k], weights["without"][k]) for k in weights["with"])
+
+    logged = {name: tr.step() for name, tr in trainers.items()}  # the same rays; only "with" adds the term
+    assert "semantic" in logged["with"] and "semantic" not in logged["without"]
+    for part in ("color", "sdf"):
+        a, b = (getattr(trainers[n].field, part).state_dict() for n in ("with", "without"))
+        assert any(not torch.equal(a[k], b[k]) for k in a), part  # the semantic gradient moved them
+
+    t = trainers["with"]
+    t.optimizer.zero_grad(set_to_none=True)
+    alone = t.semantic.loss()
+    assert math.isfinite(float(alone.detach())) and 0.0 <= float(alone.detach()) <= 4.0
+    alone.backward()
+    for part in (t.field.color, t.field.sdf):
+        grads = [p.grad for p in part.parameters() if p.grad is not None]
+        assert grads and any(bool(g.abs().sum() > 0) for g in grads), type(part).__name__

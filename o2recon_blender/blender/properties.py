@@ -43,8 +43,10 @@ class O2ReconSceneState(bpy.types.PropertyGroup):
     points: PointerProperty(name="Points", type=bpy.types.Object)
     listing: BoolProperty(name="Listing Objects", description="The core is surveying the scan's frames")
     listing_percent: FloatProperty(name="Listing", subtype="PERCENTAGE", min=0.0, max=100.0)
-    preset: bpy.props.EnumProperty(name="Preset", items=[("fast", "Fast", "Minutes on a CPU"),
-                                                         ("paper", "Paper", "The paper's schedule (hours, GPU)")])
+    preset: bpy.props.EnumProperty(name="Preset", items=[
+        ("fast", "Fast", "Minutes on a CPU"),
+        ("extended", "Extended", "Fast's losses at the paper's 50k iterations (hours, GPU)"),
+        ("paper", "Paper", "The paper's losses and schedule exactly (hours, GPU)")])
     iters: IntProperty(name="Iterations", default=0, min=0, description="Override the preset's iterations (0: keep)")
     simulate_sketch: BoolProperty(name="Simulate Sketches",
                                   description="Draw sketches from ground truth (generated scenes only)")

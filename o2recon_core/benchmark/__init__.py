@@ -40,8 +40,8 @@ def run_benchmark(suite_name: str, out: Path, methods: list[str] | None, setting
 
         check_clip_folder(Path(settings.clip_path))  # before hours of other methods, not at `full`
     if settings.preset == "fast":
-        # the suite's budget shapes the fast preset (--iterations still wins); --preset paper runs
-        # the paper's schedule
+        # the suite's budget shapes the fast preset (--iterations still wins); --preset extended
+        # or paper runs its own 50k-iteration schedule
         settings = replace(settings, iterations=settings.iterations or suite.iterations,
                            train_overrides={**suite.train_overrides, **settings.train_overrides})
     out = Path(out).resolve()

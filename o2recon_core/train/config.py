@@ -1,8 +1,10 @@
-"""Typed settings of the reconstruction stage; the presets `paper` and `fast` are data.
+"""Typed settings of the reconstruction stage; the presets `paper`, `extended` and `fast` are data.
 
-The defaults are the paper's (and the authors' release where the paper is silent). A preset is a
-table of dotted overrides on top of them, and so is every `--set key=value` from the command
-line, so `o2recon train WORK --preset fast --set renderer.n_samples=24` means what it says.
+The defaults are the `extended` preset: the paper's networks, rays and 50k-iteration budget
+(the authors' release where the paper is silent) with the depth-supervised terms this project
+trains with (see PRESETS for each difference from the paper). A preset is a table of dotted
+overrides on top of them, and so is every `--set key=value` from the command line, so
+`o2recon train WORK --preset fast --set renderer.n_samples=24` means what it says.
 Each config builds its component (`FieldConfig.build()` -> `NeuSField`, ...).
 
 The tree also holds the in-painting stage's settings (`inpaint`, an `InpaintConfig`), so one
@@ -110,7 +112,11 @@ class LossConfig:
     sdf: float = 1.0
     free_space: float = 1.0
     normal: float = 1.0
-    normal_warmup: int = 20000  # linear ramp of the normal weight
+    normal_warmup: int = 20000  # linear ramp of the normal weight (the release's; the paper has none)
+    # without --normal-model the normal term's targets are normals from the sensor depth (and the
+    # in-painting's level-range depth); the paper predicts them from the in-painted colour (SNU).
+    # False: without a normal model there is no normal term
+    depth_normals: bool = True
     truncation: float = 0.16  # normalised units
     free_space_all_rays: bool = True  # free space in front of every observed depth, not only the object's
     # observed-space SDF targets: the fused TSDF of the visible masks at every sample (train/observed.py);
@@ -144,7 +150,7 @@ class SemanticConfig:
 
 @dataclass
 class TrainConfig:
-    preset: str = "paper"
+    preset: str = "extended"
     field: FieldConfig = _field(default_factory=FieldConfig)
     renderer: RendererConfig = _field(default_factory=RendererConfig)
     rays: RayConfig = _field(default_factory=RayConfig)
@@ -167,8 +173,28 @@ class TrainConfig:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    "paper": {},
-    # ~1/400 of the paper's field evaluations: fewer rays, samples concentrated at the observed
+    # The paper's losses and schedule exactly (Sec. "Loss Functions" and the implementation
+    # details): colour L1, normal, depth L1, eikonal, silhouette BCE (+ the semantic loss with a
+    # CLIP model) at 1, 1, 1, 0.1, 5 (1); Adam at 2e-4 halved every 20k, no warm-up; the coarse
+    # block alone to 20k of 50k; semantic from 10k, every 5th. The normal term's targets are a
+    # learned estimator's (--normal-model; the paper uses SNU on the in-painted colour): without
+    # one it is off. Kept from the release where the paper is silent: 64 + 64 importance samples
+    # per ray (the paper says 64 points), NeuS's cos-annealing to 25k. Not the paper's either,
+    # and kept because they are not losses or schedule: the z-depth depth loss (the release
+    # compares ray distance with z-depth), the depth test of the mask projection, re-fitting the
+    # bounding sphere to the updated masks, and the mesh keeping the fused depth where it was
+    # seen (`fit_bounds`, `extract_observed`; docs/reconstruction.md).
+    "paper": {
+        "loss.sdf": 0.0, "loss.free_space": 0.0, "loss.normal_warmup": 0, "loss.depth_normals": False,
+        "schedule.warmup_iters": 0,
+    },
+    # The defaults: the paper's budget with what this project adds to its losses and schedule,
+    # all of it the release's or depth-based: an SDF band term and a free-space term from the
+    # sensor depth (truncation 0.16, weight 1 each; free space in front of every observed depth,
+    # the occluder's too), the release's 5k-iteration learning-rate warm-up and 20k-iteration
+    # ramp of the normal weight, and normals from the sensor depth when no normal model is given.
+    "extended": {},
+    # `extended` at ~1/400 of the paper's field evaluations: fewer rays, samples concentrated at the observed
     # depth, a short schedule with a larger learning rate. Autograd gradients: on CPU the
     # tetrahedral finite differences measured 2x slower for these small MLPs (bench_train.py).
     "fast": {
@@ -184,7 +210,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-def make_config(preset: str = "paper", overrides: dict[str, Any] | list[str] | None = None) -> TrainConfig:
+def make_config(preset: str = "extended", overrides: dict[str, Any] | list[str] | None = None) -> TrainConfig:
     """The preset's config with `overrides` ({"a.b": value} or ["a.b=value", ...]) applied."""
     if preset not in PRESETS:
         raise ConfigError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")

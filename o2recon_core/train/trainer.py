@@ -92,6 +92,7 @@ class Trainer:
         self.generator = torch.Generator(self.device).manual_seed(config.seed)
         self.iteration = 0
         normals, valid = self._normal_prior(normal_prior)
+        self.normal_weight = config.loss.normal if normals is not None else 0.0
         self.sampler = RaySampler(self.views, config.rays, normals, valid)
         self.observed = (ObservedSDF.fuse(self.views, config.fusion_voxel_m, self.device)
                          if config.loss.observed_sdf > 0 else None)
@@ -100,6 +101,10 @@ class Trainer:
 
     def _normal_prior(self, prior: object | None) -> tuple[np.ndarray | None, np.ndarray | None]:
         if self.config.loss.normal <= 0:
+            return None, None
+        if prior is None and self.config.normal_model is None and not self.config.loss.depth_normals:
+            self.reporter.log("normal term off: it needs a normal model (--normal-model), "
+                              "and loss.depth_normals is off")
             return None, None
         from o2recon_core.train.normals import load_normal_prior
 
@@ -133,7 +138,7 @@ class Trainer:
             "depth": (w.depth, L.depth_loss(out.depth, batch.depth, batch.depth_valid)),
             "sdf": (w.sdf, sdf_l),
             "free_space": (w.free_space, free_l),
-            "normal": (w.normal * L.linear_warmup(self.iteration, w.normal_warmup),
+            "normal": (self.normal_weight * L.linear_warmup(self.iteration, w.normal_warmup),
                        L.normal_loss(out.normal, batch.normal, batch.updated & batch.normal_valid)),
         }
         if self.observed is not None:
