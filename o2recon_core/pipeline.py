@@ -31,7 +31,8 @@ class RunOptions:
     section configures the in-painting stage)."""
 
     sketch_dir: Path | None = None
-    simulate_sketch: bool = False  # simulate sketches for `inpaint.sketch_views` frames (needs amodal gt)
+    # simulate `inpaint.sketch_level` sketches for `inpaint.sketch_views` frames (needs amodal gt)
+    simulate_sketch: bool = False
     inpaint: bool = True  # False: train on the original masks (the ablation without in-painting)
     baseline: bool = True  # TSDF baseline for comparison when ground truth exists
     metrics: bool = True  # score against the scene's ground truth, where it has one
@@ -64,7 +65,8 @@ def prepare_views(scene_path: Path, object_id: int, work: Path, options: RunOpti
         return views, scene
     config.validate()
     simulate = config.sketch_views if options.simulate_sketch else None
-    sketches = sketches_for(views, amodal, options.sketch_dir, simulate, config.seed, scene.color_intrinsics)
+    sketches = sketches_for(views, amodal, options.sketch_dir, simulate, config.seed, scene.color_intrinsics,
+                            config.sketch_level)
     return run_inpaint_stage(views, sketches, work, config, reporter, amodal), scene
 
 

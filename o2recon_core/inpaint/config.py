@@ -11,6 +11,7 @@ from o2recon_core.errors import ConfigError
 Backend = Literal["classical", "diffusers"]
 SurfaceCheck = Literal["off", "floor", "all"]
 DepthFill = Literal["depth", "upright", "select"]
+SketchLevel = Literal["tidy", "rough"]
 
 
 @dataclass
@@ -34,6 +35,9 @@ class InpaintConfig:
     seed: int = 0
     device: str | None = None  # diffusers: 'cuda', 'cpu', ...; None picks CUDA when available
     sketch_views: int = 2  # K frames sketched by --simulate-sketch
+    # how carefully --simulate-sketch draws: 'tidy' close to the hidden silhouette, 'rough' offset,
+    # thin parts missed, spilling 5-10 % of the object's width (inpaint/sketch.py, docs/inpaint.md)
+    sketch_level: SketchLevel = "tidy"
     depth_samples: int = 8  # repeat-and-select: depth in-paintings per sketched frame
     # what the depth in-painting fills: 'depth' z-depth (the paper), 'upright' the level range
     # (vertical faces stay vertical, inpaint/depth.py), 'select' both, keeping for the object the
@@ -83,6 +87,8 @@ class InpaintConfig:
             raise ConfigError(f"depth_fill must be 'depth', 'upright' or 'select', not {self.depth_fill!r}")
         if self.depth_samples < 1:
             raise ConfigError(f"depth_samples must be at least 1, not {self.depth_samples}")
+        if self.sketch_level not in ("tidy", "rough"):
+            raise ConfigError(f"sketch_level must be 'tidy' or 'rough', not {self.sketch_level!r}")
         if self.sketch_views < 1:
             raise ConfigError(f"sketch views must be at least 1, not {self.sketch_views}")
         if not 0 <= self.dark_threshold <= 255:

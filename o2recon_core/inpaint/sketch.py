@@ -6,7 +6,10 @@ images with an alpha channel, it is not fully transparent: white strokes on blac
 on a transparent layer, both work.
 
 Simulated sketches (for benchmarks and tests) model a person with a brush: they pick the frames
-where most of the object is hidden and paint the hidden part loosely (see `sketch_from_amodal`).
+where most of the object is hidden and paint the hidden part, at one of two levels of care
+(`inpaint.sketch_level`): `tidy` traces the hidden silhouette closely, a little grown (near an
+oracle; `tidy_sketch`), `rough` is a hurried stroke: offset, thin parts missed, spilling well
+past the outline, wobbly (`rough_sketch`).
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from PIL import Image, UnidentifiedImageError
 
 from o2recon_core.camera import Intrinsics, resample_to_camera
 from o2recon_core.errors import O2ReconError
+from o2recon_core.inpaint.config import SketchLevel
 from o2recon_core.views import ObjectViews
 
 
@@ -109,8 +113,8 @@ def _ellipse(mask: np.ndarray, center: tuple[int, int], axes: tuple[int, int], a
     cv2.ellipse(mask, center, axes, angle, 0, 360, value, thickness=-1)
 
 
-def sketch_from_amodal(visible: np.ndarray, amodal: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """A loose, imprecise human sketch of the hidden part.
+def tidy_sketch(visible: np.ndarray, amodal: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A careful person's sketch of the hidden part: close to the exact hidden silhouette.
 
     Model: the hidden region (amodal minus visible) grown by a random 0.5-2 % of the image
     width (people paint over the edges), with brush dabs (ellipses 1-3 % of the width) added at
@@ -135,20 +139,63 @@ def sketch_from_amodal(visible: np.ndarray, amodal: np.ndarray, rng: np.random.G
     return sketch.astype(bool)
 
 
-def simulate_sketches(views: ObjectViews, amodal: np.ndarray, k: int, seed: int) -> dict[int, np.ndarray]:
-    """Simulated sketches by frame id for the k frames where the object is most hidden."""
+def rough_sketch(visible: np.ndarray, amodal: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A hurried person's sketch of the hidden part, sized to the object (its amodal box here).
+
+    Model, in order: thin parts are missed (a morphological opening of the hidden region with a
+    disc of 6-10 % of the object's width removes legs and slats; where nothing thicker is hidden
+    the whole hidden region is stroked); the stroke is offset by 2-5 % of the object's size in a
+    random direction; it spills 5-10 % of the object's width past that outline, plus the radius
+    of the brush (0.5-2 % of the image width, as `tidy_sketch` grows), the reach varying
+    smoothly along the outline by up to +-40 % (a wobbly edge).
+    """
+    H, W = visible.shape
+    hidden = hidden_masks(visible, amodal)
+    if not hidden.any():
+        return hidden
+    ys, xs = np.nonzero(amodal)
+    width = float(xs.max() - xs.min() + 1)
+    size = max(width, float(ys.max() - ys.min() + 1))
+    disc = 2 * int(round(rng.uniform(0.03, 0.05) * width)) + 1
+    stroke = cv2.morphologyEx(hidden.astype(np.uint8), cv2.MORPH_OPEN,
+                              cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (disc, disc)))
+    if not stroke.any():
+        stroke = hidden.astype(np.uint8)
+    offset, angle = rng.uniform(0.02, 0.05) * size, rng.uniform(0.0, 2.0 * np.pi)
+    shift = np.float32([[1, 0, offset * np.cos(angle)], [0, 1, offset * np.sin(angle)]])
+    stroke = cv2.warpAffine(stroke, shift, (W, H), flags=cv2.INTER_NEAREST, borderValue=0)
+    if not stroke.any():  # offset off the image: the stroke stays where it was
+        stroke = hidden.astype(np.uint8)
+    spill = rng.uniform(0.05, 0.10) * width + rng.uniform(0.005, 0.02) * W  # + the brush's own radius
+    outside = cv2.distanceTransform((stroke == 0).astype(np.uint8), cv2.DIST_L2, 5)
+    noise = cv2.GaussianBlur(rng.standard_normal((H, W)).astype(np.float32), (0, 0), max(1.0, 0.05 * size))
+    noise *= 0.4 * spill / max(float(np.abs(noise).max()), 1e-6)
+    return outside <= spill + noise
+
+
+SKETCHERS = {"tidy": tidy_sketch, "rough": rough_sketch}
+
+
+def simulate_sketches(views: ObjectViews, amodal: np.ndarray, k: int, seed: int,
+                      level: SketchLevel = "tidy") -> dict[int, np.ndarray]:
+    """Simulated sketches by frame id for the k frames where the object is most hidden (the same
+    frames at every level)."""
     amodal = np.asarray(amodal, dtype=bool)
     if amodal.shape != views.visible_masks.shape:
         raise ValueError(f"amodal masks of shape {amodal.shape} do not match the views {views.visible_masks.shape}")
+    if level not in SKETCHERS:
+        raise O2ReconError(f"unknown sketch level {level!r}; choose one of {', '.join(SKETCHERS)}")
+    sketch = SKETCHERS[level]
     rng = np.random.default_rng(seed)
-    return {views.frame_ids[i]: sketch_from_amodal(views.visible_masks[i], amodal[i], rng)
+    return {views.frame_ids[i]: sketch(views.visible_masks[i], amodal[i], rng)
             for i in pick_sketch_frames(views, amodal, k)}
 
 
 def sketches_for(views: ObjectViews, amodal: np.ndarray | None, sketch_dir: str | Path | None,
-                 simulate_views: int | None, seed: int, color_intrinsics: Intrinsics | None = None
-                 ) -> dict[int, np.ndarray]:
-    """The sketches a run uses: read from `sketch_dir`, or simulated for `simulate_views` frames.
+                 simulate_views: int | None, seed: int, color_intrinsics: Intrinsics | None = None,
+                 level: SketchLevel = "tidy") -> dict[int, np.ndarray]:
+    """The sketches a run uses: read from `sketch_dir`, or simulated for `simulate_views` frames
+    at `level`.
 
     Simulation gives no sketch (an empty dict) for an object that no frame hides enough to sketch;
     the stage then keeps the visible masks and says so.
@@ -160,4 +207,4 @@ def sketches_for(views: ObjectViews, amodal: np.ndarray | None, sketch_dir: str 
     if amodal is None:
         raise O2ReconError(f"{views.scene_path}: simulated sketches need amodal ground truth (a generated "
                            "scene with gt/amodal); sketch the hidden parts and pass --sketch DIR instead")
-    return simulate_sketches(views, amodal, simulate_views, seed)
+    return simulate_sketches(views, amodal, simulate_views, seed, level)
