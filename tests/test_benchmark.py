@@ -152,6 +152,50 @@ def test_reports_and_figure_from_a_results_set(tmp_path: Path, fake_method) -> N
     assert (row < 200).any()  # rendered points, not a blank grid
 
 
+def test_sketch_reading_methods_run_on_both_sketch_levels(tmp_path: Path, fake_method,
+                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    from o2recon_core.benchmark.runner import _ensure_sketches
+    from o2recon_core.inpaint.morphology import dilate
+
+    for name in ("v2", "v3", "full", "o2recon"):  # (the fixture stands in for v4)
+        assert registry.METHODS[name].sketch_level == "tidy"
+        assert registry.METHODS[registry.rough_name(name)].sketch_level == "rough"
+    assert {registry.METHODS[n].sketch_level for n in ("tsdf", "v1")} == {None}
+    assert "tsdf@rough" not in registry.METHODS and "v1@rough" not in registry.METHODS
+    assert set(map(registry.rough_name, ("v2", "v3", "v4", "full"))) <= set(get_suite("small").methods)
+
+    record = _prepared_object(tmp_path, 3)
+    folder = tmp_path / record.folder
+    views = ObjectViews.load(folder / "views")
+    amodal = np.stack([dilate(m, (5,)) for m in views.visible_masks])  # a hidden band around each mask
+    save_npz(folder / "amodal.npz", amodal=amodal)
+    _ensure_sketches(get_suite("small"), folder)  # a folder prepared before the rough level existed
+    with np.load(folder / "sketches-rough.npz") as rough, np.load(folder / "sketches.npz") as tidy:
+        assert rough.files and set(rough.files) <= {"0", "1", "2"} and tidy.files == ["1"]  # tidy kept as it was
+    inputs = UnitInputs(folder=folder, scene=tmp_path, object_id=3, work=tmp_path, settings=RunSettings(),
+                        reporter=QUIET, sketch_level="rough")
+    assert set(inputs.sketches) == {int(k) for k in np.load(folder / "sketches-rough.npz").files}
+
+    save_npz(folder / "sketches-rough.npz", **{"1": views.visible_masks[1]})
+    seen: list[str] = []
+
+    def rough_v4(inputs: UnitInputs) -> Path:
+        seen.append(inputs.sketch_level)
+        return registry.METHODS["v4"].run(inputs)
+
+    monkeypatch.setitem(registry.METHODS, "v4@rough", Method("v4@rough", "stand-in", rough_v4, sketch_level="rough"))
+    settings = RunSettings(iterations=10)
+    run_units([record], ["v4", "v4@rough"], settings, tmp_path, QUIET, isolate=False,
+              eval_max_points=get_suite("small").eval_max_points)
+    assert seen == ["rough"]
+    assert json.loads(unit_path(tmp_path, record, "v4@rough").read_text())["sketch_level"] == "rough"
+    results = collect(tmp_path, get_suite("small"), [record], ["v4", "v4@rough"], {}, settings)
+    text = markdown(results)
+    assert "## Simulated sketches: tidy / rough" in text
+    f5 = [results["averages"][m]["complete"]["fscore"] for m in ("v4", "v4@rough")]
+    assert f"| v4 | {f5[0]:.3f} / {f5[1]:.3f} |" in text
+
+
 def test_learned_variants_share_the_budget_and_differ_only_in_their_switches() -> None:
     from o2recon_core.benchmark.learned import train_config
     from o2recon_core.train.config import make_config
@@ -196,7 +240,8 @@ def test_fidelity_suite_is_full_size_and_picks_the_two_most_occluded_per_scene()
     assert all(not s.small and s.noise for s in suite.scenes)
     assert (suite.objects_per_scene, suite.min_objects, suite.min_occlusion) == (2, 10, MIN_OCCLUSION)
     assert len(suite.scenes) * suite.objects_per_scene >= suite.min_objects
-    assert suite.methods == ("tsdf", "o2recon") and (suite.rules.baseline, suite.rules.candidate) == suite.methods
+    assert suite.methods == ("tsdf", "o2recon", "o2recon@rough")
+    assert (suite.rules.baseline, suite.rules.candidate) == suite.methods[:2]
     # the default pipeline untouched: the preset's own budget, no suite settings, evaluate's sampling,
     # and the shared sketches are the ones `o2recon run --simulate-sketch` simulates for itself
     assert suite.iterations is None and suite.train_overrides == {} and suite.eval_max_points is None
@@ -233,6 +278,13 @@ def test_o2recon_method_trains_what_o2recon_run_trains(tmp_path: Path, monkeypat
         assert config == cli_config and (scene, object_id) == (tmp_path / "scene", 4)
         assert (options.simulate_sketch, options.inpaint, options.sketch_dir, options.resume) == (True, True, None, False)
         assert (cli_options.simulate_sketch, cli_options.inpaint, cli_options.sketch_dir) == (True, True, None)
+    assert main(["--progress", "quiet", "run", str(tmp_path / "scene"), "--object", "4", "--work",
+                 str(tmp_path / "w"), "--simulate-sketch", "rough"]) == 0
+    inputs = UnitInputs(folder=tmp_path / "prepared", scene=tmp_path / "scene", object_id=4, work=tmp_path / "w",
+                        settings=RunSettings(), reporter=QUIET, sketch_level="rough")
+    registry.METHODS["o2recon@rough"].run(inputs)
+    assert calls[-1][2] == calls[-2][2] and calls[-1][2].inpaint.sketch_level == "rough"
+    assert calls[0][2].inpaint.sketch_level == "tidy"
     default = calls[0][2]
     assert default.schedule.iters == 2000 and default.field.sdf.cascade and default.semantic.clip_path is None
     assert calls[2][2].schedule.iters == 30 and calls[2][2].rays.rays_per_iter == 32
@@ -332,7 +384,7 @@ def test_fidelity_suite_end_to_end_on_a_small_scene(tmp_path: Path, monkeypatch:
                                     "checkpoint_every": "0", "extract_resolution": "32"})
     monkeypatch.setitem(suites.SUITES, "tiny", tiny)
     results = run_benchmark("tiny", tmp_path, None, RunSettings(), QUIET)
-    assert (results["run"]["ran"], results["run"]["failed"]) == (2, 0) and results["run"]["jobs"] == 1
+    assert (results["run"]["ran"], results["run"]["failed"]) == (3, 0) and results["run"]["jobs"] == 1
     assert set(results["machine"]["load_average"]) == {"start", "end"}
     comparison = results["comparison"]
     assert len(comparison["objects"]) == 1
@@ -346,6 +398,12 @@ def test_fidelity_suite_end_to_end_on_a_small_scene(tmp_path: Path, monkeypatch:
     text = (tmp_path / "results.md").read_text()
     assert "## Acceptance: `o2recon` against `tsdf`" in text and f"| {row['key']} | {row['label']} |" in text
     assert (tmp_path / "results.png").is_file()
+    assert "## Simulated sketches: tidy / rough" in text and "| o2recon | " in text.split("tidy / rough")[-1]
+    rough_work = tmp_path / "work" / scene / object_id / "o2recon@rough"
+    rough = json.loads((rough_work / "inpaint" / "report.json").read_text())
+    with np.load(tmp_path / "objects" / scene / object_id / "sketches-rough.npz") as shared:
+        assert rough["sketched_frames"] == sorted(int(k) for k in shared.files)
+        assert rough["settings"]["sketch_level"] == "rough" and report["settings"]["sketch_level"] == "tidy"
     again = run_benchmark("tiny", tmp_path, None, RunSettings(), QUIET)
-    assert (again["run"]["ran"], again["run"]["skipped"]) == (0, 2)
+    assert (again["run"]["ran"], again["run"]["skipped"]) == (0, 3)
     assert again["comparison"]["objects"] == comparison["objects"]

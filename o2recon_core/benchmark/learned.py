@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from o2recon_core.benchmark.methods import RunSettings, UnitInputs, Variant
+from o2recon_core.inpaint.config import SketchLevel
 from o2recon_core.train.config import TrainConfig, make_config, schedule_for
 
 
@@ -33,10 +34,11 @@ def train_config(variant: Variant, settings: RunSettings) -> TrainConfig:
     })
 
 
-def pipeline_config(settings: RunSettings) -> TrainConfig:
-    """What `o2recon run --simulate-sketch --preset P [--iters N] [--set K=V ...] --device D` runs
-    with: the in-painting's defaults, no CLIP (so no semantic loss), the cascade."""
-    return _config(settings, {"device": settings.device, "inpaint.device": settings.device})
+def pipeline_config(settings: RunSettings, sketch_level: SketchLevel = "tidy") -> TrainConfig:
+    """What `o2recon run --simulate-sketch LEVEL --preset P [--iters N] [--set K=V ...] --device D`
+    runs with: the in-painting's defaults, no CLIP (so no semantic loss), the cascade."""
+    return _config(settings, {"device": settings.device, "inpaint.device": settings.device,
+                              "inpaint.sketch_level": sketch_level})
 
 
 def reconstruct(inputs: UnitInputs, variant: Variant) -> Path:
@@ -67,7 +69,8 @@ def run_pipeline(inputs: UnitInputs) -> Path:
     from o2recon_core.errors import O2ReconError
     from o2recon_core.pipeline import RunOptions, run_object
 
-    summary = run_object(inputs.scene, inputs.object_id, inputs.work, pipeline_config(inputs.settings),
+    config = pipeline_config(inputs.settings, inputs.sketch_level)
+    summary = run_object(inputs.scene, inputs.object_id, inputs.work, config,
                          RunOptions(simulate_sketch=True, baseline=False, metrics=False), inputs.reporter)
     if summary.get("interrupted"):
         raise O2ReconError(f"training stopped at iteration {summary['iterations']}")

@@ -13,6 +13,9 @@ and the product itself:
 
     o2recon  the default `o2recon run --simulate-sketch` pipeline (`pipeline.run_object`), no CLIP
 
+Each method that reads sketches (v2 and up, o2recon) also runs as `NAME@rough` on the rough
+simulated sketches (`inpaint.sketch_level=rough`); the plain names use the tidy ones.
+
 Every method of a run gets the same `UnitInputs`: the same views, the same simulated sketches
 (drawn once per object with a fixed seed), the same settings. `o2recon` reads none of them: it
 reloads the object from the scene and simulates its sketches itself, as `o2recon run` does (with
@@ -30,6 +33,7 @@ from typing import Callable
 import numpy as np
 
 from o2recon_core.errors import ConfigError
+from o2recon_core.inpaint.config import SketchLevel
 from o2recon_core.progress import Reporter
 from o2recon_core.views import ObjectViews
 
@@ -63,12 +67,13 @@ class UnitInputs:
     """One object as every method sees it. The prepared arrays are read on first use, so a method
     that reloads the object from the scene (`o2recon`) holds no second copy in its peak memory."""
 
-    folder: Path  # the prepared object: views/, sketches.npz, amodal.npz
+    folder: Path  # the prepared object: views/, sketches[-LEVEL].npz, amodal.npz
     scene: Path  # the generated scene it comes from
     object_id: int
     work: Path  # the method's own folder for this object
     settings: RunSettings
     reporter: Reporter
+    sketch_level: SketchLevel = "tidy"  # which of the shared simulated sketches `sketches` reads
 
     @cached_property
     def views(self) -> ObjectViews:
@@ -76,8 +81,8 @@ class UnitInputs:
 
     @cached_property
     def sketches(self) -> dict[int, np.ndarray]:
-        """Frame id -> sketched (hidden-part) mask, shared by all methods."""
-        with np.load(self.folder / "sketches.npz") as data:
+        """Frame id -> sketched (hidden-part) mask at `sketch_level`, shared by all methods."""
+        with np.load(self.folder / sketch_file(self.sketch_level)) as data:
             return {int(k): data[k] for k in data.files}
 
     @cached_property
@@ -90,6 +95,11 @@ class UnitInputs:
 MethodFn = Callable[[UnitInputs], Path]
 
 
+def sketch_file(level: SketchLevel) -> str:
+    """The prepared object's file of shared sketches at `level` (tidy keeps the original name)."""
+    return "sketches.npz" if level == "tidy" else f"sketches-{level}.npz"
+
+
 @dataclass(frozen=True)
 class Method:
     name: str
@@ -97,6 +107,7 @@ class Method:
     run: MethodFn  # returns the path of the world-space mesh it wrote
     needs_clip: bool = False
     details: dict = field(default_factory=dict)  # the switches, for results.json
+    sketch_level: SketchLevel | None = None  # the simulated sketches it uses (None: none)
 
 
 @dataclass(frozen=True)
@@ -136,6 +147,11 @@ def _run_pipeline(inputs: UnitInputs) -> Path:
     return run_pipeline(inputs)
 
 
+def rough_name(method: str) -> str:
+    """The name of `method` run on the rough simulated sketches."""
+    return f"{method}@rough"
+
+
 METHODS: dict[str, Method] = {}
 
 
@@ -153,14 +169,22 @@ def _register_defaults() -> None:
         ("full", "+ semantic loss (CLIP)", Variant(True, True, True, True)),
     ]
     for name, summary, variant in ladder:
-        register(Method(name, summary, _learned(variant), needs_clip=variant.semantic, details=asdict(variant)))
-    register(Method("o2recon", "the default `o2recon run --simulate-sketch` pipeline", _run_pipeline,
-                    details={"pipeline": "pipeline.run_object", "semantic": False}))
+        for level in ("tidy", "rough") if variant.inpaints else (None,):
+            register(Method(name if level in ("tidy", None) else rough_name(name),
+                            summary + (" on rough sketches" if level == "rough" else ""), _learned(variant),
+                            needs_clip=variant.semantic, details={**asdict(variant), "sketch_level": level},
+                            sketch_level=level))
+    for level in ("tidy", "rough"):
+        register(Method("o2recon" if level == "tidy" else rough_name("o2recon"),
+                        "the default `o2recon run --simulate-sketch` pipeline"
+                        + (" on rough sketches" if level == "rough" else ""), _run_pipeline,
+                        details={"pipeline": "pipeline.run_object", "semantic": False, "sketch_level": level},
+                        sketch_level=level))
 
 
 _register_defaults()
 
-DEFAULT_METHODS = ("tsdf", "v1", "v2", "v3", "v4", "full")
+DEFAULT_METHODS = ("tsdf", "v1", "v2", "v3", "v4", "full", *map(rough_name, ("v2", "v3", "v4", "full")))
 
 
 def get_methods(names: list[str] | tuple[str, ...]) -> list[Method]:

@@ -3,8 +3,9 @@
 results.json holds every figure (per object, per method, both ground truths), the averages, the
 machine, the versions, the settings and the date. results.md lays the averages out like the
 paper's Table 1 (methods x {complete GT, visible GT} x {F@5cm, Acc, Comp, CD}) and its ablation
-table (v1..v4, full against complete GT, with the paper's numbers beside them), then time and
-memory and the per-object figures. A suite with acceptance rules (fidelity) starts with them:
+table (v1..v4, full against complete GT, with the paper's numbers beside them), the methods on
+tidy against rough simulated sketches (`NAME` against `NAME@rough`), then time and memory and
+the per-object figures. A suite with acceptance rules (fidelity) starts with them:
 PASS/FAIL per check, both methods per object, their means with spread and per category.
 """
 
@@ -17,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from o2recon_core.benchmark.acceptance import FIGURES, check_lines, compare, format_figure, spread_text
-from o2recon_core.benchmark.methods import METHODS, RunSettings
+from o2recon_core.benchmark.methods import METHODS, RunSettings, rough_name
 from o2recon_core.benchmark.provenance import machine_info, versions
 from o2recon_core.benchmark.runner import ObjectRecord, is_finished, read_unit
 from o2recon_core.benchmark.suites import Suite
@@ -161,6 +162,8 @@ def markdown(results: dict) -> str:
         for i, (key, title) in enumerate((("fscore", "F@5cm"), ("chamfer_cm", "CD"))):
             lines.append(_row([f"paper {title}", *[_fmt(PAPER_ABLATION[v][i], key) for v in ladder]]))
 
+    lines += _sketch_levels(avg)
+
     units = [u for o in results["objects"] for u in o["units"].values()]
     run = results.get("run", {})
     lines += ["", "## Time and memory per object", "",
@@ -194,6 +197,23 @@ def markdown(results: dict) -> str:
                 cells.append(f"{u['complete']['fscore']:.3f} / {u['complete']['chamfer_cm']:.2f}")
         lines.append(_row([obj["key"], obj["label"], f"{obj['occlusion']:.2f}", *cells]))
     return "\n".join(lines) + "\n"
+
+
+def _sketch_levels(avg: dict) -> list[str]:
+    """Each method that ran on both levels of simulated sketches: tidy / rough per figure."""
+    pairs = [(m, rough_name(m)) for m in avg if "n" in avg[m] and "n" in avg.get(rough_name(m), {})]
+    if not pairs:
+        return []
+    figures = [(gt, k) for gt in GROUND_TRUTHS for k in ("fscore", "chamfer_cm")]
+    lines = ["", "## Simulated sketches: tidy / rough", "",
+             "tidy: the hidden silhouette grown by 0.5-2 % of the image width; rough: offset, thin parts "
+             "missed, 5-10 % of the object's width of spill (docs/inpaint.md).", "",
+             _row(["Method", *[f"{gt} {METRIC_TITLES[k]}" for gt, k in figures], "n"]),
+             _row(["---"] * (2 + len(figures)))]
+    for tidy, rough in pairs:
+        cells = [" / ".join(_fmt(avg[m][gt][k], k) for m in (tidy, rough)) for gt, k in figures]
+        lines.append(_row([tidy, *cells, str(min(avg[tidy]["n"], avg[rough]["n"]))]))
+    return lines
 
 
 def write_reports(out: Path, results: dict) -> None:

@@ -4,15 +4,16 @@ Layout of the output folder (everything written atomically through `fileio`):
 
     scenes/<scene>/                  the generated scene (ScanNet export layout + gt/)
     objects/<scene>/selection.json   list_objects' summaries and the suite's picks
-    objects/<scene>/<id>/            views/ (ObjectViews), sketches.npz, amodal.npz,
-                                     visible_points.npy, object.json (written last)
+    objects/<scene>/<id>/            views/ (ObjectViews), sketches.npz (tidy), sketches-rough.npz,
+                                     amodal.npz, visible_points.npy, object.json (written last)
     work/<scene>/<id>/<method>/      the method's own files (mesh.ply, checkpoints, ...)
     units/<scene>/<id>/<method>.json one finished unit: metrics, time, memory
 
 A unit whose JSON says `"status": "ok"` with the same settings is skipped on the next run
 (resume, or adding a method) unless `force`; failed units, and units made with other settings
-(another preset, budget or device), are run again. Sketches are simulated once per object with the
-suite's seed and read back by every method, so all methods see the same hidden parts.
+(another preset, budget or device), are run again. Sketches are simulated once per object and
+sketch level with the suite's seed and read back by every method of that level, so all methods
+see the same hidden parts.
 
 Each unit runs in its own `python -m o2recon_core.benchmark.unit` process by default: its wall
 time is measured around the method call, its peak memory is the child's peak resident set size
@@ -34,13 +35,16 @@ from typing import Any
 
 import numpy as np
 
-from o2recon_core.benchmark.methods import Method, RunSettings, UnitInputs, get_methods, not_run_reason
+from o2recon_core.benchmark.methods import (Method, RunSettings, UnitInputs, get_methods, not_run_reason,
+                                            sketch_file)
 from o2recon_core.benchmark.provenance import git_commit
 from o2recon_core.benchmark.suites import SceneSpec, Suite, pick_objects
 from o2recon_core.camera import backproject_depth
 from o2recon_core.errors import O2ReconError
 from o2recon_core.fileio import save_npz, write_json
+from o2recon_core.inpaint.config import SketchLevel
 from o2recon_core.progress import Reporter
+from o2recon_core.views import ObjectViews
 
 #: Points kept of the fused visible depth, for the figure's "input" column.
 VISIBLE_POINTS = 20_000
@@ -137,24 +141,41 @@ def _rule(suite: Suite) -> dict:
     return {"min_occlusion": suite.min_occlusion, "objects_per_scene": suite.objects_per_scene}
 
 
+def _ensure_sketches(suite: Suite, folder: Path, views: ObjectViews | None = None,
+                     amodal: np.ndarray | None = None) -> None:
+    """The shared sketches at every level, simulated once per object; a folder prepared before a
+    level existed gets that level's from its saved views and amodal masks."""
+    from o2recon_core.inpaint.sketch import SKETCHERS, simulate_sketches
+
+    for level in SKETCHERS:
+        path = folder / sketch_file(level)
+        if path.is_file():
+            continue
+        if views is None or amodal is None:
+            views = ObjectViews.load(folder / "views")
+            with np.load(folder / "amodal.npz") as data:
+                amodal = data["amodal"]
+        sketches = simulate_sketches(views, amodal, suite.sketch_views, suite.sketch_seed, level)
+        save_npz(path, **{str(int(k)): np.asarray(v) for k, v in sketches.items()})
+
+
 def _prepare_object(suite: Suite, spec: SceneSpec, scene, object_id: int, out: Path,
                     reporter: Reporter) -> ObjectRecord:
     """Views, ground-truth paths, the shared sketches and the visible points of one object."""
-    from o2recon_core.inpaint.sketch import simulate_sketches
     from o2recon_core.objects import load_object_views
     from o2recon_core.scan.groundtruth import amodal_masks, complete_mesh_path, visible_mesh_path
 
     folder = out / "objects" / spec.name / str(object_id)
     meta_path = folder / "object.json"
     if meta_path.is_file():
+        _ensure_sketches(suite, folder)
         return ObjectRecord(**json.loads(meta_path.read_text()))
     reporter.log(f"preparing {spec.name} object {object_id}")
     views = load_object_views(scene, object_id)
     amodal = amodal_masks(scene, object_id, views.frame_ids)
-    sketches = simulate_sketches(views, amodal, suite.sketch_views, suite.sketch_seed)
     views.save(folder / "views")
-    save_npz(folder / "sketches.npz", **{str(int(k)): np.asarray(v) for k, v in sketches.items()})
     save_npz(folder / "amodal.npz", amodal=amodal)  # picked objects have amodal gt (their occlusion)
+    _ensure_sketches(suite, folder, views, amodal)
     points = np.concatenate([backproject_depth(views.depths[i], views.intrinsics, views.poses[i],
                                                views.visible_masks[i])[0] for i in range(len(views))])
     rng = np.random.default_rng(0)
@@ -201,11 +222,11 @@ def prepare_suite(suite: Suite, out: Path, reporter: Reporter) -> list[ObjectRec
 # --- units -------------------------------------------------------------------------------------
 
 def load_inputs(out: Path, record: ObjectRecord, method: str, settings: RunSettings,
-                reporter: Reporter) -> UnitInputs:
+                reporter: Reporter, sketch_level: SketchLevel = "tidy") -> UnitInputs:
     work = work_dir(out, record, method)
     work.mkdir(parents=True, exist_ok=True)
     return UnitInputs(folder=out / record.folder, scene=scene_dir(out, record.scene), object_id=record.object_id,
-                      work=work, settings=settings, reporter=reporter)
+                      work=work, settings=settings, reporter=reporter, sketch_level=sketch_level)
 
 
 def execute_unit(out: Path, record: ObjectRecord, method: Method, settings: RunSettings,
@@ -214,7 +235,7 @@ def execute_unit(out: Path, record: ObjectRecord, method: Method, settings: RunS
     `o2recon evaluate` does (surface samples, same seeds), at most `eval_max_points` per surface."""
     from o2recon_core.evaluate import MAX_POINTS, load_points, score
 
-    inputs = load_inputs(out, record, method.name, settings, reporter)
+    inputs = load_inputs(out, record, method.name, settings, reporter, method.sketch_level or "tidy")
     start = time.perf_counter()
     mesh = method.run(inputs)
     elapsed = time.perf_counter() - start
@@ -222,7 +243,7 @@ def execute_unit(out: Path, record: ObjectRecord, method: Method, settings: RunS
     pred = load_points(mesh, seed=0, max_points=cap)  # the seeds of `evaluate_paths`
     return {
         "status": "ok", "time_s": elapsed, "mesh": str(Path(mesh).resolve().relative_to(out.resolve())),
-        "eval_max_points": cap, "git_commit": git_commit(),
+        "sketch_level": method.sketch_level, "eval_max_points": cap, "git_commit": git_commit(),
         **{gt: score(pred, load_points(out / path, seed=1, max_points=cap))
            for gt, path in (("complete", record.complete_gt), ("visible", record.visible_gt))},
     }

@@ -12,7 +12,8 @@ all frames, from `list_objects`); the most occluded come first, ties by id; at m
 
 `small` and `full` run the ablation ladder at the suites' budget; `fidelity` runs the default
 `o2recon run` pipeline against TSDF on full-size scenes and checks issue 11's rules
-(`acceptance.py`).
+(`acceptance.py`). Every suite runs its sketch-reading methods on both levels of simulated
+sketches (tidy, and rough as `NAME@rough`); the checks use the tidy ones.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from dataclasses import asdict, dataclass
 from typing import Any, Protocol
 
 from o2recon_core.benchmark.acceptance import Rules
-from o2recon_core.benchmark.methods import DEFAULT_METHODS
+from o2recon_core.benchmark.methods import DEFAULT_METHODS, rough_name
 from o2recon_core.errors import ConfigError
 from o2recon_core.inpaint.config import InpaintConfig
 
@@ -111,7 +112,7 @@ FIDELITY = Suite(
                 "occluded objects of each (10); the default `o2recon run` pipeline (`o2recon`: fast preset at its "
                 "own 2000 iterations, default in-painting with 2 simulated sketches, default extraction) against "
                 "`tsdf`, one unit at a time, scored with `o2recon evaluate`'s sampling",
-    methods=("tsdf", "o2recon"), rules=Rules(baseline="tsdf", candidate="o2recon"))
+    methods=("tsdf", "o2recon", rough_name("o2recon")), rules=Rules(baseline="tsdf", candidate="o2recon"))
 
 SUITES: dict[str, Suite] = {
     "small": _suite("small", (SceneSpec(seed=0, small=True),), 15 * 60,
