@@ -17,6 +17,7 @@ import numpy as np
 
 from o2recon_core.errors import ModelError
 from o2recon_core.inpaint.config import InpaintConfig
+from o2recon_core.inpaint.cost import StepMeter
 
 
 class Inpainter(ABC):
@@ -137,7 +138,8 @@ class DiffusersInpainter(Inpainter):
     """Stable Diffusion in-painting (diffusers) on a square crop around the mask.
 
     The crop is resized to `size` x `size` (512 for SD), in-painted with a seeded generator,
-    resized back and pasted only inside the mask. fp16 on CUDA, float32 elsewhere.
+    resized back and pasted only inside the mask. fp16 on CUDA, float32 elsewhere. With a
+    `meter` (the stage sets one), every denoising step is counted and reported.
     """
 
     name = "diffusers"
@@ -160,7 +162,14 @@ class DiffusersInpainter(Inpainter):
         pipe.set_progress_bar_config(disable=True)
         self.pipe = pipe.to(self.device, dtype)  # (not from_pretrained's dtype: its name changed in 0.3x)
         self.size, self.steps, self.guidance_scale, self.enlarge = size, steps, guidance_scale, enlarge
+        self.meter: StepMeter | None = None
         self._torch = torch
+
+    def _on_step(self, pipe: object, index: int, timestep: object, tensors: dict) -> dict:
+        """diffusers' `callback_on_step_end`: one denoising step is done."""
+        if self.meter is not None:
+            self.meter.step(int(index))
+        return tensors
 
     def _fill(self, image: np.ndarray, mask: np.ndarray, prompt: str, seed: int) -> np.ndarray:
         from PIL import Image
@@ -177,7 +186,8 @@ class DiffusersInpainter(Inpainter):
         with self._torch.inference_mode():
             result = self.pipe(prompt=prompt, image=Image.fromarray(crop_in), mask_image=Image.fromarray(mask_in),
                                height=self.size, width=self.size, num_inference_steps=self.steps,
-                               guidance_scale=self.guidance_scale, generator=generator).images[0]
+                               guidance_scale=self.guidance_scale, generator=generator,
+                               callback_on_step_end=self._on_step).images[0]
         out_crop = np.asarray(result.convert("RGB"), dtype=np.uint8)
         back = cv2.INTER_AREA if side < self.size else cv2.INTER_CUBIC
         out_crop = cv2.resize(out_crop, (side, side), interpolation=back)

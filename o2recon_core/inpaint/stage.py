@@ -18,8 +18,9 @@ import numpy as np
 from o2recon_core import camera
 from o2recon_core.camera import Intrinsics
 from o2recon_core.fileio import write_image, write_json
-from o2recon_core.inpaint.backends import Inpainter, make_inpainter
+from o2recon_core.inpaint.backends import DiffusersInpainter, Inpainter, make_inpainter
 from o2recon_core.inpaint.config import InpaintConfig
+from o2recon_core.inpaint.cost import StepMeter
 from o2recon_core.inpaint.contact_sheet import (AMODAL_COLOR, PROJECTED_COLOR, SKETCH_COLOR, VISIBLE_COLOR,
                                                 FrameTiles, outline, render_contact_sheet, tint)
 from o2recon_core.inpaint.depth import DepthInpainting, inpaint_depth, inpaint_upright_depth
@@ -107,14 +108,19 @@ def _sketch_supports(views: ObjectViews, sketches: dict[int, np.ndarray],
             for f, sketch in sketches.items()}
 
 
+def _depth_fill_names(views: ObjectViews, sketches: dict[int, np.ndarray], config: InpaintConfig) -> list[str]:
+    """The parametrisations each sketched frame's depth is in-painted in (`config.depth_fill`)."""
+    index = {f: i for i, f in enumerate(views.frame_ids)}
+    if not all(camera.level_forward(views.poses[index[f]]) is not None for f in sketches):
+        return ["depth"]  # a camera looking straight down has no level range
+    return {"depth": ["depth"], "upright": ["upright"], "select": ["depth", "upright"]}[config.depth_fill]
+
+
 def _depth_fills(views: ObjectViews, sketches: dict[int, np.ndarray], backend: Inpainter, config: InpaintConfig,
                  reporter: Reporter) -> dict[int, dict[str, DepthInpainting]]:
     """Per sketched frame, its depth in-painting in each parametrisation `config.depth_fill` asks for."""
     K, index = views.intrinsics, {f: i for i, f in enumerate(views.frame_ids)}
-    level = all(camera.level_forward(views.poses[index[f]]) is not None for f in sketches)
-    names = {"depth": ["depth"], "upright": ["upright"], "select": ["depth", "upright"]}[config.depth_fill]
-    if not level:  # a camera looking straight down has no level range
-        names = ["depth"]
+    names = _depth_fill_names(views, sketches, config)
     dilations = _sizes(config.depth_fill_dilations, K.width, config.kernel_reference_width)
     prompt = depth_prompt(views.label)
     fills: dict[int, dict[str, DepthInpainting]] = {}
@@ -284,6 +290,19 @@ def _frame_tiles(views: ObjectViews, i: int, sketched: bool, mask: np.ndarray, c
                               ("in-painted", colors[i]), ("updated mask", mask_img)])
 
 
+def _step_meter(backend: Inpainter, views: ObjectViews, sketches: dict[int, np.ndarray], config: InpaintConfig,
+                reporter: Reporter) -> StepMeter | None:
+    """A diffusion backend's step counter for this stage (`inpaint/cost.py`), started; else None.
+    Planned calls: every depth sample of every fill, and (until the masks are known) every frame."""
+    if not isinstance(backend, DiffusersInpainter):
+        return None
+    calls = {"depth": len(sketches) * len(_depth_fill_names(views, sketches, config)) * config.depth_samples,
+             "colour": len(views) if config.inpaint_color else 0}
+    backend.meter = StepMeter(reporter, config, str(backend.device), calls)
+    backend.meter.start()
+    return backend.meter
+
+
 def _clear_outputs(out: Path) -> None:
     """Remove a previous run's per-frame PNGs so the folder shows only this run."""
     for sub in SUBFOLDERS:
@@ -315,8 +334,11 @@ def run_inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work:
         timer.lap("load_backend")
         reporter.log(f"in-painting {views.label!r} (object {views.object_id}) with the {backend.name} backend, "
                      f"{len(sketches)} sketched frame(s), variant {variant}")
+        meter = _step_meter(backend, views, sketches, config, reporter)
         masks, hidden_depths, details = _inpaint_masks(views, sketches, backend, config, reporter, timer)
         if config.inpaint_color:
+            if meter is not None:
+                meter.enter("colour", int(masks.reshape(len(masks), -1).any(axis=1).sum()))
             colors, kept = _inpaint_colors(views, masks, backend, config, reporter)
             timer.lap("color_inpainting")
             updated = views.visible_masks | kept
