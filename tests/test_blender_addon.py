@@ -700,7 +700,7 @@ def test_panels_draw_with_existing_properties_and_operators(addon, scan):
             return getattr(prefs, name)
 
     type(prefs).draw(DrawnPrefs(), bpy.context)
-    assert calls.count("operator") == 10 and "progress" in calls  # 9 in the panels, Check in preferences
+    assert calls.count("operator") == 11 and "progress" in calls  # 9 in the panels; Set Up and Check in preferences
     state.job_running, state.last_error = False, ""
     staging.clean_runs(stopped.parent)
 
@@ -710,6 +710,34 @@ def test_interpreter_check_runs_outside_blender(addon):
     assert ok, message
     ok, message = addon.preferences.interpreter_status(str(REPO / "no-such-python"), refresh=True)
     assert not ok and "no-such-python" in message
+
+
+def test_setup_button_runs_its_steps_off_the_ui_thread_and_uses_the_result(addon, tmp_path: Path, monkeypatch):
+    """Set Up the Core with its pip steps replaced by quick ones: the timer's poll drives it, the
+    preferences then point at the environment's python; a failed set-up leaves them alone."""
+    prefs_mod = addon.preferences
+    core_env = importlib.import_module(f"{ADDON}.o2recon_blender.io.core_env")
+    prefs = bpy.context.preferences.addons[ADDON].preferences
+    old_python = prefs.python_path
+    monkeypatch.setattr(prefs_mod, "core_env_dir", lambda create=False: tmp_path / "core-env")
+    steps = [core_env.Step("Pretending to install", [sys.executable, "-c", "print('Progress 1 of 2')"]),
+             core_env.probe_step(sys.executable)]
+    monkeypatch.setattr(prefs_mod, "setup_steps", lambda *args, **kwargs: steps)
+    prefs_mod._task = core_env.EnvTask(steps).start()  # what the operator does with Blender's UI running
+    deadline = time.monotonic() + 120
+    while prefs_mod._poll() is not None and time.monotonic() < deadline:  # the timer, until it stops
+        time.sleep(0.05)
+    assert prefs_mod._setup_outcome[0], prefs_mod._setup_outcome
+    assert prefs.python_path == sys.executable and prefs_mod._checked[sys.executable][0]
+    prefs.python_path = old_python
+    failing = [core_env.Step("Installing", [sys.executable, "-c", "import sys; sys.exit('ERROR: offline')"]),
+               core_env.probe_step(str(tmp_path / "never"))]
+    monkeypatch.setattr(prefs_mod, "setup_steps", lambda *args, **kwargs: failing)
+    with pytest.raises(RuntimeError, match="Installing: ERROR: offline"):  # headless: the operator waits
+        bpy.ops.o2recon.setup_core()
+    assert prefs_mod._setup_outcome == (False, "Installing: ERROR: offline") and prefs.python_path == old_python
+    assert bpy.ops.o2recon.check_interpreter() == {"FINISHED"}  # the fake core hands a check to Python
+    assert prefs_mod._checked[prefs.python_path][0]
 
 
 def test_extension_validates_and_builds(tmp_path: Path):

@@ -45,21 +45,6 @@ def core_env(extra: dict[str, str] | None = None) -> dict[str, str]:
     return env
 
 
-def check_interpreter(python: str, modules: Sequence[str] = ("o2recon_core", "torch"),
-                      timeout: float = 120.0) -> tuple[bool, str]:
-    """Can `python` import `modules`? Asked in a subprocess so Blender itself never imports torch."""
-    code = "import importlib, sys\nfor m in sys.argv[1:]: importlib.import_module(m)\nprint('ok')"
-    try:
-        proc = subprocess.run([python, "-c", code, *modules], capture_output=True, encoding="utf-8",
-                              errors="replace", timeout=timeout, env=core_env())
-    except (OSError, subprocess.TimeoutExpired) as exc:
-        return False, f"{python}: cannot run ({exc})"
-    if proc.returncode == 0 and proc.stdout.strip().endswith("ok"):
-        return True, f"{python}: imports {', '.join(modules)}"
-    lines = (proc.stderr or proc.stdout).strip().splitlines()
-    return False, f"{python}: {lines[-1] if lines else f'exit status {proc.returncode}'}"
-
-
 class CoreJob:
     """One child process: a reader thread turns its stdout lines into `JobEvent`s on a queue."""
 
