@@ -147,6 +147,12 @@ def _finish(task: EnvTask) -> None:
     _redraw_preferences()
 
 
+def _reported(op: bpy.types.Operator, ok: bool | None, message: str) -> set[str]:
+    """A finished task's outcome as the operator's report and result (headless)."""
+    op.report({"INFO"} if ok else {"ERROR"}, message)
+    return {"FINISHED"} if ok else {"CANCELLED"}
+
+
 class O2RECON_OT_check_interpreter(bpy.types.Operator):
     """Check that the configured Python can import o2recon_core and torch (in the background)"""
 
@@ -159,10 +165,8 @@ class O2RECON_OT_check_interpreter(bpy.types.Operator):
 
     def execute(self, context: bpy.types.Context) -> set[str]:
         _run(EnvTask([probe_step(settings(context).python)]))
-        if bpy.app.background:
-            ok, message = _checked[settings(context).python]
-            self.report({"INFO"} if ok else {"ERROR"}, message)
-            return {"FINISHED"} if ok else {"CANCELLED"}
+        if bpy.app.background:  # it has finished: say how
+            return _reported(self, *_checked[settings(context).python])
         return {"FINISHED"}
 
 
@@ -188,9 +192,7 @@ class O2RECON_OT_setup_core(bpy.types.Operator):
             return {"CANCELLED"}
         _run(EnvTask(steps))
         if bpy.app.background:
-            ok, message = _setup_outcome
-            self.report({"INFO"} if ok else {"ERROR"}, message)
-            return {"FINISHED"} if ok else {"CANCELLED"}
+            return _reported(self, *_setup_outcome)
         self.report({"INFO"}, f"Setting up the core in {env_dir}")
         return {"FINISHED"}
 
