@@ -36,7 +36,7 @@ sys.path.insert(0, str(REPO))
 from o2recon_blender.io.core_env import CORE_WHEEL_DIR  # noqa: E402  (the folder Set Up the Core installs from)
 
 MANIFEST = "blender_manifest.toml"
-STAGE = REPO / "build" / "extension"
+STAGE = REPO / "build" / "extension"  # the default; --stage elsewhere
 WHEELS = REPO / "wheels"
 
 #: Blender 4.2 to 5.0 run Python 3.11.
@@ -114,28 +114,31 @@ def _link_or_copy(src: Path, dst: Path) -> None:
         shutil.copy2(src, dst)
 
 
-def stage(wheels: dict[str, list[Path]]) -> Path:
-    """`build/extension/`: the checkout's files, the wheels, the core's wheel, the full manifest."""
-    if STAGE.exists():
-        shutil.rmtree(STAGE)
+def stage(wheels: dict[str, list[Path]], into: Path = STAGE) -> Path:
+    """`into`: the checkout's files, the wheels, the core's wheel, the full manifest."""
+    if into.exists():
+        previous = (into / MANIFEST).is_file() and (into / CORE_WHEEL_DIR).is_dir()
+        if into.resolve() in (REPO, *REPO.parents) or (any(into.iterdir()) and not previous):
+            raise BuildError(f"{into}: not empty and not an earlier stage; give --stage a new folder")
+        shutil.rmtree(into)
     proc = subprocess.run(["git", "-C", str(REPO), "ls-files", "-z", "--cached", "--others", "--exclude-standard"],
                           capture_output=True, text=True)
     if proc.returncode != 0:
         raise BuildError(f"{REPO}: the build stages the files of a git checkout (git ls-files: {proc.stderr.strip()})")
     for rel in filter(None, proc.stdout.split("\0")):
         if rel != MANIFEST and (REPO / rel).is_file():
-            _link_or_copy(REPO / rel, STAGE / rel)
+            _link_or_copy(REPO / rel, into / rel)
     listed = []
     for platform_name, paths in wheels.items():
         for path in paths:
             rel = f"wheels/{platform_name}/{path.name}"
-            _link_or_copy(path, STAGE / rel)
+            _link_or_copy(path, into / rel)
             listed.append(f"./{rel}")
     # From the stage, not the checkout: setuptools keeps stale files in its build/ folder.
-    _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--wheel-dir", str(STAGE / CORE_WHEEL_DIR), str(STAGE)],
+    _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--wheel-dir", str(into / CORE_WHEEL_DIR), str(into)],
          "building the core's wheel")
-    (STAGE / MANIFEST).write_text(manifest_with(sorted(wheels), listed), encoding="utf-8")
-    return STAGE
+    (into / MANIFEST).write_text(manifest_with(sorted(wheels), listed), encoding="utf-8")
+    return into
 
 
 def manifest_with(platforms: list[str], wheels: list[str]) -> str:
@@ -162,13 +165,13 @@ def extension_tool(blender: str | None) -> list[str]:
     return [sys.executable, str(found[-1])]
 
 
-def build(platforms: list[str], out: Path, blender: str | None = None) -> list[Path]:
+def build(platforms: list[str], out: Path, blender: str | None = None, into: Path = STAGE) -> list[Path]:
     """Download, stage, validate and build: one zip per platform in `out`."""
     unknown = sorted(set(platforms) - set(PLATFORMS))
     if unknown:
         raise BuildError(f"unknown platform {', '.join(unknown)}; known: {', '.join(PLATFORMS)}")
     pins = pinned()
-    source = stage({p: download_wheels(p, pins) for p in platforms})
+    source = stage({p: download_wheels(p, pins) for p in platforms}, into)
     tool = extension_tool(blender)
     env = {**os.environ, "PYTHONPATH": ""}
     _run([*tool, "validate", str(source)], "validating the extension", env)
@@ -188,10 +191,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--platform", action="append", choices=sorted(PLATFORMS),
                         help="repeatable; default: all of " + ", ".join(PLATFORMS))
     parser.add_argument("--out", type=Path, default=REPO / "dist", help="where the zips go (default dist/)")
+    parser.add_argument("--stage", type=Path, default=STAGE, help="the staging folder (default build/extension/)")
     parser.add_argument("--blender", help="a Blender binary whose extension command builds (default: the bpy module's)")
     args = parser.parse_args(argv)
     try:
-        zips = build(args.platform or list(PLATFORMS), args.out, args.blender)
+        zips = build(args.platform or list(PLATFORMS), args.out, args.blender, args.stage)
     except BuildError as exc:
         print(f"build_extension: {exc}", file=sys.stderr)
         return 1

@@ -66,7 +66,8 @@ def test_built_zip_installs_with_its_wheels(tmp_path: Path, small_scene: Path):
     out = tmp_path / "dist"
     t0 = time.monotonic()
     proc = subprocess.run([sys.executable, str(REPO / "scripts" / "build_extension.py"), "--platform", platform,
-                           "--out", str(out)], capture_output=True, text=True, timeout=900)
+                           "--out", str(out), "--stage", str(tmp_path / "stage")], capture_output=True, text=True,
+                          timeout=900)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     (archive,) = out.glob("o2recon-*.zip")
     build_s = time.monotonic() - t0
