@@ -58,18 +58,61 @@ def _add_objects(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("objects", help="list a scan's objects (label, frames, visible pixels, occlusion)")
     p.add_argument("scene", type=Path, help="ScanNet export folder or .sens file")
     p.add_argument("--json", action="store_true", help="print a JSON list")
+    _add_selection_settings(p)
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="selection.KEY=VALUE",
+                   help="any frame-selection setting, e.g. --set selection.relative=false (repeatable)")
     p.set_defaults(handler=_run_objects)
+
+
+def _add_selection_settings(p: argparse.ArgumentParser) -> None:
+    """The frame-selection flags of `objects`, `inpaint` and `run` (see `_selection_flags`)."""
+    p.add_argument("--min-pixels", type=int, default=None,
+                   help="pixels an object must cover at 1296x968 (scaled to the frame size) for a frame to count "
+                        "under the release's rule (default 40000)")
+    p.add_argument("--min-frames", type=int, default=None,
+                   help="frames the release's rule needs, or all frames of a shorter scan (default 20, and 20%% "
+                        "of the frames of a small scan); below the rule an object falls back to the relative rule "
+                        "(docs/scan.md)")
+
+
+def _selection_flags(args: argparse.Namespace) -> dict[str, Any]:
+    """`_add_selection_settings`' flags as `selection.*` settings (applied before any --set)."""
+    flags: dict[str, Any] = {}
+    if args.min_pixels is not None:
+        flags["selection.min_pixels_at_full_res"] = args.min_pixels
+    if args.min_frames is not None:  # as given: not the small-scan share
+        flags.update({"selection.min_frames": args.min_frames, "selection.small_scan_fraction": 1.0})
+    return flags
+
+
+def _stage_config(args: argparse.Namespace, flags: dict[str, Any], sections: tuple[str, ...], command: str):
+    """The settings tree for a command that takes only some sections: defaults, the flags, then
+    --set (which must name one of `sections`); the sections are validated."""
+    from o2recon_core.errors import ConfigError
+    from o2recon_core.train.config import TrainConfig, apply_overrides
+
+    for item in args.overrides:
+        if not item.startswith(tuple(f"{s}." for s in sections)):
+            keys = " or ".join(f"{s}.KEY=VALUE" for s in sections)
+            raise ConfigError(f"--set {item!r}: `o2recon {command}` takes {keys} only")
+    config = TrainConfig()
+    apply_overrides(config, flags)
+    apply_overrides(config, list(args.overrides))
+    for section in sections:
+        getattr(config, section).validate()
+    return config
 
 
 def _run_objects(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.objects import list_objects, objects_table
     from o2recon_core.scan import open_scene
 
+    selection = _stage_config(args, _selection_flags(args), ("selection",), "objects").selection
     scene = open_scene(args.scene)
     if scene.skipped:
         reporter.log(f"{len(scene.skipped)} frame(s) skipped, e.g. frame {min(scene.skipped)}: "
                      f"{scene.skipped[min(scene.skipped)]}")
-    summaries = list_objects(scene, on_progress=lambda step, total: reporter.progress("objects", step, total))
+    summaries = list_objects(scene, selection, lambda step, total: reporter.progress("objects", step, total))
     if reporter.mode == "json":  # stdout carries only JSON lines then
         reporter.result(objects=[s.to_json() for s in summaries])
     elif args.json:
@@ -188,12 +231,14 @@ def _add_inpaint(sub: argparse._SubParsersAction) -> None:
     how.add_argument("--simulate-sketch", action="store_true",
                      help="simulate a user's sketches from amodal ground truth (generated scenes)")
     _add_inpaint_settings(p)
+    _add_selection_settings(p)
     p.add_argument("--device", default=None, help="torch device for diffusers (default: CUDA when available)")
     p.add_argument("--depth-samples", type=int, default=8, help="repeat-and-select samples per sketched frame")
     p.add_argument("--variant", choices=["v1", "v2", "v3"], default="v3",
                    help="v1: no in-painting, v2: + projected masks, v3: + colour in-painting (default)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="inpaint.KEY=VALUE",
-                   help="any in-painting setting, e.g. --set inpaint.depth_samples=4 (repeatable; wins over the flags)")
+                   help="any in-painting or frame-selection setting, e.g. --set inpaint.depth_samples=4 or "
+                        "selection.relative_fraction=0.3 (repeatable; wins over the flags)")
     p.set_defaults(handler=_run_inpaint)
 
 
@@ -219,37 +264,25 @@ def _inpaint_flags(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _inpaint_config(args: argparse.Namespace):
-    """The `inpaint` section of the settings tree: defaults, then the flags, then --set inpaint.*."""
-    from o2recon_core.errors import ConfigError
-    from o2recon_core.train.config import TrainConfig, apply_overrides
-
-    flags = {**_inpaint_flags(args), "inpaint.depth_samples": args.depth_samples,
+    """The `inpaint` and `selection` sections of the settings tree: defaults, the flags, then --set."""
+    flags = {**_inpaint_flags(args), **_selection_flags(args), "inpaint.depth_samples": args.depth_samples,
              "inpaint.project_masks": args.variant != "v1", "inpaint.inpaint_color": args.variant == "v3"}
     if args.device is not None:
         flags["inpaint.device"] = args.device
-    for item in args.overrides:
-        if not item.startswith("inpaint."):
-            raise ConfigError(f"--set {item!r}: `o2recon inpaint` takes in-painting settings only (inpaint.KEY=VALUE)")
-    config = TrainConfig()
-    apply_overrides(config, flags)
-    apply_overrides(config, list(args.overrides))
-    return config.inpaint
+    return _stage_config(args, flags, ("inpaint", "selection"), "inpaint")
 
 
 def _run_inpaint(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.inpaint import run_inpaint_stage
-    from o2recon_core.inpaint.sketch import sketches_for
-    from o2recon_core.objects import load_object_views
+    from o2recon_core.inpaint.sketch import sketched_views
     from o2recon_core.scan import open_scene
-    from o2recon_core.scan.groundtruth import amodal_masks
 
-    config = _inpaint_config(args)
-    config.validate()
+    settings = _inpaint_config(args)
+    config = settings.inpaint
     scene = open_scene(args.scene)
-    views = load_object_views(scene, args.object, on_progress=lambda s, t: reporter.progress("views", s, t))
-    amodal = amodal_masks(scene, args.object, views.frame_ids)
-    sketches = sketches_for(views, amodal, args.sketch, config.sketch_views if args.simulate_sketch else None,
-                            config.seed, scene.color_intrinsics)
+    views, sketches, amodal = sketched_views(scene, args.object, settings.selection, args.sketch,
+                                             config.sketch_views if args.simulate_sketch else None, config.seed,
+                                             lambda s, t: reporter.progress("views", s, t))
     run_inpaint_stage(views, sketches, args.work, config, reporter, amodal)
     report = json.loads((args.work / "inpaint" / "report.json").read_text())
     line = f"wrote {args.work / 'inpaint'} (report.json, contact_sheet.png) and {args.work / 'views.npz'}"
@@ -349,6 +382,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
                      help="simulate a user's sketches from amodal ground truth (generated scenes)")
     how.add_argument("--no-inpaint", action="store_true", help="train on the original masks (ablation)")
     _add_inpaint_settings(p)
+    _add_selection_settings(p)
     p.add_argument("--no-baseline", action="store_true", help="skip the TSDF baseline")
     p.add_argument("--no-metrics", action="store_true", help="skip scoring against the scene's ground truth")
     p.add_argument("--resume", action="store_true", help="reuse WORK's views and continue its checkpoint")
@@ -365,7 +399,7 @@ def _run_run(args: argparse.Namespace, reporter: Reporter) -> int:
     options = RunOptions(sketch_dir=args.sketch, simulate_sketch=args.simulate_sketch, inpaint=not args.no_inpaint,
                          baseline=not args.no_baseline, metrics=not args.no_metrics, resume=args.resume)
     # --device runs the in-painting's diffusion model too
-    config = _train_config(args, {**_inpaint_flags(args), "inpaint.device": args.device})
+    config = _train_config(args, {**_inpaint_flags(args), **_selection_flags(args), "inpaint.device": args.device})
     summary = run_object(args.scene, args.object, args.work, config, options, reporter)
     if summary.get("interrupted"):
         return _say_stopped(reporter, summary, "continue with --resume")

@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import struct
 import tempfile
 import zipfile
@@ -20,12 +21,23 @@ import numpy as np
 from PIL import Image
 
 
+#: Temporary files are named `.<name>.<random>.tmp<suffix>` (the add-on's sketch saves too).
+_TEMP_MARK = ".tmp"
+
+
+def is_temporary(path: str | Path) -> bool:
+    """Whether `path` is the temporary file of an atomic write (left over if it was interrupted):
+    readers of a folder skip these instead of taking them for data."""
+    name = Path(path).name
+    return name.startswith(".") and _TEMP_MARK in name
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside `path`; rename it onto `path` only if the block succeeds."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix, dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=_TEMP_MARK + path.suffix, dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
     try:
@@ -34,6 +46,21 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+def replace_folder(new: str | Path, final: str | Path) -> None:
+    """Move the folder `new` onto `final`, replacing it, so that a crash at any moment leaves one
+    complete set: the old `final` waits beside it as `.<name>.old` until `new` is in place (and
+    an interrupted replacement is undone by the next call)."""
+    new, final = Path(new), Path(final)
+    old = final.with_name(f".{final.name}.old")
+    if old.exists() and not final.exists():  # interrupted between the two renames
+        os.replace(old, final)
+    shutil.rmtree(old, ignore_errors=True)
+    if final.exists():
+        os.replace(final, old)
+    os.replace(new, final)
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def write_bytes(path: str | Path, data: bytes) -> None:

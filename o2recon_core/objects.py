@@ -2,10 +2,18 @@
 
 Follows the authors' release: object mask = (instance == id) on the depth grid, 3x3 erode then
 3x3 dilate; a frame counts when the mask has >= 40,000 px at 1296x968 (scaled by pixel area to
-the grid it is computed on); objects seen in < 20 such frames are dropped; 20-40 frames are kept
-by k-means over camera poses (position + viewing direction), one per cluster. Small scans (fewer
-frames than a real ScanNet sequence) ask for a fraction of their frames instead of 20: see
+the grid it is computed on); objects seen in < 20 such frames fail that rule; 20-40 frames are
+kept by k-means over camera poses (position + viewing direction), one per cluster. Small scans
+(fewer frames than a real ScanNet sequence) ask for a fraction of their frames instead of 20: see
 `ObjectSelection.min_frames_for`.
+
+An object below the release's rule (small, or mostly hidden: the objects that most need
+completing) falls back to a relative rule: the frames where it shows at least a fraction of its
+largest visible area, k-means over their poses as before (`ObjectSelection.relative*`). The
+release's rule stays `ObjectSummary.usable`, the benchmark's filter. Frames the user sketches are
+added to the chosen ones (`load_object_views(extra_frames=...)`), and `suggest_sketch_frames`
+proposes where to sketch from the data alone: frames from different directions where a nearer
+surface meets the object's outline.
 
 Only numpy and OpenCV are imported: the Blender add-on cleans masks with `clean_mask` in its own
 process (listing and frame selection run in the core's `objects` subprocess).
@@ -19,7 +27,7 @@ from collections import Counter, deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable, Iterable, Iterator
 
 import cv2
 import numpy as np
@@ -36,9 +44,15 @@ ProgressFn = Callable[[int, int], None]
 UNLABELLED = "object"
 
 
-@dataclass(frozen=True)
+#: `ObjectSummary.rule` / `info["selection"]["rule"]`: which rule chose an object's frames.
+RELEASE, RELATIVE = "release", "relative"
+
+
+@dataclass
 class ObjectSelection:
-    """Thresholds of the frame selection; the defaults are the release's."""
+    """Thresholds of the frame selection; the defaults are the release's. Also the `selection`
+    section of the settings tree (`--set selection.min_frames=10`): call `validate()` after
+    changing fields."""
 
     min_frames: int = 20
     #: Scans with fewer than min_frames / small_scan_fraction frames ask for this fraction instead.
@@ -54,8 +68,23 @@ class ObjectSelection:
     edge_jump: float = 0.04
     outlier_percentile: float = 1.0
     seed: int = 0
+    #: Below the release's rule: the frames showing >= relative_fraction of the object's largest
+    #: cleaned mask (and >= relative_min_pixels_at_full_res, scaled), if there are relative_min_frames.
+    relative: bool = True
+    relative_fraction: float = 0.5
+    relative_min_frames: int = 3
+    relative_min_pixels_at_full_res: int = 4_000
+    #: Sketch suggestions: frames whose outline a surface this much nearer meets, viewing
+    #: directions at least suggest_min_angle_deg apart where the candidates allow.
+    suggestions: int = 3
+    suggest_min_angle_deg: float = 20.0
+    occluder_margin_m: float = 0.03
 
     def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ConfigError naming every setting out of range."""
         problems = [name for name, bad in (
             ("min_frames >= 1", self.min_frames < 1),
             ("0 < small_scan_fraction <= 1", not 0 < self.small_scan_fraction <= 1),
@@ -65,6 +94,12 @@ class ObjectSelection:
             ("kernel odd and >= 1", self.kernel < 1 or self.kernel % 2 == 0),
             ("0 <= outlier_percentile < 50", not 0 <= self.outlier_percentile < 50),
             ("edge_jump > 0", not self.edge_jump > 0),
+            ("0 < relative_fraction <= 1", not 0 < self.relative_fraction <= 1),
+            ("relative_min_frames >= 1", self.relative_min_frames < 1),
+            ("relative_min_pixels_at_full_res >= 1", self.relative_min_pixels_at_full_res < 1),
+            ("suggestions >= 0", self.suggestions < 0),
+            ("0 <= suggest_min_angle_deg < 180", not 0 <= self.suggest_min_angle_deg < 180),
+            ("occluder_margin_m >= 0", self.occluder_margin_m < 0),
         ) if bad]
         if problems:
             raise ConfigError(f"object selection settings must satisfy: {', '.join(problems)}")
@@ -73,9 +108,15 @@ class ObjectSelection:
         """The settings as JSON values (kept in `ObjectViews.info` as provenance)."""
         return {**asdict(self), "full_res": list(self.full_res)}
 
-    def min_pixels(self, width: int, height: int) -> int:
-        """The pixel threshold on a width x height grid (same fraction of the image)."""
-        return int(math.ceil(self.min_pixels_at_full_res * width * height / (self.full_res[0] * self.full_res[1])))
+    def min_pixels(self, width: int, height: int, at_full_res: int | None = None) -> int:
+        """The pixel threshold (or `at_full_res`) on a width x height grid (same fraction of the image)."""
+        px = self.min_pixels_at_full_res if at_full_res is None else at_full_res
+        return int(math.ceil(px * width * height / (self.full_res[0] * self.full_res[1])))
+
+    def survey_pixels(self, width: int, height: int) -> int:
+        """The fewest cleaned-mask pixels a frame needs to count under either rule."""
+        floor = self.min_pixels(width, height, self.relative_min_pixels_at_full_res) if self.relative else None
+        return min(self.min_pixels(width, height), floor) if floor is not None else self.min_pixels(width, height)
 
     def min_frames_for(self, total_frames: int) -> int:
         return max(1, min(self.min_frames, int(math.ceil(total_frames * self.small_scan_fraction))))
@@ -89,13 +130,16 @@ class ObjectSelection:
 class ObjectSummary:
     id: int
     label: str
-    frames: int  # frames whose cleaned mask passes the pixel threshold
-    visible_px: int  # cleaned-mask pixels over those frames, on the depth grid
+    frames: int  # frames whose cleaned mask passes the release's pixel threshold
+    visible_px: int  # cleaned-mask pixels over the candidate frames of its rule, on the depth grid
     occlusion: float | None  # fraction of the amodal silhouette hidden, None without ground truth
-    usable: bool  # seen in enough frames to be reconstructed
-    #: The frames `load_object_views` trains on (empty when not usable): listed here so the add-on
-    #: offers exactly these for sketching instead of running its own, possibly different, k-means.
+    usable: bool  # passes the release's rule (the benchmark's filter)
+    #: The frames `load_object_views` trains on (empty when no rule accepts the object): listed
+    #: here so the add-on offers exactly these instead of running its own, possibly different, k-means.
     views: list[int] = field(default_factory=list)
+    rule: str | None = None  # RELEASE, RELATIVE (small or mostly hidden), None: cannot be reconstructed
+    #: Frames worth sketching, best first (`suggest_sketch_frames`); any of them may lie outside `views`.
+    suggested_sketch_frames: list[int] = field(default_factory=list)
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -107,6 +151,20 @@ def clean_mask(mask: np.ndarray, kernel: int = 3) -> np.ndarray:
     return cv2.dilate(cv2.erode(mask.astype(np.uint8), k), k).astype(bool)
 
 
+def occluded_outline(mask: np.ndarray, depth: np.ndarray, margin_m: float) -> float:
+    """Share of the mask's outline pixels (with depth) beside a surface, not the object's own,
+    at least `margin_m` nearer: where something in front cuts the object's silhouette. Needs
+    no ground truth. The image border is no outline (nothing can be sketched beyond it)."""
+    k = np.ones((3, 3), np.uint8)
+    z = depth.astype(np.float32)
+    outline = mask & ~cv2.erode(mask.astype(np.uint8), k).astype(bool) & (z > 0)
+    n = int(outline.sum())
+    if not n:
+        return 0.0
+    nearest_other = cv2.erode(np.where(~mask & (z > 0), z, np.float32(np.inf)), k)
+    return float((outline & (nearest_other < z - margin_m)).sum() / n)
+
+
 @dataclass
 class _FrameStats:
     """What one frame shows, on the depth grid."""
@@ -115,10 +173,12 @@ class _FrameStats:
     clean_px: dict[int, int]  # instance id -> cleaned-mask pixels, only where >= the threshold
     label_votes: dict[int, dict[int, int]]  # instance id -> label id -> pixels
     amodal: dict[int, tuple[int, int]]  # instance id -> (amodal px, amodal px not visible)
+    #: instance id -> (`occluded_outline` share, mask centroid u, v), for the clean_px objects
+    outline: dict[int, tuple[float, float, float]]
 
 
 def _frame_stats(scene: Scene, fid: int, selection: ObjectSelection, min_px: int, only: int | None,
-                 amodal_folders: dict[int, Path | None]) -> _FrameStats:
+                 amodal_folders: dict[int, Path | None], with_outline: bool) -> _FrameStats:
     inst = scene.to_depth_grid(scene.instance(fid)).ravel()
     label = scene.to_depth_grid(scene.label(fid)).ravel()
     counts = np.bincount(np.maximum(inst, 0))
@@ -135,19 +195,25 @@ def _frame_stats(scene: Scene, fid: int, selection: ObjectSelection, min_px: int
                 votes.setdefault(oid, {})[lid] = c
     shape = (scene.depth_intrinsics.height, scene.depth_intrinsics.width)
     inst = inst.reshape(shape)
-    clean_px = {}
+    clean_px, outline = {}, {}
+    depth = scene.depth(fid) if with_outline else None
     for oid, n in raw_px.items():
         if n >= min_px and (only is None or oid == only):  # cleaning only removes pixels
-            px = int(clean_mask(inst == oid, selection.kernel).sum())
+            mask = clean_mask(inst == oid, selection.kernel)
+            px = int(mask.sum())
             if px >= min_px:
                 clean_px[oid] = px
+                if depth is not None:
+                    v, u = np.nonzero(mask)
+                    outline[oid] = (occluded_outline(mask, depth, selection.occluder_margin_m),
+                                    float(u.mean()), float(v.mean()))
     amodal = {}
     for oid, folder in amodal_folders.items():
         a_mask = amodal_mask(scene, oid, fid, folder)
         a = int(a_mask.sum())
         if a:
             amodal[oid] = (a, a - int((a_mask & (inst == oid)).sum()))
-    return _FrameStats(raw_px, clean_px, votes, amodal)
+    return _FrameStats(raw_px, clean_px, votes, amodal, outline)
 
 
 @dataclass
@@ -155,26 +221,32 @@ class _Survey:
     """What one pass over the frames found."""
 
     frame_pixels: dict[int, dict[int, int]] = field(default_factory=dict)  # object -> frame -> px
-    seen: set[int] = field(default_factory=set)  # every instance id present anywhere
+    present: dict[int, set[int]] = field(default_factory=dict)  # object -> frames with any of its pixels
+    outline: dict[int, dict[int, tuple[float, float, float]]] = field(default_factory=dict)  # object -> frame -> (share, u, v)
     label_votes: dict[int, Counter] = field(default_factory=dict)  # object -> label id -> px
     amodal_px: Counter = field(default_factory=Counter)  # object -> amodal px (gt only)
     hidden_px: Counter = field(default_factory=Counter)  # object -> amodal px not visible
 
 
-def _survey(scene: Scene, selection: ObjectSelection, only: int | None = None,
-            with_occlusion: bool = False, on_progress: ProgressFn | None = None) -> _Survey:
-    """One pass over the frames on the depth grid: passing frames, label votes, occlusion."""
+def _survey(scene: Scene, selection: ObjectSelection, only: int | None = None, with_occlusion: bool = False,
+            with_outline: bool = False, on_progress: ProgressFn | None = None) -> _Survey:
+    """One pass over the frames on the depth grid: frames large enough for either rule, label
+    votes, (gt) occlusion, and with `with_outline` the occluded outline share (reads depth too)."""
+    selection.validate()
     K = scene.depth_intrinsics
-    min_px = selection.min_pixels(K.width, K.height)
+    min_px = selection.survey_pixels(K.width, K.height)
     amodal_folders = {oid: amodal_dir(scene, oid) for oid in amodal_object_ids(scene)} if with_occlusion else {}
     out = _Survey()
     total = len(scene.frame_ids)
-    stats = _ordered_map(lambda fid: _frame_stats(scene, fid, selection, min_px, only, amodal_folders),
-                         scene.frame_ids)
+    stats = _ordered_map(lambda fid: _frame_stats(scene, fid, selection, min_px, only, amodal_folders,
+                                                  with_outline), scene.frame_ids)
     for step, (fid, st) in enumerate(zip(scene.frame_ids, stats), start=1):
-        out.seen.update(st.raw_px)
+        for oid in st.raw_px:
+            out.present.setdefault(oid, set()).add(fid)
         for oid, px in st.clean_px.items():
             out.frame_pixels.setdefault(oid, {})[fid] = px
+        for oid, share in st.outline.items():
+            out.outline.setdefault(oid, {})[fid] = share
         for oid, votes in st.label_votes.items():
             out.label_votes.setdefault(oid, Counter()).update(votes)
         for oid, (a, hidden) in st.amodal.items():
@@ -212,36 +284,123 @@ def _label_of(scene: Scene, votes: Counter | None) -> str:
     return scene.label_name(votes.most_common(1)[0][0])
 
 
+@dataclass(frozen=True)
+class FrameRule:
+    """Which rule accepted an object and the candidate frames it gives (k-means picks among them)."""
+
+    rule: str | None  # RELEASE, RELATIVE, or None: neither rule accepts the object
+    frames: dict[int, int]  # candidate frame -> cleaned-mask pixels
+    min_px: int  # on the depth grid
+    min_frames: int
+    release_frames: int  # frames passing the release's pixel threshold
+
+    def to_json(self) -> dict:
+        return {"rule": self.rule, "min_px": self.min_px, "min_frames": self.min_frames,
+                "candidate_frames": len(self.frames), "release_frames": self.release_frames}
+
+
+def frame_rule(scene: Scene, frames: dict[int, int], selection: ObjectSelection) -> FrameRule:
+    """The release's rule, or where it gives too few frames (and `selection.relative`), the
+    frames showing at least `relative_fraction` of the object's largest cleaned mask."""
+    K = scene.depth_intrinsics
+    min_px, need = selection.min_pixels(K.width, K.height), selection.min_frames_for(len(scene.frame_ids))
+    release = {f: px for f, px in frames.items() if px >= min_px}
+    if len(release) >= need:
+        return FrameRule(RELEASE, release, min_px, need, len(release))
+    if selection.relative and frames:
+        cut = max(selection.min_pixels(K.width, K.height, selection.relative_min_pixels_at_full_res),
+                  int(math.ceil(selection.relative_fraction * max(frames.values()))))
+        relative = {f: px for f, px in frames.items() if px >= cut}
+        if len(relative) >= selection.relative_min_frames:
+            return FrameRule(RELATIVE, relative, cut, selection.relative_min_frames, len(release))
+    return FrameRule(None, release, min_px, need, len(release))
+
+
 def list_objects(scene: Scene, selection: ObjectSelection | None = None,
                  on_progress: ProgressFn | None = None) -> list[ObjectSummary]:
     """Every instance in the scan with its label, frame count, visible pixels and (gt) occlusion.
 
     Objects seen anywhere are listed, sorted by id, `usable` saying whether they pass the
-    frame-count threshold. Occlusion needs amodal ground truth (generated scenes); objects that
+    release's rule and `rule` which rule (if any) chooses their `views`; `suggested_sketch_frames`
+    says where to sketch. Occlusion needs amodal ground truth (generated scenes); objects that
     are in view in no amodal frame get None.
     """
     selection = selection or ObjectSelection()
-    survey = _survey(scene, selection, with_occlusion=True, on_progress=on_progress)
-    need = selection.min_frames_for(len(scene.frame_ids))
+    survey = _survey(scene, selection, with_occlusion=True, with_outline=True, on_progress=on_progress)
     summaries = []
-    for oid in sorted(survey.seen | set(survey.amodal_px)):
-        frames = survey.frame_pixels.get(oid, {})
+    for oid in sorted(set(survey.present) | set(survey.amodal_px)):
+        rule = frame_rule(scene, survey.frame_pixels.get(oid, {}), selection)
         amodal = survey.amodal_px.get(oid, 0)
-        usable = len(frames) >= need
+        accepted = rule.rule is not None
         summaries.append(ObjectSummary(
-            id=int(oid), label=_label_of(scene, survey.label_votes.get(oid)), frames=len(frames),
-            visible_px=int(sum(frames.values())),
+            id=int(oid), label=_label_of(scene, survey.label_votes.get(oid)), frames=rule.release_frames,
+            visible_px=int(sum(rule.frames.values())),
             occlusion=survey.hidden_px[oid] / amodal if amodal else None,
-            usable=usable, views=_chosen_frames(scene, frames, selection) if usable else []))
+            usable=rule.rule == RELEASE, rule=rule.rule,
+            views=_chosen_frames(scene, rule.frames, selection) if accepted else [],
+            suggested_sketch_frames=_suggest(scene, survey.outline.get(oid, {}), rule, selection) if accepted else []))
     return summaries
 
 
 def _chosen_frames(scene: Scene, frames: dict[int, int], selection: ObjectSelection) -> list[int]:
-    """The training frames among an object's passing frames: one selection for every caller."""
+    """The training frames among an object's candidate frames: one selection for every caller."""
     candidates = sorted(frames)
     picked = select_views(np.stack([scene.poses[f] for f in candidates]), selection.num_views(len(candidates)),
                           selection.seed)
     return [candidates[i] for i in picked]
+
+
+#: A frame whose outline a nearer surface meets on less than this share is not worth sketching.
+MIN_OCCLUDED_SHARE = 0.05
+
+
+def suggest_sketch_frames(scene: Scene, object_id: int, selection: ObjectSelection | None = None,
+                          count: int | None = None, on_progress: ProgressFn | None = None) -> list[int]:
+    """Up to `count` (default `selection.suggestions`) frames worth sketching, best first.
+
+    Among the object's candidate frames (those its rule accepts), the ones where a nearer surface
+    meets the largest share of its outline (`occluded_outline`), spread over the directions the
+    object is seen from (`diverse_frames` on the ray through its mask's centroid: unlike the
+    cameras' optical axes, these differ between frames taken side by side looking the same way).
+    No ground truth is used, so this works on real scans.
+    """
+    selection = selection or ObjectSelection()
+    survey = _survey(scene, selection, only=int(object_id), with_outline=True, on_progress=on_progress)
+    rule = frame_rule(scene, survey.frame_pixels.get(int(object_id), {}), selection)
+    return _suggest(scene, survey.outline.get(int(object_id), {}), rule, selection, count)
+
+
+def _suggest(scene: Scene, outline: dict[int, tuple[float, float, float]], rule: FrameRule,
+             selection: ObjectSelection, count: int | None = None) -> list[int]:
+    K = scene.depth_intrinsics
+    shares = {f: outline[f][0] for f in rule.frames if f in outline and outline[f][0] >= MIN_OCCLUDED_SHARE}
+    directions = {f: scene.poses[f][:3, :3] @ np.array([(outline[f][1] - K.cx) / K.fx, (outline[f][2] - K.cy) / K.fy, 1.0])
+                  for f in shares}
+    return diverse_frames(shares, directions, selection.suggestions if count is None else count,
+                          selection.suggest_min_angle_deg)
+
+
+def diverse_frames(scores: dict[int, float], directions: dict[int, np.ndarray], count: int,
+                   min_angle_deg: float) -> list[int]:
+    """Up to `count` frames: the best-scoring first, then greedily the frame whose viewing
+    direction is farthest (max-min angle) from those chosen, first among frames scoring at least
+    half the best, then among all; a frame within `min_angle_deg` of a chosen one only when no
+    other frame is left (neighbouring frames show the same hole twice)."""
+    ranked = sorted(scores, key=lambda f: (-scores[f], f))
+    if not ranked or count < 1:
+        return []
+    unit = {f: np.asarray(d, np.float64) / max(float(np.linalg.norm(d)), 1e-12) for f, d in directions.items()}
+    strong = [f for f in ranked if scores[f] >= 0.5 * scores[ranked[0]]]
+    chosen = [ranked[0]]
+    for pool, min_angle in ((strong, min_angle_deg), (ranked, min_angle_deg), (ranked, 0.0)):
+        while len(chosen) < min(count, len(ranked)):
+            angles = {f: min(math.degrees(math.acos(float(np.clip(unit[f] @ unit[c], -1.0, 1.0)))) for c in chosen)
+                      for f in pool if f not in chosen}
+            best = max(angles, key=lambda f: angles[f], default=None)  # max keeps the best-scoring of equals
+            if best is None or angles[best] < min_angle:
+                break
+            chosen.append(best)
+    return chosen
 
 
 def select_views(poses: np.ndarray, count: int, seed: int = 0) -> list[int]:
@@ -285,23 +444,45 @@ def normalisation(points: np.ndarray, outlier_percentile: float) -> tuple[np.nda
     return (lo + hi) / 2.0, float(np.linalg.norm(hi - lo) / 2.0)
 
 
+def _added_frames(scene: Scene, object_id: int, extra_frames: Iterable[int], chosen: list[int],
+                  survey: _Survey) -> list[int]:
+    """The sketched frames the selection left out; each must be a usable frame showing the object."""
+    added = sorted({int(f) for f in extra_frames} - set(chosen))
+    for f in added:
+        if f not in scene.poses:
+            why = scene.skipped.get(f, "the scan has no such frame")
+            raise ConfigError(f"{scene.path}: a sketch on frame {f} cannot be used: {why}")
+        if f not in survey.present.get(object_id, set()):
+            raise ConfigError(f"{scene.path}: a sketch on frame {f} cannot be used: object {object_id} "
+                              "is not visible in that frame")
+    return added
+
+
 def load_object_views(scene: Scene, object_id: int, selection: ObjectSelection | None = None,
-                      on_progress: ProgressFn | None = None) -> ObjectViews:
-    """The object's selected frames on the depth grid, with masks and its normalisation."""
+                      on_progress: ProgressFn | None = None, extra_frames: Iterable[int] = ()) -> ObjectViews:
+    """The object's selected frames on the depth grid, with masks and its normalisation.
+
+    `extra_frames` (the frames the user sketched) join the selection wherever the object is
+    visible; `info["added_for_sketches"]` lists those the selection had left out, and
+    `info["selection_rule"]` which rule chose the frames (`FrameRule.to_json`).
+    """
     selection = selection or ObjectSelection()
     object_id = int(object_id)
     survey = _survey(scene, selection, only=object_id, on_progress=on_progress)
-    if object_id not in survey.seen:
-        ids = ", ".join(str(i) for i in sorted(survey.seen)) or "none"
+    if object_id not in survey.present:
+        ids = ", ".join(str(i) for i in sorted(survey.present)) or "none"
         raise ConfigError(f"{scene.path}: no object {object_id} in the instance images (objects: {ids})")
-    frames = survey.frame_pixels.get(object_id, {})
-    need = selection.min_frames_for(len(scene.frame_ids))
-    if len(frames) < need:
-        K = scene.depth_intrinsics
+    rule = frame_rule(scene, survey.frame_pixels.get(object_id, {}), selection)
+    if rule.rule is None:
+        relative = (f", nor >= {selection.relative_fraction:g} of its largest area in {selection.relative_min_frames} "
+                    "(selection.relative_*)" if selection.relative else "")
         raise ConfigError(
-            f"{scene.path}: object {object_id} covers >= {selection.min_pixels(K.width, K.height)} px in only "
-            f"{len(frames)} frame(s); {need} are needed (ObjectSelection.min_frames / min_pixels_at_full_res)")
-    frame_ids = _chosen_frames(scene, frames, selection)
+            f"{scene.path}: object {object_id} covers >= {rule.min_px} px in only {rule.release_frames} frame(s); "
+            f"{rule.min_frames} are needed (--min-pixels / --min-frames, selection.min_pixels_at_full_res / "
+            f"min_frames){relative}")
+    chosen = _chosen_frames(scene, rule.frames, selection)
+    added = _added_frames(scene, object_id, extra_frames, chosen, survey)
+    frame_ids = sorted(chosen + added)
 
     K = scene.depth_intrinsics
     colors = np.zeros((len(frame_ids), K.height, K.width, 3), np.uint8)
@@ -329,16 +510,17 @@ def load_object_views(scene: Scene, object_id: int, selection: ObjectSelection |
         scene_path=str(scene.path), frame_ids=frame_ids, intrinsics=K,
         poses=np.stack([scene.poses[f] for f in frame_ids]), colors=colors, depths=depths,
         visible_masks=masks, updated_masks=masks.copy(), center=center, scale=scale,
-        info={"stage": "objects", "candidate_frames": len(frames), "flying_depth_px": dropped,
-              "selection": selection.to_json()})
+        info={"stage": "objects", "candidate_frames": len(rule.frames), "flying_depth_px": dropped,
+              "selection": selection.to_json(), "selection_rule": rule.to_json(), "added_for_sketches": added})
 
 
 def objects_table(summaries: list[ObjectSummary]) -> str:
     """A readable table of `list_objects`' result for the terminal."""
-    rows = [("id", "label", "frames", "visible px", "occlusion", "usable")]
+    rows = [("id", "label", "frames", "visible px", "occlusion", "rule", "sketch on")]
     for s in summaries:
         rows.append((str(s.id), s.label, str(s.frames), str(s.visible_px),
-                     "-" if s.occlusion is None else f"{100 * s.occlusion:.0f}%", "yes" if s.usable else "no"))
+                     "-" if s.occlusion is None else f"{100 * s.occlusion:.0f}%", s.rule or "-",
+                     " ".join(map(str, s.suggested_sketch_frames)) or "-"))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
-    return "\n".join("  ".join(c.ljust(w) if i == 1 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
+    return "\n".join("  ".join(c.ljust(w) if i in (1, 6) else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
                      for r in rows)

@@ -16,6 +16,7 @@ from typing import Any
 
 from o2recon_core.fileio import write_json
 from o2recon_core.inpaint.config import InpaintConfig
+from o2recon_core.objects import ObjectSelection
 from o2recon_core.progress import QUIET, Reporter
 from o2recon_core.train.config import TrainConfig
 from o2recon_core.views import ObjectViews
@@ -43,29 +44,45 @@ def _peak_rss_mib() -> float:
 
 
 def prepare_views(scene_path: Path, object_id: int, work: Path, options: RunOptions, config: InpaintConfig,
-                  reporter: Reporter = QUIET) -> tuple[ObjectViews, Any]:
-    """Object views after the in-painting stage (or as seen, with `inpaint=False`), saved in `work`."""
+                  selection: ObjectSelection, reporter: Reporter = QUIET) -> tuple[ObjectViews, Any]:
+    """Object views after the in-painting stage (or as seen, with `inpaint=False`), saved in `work`;
+    the sketched frames are among the views (`sketched_views`)."""
     from o2recon_core.inpaint import run_inpaint_stage
-    from o2recon_core.inpaint.sketch import sketches_for
+    from o2recon_core.inpaint.sketch import sketched_views
     from o2recon_core.objects import load_object_views
     from o2recon_core.scan import open_scene
-    from o2recon_core.scan.groundtruth import amodal_masks
 
     scene = open_scene(scene_path)
     if options.resume and (work / "views.npz").is_file():
         reporter.log(f"resuming: reusing the object views in {work}")
         return ObjectViews.load(work), scene
-    views = load_object_views(scene, object_id, on_progress=lambda s, t: reporter.progress("views", s, t))
-    amodal = amodal_masks(scene, object_id, views.frame_ids)
+    def on_progress(step: int, total: int) -> None:
+        reporter.progress("views", step, total)
+
     if not options.inpaint:
+        views = load_object_views(scene, object_id, selection, on_progress)
         reporter.log("in-painting off: training on the original (visible) masks")
         views.info = {**views.info, "stage": "objects", "inpaint": {"variant": "none"}}
         views.save(work)
         return views, scene
     config.validate()
     simulate = config.sketch_views if options.simulate_sketch else None
-    sketches = sketches_for(views, amodal, options.sketch_dir, simulate, config.seed, scene.color_intrinsics)
+    views, sketches, amodal = sketched_views(scene, object_id, selection, options.sketch_dir, simulate, config.seed,
+                                             on_progress)
+    _log_selection(views, reporter)
     return run_inpaint_stage(views, sketches, work, config, reporter, amodal), scene
+
+
+def _log_selection(views: ObjectViews, reporter: Reporter) -> None:
+    """Say when the frames were not the release's choice alone: a relative rule, sketched frames added."""
+    rule = views.info.get("selection_rule") or {}
+    if rule.get("rule") == "relative":
+        reporter.log(f"object {views.object_id} is below the release's frame rule ({rule['release_frames']} "
+                     f"frame(s) large enough): its {rule['candidate_frames']} frames showing >= {rule['min_px']} px "
+                     "were used (relative rule)")
+    if views.info.get("added_for_sketches"):
+        reporter.log("frames added to the views for their sketches: "
+                     + ", ".join(map(str, views.info["added_for_sketches"])))
 
 
 def evaluate_against_groundtruth(scene: Any, object_id: int, meshes: dict[str, Path]) -> dict[str, dict]:
@@ -94,7 +111,8 @@ def run_object(scene_path: str | Path, object_id: int, work: str | Path, config:
     work = Path(work)
     timings: dict[str, float] = {}
     t0 = time.monotonic()
-    views, scene = prepare_views(Path(scene_path), object_id, work, options, config.inpaint, reporter)
+    views, scene = prepare_views(Path(scene_path), object_id, work, options, config.inpaint, config.selection,
+                                 reporter)
     timings["views_and_inpaint_s"] = time.monotonic() - t0
 
     t = time.monotonic()

@@ -70,25 +70,41 @@ def scene():
     return make_views()
 
 
-def test_simulated_sketches_pick_the_most_hidden_frames_and_cover_the_hidden_part(scene):
-    views, amodal = scene
-    sketches = simulate_sketches(views, amodal, k=2, seed=0)
-    assert len(sketches) == 2
+def sketch_frames(views: ObjectViews, amodal: np.ndarray, k: int = 2) -> list[int]:
+    """The frames to sketch here: the most hidden (ground truth), none within 15 degrees of another."""
     hidden = (amodal & ~views.visible_masks).reshape(len(views), -1).sum(axis=1)
+    forward = views.poses[:, :3, 2]
+    chosen: list[int] = []
+    for i in np.argsort(-hidden, kind="stable"):
+        if len(chosen) < k and hidden[i] > 0 and all(forward[i] @ forward[j] < np.cos(np.radians(15)) for j in chosen):
+            chosen.append(int(i))
+    return [views.frame_ids[i] for i in chosen]
+
+
+def simulate(views: ObjectViews, amodal: np.ndarray, seed: int) -> dict[int, np.ndarray]:
+    return simulate_sketches(views, amodal, sketch_frames(views, amodal), seed)
+
+
+def test_simulated_sketches_cover_the_hidden_part_of_their_frames(scene):
+    views, amodal = scene
+    frames = sketch_frames(views, amodal)
+    sketches = simulate(views, amodal, 0)
+    assert list(sketches) == frames and len(frames) == 2
     for frame, sketch in sketches.items():
         i = views.frame_ids.index(frame)
-        assert hidden[i] >= np.sort(hidden)[-4]  # among the most hidden
         h = amodal[i] & ~views.visible_masks[i]
         assert (sketch & h).sum() >= 0.8 * h.sum()  # loose but mostly covering
         assert (sketch & ~amodal[i]).any()  # and imprecise: it spills over the edges
-    assert simulate_sketches(views, amodal, 2, 0).keys() == sketches.keys()
-    for a, b in zip(simulate_sketches(views, amodal, 2, 0).values(), sketches.values()):
+    assert simulate(views, amodal, 0).keys() == sketches.keys()
+    for a, b in zip(simulate(views, amodal, 0).values(), sketches.values()):
         np.testing.assert_array_equal(a, b)  # seeded
+    unhidden = amodal & views.visible_masks  # nothing hidden: nothing to sketch
+    assert simulate_sketches(views, unhidden, frames, 0) == {}
 
 
 def test_full_stage_improves_unsketched_masks_and_writes_the_work_folder(scene, tmp_path):
     views, amodal = scene
-    sketches = simulate_sketches(views, amodal, 2, seed=0)
+    sketches = simulate(views, amodal, 0)
     out = run_inpaint_stage(views, sketches, tmp_path, InpaintConfig(), amodal=amodal)
     report = json.loads((tmp_path / "inpaint" / "report.json").read_text())
     mean = report["iou"]["mean_unsketched"]
@@ -118,7 +134,7 @@ def test_full_stage_improves_unsketched_masks_and_writes_the_work_folder(scene, 
 
 def test_ablation_variants(scene, tmp_path):
     views, amodal = scene
-    sketches = simulate_sketches(views, amodal, 2, seed=0)
+    sketches = simulate(views, amodal, 0)
     v1 = run_inpaint_stage(views, sketches, tmp_path / "v1", InpaintConfig(project_masks=False), amodal=amodal)
     np.testing.assert_array_equal(v1.updated_masks, views.visible_masks)
     np.testing.assert_array_equal(v1.colors, views.colors)
@@ -133,7 +149,7 @@ def test_ablation_variants(scene, tmp_path):
 
 def test_free_space_check_helps(scene, tmp_path):
     views, amodal = scene
-    sketches = simulate_sketches(views, amodal, 2, seed=1)
+    sketches = simulate(views, amodal, 1)
     means = {}
     for check in (True, False):
         run_inpaint_stage(views, sketches, tmp_path / str(check), InpaintConfig(free_space_check=check), amodal=amodal)
@@ -144,7 +160,7 @@ def test_free_space_check_helps(scene, tmp_path):
 
 def test_sketch_consensus_trims_spill_and_helps(scene, tmp_path):
     views, amodal = scene
-    sketches = simulate_sketches(views, amodal, 2, seed=1)
+    sketches = simulate(views, amodal, 1)
     ious, spill, dropped = {}, {}, {}
     for consensus in (True, False):
         work = tmp_path / str(consensus)
@@ -169,7 +185,7 @@ def _object_depth(pose: np.ndarray) -> np.ndarray:
 
 def test_upright_depth_fill_keeps_the_hidden_front_vertical(scene, tmp_path):
     views, amodal = scene
-    sketches = simulate_sketches(views, amodal, 2, seed=0)
+    sketches = simulate(views, amodal, 0)
     errors = {}
     for fill in ("depth", "upright"):
         run_inpaint_stage(views, sketches, tmp_path / fill, InpaintConfig(depth_fill=fill), amodal=amodal)
@@ -209,8 +225,15 @@ def test_load_sketches_reads_pngs_and_names_bad_files(scene, tmp_path):
     assert sketches[20][25, 35] and sketches[20].sum() == 100
     with pytest.raises(O2ReconError, match="20.png.*expected 80x60"):
         load_sketches(tmp_path, views.frame_ids, grid)
+    # an interrupted save's leftovers (fileio's and the add-on's temporary names) are no sketches
+    (tmp_path / ".30.png.k2j1x.tmp.png").write_bytes(b"half a PNG")
+    (tmp_path / ".40.812.tmp.png").write_bytes(b"")
+    assert sorted(load_sketches(tmp_path, views.frame_ids, grid, colour_k)) == [10, 20]
     Image.fromarray(big).save(tmp_path / "7.png")
     with pytest.raises(O2ReconError, match="7.png: frame 7 is not one of"):
+        load_sketches(tmp_path, views.frame_ids, grid, colour_k)
+    (tmp_path / "seven.png").write_bytes(b"")
+    with pytest.raises(O2ReconError, match="seven.png: sketch files are named by frame id"):
         load_sketches(tmp_path, views.frame_ids, grid, colour_k)
 
 
@@ -225,7 +248,7 @@ def test_floor_is_found_and_stops_sketch_spill_below_the_object(scene, tmp_path)
     wall_only = dataclasses.replace(views, poses=np.array([level] * len(views)),
                                     depths=np.full_like(views.depths, 3.0))
     assert estimate_floor(wall_only) is None
-    sketches = simulate_sketches(views, amodal, 2, seed=0)
+    sketches = simulate(views, amodal, 0)
     means = {}
     for check in (True, False):
         run_inpaint_stage(views, sketches, tmp_path / str(check), InpaintConfig(floor_check=check), amodal=amodal)
@@ -236,14 +259,7 @@ def test_floor_is_found_and_stops_sketch_spill_below_the_object(scene, tmp_path)
 
 
 def test_no_sketch_keeps_the_visible_masks_and_still_reports(scene, tmp_path):
-    from o2recon_core.inpaint.sketch import sketches_for
     views, amodal = scene
-    unhidden = amodal & views.visible_masks  # nothing hidden anywhere
-    assert sketches_for(views, unhidden, None, 2, seed=0) == {}
-    with pytest.raises(O2ReconError, match="either"):
-        sketches_for(views, amodal, tmp_path, 2, seed=0)
-    with pytest.raises(O2ReconError, match="amodal ground truth"):
-        sketches_for(views, None, None, 2, seed=0)
     out = run_inpaint_stage(views, {}, tmp_path, InpaintConfig(), amodal=amodal)
     np.testing.assert_array_equal(out.updated_masks, views.visible_masks)
     report = json.loads((tmp_path / "inpaint" / "report.json").read_text())

@@ -1,15 +1,16 @@
-"""On the generated small scene, in-painting (classical backend, simulated sketches) brings the
-masks of the frames nobody sketched closer to the amodal ground truth than the visible masks."""
+"""On the generated small scene, in-painting (classical backend, sketches simulated on the
+suggested frames, as `o2recon run --simulate-sketch` does) brings the masks of the frames nobody
+sketched closer to the amodal ground truth than the visible masks."""
 
 import json
 
 import numpy as np
 
 from o2recon_core.cli import main
-from o2recon_core.inpaint import InpaintConfig, run_inpaint_stage, simulate_sketches
-from o2recon_core.objects import list_objects, load_object_views
+from o2recon_core.inpaint import InpaintConfig, run_inpaint_stage
+from o2recon_core.inpaint.sketch import sketched_views
+from o2recon_core.objects import list_objects
 from o2recon_core.scan import open_scene
-from o2recon_core.scan.groundtruth import amodal_masks
 
 
 def test_updated_masks_beat_visible_masks_on_occluded_objects(small_scene, tmp_path):
@@ -18,9 +19,7 @@ def test_updated_masks_beat_visible_masks_on_occluded_objects(small_scene, tmp_p
     assert occluded, "the small scene should hide some objects"
     visible, updated = [], []
     for obj in occluded:
-        views = load_object_views(scene, obj.id)
-        amodal = amodal_masks(scene, obj.id, views.frame_ids)
-        sketches = simulate_sketches(views, amodal, k=2, seed=0)
+        views, sketches, amodal = sketched_views(scene, obj.id, None, None, 2, seed=0)
         if not sketches:
             continue
         work = tmp_path / str(obj.id)
@@ -48,9 +47,7 @@ def test_depth_fill_selection_keeps_vertical_fronts_for_a_bookshelf_and_z_depth_
     """Seed 0: the bookshelf (1) behind the sofa, the chair (4) behind the table (docs/inpaint.md)."""
     scene = open_scene(small_scene)
     for object_id, expected in ((1, "upright"), (4, "depth")):
-        views = load_object_views(scene, object_id)
-        amodal = amodal_masks(scene, object_id, views.frame_ids)
-        sketches = simulate_sketches(views, amodal, k=2, seed=0)
+        views, sketches, amodal = sketched_views(scene, object_id, None, None, 2, seed=0)
         ious = {}
         for fill in ("depth", "select"):
             work = tmp_path / f"{object_id}-{fill}"

@@ -10,8 +10,9 @@ import pytest
 
 from o2recon_core.cli import main
 from o2recon_core.errors import ConfigError, ScanError
-from o2recon_core.objects import (ObjectSelection, behind_depth_edge, clean_mask, list_objects,
-                                  load_object_views, normalisation, select_views)
+from o2recon_core.objects import (ObjectSelection, behind_depth_edge, clean_mask, diverse_frames, list_objects,
+                                  load_object_views, normalisation, occluded_outline, select_views,
+                                  suggest_sketch_frames)
 from o2recon_core.scan import open_scene
 from o2recon_core.scan.groundtruth import amodal_masks, complete_mesh_path, visible_mesh_path
 from o2recon_core.views import ObjectViews
@@ -142,14 +143,89 @@ def test_load_object_views_errors(gt_scene_dir):
     scene = open_scene(gt_scene_dir)
     with pytest.raises(ConfigError, match=r"no object 9 .*objects: 1, 2"):
         load_object_views(scene, 9)
+    strict = ObjectSelection(small_scan_fraction=1.0)  # all 24 frames asked for: the release's rule fails
     with pytest.raises(ConfigError, match="object 2 covers .* in only"):
-        load_object_views(scene, 2, ObjectSelection(small_scan_fraction=1.0))
+        load_object_views(scene, 2, ObjectSelection(small_scan_fraction=1.0, relative=False))
+    with pytest.raises(ConfigError, match="object 2 covers .* in only .* largest area"):
+        load_object_views(scene, 2, ObjectSelection(small_scan_fraction=1.0, relative_min_frames=25))
+    views = load_object_views(scene, 2, strict)  # the relative rule takes over
+    rule = views.info["selection_rule"]
+    assert rule["rule"] == "relative" and rule["candidate_frames"] == len(views) >= strict.relative_min_frames
+    largest = max(int(m.sum()) for m in views.visible_masks)
+    assert all(m.sum() >= strict.relative_fraction * largest for m in views.visible_masks)
+    assert load_object_views(scene, 2).info["selection_rule"]["rule"] == "release"
+    for key, value in (("relative_fraction", 0.0), ("relative_min_frames", 0), ("suggestions", -1)):
+        with pytest.raises(ConfigError, match=key):
+            ObjectSelection(**{key: value})
+
+
+def test_sketched_frames_join_the_views(gt_scene_dir):
+    scene = open_scene(gt_scene_dir)
+    selection = ObjectSelection(min_views=6, max_views=6)
+    chosen = load_object_views(scene, 1, selection).frame_ids
+    left_out = [f for f in scene.frame_ids if f not in chosen][:2]
+    views = load_object_views(scene, 1, selection, extra_frames=left_out + chosen[:1])
+    assert views.frame_ids == sorted(chosen + left_out) and views.info["added_for_sketches"] == left_out
+    i = views.frame_ids.index(left_out[0])
+    np.testing.assert_array_equal(views.visible_masks[i], clean_mask(scene.rgbd(left_out[0]).instance == 1))
+    with pytest.raises(ConfigError, match="frame 99 cannot be used: the scan has no such frame"):
+        load_object_views(scene, 1, selection, extra_frames=[99])
+    hidden = next(f for f in scene.frame_ids if not (scene.rgbd(f).instance == 2).any())  # object 1 covers 2
+    with pytest.raises(ConfigError, match=f"frame {hidden} cannot be used: object 2 is not visible"):
+        load_object_views(scene, 2, extra_frames=[hidden])
+
+
+def test_occluded_outline_counts_nearer_surfaces_only():
+    depth = np.full((20, 20), 3.0, np.float32)
+    mask = np.zeros((20, 20), bool)
+    mask[5:15, 5:15] = True
+    depth[mask] = 2.0
+    assert occluded_outline(mask, depth, 0.03) == 0.0  # a farther background all round
+    depth[:, 15:] = 1.0  # something nearer along the right edge
+    share = occluded_outline(mask, depth, 0.03)
+    assert share == pytest.approx(10 / 36)  # the right column of the 36-pixel outline
+    edge = np.zeros_like(mask)
+    edge[5:15, :10] = True  # cut by the image border: no outline there
+    assert occluded_outline(edge, np.where(edge, 2.0, 3.0).astype(np.float32), 0.03) == 0.0
+
+
+def test_diverse_frames_spread_over_viewing_directions():
+    angles = np.radians(np.arange(24) * 15.0)
+    directions = {f: np.array([np.cos(a), np.sin(a), 0.0]) for f, a in enumerate(angles)}
+    scores = {10: 1.0, 11: 0.95, 12: 0.9, 9: 0.85, 3: 0.6, 20: 0.1}
+    assert diverse_frames(scores, directions, 3, 20.0) == [10, 3, 12]  # never two neighbours (15 degrees)
+    assert diverse_frames(scores, directions, 1, 20.0) == [10]
+    crowded = {10: 1.0, 11: 0.9}  # nothing else: the neighbour rather than nothing
+    assert diverse_frames(crowded, directions, 3, 20.0) == [10, 11]
+    assert diverse_frames({}, directions, 3, 20.0) == []
+
+
+def test_sketch_suggestions_fall_where_the_object_is_hidden_and_need_no_gt(gt_scene_dir, tmp_path):
+    scene = open_scene(gt_scene_dir)
+    suggested = suggest_sketch_frames(scene, 1)
+    amodal = amodal_masks(scene, 1, scene.frame_ids)
+    hidden = {f: int((amodal[f] & ~clean_mask(scene.rgbd(f).instance == 1)).sum()) for f in scene.frame_ids}
+    # object 2 passes in front of object 1 in three neighbouring frames only: those, the most hidden first
+    assert sorted(suggested) == sorted(f for f, h in hidden.items() if h > 0) and len(suggested) == 3
+    assert suggested[0] == max(hidden, key=hidden.get)
+    assert suggest_sketch_frames(scene, 1, count=1) == suggested[:1]
+    no_gt = open_scene(write_export_scene(tmp_path / "s", n_frames=24))
+    assert suggest_sketch_frames(no_gt, 1) == suggested
+    assert {s.id: s.suggested_sketch_frames for s in list_objects(no_gt)}[1] == suggested
 
 
 def test_cli_objects_json_and_table(gt_scene_dir, capsys):
     assert main(["--progress", "quiet", "objects", str(gt_scene_dir), "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)
-    assert [r["id"] for r in rows] == [1, 2] and set(rows[0]) >= {"id", "label", "frames", "visible_px", "occlusion"}
+    assert [r["id"] for r in rows] == [1, 2] and set(rows[0]) >= {"id", "label", "frames", "visible_px", "occlusion",
+                                                                  "rule", "suggested_sketch_frames"}
+    assert [r["rule"] for r in rows] == ["release", "release"] and rows[0]["suggested_sketch_frames"]
+    assert main(["--progress", "quiet", "objects", str(gt_scene_dir), "--json", "--min-pixels", "200000",
+                 "--set", "selection.relative=false"]) == 0
+    assert [r["rule"] for r in json.loads(capsys.readouterr().out)] == [None, None]
+    assert main(["--progress", "quiet", "objects", str(gt_scene_dir), "--json", "--min-frames", "24"]) == 0
+    assert [r["rule"] for r in json.loads(capsys.readouterr().out)] == ["release", "relative"]
+    assert main(["--progress", "quiet", "objects", str(gt_scene_dir), "--set", "inpaint.seed=1"]) == 2
     assert main(["--progress", "quiet", "objects", str(gt_scene_dir)]) == 0
     table = capsys.readouterr().out
     assert "office chair" in table and "coffee table" in table

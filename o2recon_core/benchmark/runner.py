@@ -140,18 +140,16 @@ def _rule(suite: Suite) -> dict:
 def _prepare_object(suite: Suite, spec: SceneSpec, scene, object_id: int, out: Path,
                     reporter: Reporter) -> ObjectRecord:
     """Views, ground-truth paths, the shared sketches and the visible points of one object."""
-    from o2recon_core.inpaint.sketch import simulate_sketches
-    from o2recon_core.objects import load_object_views
-    from o2recon_core.scan.groundtruth import amodal_masks, complete_mesh_path, visible_mesh_path
+    from o2recon_core.inpaint.sketch import sketched_views
+    from o2recon_core.scan.groundtruth import complete_mesh_path, visible_mesh_path
 
     folder = out / "objects" / spec.name / str(object_id)
     meta_path = folder / "object.json"
     if meta_path.is_file():
         return ObjectRecord(**json.loads(meta_path.read_text()))
     reporter.log(f"preparing {spec.name} object {object_id}")
-    views = load_object_views(scene, object_id)
-    amodal = amodal_masks(scene, object_id, views.frame_ids)
-    sketches = simulate_sketches(views, amodal, suite.sketch_views, suite.sketch_seed)
+    # the sketches `o2recon run --simulate-sketch` makes for itself: on the suggested frames, added to the views
+    views, sketches, amodal = sketched_views(scene, object_id, None, None, suite.sketch_views, suite.sketch_seed)
     views.save(folder / "views")
     save_npz(folder / "sketches.npz", **{str(int(k)): np.asarray(v) for k, v in sketches.items()})
     save_npz(folder / "amodal.npz", amodal=amodal)  # picked objects have amodal gt (their occlusion)

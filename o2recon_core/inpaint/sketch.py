@@ -3,10 +3,13 @@
 File format: one PNG per sketched frame, named `<frame id>.png`, on the depth grid (the views'
 size) or at colour resolution. A pixel is sketched when any colour channel is non-zero and, for
 images with an alpha channel, it is not fully transparent: white strokes on black, or any colour
-on a transparent layer, both work.
+on a transparent layer, both work. Any frame where the object is visible can carry a sketch: the
+frame joins the object's views (`sketched_views`). Temporary files of an interrupted save are
+skipped.
 
-Simulated sketches (for benchmarks and tests) model a person with a brush: they pick the frames
-where most of the object is hidden and paint the hidden part loosely (see `sketch_from_amodal`).
+Simulated sketches (for benchmarks and tests) model a person with a brush: they sketch the frames
+`objects.suggest_sketch_frames` proposes (no ground truth involved in the choice) and paint the
+hidden part loosely (see `sketch_from_amodal`).
 """
 
 from __future__ import annotations
@@ -19,6 +22,10 @@ from PIL import Image, UnidentifiedImageError
 
 from o2recon_core.camera import Intrinsics, resample_to_camera
 from o2recon_core.errors import O2ReconError
+from o2recon_core.fileio import is_temporary
+from o2recon_core.objects import ObjectSelection, ProgressFn, load_object_views, suggest_sketch_frames
+from o2recon_core.scan.groundtruth import amodal_dir, amodal_masks
+from o2recon_core.scan.scene import Scene
 from o2recon_core.views import ObjectViews
 
 
@@ -35,23 +42,36 @@ def _read_sketch_png(path: Path) -> np.ndarray:
     return painted
 
 
+def sketch_files(folder: str | Path) -> dict[int, Path]:
+    """`folder`'s sketch PNGs by frame id (an interrupted save's temporary files skipped); a PNG
+    not named by a frame id, or none at all, is an error naming the folder or file."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise O2ReconError(f"{folder}: sketch folder does not exist")
+    files = {}
+    for path in sorted(folder.glob("*.png")):
+        if is_temporary(path):
+            continue
+        if not path.stem.isdigit():
+            raise O2ReconError(f"{path}: sketch files are named by frame id, e.g. 120.png")
+        files[int(path.stem)] = path
+    if not files:
+        raise O2ReconError(f"{folder}: no sketch PNGs (<frame id>.png) found")
+    return files
+
+
 def load_sketches(folder: str | Path, frame_ids: list[int], grid: Intrinsics,
                   color_intrinsics: Intrinsics | None = None) -> dict[int, np.ndarray]:
     """Sketch masks by frame id from `folder/<frame>.png` (bool, on the depth grid `grid`).
 
     Colour-resolution sketches are resampled through the intrinsics when `color_intrinsics` is
-    given. A PNG named after a frame the object does not use, a wrong size, or no sketch at all
-    is an error naming the file: a silently ignored sketch would be worse.
+    given. A PNG named after a frame the views lack (`sketched_views` adds the sketched frames to
+    them), a wrong size, or no sketch at all is an error naming the file: a silently ignored
+    sketch would be worse.
     """
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise O2ReconError(f"{folder}: sketch folder does not exist")
     wanted = {int(f) for f in frame_ids}
     sketches: dict[int, np.ndarray] = {}
-    for path in sorted(folder.glob("*.png")):
-        if not path.stem.isdigit():
-            raise O2ReconError(f"{path}: sketch files are named by frame id, e.g. 120.png")
-        frame = int(path.stem)
+    for frame, path in sketch_files(folder).items():
         if frame not in wanted:
             raise O2ReconError(f"{path}: frame {frame} is not one of this object's views "
                                f"({', '.join(map(str, sorted(wanted)))})")
@@ -68,41 +88,12 @@ def load_sketches(folder: str | Path, frame_ids: list[int], grid: Intrinsics,
         if not mask.any():
             raise O2ReconError(f"{path}: the sketch is empty (paint the hidden part in any non-black colour)")
         sketches[frame] = mask
-    if not sketches:
-        raise O2ReconError(f"{folder}: no sketch PNGs (<frame id>.png) found")
     return sketches
 
 
 def hidden_masks(visible: np.ndarray, amodal: np.ndarray) -> np.ndarray:
     """Per frame: the amodal mask's pixels the visible mask lacks."""
     return amodal.astype(bool) & ~visible.astype(bool)
-
-
-def pick_sketch_frames(views: ObjectViews, amodal: np.ndarray, k: int,
-                       min_angle_deg: float = 15.0, min_hidden_fraction: float = 0.02) -> list[int]:
-    """Indices of up to k frames with the most hidden pixels, preferring different viewpoints.
-
-    A frame whose viewing direction is within `min_angle_deg` of a chosen one is passed over while
-    other candidates remain (a person picks views that show the hole from different sides).
-    Frames hiding less than `min_hidden_fraction` of the amodal mask are never picked.
-    """
-    hidden = hidden_masks(views.visible_masks, amodal).reshape(len(views), -1).sum(axis=1)
-    area = amodal.reshape(len(views), -1).sum(axis=1)
-    candidates = [i for i in np.argsort(-hidden, kind="stable")
-                  if hidden[i] > 0 and hidden[i] >= min_hidden_fraction * max(area[i], 1)]
-    forward = views.poses[:, :3, 2]
-    chosen: list[int] = []
-    passed: list[int] = []
-    cos_min = np.cos(np.radians(min_angle_deg))
-    for i in candidates:
-        if len(chosen) == k:
-            break
-        if any(forward[i] @ forward[j] > cos_min for j in chosen):
-            passed.append(int(i))
-        else:
-            chosen.append(int(i))
-    chosen += passed[: k - len(chosen)]
-    return chosen
 
 
 def _ellipse(mask: np.ndarray, center: tuple[int, int], axes: tuple[int, int], angle: float, value: int) -> None:
@@ -135,29 +126,45 @@ def sketch_from_amodal(visible: np.ndarray, amodal: np.ndarray, rng: np.random.G
     return sketch.astype(bool)
 
 
-def simulate_sketches(views: ObjectViews, amodal: np.ndarray, k: int, seed: int) -> dict[int, np.ndarray]:
-    """Simulated sketches by frame id for the k frames where the object is most hidden."""
+def simulate_sketches(views: ObjectViews, amodal: np.ndarray, frames: list[int], seed: int,
+                      min_hidden_fraction: float = 0.02) -> dict[int, np.ndarray]:
+    """Simulated sketches by frame id on `frames` (views' frame ids, in the order a person would
+    sketch them); a frame hiding less than `min_hidden_fraction` of its amodal mask gets none."""
     amodal = np.asarray(amodal, dtype=bool)
     if amodal.shape != views.visible_masks.shape:
         raise ValueError(f"amodal masks of shape {amodal.shape} do not match the views {views.visible_masks.shape}")
     rng = np.random.default_rng(seed)
-    return {views.frame_ids[i]: sketch_from_amodal(views.visible_masks[i], amodal[i], rng)
-            for i in pick_sketch_frames(views, amodal, k)}
+    out = {}
+    for frame in frames:
+        i = views.frame_ids.index(int(frame))
+        hidden = int(hidden_masks(views.visible_masks[i], amodal[i]).sum())
+        if hidden and hidden >= min_hidden_fraction * max(int(amodal[i].sum()), 1):
+            out[int(frame)] = sketch_from_amodal(views.visible_masks[i], amodal[i], rng)
+    return out
 
 
-def sketches_for(views: ObjectViews, amodal: np.ndarray | None, sketch_dir: str | Path | None,
-                 simulate_views: int | None, seed: int, color_intrinsics: Intrinsics | None = None
-                 ) -> dict[int, np.ndarray]:
-    """The sketches a run uses: read from `sketch_dir`, or simulated for `simulate_views` frames.
+def sketched_views(scene: Scene, object_id: int, selection: ObjectSelection | None, sketch_dir: str | Path | None,
+                   simulate_views: int | None, seed: int, on_progress: ProgressFn | None = None
+                   ) -> tuple[ObjectViews, dict[int, np.ndarray], np.ndarray | None]:
+    """A run's object views with its sketched frames among them, the sketches, and the amodal
+    masks of the views (None without ground truth).
 
-    Simulation gives no sketch (an empty dict) for an object that no frame hides enough to sketch;
+    The sketches are read from `sketch_dir`, or simulated on the first `simulate_views`
+    suggested frames (`suggest_sketch_frames`; needs amodal ground truth to paint them).
+    Simulation gives no sketch (an empty dict) where no suggested frame hides enough to sketch;
     the stage then keeps the visible masks and says so.
     """
     if (sketch_dir is None) == (simulate_views is None):
         raise O2ReconError("give either a sketch folder or a number of views to simulate sketches for")
     if sketch_dir is not None:
-        return load_sketches(sketch_dir, views.frame_ids, views.intrinsics, color_intrinsics)
-    if amodal is None:
-        raise O2ReconError(f"{views.scene_path}: simulated sketches need amodal ground truth (a generated "
-                           "scene with gt/amodal); sketch the hidden parts and pass --sketch DIR instead")
-    return simulate_sketches(views, amodal, simulate_views, seed)
+        frames = sorted(sketch_files(sketch_dir))
+    elif amodal_dir(scene, object_id) is None:
+        raise O2ReconError(f"{scene.path}: simulated sketches need amodal ground truth (a generated scene "
+                           "with gt/amodal); sketch the hidden parts and pass --sketch DIR instead")
+    else:
+        frames = suggest_sketch_frames(scene, object_id, selection, simulate_views)
+    views = load_object_views(scene, object_id, selection, on_progress, extra_frames=frames)
+    amodal = amodal_masks(scene, object_id, views.frame_ids)
+    if sketch_dir is not None:
+        return views, load_sketches(sketch_dir, views.frame_ids, views.intrinsics, scene.color_intrinsics), amodal
+    return views, simulate_sketches(views, amodal, frames, seed), amodal

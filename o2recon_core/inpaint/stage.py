@@ -10,6 +10,7 @@ projected), in-painted colour images and updated masks (one PNG per frame, named
 from __future__ import annotations
 
 import dataclasses
+import shutil
 import time
 from pathlib import Path
 
@@ -17,7 +18,7 @@ import numpy as np
 
 from o2recon_core import camera
 from o2recon_core.camera import Intrinsics
-from o2recon_core.fileio import write_image, write_json
+from o2recon_core.fileio import replace_folder, write_image, write_json
 from o2recon_core.inpaint.backends import Inpainter, make_inpainter
 from o2recon_core.inpaint.config import InpaintConfig
 from o2recon_core.inpaint.contact_sheet import (AMODAL_COLOR, PROJECTED_COLOR, SKETCH_COLOR, VISIBLE_COLOR,
@@ -284,11 +285,18 @@ def _frame_tiles(views: ObjectViews, i: int, sketched: bool, mask: np.ndarray, c
                               ("in-painted", colors[i]), ("updated mask", mask_img)])
 
 
-def _clear_outputs(out: Path) -> None:
-    """Remove a previous run's per-frame PNGs so the folder shows only this run."""
+def _write_frame_folders(out: Path, images: dict[str, dict[int, np.ndarray]]) -> None:
+    """The per-frame PNGs, `images[subfolder][frame]`, each folder written beside its old self and
+    swapped in whole: the folders show only this run, and a failed run never deletes the previous
+    one's files, among them the sketches a re-run may be reading (`--sketch WORK/inpaint/sketches`)."""
     for sub in SUBFOLDERS:
-        for png in (out / sub).glob("*.png"):
-            png.unlink()
+        staging = out / f".{sub}.new"
+        shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir(parents=True)
+        for frame, image in images.get(sub, {}).items():
+            write_image(staging / f"{frame}.png", image)
+    for sub in SUBFOLDERS:
+        replace_folder(out / f".{sub}.new", out / sub)
 
 
 def run_inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work: Path, config: InpaintConfig,
@@ -337,18 +345,19 @@ def run_inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work:
     if unsketched:
         summary = {key: float(np.mean([v[key] for v in unsketched])) for key in ("visible", "updated")}
 
-    _clear_outputs(out)
+    images: dict[str, dict[int, np.ndarray]] = {sub: {} for sub in SUBFOLDERS}
     for i, f in enumerate(views.frame_ids):
         if f in sketches:
-            write_image(out / "sketches" / f"{f}.png", sketches[f])
+            images["sketches"][f] = sketches[f]
             if f in details["depth"]:
                 mm = np.clip(np.round(details["depth"][f]["depth"] * 1000.0), 0, 65535).astype(np.uint16)
-                write_image(out / "depth" / f"{f}.png", mm)
+                images["depth"][f] = mm
         if masks[i].any():
-            write_image(out / "masks" / f"{f}.png", masks[i])
+            images["masks"][f] = masks[i]
         if kept[i].any():
-            write_image(out / "inpainted" / f"{f}.png", colors[i])
-        write_image(out / "updated" / f"{f}.png", updated[i])
+            images["inpainted"][f] = colors[i]
+        images["updated"][f] = updated[i]
+    _write_frame_folders(out, images)
     sheet = render_contact_sheet([
         _frame_tiles(views, i, f in sketches, masks[i], colors, updated, amodal, frame_ious.get(f))
         for i, f in enumerate(views.frame_ids)])
@@ -367,6 +376,8 @@ def run_inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work:
     report = {
         "object_id": views.object_id, "label": views.label, "variant": variant, "backend": backend_name,
         "sketched_frames": sorted(sketches), "timings_s": timer.seconds,
+        "selection_rule": views.info.get("selection_rule"),
+        "added_for_sketches": views.info.get("added_for_sketches", []),
         "total_s": round(sum(timer.seconds.values()), 3),
         "depth_inpainting": {f: {k: v for k, v in d.items() if k != "depth"} for f, d in details["depth"].items()},
         "depth_fill": details["depth_fill"], "projection": details["projection"], "floor_z": details["floor_z"],

@@ -5,8 +5,9 @@ table of dotted overrides on top of them, and so is every `--set key=value` from
 line, so `o2recon train WORK --preset fast --set renderer.n_samples=24` means what it says.
 Each config builds its component (`FieldConfig.build()` -> `NeuSField`, ...).
 
-The tree also holds the in-painting stage's settings (`inpaint`, an `InpaintConfig`), so one
-`--set inpaint.depth_samples=4` reaches a whole `o2recon run`; training itself ignores them.
+The tree also holds the in-painting stage's settings (`inpaint`, an `InpaintConfig`) and the
+frame selection's (`selection`, an `objects.ObjectSelection`), so one `--set inpaint.depth_samples=4`
+or `--set selection.min_frames=10` reaches a whole `o2recon run`; training itself ignores them.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from o2recon_core.field.grid import FeatureGrid
 from o2recon_core.field.model import NeuSField, SingleVariance
 from o2recon_core.field.sdf import CascadedSDF, PlainSDF
 from o2recon_core.inpaint.config import InpaintConfig
+from o2recon_core.objects import ObjectSelection
 from o2recon_core.render import NeuSRenderer
 
 
@@ -152,6 +154,7 @@ class TrainConfig:
     schedule: ScheduleConfig = _field(default_factory=ScheduleConfig)
     semantic: SemanticConfig = _field(default_factory=SemanticConfig)
     inpaint: InpaintConfig = _field(default_factory=InpaintConfig)  # `o2recon run`'s in-painting stage
+    selection: ObjectSelection = _field(default_factory=ObjectSelection)  # which frames an object's views use
     normal_model: str | None = None  # None: normals from the sensor depth
     fit_bounds: bool = True  # re-normalise to the updated masks' bounding sphere (train/bounds.py)
     seed: int = 0
