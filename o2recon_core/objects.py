@@ -74,9 +74,11 @@ class ObjectSelection:
     relative_fraction: float = 0.5
     relative_min_frames: int = 3
     relative_min_pixels_at_full_res: int = 4_000
-    #: Sketch suggestions: frames whose outline a surface this much nearer meets, viewing
-    #: directions at least suggest_min_angle_deg apart where the candidates allow.
+    #: Sketch suggestions: among frames showing >= suggest_min_fraction of the object's largest
+    #: cleaned mask (the most hidden frames show the least of it), those whose outline a surface
+    #: occluder_margin_m nearer meets, seen from directions suggest_min_angle_deg apart where they allow.
     suggestions: int = 3
+    suggest_min_fraction: float = 0.25
     suggest_min_angle_deg: float = 20.0
     occluder_margin_m: float = 0.03
 
@@ -98,6 +100,7 @@ class ObjectSelection:
             ("relative_min_frames >= 1", self.relative_min_frames < 1),
             ("relative_min_pixels_at_full_res >= 1", self.relative_min_pixels_at_full_res < 1),
             ("suggestions >= 0", self.suggestions < 0),
+            ("0 < suggest_min_fraction <= 1", not 0 < self.suggest_min_fraction <= 1),
             ("0 <= suggest_min_angle_deg < 180", not 0 <= self.suggest_min_angle_deg < 180),
             ("occluder_margin_m >= 0", self.occluder_margin_m < 0),
         ) if bad]
@@ -152,17 +155,21 @@ def clean_mask(mask: np.ndarray, kernel: int = 3) -> np.ndarray:
 
 
 def occluded_outline(mask: np.ndarray, depth: np.ndarray, margin_m: float) -> float:
-    """Share of the mask's outline pixels (with depth) beside a surface, not the object's own,
-    at least `margin_m` nearer: where something in front cuts the object's silhouette. Needs
-    no ground truth. The image border is no outline (nothing can be sketched beyond it)."""
+    """Share of the mask's outline pixels beside a surface, not the object's, at least
+    `margin_m` nearer than the object there: where something in front cuts the object's
+    silhouette. Needs no ground truth. The image border is no outline (nothing can be sketched
+    beyond it). The object's depth there is its nearest in the 3x3 window: a mask edge pixel
+    often carries the background's depth (flying pixels, labels a pixel off the depth edge)."""
     k = np.ones((3, 3), np.uint8)
     z = depth.astype(np.float32)
-    outline = mask & ~cv2.erode(mask.astype(np.uint8), k).astype(bool) & (z > 0)
+    far = np.float32(np.inf)
+    object_near = cv2.erode(np.where(mask & (z > 0), z, far), k)
+    outline = mask & ~cv2.erode(mask.astype(np.uint8), k).astype(bool) & np.isfinite(object_near)
     n = int(outline.sum())
     if not n:
         return 0.0
-    nearest_other = cv2.erode(np.where(~mask & (z > 0), z, np.float32(np.inf)), k)
-    return float((outline & (nearest_other < z - margin_m)).sum() / n)
+    other_near = cv2.erode(np.where(~mask & (z > 0), z, far), k)
+    return float((outline & (other_near < object_near - margin_m)).sum() / n)
 
 
 @dataclass
@@ -338,7 +345,8 @@ def list_objects(scene: Scene, selection: ObjectSelection | None = None,
             occlusion=survey.hidden_px[oid] / amodal if amodal else None,
             usable=rule.rule == RELEASE, rule=rule.rule,
             views=_chosen_frames(scene, rule.frames, selection) if accepted else [],
-            suggested_sketch_frames=_suggest(scene, survey.outline.get(oid, {}), rule, selection) if accepted else []))
+            suggested_sketch_frames=_suggest(scene, survey.frame_pixels.get(oid, {}), survey.outline.get(oid, {}),
+                                             selection) if accepted else []))
     return summaries
 
 
@@ -351,29 +359,34 @@ def _chosen_frames(scene: Scene, frames: dict[int, int], selection: ObjectSelect
 
 
 #: A frame whose outline a nearer surface meets on less than this share is not worth sketching.
-MIN_OCCLUDED_SHARE = 0.05
+MIN_OCCLUDED_SHARE = 0.1
 
 
 def suggest_sketch_frames(scene: Scene, object_id: int, selection: ObjectSelection | None = None,
                           count: int | None = None, on_progress: ProgressFn | None = None) -> list[int]:
     """Up to `count` (default `selection.suggestions`) frames worth sketching, best first.
 
-    Among the object's candidate frames (those its rule accepts), the ones where a nearer surface
-    meets the largest share of its outline (`occluded_outline`), spread over the directions the
+    Among the frames showing the object large enough (`suggest_min_fraction` of its largest view,
+    and the relative rule's pixel floor; they need not be training frames: a sketched frame joins
+    the views), the ones where a nearer surface meets the largest share of its outline (`occluded_outline`), spread over the directions the
     object is seen from (`diverse_frames` on the ray through its mask's centroid: unlike the
     cameras' optical axes, these differ between frames taken side by side looking the same way).
     No ground truth is used, so this works on real scans.
     """
     selection = selection or ObjectSelection()
     survey = _survey(scene, selection, only=int(object_id), with_outline=True, on_progress=on_progress)
-    rule = frame_rule(scene, survey.frame_pixels.get(int(object_id), {}), selection)
-    return _suggest(scene, survey.outline.get(int(object_id), {}), rule, selection, count)
+    return _suggest(scene, survey.frame_pixels.get(int(object_id), {}), survey.outline.get(int(object_id), {}),
+                    selection, count)
 
 
-def _suggest(scene: Scene, outline: dict[int, tuple[float, float, float]], rule: FrameRule,
+def _suggest(scene: Scene, frames: dict[int, int], outline: dict[int, tuple[float, float, float]],
              selection: ObjectSelection, count: int | None = None) -> list[int]:
     K = scene.depth_intrinsics
-    shares = {f: outline[f][0] for f in rule.frames if f in outline and outline[f][0] >= MIN_OCCLUDED_SHARE}
+    if not frames:
+        return []
+    big = selection.suggest_min_fraction * max(frames.values())
+    shares = {f: outline[f][0] for f, px in frames.items()
+              if px >= big and f in outline and outline[f][0] >= MIN_OCCLUDED_SHARE}
     directions = {f: scene.poses[f][:3, :3] @ np.array([(outline[f][1] - K.cx) / K.fx, (outline[f][2] - K.cy) / K.fy, 1.0])
                   for f in shares}
     return diverse_frames(shares, directions, selection.suggestions if count is None else count,
@@ -383,16 +396,16 @@ def _suggest(scene: Scene, outline: dict[int, tuple[float, float, float]], rule:
 def diverse_frames(scores: dict[int, float], directions: dict[int, np.ndarray], count: int,
                    min_angle_deg: float) -> list[int]:
     """Up to `count` frames: the best-scoring first, then greedily the frame whose viewing
-    direction is farthest (max-min angle) from those chosen, first among frames scoring at least
-    half the best, then among all; a frame within `min_angle_deg` of a chosen one only when no
-    other frame is left (neighbouring frames show the same hole twice)."""
+    direction is farthest (max-min angle) from those chosen, among the frames scoring at least
+    half the best; one within `min_angle_deg` of a chosen one (neighbouring frames show the same
+    hole twice) only when the pool has no other, and weaker frames only after the whole pool."""
     ranked = sorted(scores, key=lambda f: (-scores[f], f))
     if not ranked or count < 1:
         return []
     unit = {f: np.asarray(d, np.float64) / max(float(np.linalg.norm(d)), 1e-12) for f, d in directions.items()}
     strong = [f for f in ranked if scores[f] >= 0.5 * scores[ranked[0]]]
     chosen = [ranked[0]]
-    for pool, min_angle in ((strong, min_angle_deg), (ranked, min_angle_deg), (ranked, 0.0)):
+    for pool, min_angle in ((strong, min_angle_deg), (strong, 0.0), (ranked, 0.0)):
         while len(chosen) < min(count, len(ranked)):
             angles = {f: min(math.degrees(math.acos(float(np.clip(unit[f] @ unit[c], -1.0, 1.0)))) for c in chosen)
                       for f in pool if f not in chosen}

@@ -30,7 +30,7 @@ from bpy_extras.object_utils import world_to_camera_view  # noqa: E402
 from o2recon_core.camera import project, unproject  # noqa: E402
 from o2recon_core.errors import O2ReconError  # noqa: E402
 from o2recon_core.inpaint.sketch import load_sketches  # noqa: E402
-from o2recon_core.objects import list_objects, load_object_views  # noqa: E402
+from o2recon_core.objects import list_objects, load_object_views, suggest_sketch_frames  # noqa: E402
 from o2recon_core.scan import open_scene  # noqa: E402
 from o2recon_blender.io import staging  # noqa: E402
 from o2recon_blender.io.ply import read_ply  # noqa: E402
@@ -205,15 +205,19 @@ def test_camera_conversion_with_unequal_focal_lengths(addon, fx: float, fy: floa
     bpy.data.scenes.remove(scene)
 
 
-def test_objects_listed_and_frames_most_hidden_first(addon, scan):
+def test_objects_listed_and_frames_suggested_then_most_hidden_first(addon, scan):
     state = scan.state
     assert len(state.objects) >= 3 and any(o.usable for o in state.objects)
     state.active_object = next(i for i, o in enumerate(state.objects) if o.object_id == _usable(scan))
     assert bpy.ops.o2recon.list_frames() == {"FINISHED"}
-    hidden = [f.hidden for f in state.frames]
+    suggested = suggest_sketch_frames(scan.scene, _usable(scan))  # the core's, no ground truth used
+    assert suggested and state.active_item().suggested_ids() == suggested
+    assert [f.frame_id for f in state.frames][:len(suggested)] == suggested
+    assert [f.suggested for f in state.frames] == [i < len(suggested) for i in range(len(state.frames))]
+    hidden = [f.hidden for f in state.frames][len(suggested):]
     assert len(hidden) >= 5 and hidden == sorted(hidden, reverse=True)
     views = load_object_views(scan.scene, _usable(scan))  # what the core trains on
-    assert {f.frame_id for f in state.frames} == set(views.frame_ids)
+    assert {f.frame_id for f in state.frames} == set(views.frame_ids) | set(suggested)
     assert all(f.exact for f in state.frames)  # the generated scene has amodal ground truth
 
 

@@ -275,9 +275,10 @@ def fill_objects(state: O2ReconSceneState, objects: list[dict]) -> None:
     for summary in objects:
         item = state.objects.add()
         item.object_id, item.label, item.frames = summary["id"], summary["label"], summary["frames"]
-        item.visible_px, item.usable = summary["visible_px"], summary["usable"]
+        item.visible_px, item.usable = summary["visible_px"], bool(summary.get("views"))  # any rule
         item.occlusion = -1.0 if summary["occlusion"] is None else summary["occlusion"]
         item.views = " ".join(str(f) for f in summary.get("views", []))
+        item.suggested = " ".join(str(f) for f in summary.get("suggested_sketch_frames", []))
     usable = [i for i, o in enumerate(state.objects) if o.usable]
     state.active_object = usable[0] if usable else 0
 
@@ -305,16 +306,21 @@ def import_scan(context: bpy.types.Context, path: str | Path, frame_step: int = 
 
 
 def refresh_frames(context: bpy.types.Context, sketch_dir: Path | None) -> None:
-    """Fill the frame list for the active object (most hidden first) and mark sketched frames."""
+    """Fill the frame list for the active object (the core's suggestions, then the other views
+    most hidden first) and mark sketched frames."""
     state = context.scene.o2recon
     item = state.active_item()
     state.frames.clear()
     state.frames_object_id = -1
     if item is None or not item.usable:
         return
-    for info in object_frames(cached_scene(state.scan_path), item.object_id, item.view_ids()):
+    suggested = item.suggested_ids()
+    infos = object_frames(cached_scene(state.scan_path), item.object_id, item.sketch_frame_ids())
+    infos.sort(key=lambda info: suggested.index(info.frame_id) if info.frame_id in suggested else len(suggested))
+    for info in infos:
         f = state.frames.add()
         f.frame_id, f.visible_px, f.hidden, f.exact = info.frame_id, info.visible_px, info.hidden, info.exact
+        f.suggested = info.frame_id in suggested
         f.sketched = sketch_dir is not None and (sketch_dir / f"{info.frame_id}.png").is_file()
     state.frames_object_id = item.object_id
     state.active_frame = 0
@@ -352,7 +358,7 @@ class IMPORT_SCENE_OT_o2recon_scan(bpy.types.Operator, ImportHelper):
 
 
 class O2RECON_OT_list_frames(bpy.types.Operator):
-    """List the chosen object's training views, most hidden first (sketch those)"""
+    """List the frames to sketch the chosen object on: the core's suggestions first, then its training views"""
 
     bl_idname = "o2recon.list_frames"
     bl_label = "List Frames"

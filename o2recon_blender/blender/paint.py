@@ -97,8 +97,8 @@ def sketch_images(context: bpy.types.Context, object_id: int, frame_id: int) -> 
     one starts from the saved PNG when there is one."""
     state = context.scene.o2recon
     item = state.item(object_id)
-    if item is None or frame_id not in item.view_ids():
-        raise ValueError(f"frame {frame_id} is not one of object {object_id}'s views")
+    if item is None or frame_id not in item.sketch_frame_ids():
+        raise ValueError(f"frame {frame_id} is not offered for sketching object {object_id}")
     frame = cached_scene(state.scan_path).rgbd(frame_id)
     base = base_rgb(frame.color, clean_mask(frame.instance == object_id))
     base_name, sketch_name = _names(state.scan_name, object_id, frame_id)

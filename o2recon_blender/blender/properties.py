@@ -14,14 +14,26 @@ class O2ReconObjectItem(bpy.types.PropertyGroup):
     visible_px: IntProperty(name="Visible Pixels")
     occlusion: FloatProperty(name="Hidden", description="Fraction hidden (ground truth); -1 when unknown",
                              default=-1.0)
-    usable: BoolProperty(name="Usable", description="Seen in enough frames to be reconstructed")
+    usable: BoolProperty(name="Usable", description="Seen in enough frames to be reconstructed (by the release's "
+                                                    "rule, or the relative one for small or mostly hidden objects)")
     selected: BoolProperty(name="Complete", description="Queue this object when completing")
     status: StringProperty(name="Status", description="queued, running, done, stopped (can resume), failed or cancelled")
     views: StringProperty(name="Views", description="The core's training frames for this object, space-separated")
+    suggested: StringProperty(name="Suggested", description="Frames the core suggests sketching, best first")
 
     def view_ids(self) -> list[int]:
-        """The frames the core trains on (and accepts sketches for), as the core chose them."""
+        """The frames the core trains on, as the core chose them."""
         return [int(v) for v in self.views.split()]
+
+    def suggested_ids(self) -> list[int]:
+        """The frames the core suggests sketching (`suggested_sketch_frames`), best first."""
+        return [int(v) for v in self.suggested.split()]
+
+    def sketch_frame_ids(self) -> list[int]:
+        """The frames offered for sketching: the core's suggestions first, then the training views
+        (the core adds any sketched frame to the views)."""
+        suggested = self.suggested_ids()
+        return suggested + [f for f in self.view_ids() if f not in suggested]
 
 
 class O2ReconFrameItem(bpy.types.PropertyGroup):
@@ -30,6 +42,7 @@ class O2ReconFrameItem(bpy.types.PropertyGroup):
     hidden: FloatProperty(name="Hidden", description="Fraction of the object hidden in this frame")
     exact: BoolProperty(name="Exact", description="Hidden fraction from ground truth rather than estimated")
     sketched: BoolProperty(name="Sketched", description="A sketch is saved for this frame")
+    suggested: BoolProperty(name="Suggested", description="The core suggests sketching this frame")
 
 
 class O2ReconSceneState(bpy.types.PropertyGroup):

@@ -30,7 +30,8 @@ class O2RECON_UL_objects(bpy.types.UIList):
 class O2RECON_UL_frames(bpy.types.UIList):
     def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index=0):
         row = layout.row(align=True)
-        row.label(text=f"frame {item.frame_id}", icon="BRUSH_DATA" if item.sketched else "IMAGE_DATA")
+        row.label(text=f"frame {item.frame_id}" + (" (suggested)" if item.suggested else ""),
+                  icon="BRUSH_DATA" if item.sketched else "IMAGE_DATA")
         row.label(text=f"hidden {_hidden_text(item.hidden, item.exact)}")
         row.label(text=f"{item.visible_px} px")
 

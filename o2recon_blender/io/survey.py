@@ -1,6 +1,6 @@
 """What the panel shows about a scan, computed with numpy only (no bpy, no torch).
 
-- `object_frames`: an object's training views, most hidden first, so the artist sketches where
+- `object_frames`: an object's frames offered for sketching, most hidden first, so the artist sketches where
   the paper's in-painting helps most. With amodal ground truth (generated scenes) the hidden
   fraction is exact; on real scans it is estimated from the mask outline: the share of outline
   pixels where something nearer borders the object, or where the image border cuts it.
@@ -46,8 +46,8 @@ def outline_occlusion(mask: np.ndarray, depth: np.ndarray) -> float:
 
 
 def object_frames(scene: Scene, object_id: int, frame_ids: list[int]) -> list[FrameInfo]:
-    """The object's training views (`frame_ids`, the core's selection: the only frames it accepts
-    sketches for), most hidden first. Reads just those frames, so it is quick on any scan."""
+    """The object's frames `frame_ids` (the core's suggestions and training views), most hidden
+    first. Reads just those frames, so it is quick on any scan."""
     folder = amodal_dir(scene, object_id)
     out = []
     for fid in frame_ids:
