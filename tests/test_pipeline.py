@@ -69,7 +69,7 @@ def test_inpaint_settings_reach_the_stage_from_run_and_inpaint(small_scene, tmp_
     import o2recon_core.inpaint as inpaint
 
     def stage(views, sketches, work, config, reporter, amodal):
-        raise _StageReached(config)
+        raise _StageReached(config, views)
 
     monkeypatch.setattr(inpaint, "run_inpaint_stage", stage)
     common = [str(small_scene), "--object", str(OCCLUDED), "--work", str(tmp_path), "--simulate-sketch",
@@ -77,12 +77,16 @@ def test_inpaint_settings_reach_the_stage_from_run_and_inpaint(small_scene, tmp_
     for command in (["run", *common, "--set", "renderer.n_samples=4"], ["inpaint", *common]):
         with pytest.raises(_StageReached) as reached:
             main(["--progress", "quiet", *command, "--set", "inpaint.depth_samples=2",
-                  "--set", "inpaint.sketch_views=1", "--set", "inpaint.model_path=/models/sd"])
-        config = reached.value.args[0]
+                  "--set", "inpaint.sketch_views=1", "--set", "inpaint.model_path=/models/sd",
+                  "--min-frames", "4", "--set", "selection.max_views=30"])
+        config, views = reached.value.args
         assert config.depth_samples == 2 and config.sketch_consensus  # a --set and a flag
         assert config.sketch_views == 1 and str(config.model_path) == "/models/sd"  # --set wins over --views
+        selection = views.info["selection"]  # the frame selection's settings reach the views
+        assert (selection["min_frames"], selection["small_scan_fraction"], selection["max_views"]) == (4, 1.0, 30)
     for command, bad, message in ((["run", *common], "inpaint.nope=1", "unknown setting 'inpaint.nope'"),
-                                  (["inpaint", *common], "renderer.n_samples=4", "in-painting settings only")):
+                                  (["inpaint", *common], "renderer.n_samples=4",
+                                   "takes inpaint.KEY=VALUE or selection.KEY=VALUE only")):
         assert main(["--progress", "quiet", *command, "--set", bad]) == 2
         assert message in capsys.readouterr().err
 
