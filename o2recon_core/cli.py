@@ -399,7 +399,8 @@ def _run_run(args: argparse.Namespace, reporter: Reporter) -> int:
     options = RunOptions(sketch_dir=args.sketch, simulate_sketch=args.simulate_sketch, inpaint=not args.no_inpaint,
                          baseline=not args.no_baseline, metrics=not args.no_metrics, resume=args.resume)
     # --device runs the in-painting's diffusion model too
-    config = _train_config(args, {**_inpaint_flags(args), **_selection_flags(args), "inpaint.device": args.device})
+    config = _train_config(args, {**_inpaint_flags(args), **_selection_flags(args),
+                                  "inpaint.device": args.device})
     summary = run_object(args.scene, args.object, args.work, config, options, reporter)
     if summary.get("interrupted"):
         return _say_stopped(reporter, summary, "continue with --resume")

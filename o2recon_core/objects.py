@@ -44,7 +44,7 @@ ProgressFn = Callable[[int, int], None]
 UNLABELLED = "object"
 
 
-#: `ObjectSummary.rule` / `info["selection"]["rule"]`: which rule chose an object's frames.
+#: `ObjectSummary.rule` / `info["selection_rule"]["rule"]`: which rule chose an object's frames.
 RELEASE, RELATIVE = "release", "relative"
 
 
@@ -229,7 +229,8 @@ class _Survey:
 
     frame_pixels: dict[int, dict[int, int]] = field(default_factory=dict)  # object -> frame -> px
     present: dict[int, set[int]] = field(default_factory=dict)  # object -> frames with any of its pixels
-    outline: dict[int, dict[int, tuple[float, float, float]]] = field(default_factory=dict)  # object -> frame -> (share, u, v)
+    #: object -> frame -> (`occluded_outline` share, mask centroid u, v)
+    outline: dict[int, dict[int, tuple[float, float, float]]] = field(default_factory=dict)
     label_votes: dict[int, Counter] = field(default_factory=dict)  # object -> label id -> px
     amodal_px: Counter = field(default_factory=Counter)  # object -> amodal px (gt only)
     hidden_px: Counter = field(default_factory=Counter)  # object -> amodal px not visible
@@ -368,10 +369,11 @@ def suggest_sketch_frames(scene: Scene, object_id: int, selection: ObjectSelecti
 
     Among the frames showing the object large enough (`suggest_min_fraction` of its largest view,
     and the relative rule's pixel floor; they need not be training frames: a sketched frame joins
-    the views), the ones where a nearer surface meets the largest share of its outline (`occluded_outline`), spread over the directions the
-    object is seen from (`diverse_frames` on the ray through its mask's centroid: unlike the
-    cameras' optical axes, these differ between frames taken side by side looking the same way).
-    No ground truth is used, so this works on real scans.
+    the views), the ones where a nearer surface meets the largest share of its outline
+    (`occluded_outline`), spread over the directions the object is seen from (`diverse_frames` on
+    the ray through its mask's centroid: unlike the cameras' optical axes, these differ between
+    frames taken side by side looking the same way). No ground truth is used, so this works on
+    real scans.
     """
     selection = selection or ObjectSelection()
     survey = _survey(scene, selection, only=int(object_id), with_outline=True, on_progress=on_progress)
@@ -381,14 +383,17 @@ def suggest_sketch_frames(scene: Scene, object_id: int, selection: ObjectSelecti
 
 def _suggest(scene: Scene, frames: dict[int, int], outline: dict[int, tuple[float, float, float]],
              selection: ObjectSelection, count: int | None = None) -> list[int]:
-    K = scene.depth_intrinsics
+    """`suggest_sketch_frames` from a survey's frame pixels and outline statistics."""
     if not frames:
         return []
     big = selection.suggest_min_fraction * max(frames.values())
     shares = {f: outline[f][0] for f, px in frames.items()
               if px >= big and f in outline and outline[f][0] >= MIN_OCCLUDED_SHARE}
-    directions = {f: scene.poses[f][:3, :3] @ np.array([(outline[f][1] - K.cx) / K.fx, (outline[f][2] - K.cy) / K.fy, 1.0])
-                  for f in shares}
+    K = scene.depth_intrinsics
+    directions = {}
+    for f in shares:  # world direction of the ray through the mask's centroid
+        _, u, v = outline[f]
+        directions[f] = scene.poses[f][:3, :3] @ np.array([(u - K.cx) / K.fx, (v - K.cy) / K.fy, 1.0])
     return diverse_frames(shares, directions, selection.suggestions if count is None else count,
                           selection.suggest_min_angle_deg)
 
@@ -407,8 +412,8 @@ def diverse_frames(scores: dict[int, float], directions: dict[int, np.ndarray], 
     chosen = [ranked[0]]
     for pool, min_angle in ((strong, min_angle_deg), (strong, 0.0), (ranked, 0.0)):
         while len(chosen) < min(count, len(ranked)):
-            angles = {f: min(math.degrees(math.acos(float(np.clip(unit[f] @ unit[c], -1.0, 1.0)))) for c in chosen)
-                      for f in pool if f not in chosen}
+            angles = {f: min(math.degrees(math.acos(float(np.clip(unit[f] @ unit[c], -1.0, 1.0))))
+                             for c in chosen) for f in pool if f not in chosen}
             best = max(angles, key=lambda f: angles[f], default=None)  # max keeps the best-scoring of equals
             if best is None or angles[best] < min_angle:
                 break
@@ -461,8 +466,9 @@ def _added_frames(scene: Scene, object_id: int, extra_frames: Iterable[int], cho
                   survey: _Survey) -> list[int]:
     """The sketched frames the selection left out; each must be a usable frame showing the object."""
     added = sorted({int(f) for f in extra_frames} - set(chosen))
+    usable = set(scene.frame_ids)
     for f in added:
-        if f not in scene.poses:
+        if f not in usable:
             why = scene.skipped.get(f, "the scan has no such frame")
             raise ConfigError(f"{scene.path}: a sketch on frame {f} cannot be used: {why}")
         if f not in survey.present.get(object_id, set()):

@@ -15,8 +15,14 @@ from o2recon_core.scan import open_scene
 
 def test_updated_masks_beat_visible_masks_on_occluded_objects(small_scene, tmp_path):
     scene = open_scene(small_scene)
-    occluded = [o for o in list_objects(scene) if o.usable and o.occlusion is not None and o.occlusion >= 0.1]
+    summaries = list_objects(scene)
+    occluded = [o for o in summaries if o.usable and o.occlusion is not None and o.occlusion >= 0.1]
     assert occluded, "the small scene should hide some objects"
+    for obj in occluded:  # where to sketch, found without ground truth: never two neighbouring frames
+        first, second = obj.suggested_sketch_frames[:2]
+        assert abs(first - second) > 1, obj
+    unhidden = [o for o in summaries if o.usable and o.occlusion == 0.0]
+    assert unhidden and all(not o.suggested_sketch_frames for o in unhidden)  # nothing cuts the table
     visible, updated = [], []
     for obj in occluded:
         views, sketches, amodal = sketched_views(scene, obj.id, None, None, 2, seed=0)

@@ -141,3 +141,16 @@ def test_a_small_mostly_hidden_object_completes_with_default_settings(scene_dir,
     assert _run("inpaint", str(scene_dir), "--object", "3", "--work", str(tmp_path / "low"), "--simulate-sketch",
                 "--min-pixels", "10000", "--min-frames", "3") == 0
     assert _report(tmp_path / "low")["selection_rule"]["rule"] == "release"
+
+
+def test_sketched_views_says_how_sketches_must_be_given(tmp_path):
+    from o2recon_core.errors import O2ReconError
+    from o2recon_core.inpaint.sketch import sketched_views
+
+    scene = open_scene(write_export_scene(tmp_path / "s", n_frames=6))  # a real scan: no ground truth
+    with pytest.raises(O2ReconError, match="either"):
+        sketched_views(scene, 1, None, tmp_path, 2, seed=0)
+    with pytest.raises(O2ReconError, match="amodal ground truth"):
+        sketched_views(scene, 1, None, None, 2, seed=0)
+    with pytest.raises(O2ReconError, match="no sketch PNGs"):
+        sketched_views(scene, 1, None, tmp_path / "s" / "pose", None, seed=0)
