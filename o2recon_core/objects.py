@@ -204,16 +204,20 @@ def _frame_stats(scene: Scene, fid: int, selection: ObjectSelection, min_px: int
     inst = inst.reshape(shape)
     clean_px, outline = {}, {}
     depth = scene.depth(fid) if with_outline else None
+    pad = selection.kernel  # the cleaned mask lies inside the raw one's box: work on the box plus a margin
     for oid, n in raw_px.items():
         if n >= min_px and (only is None or oid == only):  # cleaning only removes pixels
-            mask = clean_mask(inst == oid, selection.kernel)
+            x, y, w, h = cv2.boundingRect((inst == oid).view(np.uint8))
+            x0, y0 = max(0, x - pad), max(0, y - pad)
+            box = (slice(y0, y + h + pad), slice(x0, x + w + pad))
+            mask = clean_mask(inst[box] == oid, selection.kernel)
             px = int(mask.sum())
             if px >= min_px:
                 clean_px[oid] = px
                 if depth is not None:
                     v, u = np.nonzero(mask)
-                    outline[oid] = (occluded_outline(mask, depth, selection.occluder_margin_m),
-                                    float(u.mean()), float(v.mean()))
+                    outline[oid] = (occluded_outline(mask, depth[box], selection.occluder_margin_m),
+                                    float(u.mean()) + x0, float(v.mean()) + y0)
     amodal = {}
     for oid, folder in amodal_folders.items():
         a_mask = amodal_mask(scene, oid, fid, folder)
