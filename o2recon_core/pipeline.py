@@ -16,7 +16,7 @@ from typing import Any
 
 from o2recon_core.fileio import write_json
 from o2recon_core.inpaint.config import InpaintConfig
-from o2recon_core.objects import ObjectSelection
+from o2recon_core.objects import RELATIVE, ObjectSelection
 from o2recon_core.progress import QUIET, Reporter
 from o2recon_core.train.config import TrainConfig
 from o2recon_core.views import ObjectViews
@@ -56,11 +56,13 @@ def prepare_views(scene_path: Path, object_id: int, work: Path, options: RunOpti
     if options.resume and (work / "views.npz").is_file():
         reporter.log(f"resuming: reusing the object views in {work}")
         return ObjectViews.load(work), scene
+
     def on_progress(step: int, total: int) -> None:
         reporter.progress("views", step, total)
 
     if not options.inpaint:
         views = load_object_views(scene, object_id, selection, on_progress)
+        _log_selection(views, reporter)
         reporter.log("in-painting off: training on the original (visible) masks")
         views.info = {**views.info, "stage": "objects", "inpaint": {"variant": "none"}}
         views.save(work)
@@ -76,7 +78,7 @@ def prepare_views(scene_path: Path, object_id: int, work: Path, options: RunOpti
 def _log_selection(views: ObjectViews, reporter: Reporter) -> None:
     """Say when the frames were not the release's choice alone: a relative rule, sketched frames added."""
     rule = views.info.get("selection_rule") or {}
-    if rule.get("rule") == "relative":
+    if rule.get("rule") == RELATIVE:
         reporter.log(f"object {views.object_id} is below the release's frame rule ({rule['release_frames']} "
                      f"frame(s) large enough): its {rule['candidate_frames']} frames showing >= {rule['min_px']} px "
                      "were used (relative rule)")
