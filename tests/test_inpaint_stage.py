@@ -16,6 +16,7 @@ from o2recon_core.camera import Intrinsics
 from o2recon_core.inpaint import InpaintConfig, load_sketches, run_inpaint_stage, simulate_sketches
 from o2recon_core.errors import ConfigError, O2ReconError
 from o2recon_core.views import ObjectViews
+from sketch_helpers import most_hidden_frames
 
 K = Intrinsics(70.0, 70.0, 39.5, 29.5, 80, 60)
 # (min corner, max corner, colour): object first
@@ -70,24 +71,13 @@ def scene():
     return make_views()
 
 
-def sketch_frames(views: ObjectViews, amodal: np.ndarray, k: int = 2) -> list[int]:
-    """The frames to sketch here: the most hidden (ground truth), none within 15 degrees of another."""
-    hidden = (amodal & ~views.visible_masks).reshape(len(views), -1).sum(axis=1)
-    forward = views.poses[:, :3, 2]
-    chosen: list[int] = []
-    for i in np.argsort(-hidden, kind="stable"):
-        if len(chosen) < k and hidden[i] > 0 and all(forward[i] @ forward[j] < np.cos(np.radians(15)) for j in chosen):
-            chosen.append(int(i))
-    return [views.frame_ids[i] for i in chosen]
-
-
 def simulate(views: ObjectViews, amodal: np.ndarray, seed: int) -> dict[int, np.ndarray]:
-    return simulate_sketches(views, amodal, sketch_frames(views, amodal), seed)
+    return simulate_sketches(views, amodal, most_hidden_frames(views, amodal), seed)
 
 
 def test_simulated_sketches_cover_the_hidden_part_of_their_frames(scene):
     views, amodal = scene
-    frames = sketch_frames(views, amodal)
+    frames = most_hidden_frames(views, amodal)
     sketches = simulate(views, amodal, 0)
     assert list(sketches) == frames and len(frames) == 2
     for frame, sketch in sketches.items():

@@ -7,10 +7,12 @@ import json
 import numpy as np
 
 from o2recon_core.cli import main
-from o2recon_core.inpaint import InpaintConfig, run_inpaint_stage
+from o2recon_core.inpaint import InpaintConfig, run_inpaint_stage, simulate_sketches
 from o2recon_core.inpaint.sketch import sketched_views
-from o2recon_core.objects import list_objects
+from o2recon_core.objects import list_objects, load_object_views
 from o2recon_core.scan import open_scene
+from o2recon_core.scan.groundtruth import amodal_masks
+from sketch_helpers import most_hidden_frames
 
 
 def test_updated_masks_beat_visible_masks_on_occluded_objects(small_scene, tmp_path):
@@ -52,8 +54,10 @@ def test_inpaint_command_with_sketch_consensus(small_scene, tmp_path):
 def test_depth_fill_selection_keeps_vertical_fronts_for_a_bookshelf_and_z_depth_for_a_chair(small_scene, tmp_path):
     """Seed 0: the bookshelf (1) behind the sofa, the chair (4) behind the table (docs/inpaint.md)."""
     scene = open_scene(small_scene)
-    for object_id, expected in ((1, "upright"), (4, "depth")):
-        views, sketches, amodal = sketched_views(scene, object_id, None, None, 2, seed=0)
+    for object_id, expected in ((1, "upright"), (4, "depth")):  # sketched where most is hidden (gt)
+        views = load_object_views(scene, object_id)
+        amodal = amodal_masks(scene, object_id, views.frame_ids)
+        sketches = simulate_sketches(views, amodal, most_hidden_frames(views, amodal), seed=0)
         ious = {}
         for fill in ("depth", "select"):
             work = tmp_path / f"{object_id}-{fill}"
