@@ -24,7 +24,7 @@ from o2recon_core.inpaint.contact_sheet import (AMODAL_COLOR, SKETCH_COLOR, VISI
                                                 outline, render_contact_sheet, tint)
 from o2recon_core.inpaint.morphology import mask_iou  # noqa: E402
 from o2recon_core.inpaint.sketch import SKETCHERS, hidden_masks, simulate_sketches  # noqa: E402
-from o2recon_core.objects import list_objects, load_object_views  # noqa: E402
+from o2recon_core.objects import list_objects, load_object_views, suggest_sketch_frames  # noqa: E402
 from o2recon_core.scan import open_scene  # noqa: E402
 from o2recon_core.scan.groundtruth import amodal_masks  # noqa: E402
 
@@ -41,9 +41,10 @@ def main() -> int:
     figures = {level: {"iou": [], "spill": [], "missed": []} for level in SKETCHERS}
     sheet = None
     for obj in objects:
-        views = load_object_views(scene, obj.id)
+        frames = suggest_sketch_frames(scene, obj.id, None, 2)  # where `--simulate-sketch` sketches
+        views = load_object_views(scene, obj.id, extra_frames=frames)
         amodal = amodal_masks(scene, obj.id, views.frame_ids)
-        levels = {level: simulate_sketches(views, amodal, 2, seed=0, level=level) for level in SKETCHERS}
+        levels = {level: simulate_sketches(views, amodal, frames, seed=0, level=level) for level in SKETCHERS}
         for level, sketches in levels.items():
             for frame, sketch in sketches.items():
                 i = views.frame_ids.index(frame)

@@ -6,6 +6,7 @@ import pytest
 pytest.importorskip("diffusers")
 pytest.importorskip("transformers")
 
+from sketch_helpers import most_hidden_frames  # noqa: E402
 from tiny_diffusion import build_tiny_inpaint_pipeline  # noqa: E402
 
 from o2recon_core.errors import ModelError  # noqa: E402
@@ -102,7 +103,7 @@ def test_the_stage_meters_a_diffusion_backend(tiny_model, tmp_path):
     from o2recon_core.progress import Reporter
 
     views, amodal = make_views(6)
-    sketches = simulate_sketches(views, amodal, 2, seed=0)
+    sketches = simulate_sketches(views, amodal, most_hidden_frames(views, amodal), seed=0)
     config = InpaintConfig(backend="diffusers", model_path=tiny_model, device="cpu", diffusion_size=64,
                            diffusion_steps=2, guidance_scale=1.0, depth_samples=1)
     stream = io.StringIO()

@@ -1,5 +1,6 @@
-"""On the generated small scene, in-painting (classical backend, simulated sketches) brings the
-masks of the frames nobody sketched closer to the amodal ground truth than the visible masks."""
+"""On the generated small scene, in-painting (classical backend, sketches simulated on the
+suggested frames, as `o2recon run --simulate-sketch` does) brings the masks of the frames nobody
+sketched closer to the amodal ground truth than the visible masks."""
 
 import json
 
@@ -7,20 +8,26 @@ import numpy as np
 
 from o2recon_core.cli import main
 from o2recon_core.inpaint import InpaintConfig, run_inpaint_stage, simulate_sketches
+from o2recon_core.inpaint.sketch import sketched_views
 from o2recon_core.objects import list_objects, load_object_views
 from o2recon_core.scan import open_scene
 from o2recon_core.scan.groundtruth import amodal_masks
+from sketch_helpers import most_hidden_frames
 
 
 def test_updated_masks_beat_visible_masks_on_occluded_objects(small_scene, tmp_path):
     scene = open_scene(small_scene)
-    occluded = [o for o in list_objects(scene) if o.usable and o.occlusion is not None and o.occlusion >= 0.1]
+    summaries = list_objects(scene)
+    occluded = [o for o in summaries if o.usable and o.occlusion is not None and o.occlusion >= 0.1]
     assert occluded, "the small scene should hide some objects"
+    for obj in occluded:  # where to sketch, found without ground truth: never two neighbouring frames
+        first, second = obj.suggested_sketch_frames[:2]
+        assert abs(first - second) > 1, obj
+    unhidden = [o for o in summaries if o.usable and o.occlusion == 0.0]
+    assert unhidden and all(not o.suggested_sketch_frames for o in unhidden)  # nothing cuts the table
     visible, updated = [], []
     for obj in occluded:
-        views = load_object_views(scene, obj.id)
-        amodal = amodal_masks(scene, obj.id, views.frame_ids)
-        sketches = simulate_sketches(views, amodal, k=2, seed=0)
+        views, sketches, amodal = sketched_views(scene, obj.id, None, None, 2, seed=0)
         if not sketches:
             continue
         work = tmp_path / str(obj.id)
@@ -47,10 +54,10 @@ def test_inpaint_command_with_sketch_consensus(small_scene, tmp_path):
 def test_depth_fill_selection_keeps_vertical_fronts_for_a_bookshelf_and_z_depth_for_a_chair(small_scene, tmp_path):
     """Seed 0: the bookshelf (1) behind the sofa, the chair (4) behind the table (docs/inpaint.md)."""
     scene = open_scene(small_scene)
-    for object_id, expected in ((1, "upright"), (4, "depth")):
+    for object_id, expected in ((1, "upright"), (4, "depth")):  # sketched where most is hidden (gt)
         views = load_object_views(scene, object_id)
         amodal = amodal_masks(scene, object_id, views.frame_ids)
-        sketches = simulate_sketches(views, amodal, k=2, seed=0)
+        sketches = simulate_sketches(views, amodal, most_hidden_frames(views, amodal), seed=0)
         ious = {}
         for fill in ("depth", "select"):
             work = tmp_path / f"{object_id}-{fill}"

@@ -8,6 +8,7 @@ from o2recon_core.errors import ConfigError, O2ReconError
 from o2recon_core.inpaint.config import InpaintConfig
 from o2recon_core.inpaint.morphology import mask_iou
 from o2recon_core.inpaint.sketch import rough_sketch, simulate_sketches, tidy_sketch
+from sketch_helpers import most_hidden_frames
 
 H, W = 120, 160
 SEAT = (slice(20, 36), slice(40, 120))  # 80 px wide: the object's width
@@ -78,7 +79,8 @@ def test_both_levels_on_a_generated_scene(small_scene) -> None:
     for obj in [o for o in list_objects(scene) if o.usable and (o.occlusion or 0) >= 0.2][:3]:
         views = load_object_views(scene, obj.id)
         amodal = amodal_masks(scene, obj.id, views.frame_ids)
-        levels = {level: simulate_sketches(views, amodal, 2, seed=0, level=level) for level in ious}
+        frames = most_hidden_frames(views, amodal)
+        levels = {level: simulate_sketches(views, amodal, frames, seed=0, level=level) for level in ious}
         assert levels["tidy"].keys() == levels["rough"].keys()
         for level, sketches in levels.items():
             for frame, sketch in sketches.items():
@@ -88,7 +90,7 @@ def test_both_levels_on_a_generated_scene(small_scene) -> None:
     assert len(ious["rough"]) >= 4
     assert rough < tidy - 0.05 and 0.3 < rough < 0.7, (tidy, rough)
     with pytest.raises(O2ReconError, match="sketch level"):
-        simulate_sketches(views, amodal, 2, seed=0, level="sloppy")
+        simulate_sketches(views, amodal, frames, seed=0, level="sloppy")
 
 
 def test_simulate_sketch_takes_a_level_on_the_command_line() -> None:

@@ -142,9 +142,10 @@ def _rule(suite: Suite) -> dict:
 
 
 def _ensure_sketches(suite: Suite, folder: Path, views: ObjectViews | None = None,
-                     amodal: np.ndarray | None = None) -> None:
-    """The shared sketches at every level, simulated once per object; a folder prepared before a
-    level existed gets that level's from its saved views and amodal masks."""
+                     amodal: np.ndarray | None = None, frames: list[int] | None = None) -> None:
+    """The shared sketches at every level, simulated once per object on the same frames: `frames`
+    for a new object (its suggested frames); a folder prepared before a level existed gets that
+    level's on the frames of its tidy sketches, from its saved views and amodal masks."""
     from o2recon_core.inpaint.sketch import SKETCHERS, simulate_sketches
 
     for level in SKETCHERS:
@@ -155,14 +156,17 @@ def _ensure_sketches(suite: Suite, folder: Path, views: ObjectViews | None = Non
             views = ObjectViews.load(folder / "views")
             with np.load(folder / "amodal.npz") as data:
                 amodal = data["amodal"]
-        sketches = simulate_sketches(views, amodal, suite.sketch_views, suite.sketch_seed, level)
+        if frames is None:
+            with np.load(folder / sketch_file("tidy")) as data:
+                frames = [int(k) for k in data.files]
+        sketches = simulate_sketches(views, amodal, frames, suite.sketch_seed, level)
         save_npz(path, **{str(int(k)): np.asarray(v) for k, v in sketches.items()})
 
 
 def _prepare_object(suite: Suite, spec: SceneSpec, scene, object_id: int, out: Path,
                     reporter: Reporter) -> ObjectRecord:
     """Views, ground-truth paths, the shared sketches and the visible points of one object."""
-    from o2recon_core.objects import load_object_views
+    from o2recon_core.objects import load_object_views, suggest_sketch_frames
     from o2recon_core.scan.groundtruth import amodal_masks, complete_mesh_path, visible_mesh_path
 
     folder = out / "objects" / spec.name / str(object_id)
@@ -171,11 +175,13 @@ def _prepare_object(suite: Suite, spec: SceneSpec, scene, object_id: int, out: P
         _ensure_sketches(suite, folder)
         return ObjectRecord(**json.loads(meta_path.read_text()))
     reporter.log(f"preparing {spec.name} object {object_id}")
-    views = load_object_views(scene, object_id)
+    # the frames `o2recon run --simulate-sketch` sketches for itself: the suggested ones, added to the views
+    frames = suggest_sketch_frames(scene, object_id, None, suite.sketch_views)
+    views = load_object_views(scene, object_id, extra_frames=frames)
     amodal = amodal_masks(scene, object_id, views.frame_ids)
     views.save(folder / "views")
     save_npz(folder / "amodal.npz", amodal=amodal)  # picked objects have amodal gt (their occlusion)
-    _ensure_sketches(suite, folder, views, amodal)
+    _ensure_sketches(suite, folder, views, amodal, frames)
     points = np.concatenate([backproject_depth(views.depths[i], views.intrinsics, views.poses[i],
                                                views.visible_masks[i])[0] for i in range(len(views))])
     rng = np.random.default_rng(0)
