@@ -1,8 +1,9 @@
 """The one place for camera conventions; every other module calls these functions.
 
 Conventions (ScanNet's):
-- Poses are 4x4 camera-to-world matrices with OpenCV axes: x right, y down, z forward. The world
-  is z-up.
+- Poses are 4x4 camera-to-world matrices with OpenCV axes: x right, y down, z forward. ScanNet's
+  world is z-up, but scans need not be: the scan's up is estimated (`scan/up.py`) and every
+  function that needs "horizontal" takes it.
 - Intrinsics map camera coordinates to pixels with ``u = fx * x / z + cx``; integer pixel
   coordinates are pixel centres, so pixel (0, 0) covers [-0.5, 0.5]^2.
 - Depth is z-depth (distance along the optical axis) in metres, 0 where invalid. Renderers that
@@ -23,6 +24,8 @@ import numpy as np
 #: Right-multiplying an OpenCV camera-to-world matrix by this gives Blender's camera matrix
 #: (Blender cameras look down -z with +y up).
 OPENCV_TO_BLENDER = np.diag([1.0, -1.0, -1.0, 1.0])
+#: ScanNet's up: the default where nothing else is known (views saved before up was estimated).
+Z_UP = (0.0, 0.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -129,21 +132,22 @@ def ray_z_scale(directions: np.ndarray, cam_to_world: np.ndarray) -> np.ndarray:
     return directions @ cam_to_world[:3, 2]
 
 
-def level_forward(cam_to_world: np.ndarray) -> np.ndarray | None:
-    """The camera's viewing direction projected onto the floor plane (world z-up), unit; None when
-    the camera looks (almost) straight up or down."""
+def level_forward(cam_to_world: np.ndarray, up: np.ndarray = Z_UP) -> np.ndarray | None:
+    """The camera's viewing direction projected onto the floor plane (perpendicular to the unit
+    `up`), unit; None when the camera looks (almost) straight up or down."""
+    up = np.asarray(up, dtype=np.float64)
     forward = np.array(cam_to_world[:3, 2], dtype=np.float64)
-    forward[2] = 0.0
+    forward -= (forward @ up) * up
     norm = np.linalg.norm(forward)
     return None if norm < 1e-3 else forward / norm
 
 
 def level_range(depth: np.ndarray, K: Intrinsics, cam_to_world: np.ndarray,
-                mask: np.ndarray | None = None) -> np.ndarray:
+                mask: np.ndarray | None = None, up: np.ndarray = Z_UP) -> np.ndarray:
     """Per pixel with depth (optionally inside `mask`), how far ahead of the camera its point lies
     along `level_forward`; 0 elsewhere. Constant along every vertical line of the world, so a
     vertical face seen from above keeps one value from top to bottom where z-depth does not."""
-    forward = level_forward(cam_to_world)
+    forward = level_forward(cam_to_world, up)
     if forward is None:
         raise ValueError("level range needs a camera that does not look straight up or down")
     points, pix = backproject_depth(depth, K, cam_to_world, mask)
@@ -153,9 +157,9 @@ def level_range(depth: np.ndarray, K: Intrinsics, cam_to_world: np.ndarray,
 
 
 def depth_from_level_range(ranges: np.ndarray, K: Intrinsics, cam_to_world: np.ndarray,
-                           mask: np.ndarray | None = None) -> np.ndarray:
+                           mask: np.ndarray | None = None, up: np.ndarray = Z_UP) -> np.ndarray:
     """Inverse of `level_range`: z-depth of the pixels (optionally inside `mask`) whose range is > 0."""
-    forward = level_forward(cam_to_world)
+    forward = level_forward(cam_to_world, up)
     if forward is None:
         raise ValueError("level range needs a camera that does not look straight up or down")
     valid = np.asarray(ranges) > 0

@@ -57,24 +57,38 @@ def _run_synth(args: argparse.Namespace, reporter: Reporter) -> int:
 def _add_objects(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("objects", help="list a scan's objects (label, frames, visible pixels, occlusion)")
     p.add_argument("scene", type=Path, help="ScanNet export folder or .sens file")
-    p.add_argument("--json", action="store_true", help="print a JSON list")
+    p.add_argument("--json", action="store_true",
+                   help="print JSON: the scan's up and floor ('up') and the objects ('objects')")
+    _add_up(p)
     p.set_defaults(handler=_run_objects)
+
+
+def _add_up(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--up", default=None, metavar="x,y,z",
+                   help="the scan's up direction (x, y, z, -y, ... or three numbers) instead of the estimate "
+                        "from the cameras and the floor")
 
 
 def _run_objects(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.objects import list_objects, objects_table
     from o2recon_core.scan import open_scene
+    from o2recon_core.scan.up import estimate_up, parse_up
 
+    given = None if args.up is None else parse_up(args.up)
     scene = open_scene(args.scene)
     if scene.skipped:
         reporter.log(f"{len(scene.skipped)} frame(s) skipped, e.g. frame {min(scene.skipped)}: "
                      f"{scene.skipped[min(scene.skipped)]}")
     summaries = list_objects(scene, on_progress=lambda step, total: reporter.progress("objects", step, total))
+    up = estimate_up(scene, given).to_json()
     if reporter.mode == "json":  # stdout carries only JSON lines then
-        reporter.result(objects=[s.to_json() for s in summaries])
+        reporter.result(up=up, objects=[s.to_json() for s in summaries])
     elif args.json:
-        _print_json([s.to_json() for s in summaries])
+        _print_json({"up": up, "objects": [s.to_json() for s in summaries]})
     else:
+        floor = "no floor found" if up["floor"] is None else f"floor at {up['floor']:.3f} m"
+        sys.stdout.write(f"up ({up['method']}, confidence {up['confidence']:.2f}): "
+                         f"{', '.join(f'{c:.3f}' for c in up['up'])}; {floor}\n")
         sys.stdout.write(objects_table(summaries) + "\n")
     return 0
 
@@ -205,6 +219,7 @@ def _add_inpaint_settings(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="in-painting and sketch simulation seed (default 0)")
     p.add_argument("--sketch-consensus", action="store_true",
                    help="drop sketched pixels that the other sketched frames rule out (see docs/inpaint.md)")
+    _add_up(p)
 
 
 def _inpaint_flags(args: argparse.Namespace) -> dict[str, Any]:
@@ -215,6 +230,8 @@ def _inpaint_flags(args: argparse.Namespace) -> dict[str, Any]:
         flags["inpaint.model_path"] = args.model
     if args.sketch_consensus:
         flags["inpaint.sketch_consensus"] = True
+    if args.up is not None:
+        flags["inpaint.up"] = args.up
     return flags
 
 
@@ -243,10 +260,13 @@ def _run_inpaint(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.scan import open_scene
     from o2recon_core.scan.groundtruth import amodal_masks
 
+    from o2recon_core.pipeline import given_up
+
     config = _inpaint_config(args)
     config.validate()
     scene = open_scene(args.scene)
-    views = load_object_views(scene, args.object, on_progress=lambda s, t: reporter.progress("views", s, t))
+    views = load_object_views(scene, args.object, on_progress=lambda s, t: reporter.progress("views", s, t),
+                              up=given_up(config))
     amodal = amodal_masks(scene, args.object, views.frame_ids)
     sketches = sketches_for(views, amodal, args.sketch, config.sketch_views if args.simulate_sketch else None,
                             config.seed, scene.color_intrinsics)

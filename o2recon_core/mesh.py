@@ -125,10 +125,15 @@ def marching_cubes_volume(volume: np.ndarray, bbox_min: Sequence[float], voxel_s
     return mesh
 
 
-def to_world(mesh: trimesh.Trimesh, center: Sequence[float], scale: float) -> trimesh.Trimesh:
-    """Copy of a normalised mesh in world coordinates: x_world = x_norm * scale + center."""
+def to_world(mesh: trimesh.Trimesh, center: Sequence[float], scale: float,
+             rotation: np.ndarray | None = None) -> trimesh.Trimesh:
+    """Copy of a normalised mesh in world coordinates: x_world = rotation^T x_norm * scale + center
+    (`rotation`: world -> normalised frame, a proper rotation, so faces keep their orientation)."""
     out = mesh.copy()
-    out.vertices = np.asarray(mesh.vertices) * float(scale) + np.asarray(center, dtype=np.float64)
+    verts = np.asarray(mesh.vertices, dtype=np.float64)
+    if rotation is not None:
+        verts = verts @ np.asarray(rotation, dtype=np.float64)
+    out.vertices = verts * float(scale) + np.asarray(center, dtype=np.float64)
     return out
 
 

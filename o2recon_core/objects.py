@@ -28,6 +28,7 @@ from o2recon_core.camera import backproject_depth
 from o2recon_core.errors import ConfigError, O2ReconError
 from o2recon_core.scan.groundtruth import amodal_dir, amodal_mask, amodal_object_ids
 from o2recon_core.scan.scene import Scene
+from o2recon_core.scan.up import estimate_up
 from o2recon_core.views import ObjectViews
 
 #: Called as on_progress(frames_done, frames_total) during the passes over a scan.
@@ -276,18 +277,41 @@ def behind_depth_edge(depth: np.ndarray, relative_jump: float) -> np.ndarray:
     return (z - z_min) > relative_jump * z
 
 
-def normalisation(points: np.ndarray, outlier_percentile: float) -> tuple[np.ndarray, float]:
-    """Centre and scale putting the points' robust AABB in the unit sphere (centre of the box,
-    half its diagonal); points beyond the per-axis percentiles are dropped first."""
-    lo, hi = np.percentile(points, [outlier_percentile, 100.0 - outlier_percentile], axis=0)
-    inside = points[np.all((points >= lo) & (points <= hi), axis=1)]
+def canonical_rotation(points: np.ndarray, up: np.ndarray, cameras: np.ndarray) -> np.ndarray:
+    """World -> the object's canonical frame (3, 3): z is the scan's `up`, x the points' dominant
+    horizontal direction (principal axis of their projection on the floor plane), signed towards
+    the mean of the `cameras` (N, 3) positions; y = z x x. The frame turns with the world, so the
+    field's axis-aligned encoding sees the object the same way however the scan is rotated."""
+    up = np.asarray(up, dtype=np.float64) / np.linalg.norm(up)
+    seed = np.eye(3)[int(np.argmin(np.abs(up)))]
+    a = np.cross(up, seed)
+    a /= np.linalg.norm(a)
+    b = np.cross(up, a)
+    flat = (points - points.mean(axis=0)) @ np.stack([a, b]).T
+    _, eigvecs = np.linalg.eigh(flat.T @ flat)
+    x = eigvecs[0, 1] * a + eigvecs[1, 1] * b  # the larger eigenvalue's vector
+    if (np.mean(cameras, axis=0) - points.mean(axis=0)) @ x < 0:
+        x = -x
+    return np.stack([x, np.cross(up, x), up])
+
+
+def normalisation(points: np.ndarray, outlier_percentile: float,
+                  rotation: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """Centre (world) and scale putting the points' robust box in the unit sphere (centre of the
+    box, half its diagonal); the box is axis-aligned in the frame of `rotation` (world -> frame,
+    default the world's), and points beyond the per-axis percentiles are dropped first."""
+    R = np.eye(3) if rotation is None else np.asarray(rotation, dtype=np.float64)
+    local = points @ R.T
+    lo, hi = np.percentile(local, [outlier_percentile, 100.0 - outlier_percentile], axis=0)
+    inside = local[np.all((local >= lo) & (local <= hi), axis=1)]
     lo, hi = inside.min(axis=0), inside.max(axis=0)
-    return (lo + hi) / 2.0, float(np.linalg.norm(hi - lo) / 2.0)
+    return R.T @ ((lo + hi) / 2.0), float(np.linalg.norm(hi - lo) / 2.0)
 
 
 def load_object_views(scene: Scene, object_id: int, selection: ObjectSelection | None = None,
-                      on_progress: ProgressFn | None = None) -> ObjectViews:
-    """The object's selected frames on the depth grid, with masks and its normalisation."""
+                      on_progress: ProgressFn | None = None, up: np.ndarray | None = None) -> ObjectViews:
+    """The object's selected frames on the depth grid, with masks and its normalisation in the
+    canonical object frame. The scan's up is estimated (`scan/up.py`) unless `up` gives it."""
     selection = selection or ObjectSelection()
     object_id = int(object_id)
     survey = _survey(scene, selection, only=object_id, on_progress=on_progress)
@@ -321,16 +345,20 @@ def load_object_views(scene: Scene, object_id: int, selection: ObjectSelection |
     if len(cloud) < 8:
         raise O2ReconError(f"{scene.path}: object {object_id} has almost no valid depth inside its masks "
                            f"({len(cloud)} points); it cannot be normalised")
-    center, scale = normalisation(cloud, selection.outlier_percentile)
+    gravity = estimate_up(scene, up)
+    poses = np.stack([scene.poses[f] for f in frame_ids])
+    rotation = canonical_rotation(cloud, gravity.up, poses[:, :3, 3])
+    center, scale = normalisation(cloud, selection.outlier_percentile, rotation)
     if not scale > 0:
         raise O2ReconError(f"{scene.path}: object {object_id}'s depth points are all at one place; cannot normalise")
     return ObjectViews(
         object_id=object_id, label=_label_of(scene, survey.label_votes.get(object_id)),
         scene_path=str(scene.path), frame_ids=frame_ids, intrinsics=K,
-        poses=np.stack([scene.poses[f] for f in frame_ids]), colors=colors, depths=depths,
-        visible_masks=masks, updated_masks=masks.copy(), center=center, scale=scale,
+        poses=poses, colors=colors, depths=depths,
+        visible_masks=masks, updated_masks=masks.copy(), center=center, scale=scale, rotation=rotation,
         info={"stage": "objects", "candidate_frames": len(frames), "flying_depth_px": dropped,
-              "selection": selection.to_json()})
+              "selection": selection.to_json(), "up": gravity.to_json()["up"], "floor": gravity.floor,
+              "up_estimate": gravity.to_json()})
 
 
 def objects_table(summaries: list[ObjectSummary]) -> str:

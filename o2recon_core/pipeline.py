@@ -55,7 +55,8 @@ def prepare_views(scene_path: Path, object_id: int, work: Path, options: RunOpti
     if options.resume and (work / "views.npz").is_file():
         reporter.log(f"resuming: reusing the object views in {work}")
         return ObjectViews.load(work), scene
-    views = load_object_views(scene, object_id, on_progress=lambda s, t: reporter.progress("views", s, t))
+    views = load_object_views(scene, object_id, on_progress=lambda s, t: reporter.progress("views", s, t),
+                              up=given_up(config))
     amodal = amodal_masks(scene, object_id, views.frame_ids)
     if not options.inpaint:
         reporter.log("in-painting off: training on the original (visible) masks")
@@ -66,6 +67,13 @@ def prepare_views(scene_path: Path, object_id: int, work: Path, options: RunOpti
     simulate = config.sketch_views if options.simulate_sketch else None
     sketches = sketches_for(views, amodal, options.sketch_dir, simulate, config.seed, scene.color_intrinsics)
     return run_inpaint_stage(views, sketches, work, config, reporter, amodal), scene
+
+
+def given_up(config: InpaintConfig) -> Any:
+    """The up the user gave (`inpaint.up`, `--up`) as a unit vector, None to estimate it."""
+    from o2recon_core.scan.up import parse_up
+
+    return None if config.up is None else parse_up(config.up)
 
 
 def evaluate_against_groundtruth(scene: Any, object_id: int, meshes: dict[str, Path]) -> dict[str, dict]:

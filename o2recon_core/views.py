@@ -3,7 +3,9 @@
 `objects.py` builds them from a scene (updated masks = visible masks, colours as captured), the
 in-painting stage returns a copy with in-painted colours and updated masks, and the trainer
 reads them. Everything lives on the depth camera's pixel grid. Normalisation maps world points
-into the unit sphere: ``x_norm = (x_world - center) / scale``.
+into the unit sphere of the object's canonical frame: ``x_norm = rotation @ (x_world - center) / scale``
+(`rotation` turns the scan's up into +z and the object's dominant horizontal direction into +x,
+so the field sees an object the same way however the scan's world is turned).
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from o2recon_core.camera import Intrinsics
+from o2recon_core.camera import Z_UP, Intrinsics
 from o2recon_core.errors import O2ReconError
 from o2recon_core.fileio import save_npz, write_json
 
@@ -42,15 +44,40 @@ class ObjectViews:
     #: It only feeds the depth normal prior (the paper's normal estimator sees those pixels too);
     #: the depth loss stays on the sensor depth of the original masks.
     inpainted_depths: np.ndarray | None = None
+    #: (3, 3) world -> canonical object frame (rows: the frame's x, y, z = up in world coordinates)
+    rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
 
     def __len__(self) -> int:
         return len(self.frame_ids)
 
+    @property
+    def up(self) -> np.ndarray:
+        """The scan's up in world coordinates (`scan/up.py`); z where the views record none."""
+        up = np.asarray(self.info.get("up", Z_UP), dtype=np.float64)
+        return up / np.linalg.norm(up)
+
+    @property
+    def floor(self) -> float | None:
+        """The scan's floor height along `up`, None when none was found."""
+        floor = self.info.get("floor")
+        return None if floor is None else float(floor)
+
     def to_normalized(self, points_world: np.ndarray) -> np.ndarray:
-        return (np.asarray(points_world) - self.center) / self.scale
+        return (np.asarray(points_world) - self.center) @ self.rotation.T / self.scale
 
     def to_world(self, points_norm: np.ndarray) -> np.ndarray:
-        return np.asarray(points_norm) * self.scale + self.center
+        return np.asarray(points_norm) @ self.rotation * self.scale + self.center
+
+    def directions_to_normalized(self, directions_world: np.ndarray) -> np.ndarray:
+        """World directions (rays, normals) in the normalised frame (rotation only)."""
+        return np.asarray(directions_world) @ self.rotation.T
+
+    def poses_normalized(self) -> np.ndarray:
+        """Camera-to-world poses in the normalised frame (same OpenCV axes, rotated and scaled)."""
+        out = np.array(self.poses, dtype=np.float64)
+        out[:, :3, :3] = self.rotation @ out[:, :3, :3]
+        out[:, :3, 3] = self.to_normalized(out[:, :3, 3])
+        return out
 
     def save(self, folder: str | Path) -> None:
         folder = Path(folder)
@@ -60,7 +87,8 @@ class ObjectViews:
         meta = {
             "object_id": self.object_id, "label": self.label, "scene_path": self.scene_path,
             "frame_ids": [int(f) for f in self.frame_ids], "intrinsics": asdict(self.intrinsics),
-            "center": [float(c) for c in self.center], "scale": float(self.scale), "info": self.info,
+            "center": [float(c) for c in self.center], "scale": float(self.scale),
+            "rotation": np.asarray(self.rotation, dtype=np.float64).tolist(), "info": self.info,
         }
         write_json(folder / VIEWS_JSON, meta)
 
@@ -83,4 +111,5 @@ class ObjectViews:
                    visible_masks=arrays["visible_masks"].astype(bool),
                    updated_masks=arrays["updated_masks"].astype(bool),
                    center=np.asarray(meta["center"], dtype=np.float64), scale=float(meta["scale"]),
-                   info=meta.get("info", {}), inpainted_depths=arrays.get("inpainted_depths"))
+                   info=meta.get("info", {}), inpainted_depths=arrays.get("inpainted_depths"),
+                   rotation=np.asarray(meta.get("rotation", np.eye(3)), dtype=np.float64))

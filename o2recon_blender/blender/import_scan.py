@@ -9,7 +9,10 @@ The object list needs a pass over every frame (thousands on a ScanNet scan), so 
 `python -m o2recon_core objects` in a subprocess (`ObjectListing`): the import builds cameras
 and cloud, starts it and returns; a timer fills the list when it ends (headless: it blocks).
 The core's result also names each object's training frames, which the panel offers for
-sketching, so panel and core never disagree about them.
+sketching, so panel and core never disagree about them, and the scan's up (`scan/up.py`): the
+scan is shown upright. Cameras, points and placed results are children of one empty, the scan's
+frame, whose transform alone turns the scan's up into Blender's +Z (floor at z = 0); every child
+keeps the scan's own coordinates, so everything stays consistent with the core.
 """
 
 from __future__ import annotations
@@ -33,6 +36,9 @@ from ..io.jobs import CoreJob, JobEvent
 from ..io.survey import context_cloud, object_frames, spread
 
 HIDDEN_ATTR = "o2r_hidden"
+UP_PROP = "o2r_up"
+#: A scan whose up is this close to +Z keeps its own coordinates (the estimate's own precision).
+UPRIGHT_TOLERANCE_DEG = 2.0
 INSTANCE_ATTR = "instance"
 POINT_RADIUS = 0.008
 POLL_S = 0.25
@@ -93,8 +99,43 @@ def _collection(name: str, parent: bpy.types.Collection) -> bpy.types.Collection
     return coll
 
 
+def upright_matrix(up: list[float], floor: float | None) -> np.ndarray:
+    """4x4 scan -> Blender world: the shortest rotation taking `up` to +Z, the floor (its height
+    along `up`) moved to z = 0; identity for a scan already z-up within UPRIGHT_TOLERANCE_DEG."""
+    u = np.asarray(up, dtype=np.float64)
+    u /= np.linalg.norm(u)
+    z = np.array([0.0, 0.0, 1.0])
+    M = np.eye(4)
+    if np.degrees(np.arccos(np.clip(u @ z, -1.0, 1.0))) <= UPRIGHT_TOLERANCE_DEG:
+        return M
+    axis = np.cross(u, z)
+    s, c = np.linalg.norm(axis), float(u @ z)
+    if s < 1e-9:  # upside down: half a turn about x
+        M[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    else:
+        k = axis / s
+        K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+        M[:3, :3] = np.eye(3) + s * K + (1.0 - c) * K @ K
+    M[2, 3] = -(floor or 0.0)
+    return M
+
+
+def scan_frame(state: O2ReconSceneState) -> bpy.types.Object | None:
+    """The empty every object of the imported scan hangs from (None before an import)."""
+    return state.points.parent if state.points is not None else None
+
+
+def set_upright(frame: bpy.types.Object, up: dict | None) -> None:
+    """Turn the scan's frame so its up is Blender's +Z (the core's `objects` result `up`)."""
+    if up is None:
+        return
+    frame.matrix_world = convert.matrix_from_numpy(upright_matrix(up["up"], up.get("floor")))
+    frame[UP_PROP] = [float(c) for c in up["up"]]
+
+
 def add_cameras(scene: Scene, frame_ids: list[int], coll: bpy.types.Collection,
-                render: bpy.types.RenderSettings, pack_images: bool) -> list[bpy.types.Object]:
+                render: bpy.types.RenderSettings, pack_images: bool,
+                parent: bpy.types.Object | None = None) -> list[bpy.types.Object]:
     cams = []
     for fid in frame_ids:
         data = bpy.data.cameras.new(f"{scene.name} frame {fid}")
@@ -105,6 +146,7 @@ def add_cameras(scene: Scene, frame_ids: list[int], coll: bpy.types.Collection,
         bg.image = _frame_image(scene, fid, pack_images)
         obj = bpy.data.objects.new(f"Frame {fid}", data)
         obj["o2r_frame"] = int(fid)
+        obj.parent = parent  # still at identity: the pose below is in the scan's coordinates
         convert.apply_pose(obj, scene.poses[fid])
         coll.objects.link(obj)
         cams.append(obj)
@@ -260,6 +302,9 @@ class ObjectListing:
             self.failure = state.last_error = f"{self.root}: listing objects failed: {self.job.error or 'no result'}"
             return
         fill_objects(state, self.job.result["objects"])
+        frame = scan_frame(state)
+        if frame is not None:
+            set_upright(frame, self.job.result.get("up"))
 
 
 def _poll(listing: ObjectListing) -> float | None:
@@ -292,13 +337,17 @@ def import_scan(context: bpy.types.Context, path: str | Path, frame_step: int = 
     if not scene.frame_ids:
         raise O2ReconError(f"{root}: no usable frames ({len(scene.skipped)} skipped)")
     coll = _collection(f"O2-Recon scan {scene.name}", context.scene.collection)
+    frame = bpy.data.objects.new(f"{scene.name} scan frame", None)  # turned upright when the listing ends
+    frame.empty_display_type = "ARROWS"
+    coll.objects.link(frame)
     cams = add_cameras(scene, scene.frame_ids[::max(1, frame_step)], _collection(f"{scene.name} cameras", coll),
-                       context.scene.render, pack_images)
+                       context.scene.render, pack_images, frame)
     context.scene.camera = cams[0]
     cloud_ids = spread(scene.frame_ids, cloud_frames)
     pts, cols, ids = context_cloud(scene, cloud_ids, cloud_stride)
     state = context.scene.o2recon
     state.points = add_points(f"{scene.name} points", pts, cols, ids, coll, point_radius(scene, cloud_ids[0], cloud_stride))
+    state.points.parent = frame
     state.scan_path, state.scan_name = str(root), scene.name
     ObjectListing.start(context, root, block)
     return coll

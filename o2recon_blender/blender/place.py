@@ -3,7 +3,9 @@
 The core writes `mesh.ply` in world coordinates. The object's origin is the middle of the
 completed mesh (its bounding-box centre; `views.json`'s centre is only the visible part's), and
 the mesh is stored relative to it, so the object turns about its own middle while it starts
-exactly where the scan saw it.
+exactly where the scan saw it. Placed objects hang from the scan's frame (`import_scan.scan_frame`),
+so a scan turned upright shows its results upright too; their own transform stays in the scan's
+coordinates.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ import bpy
 import mathutils
 import numpy as np
 
-from .import_scan import hidden_instances, set_points_hidden
+from .import_scan import hidden_instances, scan_frame, set_points_hidden
 from .materials import add_color_attribute, color_attribute_material
 from ..io.ply import read_ply
 
@@ -78,7 +80,8 @@ def place_result(scene: bpy.types.Scene, object_id: int, label: str, result_dir:
     if obj is None:
         obj = bpy.data.objects.new(name, mesh)
         obj[ID_PROP] = int(object_id)
-        obj.location = origin.tolist()
+        obj.parent = scan_frame(scene.o2recon)
+        obj.location = origin.tolist()  # relative to the scan's frame: the scan's coordinates
         objects_collection(scene).objects.link(obj)
     else:
         old_origin = np.asarray(obj.get(ORIGIN_PROP, origin), dtype=np.float64)

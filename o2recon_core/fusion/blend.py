@@ -45,14 +45,17 @@ def observed_confidence(weight: np.ndarray, share: np.ndarray, full_weight: floa
 
 
 def keep_observed(field_sdf: np.ndarray, grid: Grid, volume: TSDFVolume, center: np.ndarray, scale: float,
-                  full_weight: float = FULL_WEIGHT, chunk: int = 1 << 20) -> tuple[np.ndarray, float]:
-    """The blended SDF on `grid` (normalised coordinates, ``x_world = x * scale + center``) and
-    the share of samples where the fusion had any say."""
+                  full_weight: float = FULL_WEIGHT, chunk: int = 1 << 20,
+                  rotation: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """The blended SDF on `grid` (normalised coordinates, ``x_world = rotation^T x * scale + center``,
+    `rotation` world -> normalised frame, identity when None) and the share of samples where the
+    fusion had any say."""
+    R = np.eye(3) if rotation is None else np.asarray(rotation, dtype=np.float64)
     t = np.zeros(grid.size, np.float32)
     conf = np.zeros(grid.size, np.float32)
     free = np.zeros(grid.size, np.float32)
     for start in range(0, grid.size, chunk):
-        world = grid.points(start, start + chunk) * scale + np.asarray(center)
+        world = grid.points(start, start + chunk) @ R * scale + np.asarray(center)
         sdf_m, weight, share = volume.sample(world)
         t[start:start + len(world)] = sdf_m / volume.truncation
         conf[start:start + len(world)] = observed_confidence(weight, share, full_weight)

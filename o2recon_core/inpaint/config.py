@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Literal
 
 from o2recon_core.errors import ConfigError
+from o2recon_core.scan.up import parse_up
 
 Backend = Literal["classical", "diffusers"]
 SurfaceCheck = Literal["off", "floor", "all"]
@@ -34,6 +35,9 @@ class InpaintConfig:
     seed: int = 0
     device: str | None = None  # diffusers: 'cuda', 'cpu', ...; None picks CUDA when available
     sketch_views: int = 2  # K frames sketched by --simulate-sketch
+    # the scan's up ('z', '-y', 'x,y,z'), for the rare scan where the estimate (scan/up.py) is wrong;
+    # None: estimated. Read where the object views are built, so it reaches every later stage
+    up: str | None = None
     depth_samples: int = 8  # repeat-and-select: depth in-paintings per sketched frame
     # what the depth in-painting fills: 'depth' z-depth (the paper), 'upright' the level range
     # (vertical faces stay vertical, inpaint/depth.py), 'select' both, keeping for the object the
@@ -48,7 +52,7 @@ class InpaintConfig:
     surface_check: SurfaceCheck = "floor"
     floor_band_m: float = 0.05
     free_space_margin_m: float = 0.05  # plus 3 sigma of the depth sensor's noise at that depth
-    floor_check: bool = True  # sketched points below the estimated floor (z-up world) are dropped
+    floor_check: bool = True  # sketched points below the estimated floor (along the scan's up) are dropped
     floor_margin_m: float = 0.03
     # sketched pixels whose in-painted point another sketched frame sees outside its sketch (and
     # outside the object) leave the mask. Off by default: it measured better masks but not better
@@ -87,6 +91,8 @@ class InpaintConfig:
             raise ConfigError(f"sketch views must be at least 1, not {self.sketch_views}")
         if not 0 <= self.dark_threshold <= 255:
             raise ConfigError(f"dark_threshold must be in 0..255, not {self.dark_threshold}")
+        if self.up is not None:
+            parse_up(self.up)
         if self.diffusion_size % 8:
             raise ConfigError(f"diffusion_size must be a multiple of 8, not {self.diffusion_size}")
 

@@ -10,8 +10,8 @@ A deterministic backend (the classical fill) gives N identical samples; the N ru
 so the selection is the same code path for every backend, and the first sample wins ties.
 
 `inpaint_upright_depth` fills the same holes in another parametrisation: the level range
-(`camera.level_range`, distance ahead of the camera along the floor plane), which is constant
-down a vertical face where z-depth is not. A z-depth fill continues a cabinet's visible top at
+(`camera.level_range`, distance ahead of the camera along the floor plane, horizontal meaning
+perpendicular to the scan's up), which is constant down a vertical face where z-depth is not. A z-depth fill continues a cabinet's visible top at
 the top's depth, so the hidden lower front comes out too near a camera that looks down at it;
 a range fill keeps that front vertical.
 """
@@ -85,10 +85,12 @@ def inpaint_depth(depth: np.ndarray, visible: np.ndarray, sketch: np.ndarray, ba
 
 def inpaint_upright_depth(depth: np.ndarray, visible: np.ndarray, sketch: np.ndarray, K: Intrinsics,
                           pose: np.ndarray, backend: Inpainter, prompt: str, samples: int, seed: int,
-                          dilations: tuple[int, ...] = (3, 3)) -> DepthInpainting:
-    """`inpaint_depth` on the level range instead of z-depth (see the module docstring)."""
-    ranges = camera.level_range(depth, K, pose, visible)
+                          dilations: tuple[int, ...] = (3, 3),
+                          up: np.ndarray = camera.Z_UP) -> DepthInpainting:
+    """`inpaint_depth` on the level range (horizontal: perpendicular to the scan's `up`) instead
+    of z-depth (see the module docstring)."""
+    ranges = camera.level_range(depth, K, pose, visible, up)
     result = inpaint_depth(ranges, visible, sketch, backend, prompt, samples, seed, dilations)
-    filled = camera.depth_from_level_range(result.depth, K, pose, ~visible)
+    filled = camera.depth_from_level_range(result.depth, K, pose, ~visible, up)
     out = np.where(visible & (depth > 0), depth, filled).astype(np.float32)
     return dataclasses.replace(result, depth=out)

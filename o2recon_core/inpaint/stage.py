@@ -72,17 +72,17 @@ class _Timer:
         self._start = now
 
 
-def _surface_flags(config: InpaintConfig, floor: float | None, points: np.ndarray) -> np.ndarray | None:
+def _surface_flags(config: InpaintConfig, floor: float | None, up: np.ndarray, points: np.ndarray) -> np.ndarray | None:
     """Which source points the surface check applies to (None: all of them)."""
     if config.surface_check == "all":
         return None
     if config.surface_check == "off" or floor is None:
         return np.zeros(len(points), bool)
-    return np.abs(points[:, 2] - floor) < config.floor_band_m
+    return np.abs(points @ up - floor) < config.floor_band_m
 
 
-def _surface_pixels(config: InpaintConfig, floor: float | None, depth: np.ndarray, visible: np.ndarray,
-                    K: Intrinsics, pose: np.ndarray) -> np.ndarray | None:
+def _surface_pixels(config: InpaintConfig, floor: float | None, up: np.ndarray, depth: np.ndarray,
+                    visible: np.ndarray, K: Intrinsics, pose: np.ndarray) -> np.ndarray | None:
     """A sketched frame's pixels where the surface check applies: not the object (and at floor height)."""
     if config.surface_check == "off":
         return None
@@ -92,7 +92,7 @@ def _surface_pixels(config: InpaintConfig, floor: float | None, depth: np.ndarra
             return None
         points, pix = camera.backproject_depth(depth, K, pose, other)
         near = np.zeros_like(other)
-        near[pix[:, 0], pix[:, 1]] = np.abs(points[:, 2] - floor) < config.floor_band_m
+        near[pix[:, 0], pix[:, 1]] = np.abs(points @ up - floor) < config.floor_band_m
         other = near
     return other
 
@@ -111,7 +111,7 @@ def _depth_fills(views: ObjectViews, sketches: dict[int, np.ndarray], backend: I
                  reporter: Reporter) -> dict[int, dict[str, DepthInpainting]]:
     """Per sketched frame, its depth in-painting in each parametrisation `config.depth_fill` asks for."""
     K, index = views.intrinsics, {f: i for i, f in enumerate(views.frame_ids)}
-    level = all(camera.level_forward(views.poses[index[f]]) is not None for f in sketches)
+    level = all(camera.level_forward(views.poses[index[f]], views.up) is not None for f in sketches)
     names = {"depth": ["depth"], "upright": ["upright"], "select": ["depth", "upright"]}[config.depth_fill]
     if not level:  # a camera looking straight down has no level range
         names = ["depth"]
@@ -127,7 +127,7 @@ def _depth_fills(views: ObjectViews, sketches: dict[int, np.ndarray], backend: I
             fills[frame][name] = (inpaint_depth(*args, backend, prompt, config.depth_samples, seed, dilations)
                                   if name == "depth" else
                                   inpaint_upright_depth(*args, K, views.poses[i], backend, prompt,
-                                                        config.depth_samples, seed, dilations))
+                                                        config.depth_samples, seed, dilations, views.up))
             step += 1
             reporter.progress(f"{STAGE} depth", step, total, message=f"frame {frame} ({name})")
     return fills
@@ -193,8 +193,11 @@ def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend:
     margin = config.free_space_margin_m
     index = {f: i for i, f in enumerate(views.frame_ids)}
     masks = np.zeros_like(views.visible_masks)
-    floor = estimate_floor(views) if config.floor_check else None
-    details: dict = {"depth": {}, "projection": {}, "floor_z": floor}
+    up = views.up
+    floor = estimate_floor(views, up) if config.floor_check else None
+    if floor is None and config.floor_check:  # the scan's floor, where the object's frames show none
+        floor = views.floor
+    details: dict = {"depth": {}, "projection": {}, "floor": floor}
     sources = []
     fills = _depth_fills(views, sketches, backend, config, reporter)
     details["depth_fill"] = _choose_depth_fill(views, sketches, fills, config)
@@ -208,10 +211,10 @@ def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend:
         result = fills[frame][details["depth_fill"]["chosen"]]
         own = sketch.copy()
         if config.free_space_check:  # sketched pixels whose own sensor sees through them or another surface
-            other = _surface_pixels(config, floor, result.depth, views.visible_masks[i], K, views.poses[i])
+            other = _surface_pixels(config, floor, up, result.depth, views.visible_masks[i], K, views.poses[i])
             own &= ~((result.depth > 0) & contradicted(result.depth, views.depths[i], margin, other))
         if floor is not None:  # spilled below the object's base, behind an occluder
-            own &= ~below_floor(result.depth, own, K, views.poses[i], floor, config.floor_margin_m)
+            own &= ~below_floor(result.depth, own, K, views.poses[i], floor, config.floor_margin_m, up)
         masks[i] = own
         details["depth"][frame] = {"depth": result.depth, "valid_counts": result.valid_counts,
                                    "chosen": result.chosen, "sketch_pixels": int(sketch.sum())}
@@ -223,7 +226,7 @@ def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend:
         if depths is not None:
             depths[i] = np.where(masks[i] & ~views.visible_masks[i], depth, 0.0)
         points, size_m = source_points(depth, masks[i] | views.visible_masks[i], K, views.poses[i])
-        sources.append((points, size_m, _surface_flags(config, floor, points)))
+        sources.append((points, size_m, _surface_flags(config, floor, up, points)))
     timer.lap("depth_inpainting")
     clean = _sizes(config.clean_dilations, W, ref)
     context = _sizes(config.context_dilations, W, ref)
@@ -307,7 +310,7 @@ def run_inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work:
     masks = np.zeros_like(views.visible_masks)
     hidden_depths = None
     colors, kept = views.colors, np.zeros_like(masks)
-    details: dict = {"depth": {}, "depth_fill": None, "projection": {}, "floor_z": None}
+    details: dict = {"depth": {}, "depth_fill": None, "projection": {}, "floor": None}
     backend_name = "none"
     if config.project_masks and sketches:
         backend = make_inpainter(config)
@@ -369,7 +372,8 @@ def run_inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work:
         "sketched_frames": sorted(sketches), "timings_s": timer.seconds,
         "total_s": round(sum(timer.seconds.values()), 3),
         "depth_inpainting": {f: {k: v for k, v in d.items() if k != "depth"} for f, d in details["depth"].items()},
-        "depth_fill": details["depth_fill"], "projection": details["projection"], "floor_z": details["floor_z"],
+        "depth_fill": details["depth_fill"], "projection": details["projection"],
+        "up": [float(c) for c in views.up], "up_estimate": views.info.get("up_estimate"), "floor": details["floor"],
         "pixels": {"visible": int(views.visible_masks.sum()), "updated": int(updated.sum())},
         "iou": {"frames": frame_ious, "mean_unsketched": summary},
         "settings": config.to_dict(),

@@ -3,7 +3,7 @@ trained field it holds (`load_field`, for mesh extraction).
 
 One torch file with everything that decides the next iteration (iteration, field, Adam, both
 random generators) and what it was trained on: the config, the views' normalisation (center,
-scale) and a fingerprint of the views (frame ids and a hash of their pixels). A resume that would
+scale, rotation into the canonical object frame) and a fingerprint of the views (frame ids and a hash of their pixels). A resume that would
 continue on other views or another normalisation, e.g. after in-painting was re-run, is refused.
 """
 
@@ -68,6 +68,7 @@ def save_checkpoint(path: Path, parts: TrainingParts, iteration: int, config: Tr
         "config": config_to_dict(config),
         "center": [float(c) for c in views.center],
         "scale": float(views.scale),
+        "rotation": np.asarray(views.rotation, dtype=np.float64).tolist(),
         "views": views_fingerprint(views),
         "losses": dict(losses or {}),
     }
@@ -109,7 +110,15 @@ def _resume_mismatch(state: dict, config: TrainConfig, views: ObjectViews) -> st
     if not (np.allclose(center, views.center, rtol=0, atol=1e-6 * scale) and np.isclose(scale, views.scale, rtol=1e-6)):
         return (f"its normalisation (center {np.round(center, 4).tolist()}, scale {scale:.4f}) differs from "
                 f"this run's ({np.round(views.center, 4).tolist()}, {views.scale:.4f}; e.g. fit_bounds changed)")
+    if not np.allclose(_rotation(state), views.rotation, rtol=0, atol=1e-6):
+        return ("its object frame's rotation differs from this run's (e.g. the scan's up was given with --up, "
+                "or estimated before it was)")
     return None
+
+
+def _rotation(state: dict) -> np.ndarray:
+    """The checkpoint's world -> normalised rotation (identity: written before it was recorded)."""
+    return np.asarray(state.get("rotation", np.eye(3)), dtype=np.float64)
 
 
 def _frames(ids: list[int]) -> str:
@@ -131,8 +140,9 @@ class TrainedField:
     field: NeuSField
     config: TrainConfig
     iteration: int
-    center: np.ndarray  # the normalisation the field was trained in: x_world = x * scale + center
+    center: np.ndarray  # the normalisation the field was trained in: x_world = R^T x * scale + center
     scale: float
+    rotation: np.ndarray  # R (3, 3): world -> normalised frame
 
 
 def load_field(work: Path, device: torch.device | str = "cpu") -> TrainedField:
@@ -143,4 +153,4 @@ def load_field(work: Path, device: torch.device | str = "cpu") -> TrainedField:
     fld.load_state_dict(state["field"])
     fld.eval()
     return TrainedField(fld, cfg, int(state["iteration"]), np.asarray(state["center"], dtype=np.float64),
-                        float(state["scale"]))
+                        float(state["scale"]), _rotation(state))

@@ -7,8 +7,8 @@ fused depth (`fusion/blend.py`: one level set, so no seam and no double surface)
 keeps what the sensor saw to the precision of fusion and the field only completes the rest.
 Vertex colours come from the colour branch looking along the flipped normal (the most frontal
 view a camera could have), or from the frames themselves where the fusion saw the surface.
-Back to world by ``x * scale + center`` (the normalisation stored in the checkpoint: the
-trainer re-fits it to the updated masks), floating fragments dropped, and, as in the paper,
+Back to world by ``R^T x * scale + center`` (the normalisation stored in the checkpoint: the
+canonical object frame's rotation R, and the trainer re-fits centre and scale to the updated masks), floating fragments dropped, and, as in the paper,
 the faces that no training camera sees removed (the mesh itself is the only occluder, so
 completed surfaces behind other objects stay).
 """
@@ -87,12 +87,12 @@ def extract_mesh(work: Path, out: Path | None = None, resolution: int | None = N
     sdf = field_volume(field, grid, radius, device)
     volume = fuse_views(views, cfg.fusion_voxel_m, free_space_m=cfg.fusion_free_space_m) if observed else None
     if volume is not None:
-        sdf, share = keep_observed_sdf(sdf, grid, volume, trained.center, trained.scale)
+        sdf, share = keep_observed_sdf(sdf, grid, volume, trained.center, trained.scale, rotation=trained.rotation)
         reporter.log(f"kept the fused depth in {share:.1%} of the grid (observed space)")
     mesh = meshlib.marching_cubes_volume(sdf, grid.origin, grid.voxel_size)
     colors = vertex_colors(field, np.asarray(mesh.vertices), device)
     reporter.progress("extract", 1, 3, message="cleaning")
-    mesh = meshlib.to_world(mesh, trained.center, trained.scale)
+    mesh = meshlib.to_world(mesh, trained.center, trained.scale, trained.rotation)
     seen = None
     if volume is not None:
         colors, seen = vertex_observation(colors, mesh.vertices, volume)

@@ -19,13 +19,13 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from o2recon_core.camera import Intrinsics, camera_rays, look_at, project
+from o2recon_core.camera import Z_UP, Intrinsics, camera_rays, look_at, project
 
 #: The colour behind the object in every image given to CLIP.
 BACKGROUND = 1.0
 #: How much larger than the object's box the square crops are (the paper's 1.2).
 CROP_ENLARGE = 1.2
-#: Pitch limit (rad) keeping the look-at away from the poles, where world up +z is degenerate.
+#: Pitch limit (rad) keeping the look-at away from the poles, where the up direction is degenerate.
 MAX_PITCH = np.pi / 2 - 0.05
 
 
@@ -41,24 +41,38 @@ RenderRays = Callable[[torch.Tensor, torch.Tensor], RayImages]
 
 
 def sample_novel_pose(rng: np.random.Generator, train_poses_norm: np.ndarray, bbox_radius: float,
-                      angle_std: float = 0.5) -> np.ndarray:
-    """A camera-to-world pose looking at the object centre, near a random training camera.
+                      angle_std: float = 0.5, up: np.ndarray = Z_UP) -> np.ndarray:
+    """A camera-to-world pose looking at the object centre, near a random training camera, image-up
+    towards the scan's `up` (unit, in the same normalised frame as the poses).
 
-    Yaw and pitch of a random training camera's position around the centre are perturbed with
+    Yaw (about `up`) and pitch (above the floor plane) of a random training camera's position
+    around the centre are perturbed with
     N(0, angle_std) (the pitch clipped to +-MAX_PITCH); the radius is uniform in
     [min(r_bbox, d_min), 0.9 max(r_bbox, d_max)], d_* the training cameras' distances to the
     centre (the supplementary's rule; the bounds are swapped if the upper one ends up lower).
     """
     positions = np.asarray(train_poses_norm, dtype=np.float64)[:, :3, 3]
     dist = np.linalg.norm(positions, axis=1)
-    p = positions[rng.integers(len(positions))]
+    basis = _up_basis(np.asarray(up, dtype=np.float64))  # rows: two horizontal axes, then up
+    p = basis @ positions[rng.integers(len(positions))]
     yaw = np.arctan2(p[1], p[0]) + rng.normal(0.0, angle_std)
     pitch = np.arcsin(np.clip(p[2] / max(np.linalg.norm(p), 1e-12), -1, 1)) + rng.normal(0.0, angle_std)
     pitch = float(np.clip(pitch, -MAX_PITCH, MAX_PITCH))
     lo, hi = sorted((min(bbox_radius, dist.min()), 0.9 * max(bbox_radius, dist.max())))
     r = rng.uniform(lo, hi)
-    eye = r * np.array([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)])
-    return look_at(eye, np.zeros(3), np.array([0.0, 0.0, 1.0]))
+    eye = r * np.array([np.cos(pitch) * np.cos(yaw), np.cos(pitch) * np.sin(yaw), np.sin(pitch)]) @ basis
+    return look_at(eye, np.zeros(3), basis[2])
+
+
+def _up_basis(up: np.ndarray) -> np.ndarray:
+    """(3, 3) rows e1, e2, up: a right-handed frame whose third axis is the unit `up`; the world's
+    own axes for up = +z, so z-up scans sample exactly as before."""
+    up = up / np.linalg.norm(up)
+    e1 = np.array([1.0, 0.0, 0.0]) - up[0] * up
+    if np.linalg.norm(e1) < 1e-6:
+        e1 = np.array([0.0, 1.0, 0.0]) - up[1] * up
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(up, e1), up])
 
 
 def projected_box(intrinsics: Intrinsics, pose: np.ndarray, corners: np.ndarray) -> tuple[int, int, int, int]:

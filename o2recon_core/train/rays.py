@@ -1,6 +1,7 @@
 """Ray batches from `ObjectViews`: one image per iteration, half the rays inside the updated mask.
 
-Rays are returned in normalised object coordinates (the renderer's frame). Depth stays z-depth,
+Rays (and prior normals) are returned in normalised object coordinates (the renderer's frame,
+rotated into the canonical object frame). Depth stays z-depth,
 divided by the normalisation scale; `z_scale` (camera.ray_z_scale) converts rendered distance
 along a ray into the same z-depth.
 """
@@ -28,7 +29,7 @@ class RayBatch:
     visible: torch.Tensor  # (R,) bool: inside the original visible mask
     depth: torch.Tensor  # (R,) normalised z-depth, 0 = invalid
     depth_valid: torch.Tensor  # (R,) bool: visible and depth observed
-    normal: torch.Tensor  # (R, 3) prior normal (world = normalised frame orientation)
+    normal: torch.Tensor  # (R, 3) prior normal, in the normalised frame
     normal_valid: torch.Tensor  # (R,) bool
 
     @property
@@ -69,9 +70,10 @@ class RaySampler:
         depth = np.where(np.isfinite(depth), depth, 0.0)
         visible = v.visible_masks[i].reshape(-1)[flat]
         arrays = {
-            "origins": v.to_normalized(origins), "dirs": dirs, "z_scale": ray_z_scale(dirs, pose),
+            "origins": v.to_normalized(origins), "dirs": v.directions_to_normalized(dirs),
+            "z_scale": ray_z_scale(dirs, pose),  # both in world: rotation leaves it unchanged
             "color": v.colors[i].reshape(-1, 3)[flat] / 255.0, "depth": depth,
-            "normal": self.normals[i].reshape(-1, 3)[flat],
+            "normal": v.directions_to_normalized(self.normals[i].reshape(-1, 3)[flat]),
         }
         t = {k: torch.as_tensor(np.asarray(a, dtype=np.float32), device=device) for k, a in arrays.items()}
         b = lambda a: torch.as_tensor(np.asarray(a, dtype=bool), device=device)  # noqa: E731

@@ -238,8 +238,8 @@ class _SemanticStep:
         self.clip = semantic.ClipBackend.from_pretrained(Path(cfg.clip_path), trainer.device)
         self.targets = semantic.SemanticTargets.build(self.clip, views, trainer.sampler.normals,
                                                       trainer.sampler.normal_valid)
-        self.poses_norm = views.poses.copy()
-        self.poses_norm[:, :3, 3] = views.to_normalized(views.poses[:, :3, 3])
+        self.poses_norm = views.poses_normalized()
+        self.up_norm = views.directions_to_normalized(views.up)  # +z in the canonical object frame
         r = trainer.config.renderer
         # the views are normalised to the updated masks' bounding sphere: its cube is the object's box
         self.corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * r.radius
@@ -269,7 +269,7 @@ class _SemanticStep:
 
         t = self.trainer
         cfg = t.config.semantic
-        pose = sample_novel_pose(t.rng, self.poses_norm, self.radius)
+        pose = sample_novel_pose(t.rng, self.poses_norm, self.radius, up=self.up_norm)
 
         def render_rays(origins: torch.Tensor, dirs: torch.Tensor) -> RenderResult:
             return self.renderer.render(t.field, origins, dirs, generator=t.generator)
