@@ -7,6 +7,7 @@ import pytest
 import torch
 from recon_helpers import CENTER, RADIUS, hide_positive_x, sphere_views
 
+from o2recon_core.camera import look_at
 from o2recon_core.fusion.blend import keep_observed, vertex_observation
 from o2recon_core.fusion.tsdf import fuse_views
 from o2recon_core.mesh import make_grid, marching_cubes_volume
@@ -42,13 +43,15 @@ def test_the_volume_samples_the_signed_distance_to_what_was_seen(half_seen):
     assert share[1] == 0 and weight[1] == 0  # far away: never observed
 
 
-def test_training_targets_are_the_volume_in_the_fields_frame(half_seen):
+@pytest.mark.parametrize("turned", [False, True])
+def test_training_targets_are_the_volume_in_the_fields_frame(half_seen, turned):
     vol = fuse_views(half_seen, voxel_size=0.01)
     center, scale = CENTER + [0.02, -0.01, 0.03], 0.7  # any normalisation
-    obs = ObservedSDF(vol, center, scale, "cpu")
+    rotation = look_at([0, 0, 0], [0.4, 1.0, 0.3])[:3, :3].T if turned else np.eye(3)  # any object frame
+    obs = ObservedSDF(vol, center, scale, "cpu", rotation)
     rng = np.random.default_rng(1)
     world = CENTER + rng.uniform(-1.1, 1.1, size=(2000, 3)) * RADIUS
-    target, valid = obs(torch.as_tensor((world - center) / scale, dtype=torch.float32))
+    target, valid = obs(torch.as_tensor((world - center) @ rotation.T / scale, dtype=torch.float32))
     sdf, _, share = vol.sample(world)
     expect = (share > 0.999) & (np.abs(sdf) < 0.999 * vol.truncation)
     assert expect.sum() > 100
@@ -67,6 +70,10 @@ def test_extraction_keeps_what_was_seen_and_completes_the_rest_without_a_double_
     field = (np.linalg.norm(pts, axis=1) - (RADIUS + 0.04) / scale).reshape(grid.shape)
     blended, share = keep_observed(field, grid, vol, center, scale)
     assert 0 < share < 0.5
+    # the same blend in a turned object frame: a half turn about z maps the grid onto itself
+    half_turn = np.diag([-1.0, -1.0, 1.0])
+    turned, _ = keep_observed(field, grid, vol, center, scale, rotation=half_turn)
+    np.testing.assert_allclose(turned[::-1, ::-1, :], blended, atol=1e-5)
     mesh = marching_cubes_volume(blended, grid.origin, grid.voxel_size)
     world = np.asarray(mesh.vertices) * scale + center
     r = np.linalg.norm(world - CENTER, axis=1)

@@ -231,8 +231,31 @@ def test_floor_is_found_and_stops_sketch_spill_below_the_object(scene, tmp_path)
         run_inpaint_stage(views, sketches, tmp_path / str(check), InpaintConfig(floor_check=check), amodal=amodal)
         report = json.loads((tmp_path / str(check) / "inpaint" / "report.json").read_text())
         means[check] = report["iou"]["mean_unsketched"]["updated"]
-        assert (report["floor_z"] is not None) == check
+        assert (report["floor"] is not None) == check
     assert means[True] > means[False], means
+
+
+def test_a_turned_world_in_paints_the_same_masks_when_the_views_know_its_up(scene, tmp_path):
+    """Floor check, surface check and level-range fill measure heights along the views' up: the
+    scene turned y-up (poses only; the images are the same) gives the same masks; told nothing
+    (z-up assumed), the floor test is lost."""
+    from o2recon_core.synth.rotate import y_up_with_yaw
+
+    views, amodal = scene
+    T = y_up_with_yaw(30.0)
+    sketches = simulate_sketches(views, amodal, 2, seed=0)
+    config = InpaintConfig(depth_fill="upright")
+    plain = run_inpaint_stage(views, sketches, tmp_path / "z", config, amodal=amodal)
+    turned_poses = np.einsum("ij,njk->nik", T, views.poses)
+    for info, same in (({"up": list(T[:3, 2])}, True), ({}, False)):
+        turned = dataclasses.replace(views, poses=turned_poses, center=T[:3, :3] @ views.center, info=info)
+        out = run_inpaint_stage(turned, sketches, tmp_path / str(same), config, amodal=amodal)
+        report = json.loads((tmp_path / str(same) / "inpaint" / "report.json").read_text())
+        if same:
+            np.testing.assert_array_equal(out.updated_masks, plain.updated_masks)
+            assert report["floor"] == pytest.approx(0.0, abs=0.02) and report["up"] == pytest.approx([0, 1, 0])
+        else:
+            assert report["floor"] is None  # along z, the turned floor is a wall
 
 
 def test_no_sketch_keeps_the_visible_masks_and_still_reports(scene, tmp_path):

@@ -148,7 +148,9 @@ def test_load_object_views_errors(gt_scene_dir):
 
 def test_cli_objects_json_and_table(gt_scene_dir, capsys):
     assert main(["--progress", "quiet", "objects", str(gt_scene_dir), "--json"]) == 0
-    rows = json.loads(capsys.readouterr().out)
+    listing = json.loads(capsys.readouterr().out)
+    rows = listing["objects"]
+    assert set(listing["up"]) == {"up", "floor", "method", "confidence"}
     assert [r["id"] for r in rows] == [1, 2] and set(rows[0]) >= {"id", "label", "frames", "visible_px", "occlusion"}
     assert main(["--progress", "quiet", "objects", str(gt_scene_dir)]) == 0
     table = capsys.readouterr().out

@@ -13,6 +13,7 @@ import trimesh
 
 from recon_helpers import CENTER, RADIUS, sphere_views
 
+from o2recon_core.camera import look_at
 from o2recon_core.errors import ConfigError, O2ReconError
 from o2recon_core.train.bounds import fit_bounding_sphere
 from o2recon_core.train.checkpoint import load_checkpoint_state
@@ -118,8 +119,9 @@ def test_resume_refuses_other_views_or_another_normalisation(tmp_path):
     fewer = dataclasses.replace(views, frame_ids=views.frame_ids[:2], poses=views.poses[:2],
                                 colors=views.colors[:2], depths=views.depths[:2],
                                 visible_masks=views.visible_masks[:2], updated_masks=views.updated_masks[:2])
+    turned = dataclasses.replace(views, rotation=look_at([0, 0, 0], [1.0, 0.2, 0.3])[:3, :3].T)
     for changed, extra, what in ((one_pixel, {}, "masks"), (fewer, {}, "on 3 frames .0, 1, 2., this run has 2 frames"),
-                                 (views, {"fit_bounds": False}, "normalisation")):
+                                 (views, {"fit_bounds": False}, "normalisation"), (turned, {}, "rotation")):
         with pytest.raises(ConfigError, match=rf"checkpoint\.pt: cannot resume: .*{what}"):
             Trainer(changed, tiny_config(2, **extra), tmp_path).train(resume=True)
     assert load_checkpoint_state(tmp_path / "train" / "checkpoint.pt")["iteration"] == 1  # left as it was
@@ -144,14 +146,17 @@ def test_sigterm_finishes_the_iteration_saves_and_stops(tmp_path):
 
 
 def test_extract_untrained_sphere_lands_in_world_coordinates(tmp_path):
-    views = sphere_views(n_views=4, width=24, height=18)
+    # in a turned object frame: the mesh must still come back to world coordinates exactly
+    frame = look_at([0, 0, 0], [0.3, 1.0, -0.4])[:3, :3].T
+    views = dataclasses.replace(sphere_views(n_views=4, width=24, height=18), rotation=frame)
     trainer = Trainer(views, tiny_config(0), tmp_path)
     trainer.save_checkpoint()
     out = extract_mesh(tmp_path, tmp_path / "m.ply", resolution=40, keep_unseen=True, views=views, keep_observed=False)
     mesh = trimesh.load(out, process=False)
     normalised = field_mesh(trainer.field, 1.0, 40)
     center, scale = trainer.views.center, trainer.views.scale  # the fitted bounding sphere
-    np.testing.assert_allclose(mesh.vertices, normalised.vertices * scale + center, atol=1e-5)
+    np.testing.assert_allclose(mesh.vertices, normalised.vertices @ frame * scale + center, atol=1e-5)
+    np.testing.assert_allclose(trainer.views.rotation, frame)  # the bounding sphere keeps the frame
     # the geometric init is a rough sphere of radius 0.5 (normalised) around the object centre
     r = np.linalg.norm(np.asarray(mesh.vertices) - center, axis=1)
     assert abs(np.median(r) - 0.5 * scale) < 0.25 * 0.5 * scale
