@@ -730,6 +730,41 @@ def test_extension_validates_and_builds(tmp_path: Path):
     assert not [n for n in names if n.startswith(("tests/", ".venv/", "docs/", "benchmarks/")) or "__pycache__" in n]
 
 
+def test_a_y_up_scan_is_shown_upright(addon, small_scene, tmp_path: Path):
+    """The core's up reaches Blender through the listing: a y-up copy of the scan (30 degree yaw)
+    hangs from one frame that turns its floor horizontal, at z = 0; cameras and placed results
+    hang from the same frame, so they keep their places relative to the points. (Imports into a
+    fresh file: runs last but one.)"""
+    from o2recon_core.synth.rotate import rotate_scene, y_up_with_yaw
+
+    T = y_up_with_yaw(30.0)
+    turned = rotate_scene(small_scene, tmp_path / "turned", T)
+    bpy.ops.wm.read_homefile(use_empty=True)
+    addon.import_scan.import_scan(bpy.context, turned, frame_step=4)
+    state = bpy.context.scene.o2recon
+    frame = addon.import_scan.scan_frame(state)
+    assert frame is not None and frame.get("o2r_up") is not None
+    bpy.context.view_layer.update()
+    original = open_scene(small_scene)
+    floor = np.abs(context_cloud(original, spread(original.frame_ids, 6), 4)[0][:, 2]) < 0.01  # same points, same order
+    heights = _result_world_vertices(state.points)[:, 2]
+    assert floor.sum() > 100 and np.ptp(heights[floor]) < 0.05 and abs(np.median(heights[floor])) < 0.02
+    cams = [o for o in bpy.data.objects if o.type == "CAMERA"]
+    assert cams and all(c.parent == frame for c in cams)
+    for cam in cams:  # each camera looks down as steeply as in the z-up scan
+        forward = -np.array(cam.matrix_world)[:3, 2]
+        assert forward[2] == pytest.approx(original.poses[cam["o2r_frame"]][2, 2], abs=0.03)
+    box = trimesh.creation.box(extents=(0.4, 0.4, 0.5))
+    box.apply_translation([1.0, 1.0, 0.25])  # standing on the original floor
+    box.apply_transform(T)  # the core writes meshes in the scan's (turned) coordinates
+    (tmp_path / "result").mkdir()
+    box.export(tmp_path / "result" / "mesh.ply")
+    placed = addon.place.place_result(bpy.context.scene, 555, "box", tmp_path / "result")
+    bpy.context.view_layer.update()
+    z = _result_world_vertices(placed)[:, 2]
+    assert placed.parent == frame and z.min() == pytest.approx(0.0, abs=0.03) and z.max() == pytest.approx(0.5, abs=0.03)
+
+
 def test_disable_unregisters_everything(addon):
     import addon_utils
 
