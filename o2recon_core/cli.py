@@ -65,8 +65,8 @@ def _add_objects(sub: argparse._SubParsersAction) -> None:
 
 def _add_up(p: argparse.ArgumentParser) -> None:
     p.add_argument("--up", default=None, metavar="x,y,z",
-                   help="the scan's up direction (x, y, z, -y, ... or three numbers) instead of the estimate "
-                        "from the cameras and the floor")
+                   help="the scan's up direction (x, y, z, or three numbers; --up=-y for a leading minus) "
+                        "instead of the estimate from the cameras and the floor")
 
 
 def _run_objects(args: argparse.Namespace, reporter: Reporter) -> int:

@@ -172,3 +172,17 @@ def test_rotate_scene_turns_poses_and_gt_meshes_together(small_scene, turned_sce
         rotate_scene(small_scene, turned_scene, T)
     with pytest.raises(ConfigError, match="rigid"):
         rotate_scene(small_scene, turned_scene.parent / "x", np.diag([1.0, 1, -1, 1]))
+
+
+def test_up_override_reaches_the_settings_tree_and_is_checked():
+    from o2recon_core.cli import _inpaint_config, build_parser
+    from o2recon_core.inpaint.config import InpaintConfig
+    from o2recon_core.pipeline import given_up
+
+    args = build_parser().parse_args(["inpaint", "S", "--object", "1", "--work", "W", "--simulate-sketch", "--up=-y"])  # a leading minus needs the = form
+    config = _inpaint_config(args)
+    assert config.up == "-y"
+    np.testing.assert_allclose(given_up(config), [0, -1, 0])
+    assert given_up(InpaintConfig()) is None  # estimated
+    with pytest.raises(ConfigError, match="--up"):
+        InpaintConfig(up="sideways").validate()
