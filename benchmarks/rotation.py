@@ -3,9 +3,9 @@
 For each seed: generate the small scene, turn a copy y-up with a yaw (`synth/rotate.py`: poses
 and ground truth turned together, images untouched), and run the most hidden object through
 `o2recon run --simulate-sketch` (the pipeline's `run_object`) on both. Reported per object: the
-estimated up's error against the truly turned z, the in-painting's mean IoU on the non-sketched
-frames, and F@5cm / Chamfer against gt/complete. Resumable: finished units are kept in
-OUT/results.json.
+estimated up's error against the truly turned z and the in-painting's mean IoU on the
+non-sketched frames (every object first: no training needed), then F@5cm / Chamfer against
+gt/complete (object by object). Resumable: finished units are kept in OUT/results.json.
 
 Run: python benchmarks/rotation.py --out /tmp/rotation --seeds 0 1 2 3 4 [--iters 600]
 """
@@ -20,24 +20,30 @@ import numpy as np
 
 from o2recon_core.demo import pick_object
 from o2recon_core.fileio import write_json
-from o2recon_core.pipeline import RunOptions, run_object
+from o2recon_core.inpaint.config import InpaintConfig
+from o2recon_core.pipeline import RunOptions, prepare_views, run_object
 from o2recon_core.scan import open_scene
 from o2recon_core.synth import generate_scene
 from o2recon_core.synth.rotate import rotate_scene, y_up_with_yaw
 from o2recon_core.train.config import make_config, schedule_for
 
 
-def _unit(scene_dir: Path, object_id: int, work: Path, iters: int | None, true_up: np.ndarray) -> dict:
+def _views_unit(scene_dir: Path, object_id: int, work: Path, true_up: np.ndarray) -> dict:
+    """Object views and in-painting (cheap): the up's error and the in-painting's IoU."""
+    views, _ = prepare_views(scene_dir, object_id, work, RunOptions(simulate_sketch=True), InpaintConfig())
+    report = json.loads((work / "inpaint" / "report.json").read_text())
+    up = views.up
+    return {"up": up.tolist(), "up_method": views.info["up_estimate"]["method"], "floor": report["floor"],
+            "up_error_deg": float(np.degrees(np.arccos(np.clip(up @ true_up, -1, 1)))),
+            "iou": report["iou"]["mean_unsketched"]["updated"], "frames": views.frame_ids}
+
+
+def _train_unit(scene_dir: Path, object_id: int, work: Path, iters: int | None) -> dict:
+    """The whole run (views again, in-painting, training, mesh): F@5cm and Chamfer vs gt/complete."""
     config = make_config("fast", schedule_for("fast", iters) if iters else None)
     summary = run_object(scene_dir, object_id, work, config, RunOptions(simulate_sketch=True, baseline=False))
-    views = json.loads((work / "views.json").read_text())
-    report = json.loads((work / "inpaint" / "report.json").read_text())
-    up = np.asarray(views["info"]["up"])
     metrics = summary["metrics"]["o2recon"]["complete"]
-    return {"up": up.tolist(), "up_method": views["info"]["up_estimate"]["method"],
-            "up_error_deg": float(np.degrees(np.arccos(np.clip(up @ true_up, -1, 1)))),
-            "iou": report["iou"]["mean_unsketched"]["updated"], "frames": views["frame_ids"],
-            "f5": metrics["fscore"], "chamfer_cm": metrics["chamfer_cm"], "seconds": summary["timings"]["total_s"]}
+    return {"f5": metrics["fscore"], "chamfer_cm": metrics["chamfer_cm"], "seconds": summary["timings"]["total_s"]}
 
 
 def main() -> None:
@@ -50,7 +56,8 @@ def main() -> None:
     T = y_up_with_yaw(args.yaw)
     path = args.out / "results.json"
     results = json.loads(path.read_text()) if path.is_file() else {"yaw_deg": args.yaw, "iters": args.iters, "objects": {}}
-    for seed in args.seeds:
+    units = []
+    for seed in args.seeds:  # first the cheap part for every object, then training, object by object
         base = args.out / f"seed{seed}"
         scene_dir = base / "z-up"
         if not (scene_dir / "scene_meta.json").is_file():
@@ -63,18 +70,21 @@ def main() -> None:
         for name, folder, true_up in (("z-up", scene_dir, np.array([0.0, 0.0, 1.0])),
                                       ("y-up", base / "y-up", T[:3, 2])):
             if name not in entry:
-                entry[name] = _unit(folder, obj.id, base / f"work-{name}", args.iters, true_up)
+                entry[name] = _views_unit(folder, obj.id, base / f"views-{name}", true_up)
                 write_json(path, results)
             u = entry[name]
-            print(f"seed {seed} {obj.label} ({obj.occlusion:.0%} hidden) {name}: up error {u['up_error_deg']:.2f} deg, "
-                  f"IoU {u['iou']:.3f}, F@5cm {u['f5']:.3f}, Chamfer {u['chamfer_cm']:.2f} cm ({u['seconds']:.0f} s)",
-                  flush=True)
+            print(f"seed {seed} {obj.label} ({obj.occlusion:.0%} hidden) {name}: up error {u['up_error_deg']:.2f} deg "
+                  f"({u['up_method']}), IoU {u['iou']:.3f}", flush=True)
+            units.append((entry[name], folder, obj.id, base / f"work-{name}", f"seed {seed} {name}"))
+    for u, folder, object_id, work, name in units:
+        if "f5" not in u:
+            u.update(_train_unit(folder, object_id, work, args.iters))
+            write_json(path, results)
+        print(f"{name}: F@5cm {u['f5']:.3f}, Chamfer {u['chamfer_cm']:.2f} cm ({u['seconds']:.0f} s)", flush=True)
     rows = [o for o in results["objects"].values() if "z-up" in o and "y-up" in o]
-    if rows:
-        d_iou = [abs(o["y-up"]["iou"] - o["z-up"]["iou"]) for o in rows]
-        d_f = [abs(o["y-up"]["f5"] - o["z-up"]["f5"]) for o in rows]
-        print(f"{len(rows)} objects: max up error {max(o['y-up']['up_error_deg'] for o in rows):.2f} deg, "
-              f"max |dIoU| {max(d_iou):.3f}, max |dF@5cm| {max(d_f):.3f}")
+    print(f"{len(rows)} objects: max up error {max(o['y-up']['up_error_deg'] for o in rows):.2f} deg, "
+          f"max |dIoU| {max(abs(o['y-up']['iou'] - o['z-up']['iou']) for o in rows):.3f}, max |dF@5cm| "
+          f"{max(abs(o['y-up']['f5'] - o['z-up']['f5']) for o in rows):.3f}")
 
 
 if __name__ == "__main__":
