@@ -55,7 +55,8 @@ def main() -> None:
     args = parser.parse_args()
     T = y_up_with_yaw(args.yaw)
     path = args.out / "results.json"
-    results = json.loads(path.read_text()) if path.is_file() else {"yaw_deg": args.yaw, "iters": args.iters, "objects": {}}
+    fresh = {"yaw_deg": args.yaw, "iters": args.iters, "objects": {}}
+    results = json.loads(path.read_text()) if path.is_file() else fresh
     units = []
     for seed in args.seeds:  # first the cheap part for every object, then training, object by object
         base = args.out / f"seed{seed}"

@@ -11,9 +11,9 @@ so the selection is the same code path for every backend, and the first sample w
 
 `inpaint_upright_depth` fills the same holes in another parametrisation: the level range
 (`camera.level_range`, distance ahead of the camera along the floor plane, horizontal meaning
-perpendicular to the scan's up), which is constant down a vertical face where z-depth is not. A z-depth fill continues a cabinet's visible top at
-the top's depth, so the hidden lower front comes out too near a camera that looks down at it;
-a range fill keeps that front vertical.
+perpendicular to the scan's up), which is constant down a vertical face where z-depth is not. A
+z-depth fill continues a cabinet's visible top at the top's depth, so the hidden lower front
+comes out too near a camera that looks down at it; a range fill keeps that front vertical.
 """
 
 from __future__ import annotations

@@ -3,8 +3,9 @@ trained field it holds (`load_field`, for mesh extraction).
 
 One torch file with everything that decides the next iteration (iteration, field, Adam, both
 random generators) and what it was trained on: the config, the views' normalisation (center,
-scale, rotation into the canonical object frame) and a fingerprint of the views (frame ids and a hash of their pixels). A resume that would
-continue on other views or another normalisation, e.g. after in-painting was re-run, is refused.
+scale, rotation into the canonical object frame) and a fingerprint of the views (frame ids and a
+hash of their pixels). A resume that would continue on other views or another normalisation,
+e.g. after in-painting was re-run, is refused.
 """
 
 from __future__ import annotations

@@ -6,11 +6,11 @@ used). Where the object's own depth saw the surface, the field's SDF is first re
 fused depth (`fusion/blend.py`: one level set, so no seam and no double surface), so the mesh
 keeps what the sensor saw to the precision of fusion and the field only completes the rest.
 Vertex colours come from the colour branch looking along the flipped normal (the most frontal
-view a camera could have), or from the frames themselves where the fusion saw the surface.
-Back to world by ``R^T x * scale + center`` (the normalisation stored in the checkpoint: the
-canonical object frame's rotation R, and the trainer re-fits centre and scale to the updated masks), floating fragments dropped, and, as in the paper,
-the faces that no training camera sees removed (the mesh itself is the only occluder, so
-completed surfaces behind other objects stay).
+view a camera could have), or from the frames themselves where the fusion saw the surface. Back
+to world by ``R^T x * scale + center`` (the normalisation stored in the checkpoint: the
+canonical object frame's rotation R, and the trainer re-fits centre and scale to the updated
+masks), floating fragments dropped, and, as in the paper, the faces that no training camera sees
+removed (the mesh itself is the only occluder, so completed surfaces behind other objects stay).
 """
 
 from __future__ import annotations
