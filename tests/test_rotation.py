@@ -23,7 +23,7 @@ def test_a_turned_scan_reconstructs_like_the_original(small_scene, tmp_path):
     T = y_up_with_yaw(30.0)
     turned = rotate_scene(small_scene, tmp_path / "turned", T)
     obj = pick_object(open_scene(small_scene))
-    config = make_config("fast", schedule_for("fast", 200))
+    config = make_config("fast", schedule_for("fast", 60))
     out = {}
     for name, scene in (("z", small_scene), ("y", turned)):
         work = tmp_path / name

@@ -47,6 +47,19 @@ def test_y_up_with_yaw_is_a_proper_rotation_taking_z_to_y():
     np.testing.assert_allclose(R @ [0, 0, 1], [0, 1, 0], atol=1e-12)
 
 
+def test_cameras_up_is_perpendicular_to_the_image_right_axes_whatever_the_pitch():
+    from o2recon_core.scan.up import cameras_up
+
+    eyes = [[2 * np.cos(a), 2 * np.sin(a), 1.5] for a in np.linspace(0.0, 1.2, 8)]  # a short arc
+    poses = np.stack([camera.look_at(e, [0.0, 0.0, 0.3]) for e in eyes])  # looking ~25 degrees down
+    assert _angle_deg(-poses[:, :3, 1].mean(axis=0), [0, 0, 1]) > 15  # the mean image-up is tilted
+    up, sure = cameras_up(np.einsum("ij,njk->nik", T, poses))
+    assert _angle_deg(up, R @ [0, 0, 1]) < 0.01 and sure > 0.9
+    one_way = np.stack([camera.look_at([0, -2, 1.5], [0, 0, 0.3])] * 5)  # x axes all parallel
+    up, _ = cameras_up(one_way)
+    np.testing.assert_allclose(up, -one_way[0, :3, 1])  # no perpendicular to find: the mean image-up
+
+
 def test_floor_plane_is_the_lowest_large_plane_in_a_tilted_world():
     rng = np.random.default_rng(0)
     floor = np.c_[rng.uniform(-2, 2, (3000, 2)), rng.normal(0, 0.003, 3000)]

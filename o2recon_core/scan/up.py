@@ -5,11 +5,13 @@ and phone captures are y-up; every floor-aware step (the in-painting's floor tes
 depth fill, the semantic step's novel poses, the canonical object frame) reads the up found here.
 
 Two cues, one refining the other:
-- the cameras' mean up (-y of the OpenCV camera axes, `camera.py`): people hold a camera roughly
-  upright, so it is a rough, always-available estimate (tilted by however the camera pitched);
-- the floor: a RANSAC plane on points back-projected from a subset of frames, its normal within
-  `max_angle_deg` of the camera estimate; of the large such planes (tables, beds, the floor) the
-  lowest is the floor. Its least-squares normal is the up, its height along up the floor.
+- the cameras: people hold a camera roughly upright, pitching it but hardly rolling it, so the
+  direction perpendicular to every camera's image-right axis (x of the OpenCV camera axes,
+  `camera.py`) is a rough, always-available estimate (a few degrees off with some roll);
+- the floor: the normal of the largest RANSAC plane (points back-projected from a subset of
+  frames) within `max_angle_deg` of the camera estimate, which floor, tables and beds share;
+  along it, the lowest large band of points is the floor. Its least-squares normal is the up,
+  its height along up the floor.
 
 Only numpy is imported: Blender's Python reads scans through this package.
 """
@@ -24,6 +26,9 @@ from o2recon_core.camera import Z_UP, backproject_depth
 from o2recon_core.errors import ConfigError
 from o2recon_core.scan.scene import Scene
 
+#: The camera x axes must spread this many times more in a second direction than in the third
+#: before their common perpendicular is trusted as up (`cameras_up`).
+RIGHT_AXES_SPREAD = 10.0
 _AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
 
 
@@ -57,13 +62,26 @@ def parse_up(text: str) -> np.ndarray:
 
 
 def cameras_up(poses: np.ndarray) -> tuple[np.ndarray, float]:
-    """The cameras' mean image-up in world coordinates (unit) and how well they agree (0..1)."""
-    ups = -np.asarray(poses, dtype=np.float64)[:, :3, 1]
-    mean = ups.mean(axis=0)
+    """The cameras' idea of up in world coordinates (unit) and how sure it is (0..1).
+
+    A hand-held camera pitches a lot and rolls little, so its image-right axis (x) stays nearly
+    horizontal: up is the direction perpendicular to all of them (the smallest eigenvector of
+    their scatter), signed like the mean image-up (-y). The mean image-up itself is tilted by the
+    pitch (19-24 degrees on the generated scans, whose cameras look down at the room); it is the
+    answer only when the x axes are (nearly) parallel and leave the perpendicular undetermined.
+    """
+    P = np.asarray(poses, dtype=np.float64)
+    mean = (-P[:, :3, 1]).mean(axis=0)
     norm = float(np.linalg.norm(mean))
     if norm < 1e-6:
         return np.array(Z_UP), 0.0
-    return mean / norm, norm
+    mean /= norm
+    X = P[:, :3, 0]
+    eigvals, eigvecs = np.linalg.eigh(X.T @ X / len(X))
+    if eigvals[1] < RIGHT_AXES_SPREAD * max(eigvals[0], 1e-12):
+        return mean, norm
+    up = eigvecs[:, 0] if eigvecs[:, 0] @ mean >= 0 else -eigvecs[:, 0]
+    return up, float(1.0 - eigvals[0] / eigvals[1])
 
 
 @dataclass(frozen=True)
@@ -78,16 +96,19 @@ def floor_plane(points: np.ndarray, prior: np.ndarray, max_angle_deg: float = 25
                 seed: int = 0) -> Plane | None:
     """The lowest large plane roughly perpendicular to `prior`, or None.
 
-    RANSAC hypotheses with a normal within `max_angle_deg` of `prior` holding at least `min_share`
-    of the points within `tolerance_m` are kept; the lowest (along `prior`) with under `max_below`
-    of the points more than 5 cm beneath it wins, and its normal is refit to its inliers.
+    Horizontal surfaces (floor, tables, beds) share one normal, so the normal comes first: the
+    RANSAC plane with a normal within `max_angle_deg` of `prior` holding the most points within
+    `tolerance_m` (at least `min_share` of them), refit to its inliers. Along that normal the
+    floor is the lowest height band holding `min_share` of the points with under `max_below` of
+    them more than 5 cm beneath it (heights along the rough `prior` would mix in how far away a
+    surface is); the plane refit to that band is the answer.
     """
     pts = np.asarray(points, dtype=np.float64)
     if len(pts) < 100:
         return None
     rng = np.random.default_rng(seed)
     cos_max = np.cos(np.radians(max_angle_deg))
-    found: list[Plane] = []
+    best: Plane | None = None
     for _ in range(trials):
         a, b, c = pts[rng.choice(len(pts), 3, replace=False)]
         n = np.cross(b - a, c - a)
@@ -99,25 +120,30 @@ def floor_plane(points: np.ndarray, prior: np.ndarray, max_angle_deg: float = 25
         if n @ prior < cos_max:
             continue
         share = float(np.mean(np.abs(pts @ n - n @ a) < tolerance_m))
-        if share >= min_share:
-            found.append(Plane(n, float(n @ a), share))
-    candidates = []
-    for plane in found:
-        refined = _refit(pts, plane, tolerance_m, prior)
-        if refined is not None and np.mean(pts @ refined.normal < refined.height - 0.05) <= max_below:
-            candidates.append(refined)
-    if not candidates:
+        if share >= min_share and (best is None or share > best.share):
+            best = Plane(n, float(n @ a), share)
+    horizontal = None if best is None else _refit(pts, best, tolerance_m, prior)
+    if horizontal is None:
         return None
-    lowest = min(p.height for p in candidates)
-    # the floor's best hypothesis among those at its height (tilted ones cut it lower or higher)
-    return max((p for p in candidates if p.height < lowest + 2 * tolerance_m), key=lambda p: p.share)
+    heights = pts @ horizontal.normal
+    band = 2 * tolerance_m
+    lo = float(heights.min())
+    counts = np.bincount(((heights - lo) // band).astype(np.int64))
+    for b in np.flatnonzero(counts >= min_share * len(pts)):
+        centre = lo + (b + 0.5) * band
+        if np.mean(heights < centre - 0.05) <= max_below:
+            floor = _refit(pts, Plane(horizontal.normal, centre, 0.0), tolerance_m, prior)
+            return floor if floor is not None and floor.share >= min_share else None
+    return None
 
 
 def _refit(points: np.ndarray, plane: Plane, tolerance_m: float, prior: np.ndarray) -> Plane | None:
-    """Least-squares plane of the hypothesis' inliers (two rounds), oriented along `prior`."""
+    """Least-squares plane of the hypothesis' inliers, oriented along `prior`: rounds with a band
+    narrowing to half the tolerance, so the feet of walls and objects standing on a floor bias
+    its tilt less."""
     n, h = plane.normal, plane.height
-    for _ in range(2):
-        inliers = points[np.abs(points @ n - h) < tolerance_m]
+    for band in (tolerance_m, 0.75 * tolerance_m, 0.5 * tolerance_m, 0.5 * tolerance_m):
+        inliers = points[np.abs(points @ n - h) < band]
         if len(inliers) < 3:
             return None
         centre = inliers.mean(axis=0)
