@@ -199,3 +199,26 @@ def test_up_override_reaches_the_settings_tree_and_is_checked():
     assert given_up(InpaintConfig()) is None  # estimated
     with pytest.raises(ConfigError, match="--up"):
         InpaintConfig(up="sideways").validate()
+
+
+def test_training_rays_are_the_same_in_a_turned_world():
+    """What the field sees (rays, prior normals, depth, novel-view poses) does not change when
+    the world and the object frame turn together."""
+    import dataclasses
+
+    from recon_helpers import sphere_views
+
+    from o2recon_core.train.config import RayConfig
+    from o2recon_core.train.rays import RaySampler
+
+    a = sphere_views(n_views=3, width=16, height=12)
+    b = dataclasses.replace(a, poses=np.einsum("ij,njk->nik", T, a.poses), center=R @ a.center, rotation=R.T)
+    normals = np.random.default_rng(0).normal(size=a.depths.shape + (3,)).astype(np.float32)
+    valid = a.visible_masks.copy()
+    flat = np.arange(0, 16 * 12, 5)
+    ra = RaySampler(a, RayConfig(), normals, valid).batch(1, flat)
+    rb = RaySampler(b, RayConfig(), (normals @ R.T).astype(np.float32), valid).batch(1, flat)
+    for name in ("origins", "dirs", "z_scale", "depth", "normal"):
+        np.testing.assert_allclose(getattr(rb, name).numpy(), getattr(ra, name).numpy(), atol=1e-5, err_msg=name)
+    np.testing.assert_allclose(b.poses_normalized(), a.poses_normalized(), atol=1e-9)
+    np.testing.assert_allclose(b.directions_to_normalized(R @ [0, 0, 1]), [0, 0, 1], atol=1e-12)
