@@ -64,11 +64,19 @@ def _run_synth(args: argparse.Namespace, reporter: Reporter) -> int:
 def _add_objects(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("objects", help="list a scan's objects (label, frames, visible pixels, occlusion)")
     p.add_argument("scene", type=Path, help="ScanNet export folder or .sens file")
-    p.add_argument("--json", action="store_true", help="print a JSON list")
+    p.add_argument("--json", action="store_true",
+                   help="print JSON: the scan's up and floor ('up') and the objects ('objects')")
+    _add_up(p)
     _add_selection_settings(p)
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="selection.KEY=VALUE",
                    help="any frame-selection setting, e.g. --set selection.relative=false (repeatable)")
     p.set_defaults(handler=_run_objects)
+
+
+def _add_up(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--up", default=None, metavar="x,y,z",
+                   help="the scan's up direction (x, y, z, or three numbers; --up=-y for a leading minus) "
+                        "instead of the estimate from the cameras and the floor")
 
 
 def _add_selection_settings(p: argparse.ArgumentParser) -> None:
@@ -113,18 +121,24 @@ def _stage_config(args: argparse.Namespace, flags: dict[str, Any], sections: tup
 def _run_objects(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.objects import list_objects, objects_table
     from o2recon_core.scan import open_scene
+    from o2recon_core.scan.up import estimate_up, parse_up
 
     selection = _stage_config(args, _selection_flags(args), ("selection",), "objects").selection
+    given = None if args.up is None else parse_up(args.up)
     scene = open_scene(args.scene)
     if scene.skipped:
         reporter.log(f"{len(scene.skipped)} frame(s) skipped, e.g. frame {min(scene.skipped)}: "
                      f"{scene.skipped[min(scene.skipped)]}")
     summaries = list_objects(scene, selection, lambda step, total: reporter.progress("objects", step, total))
+    up = estimate_up(scene, given).to_json()
     if reporter.mode == "json":  # stdout carries only JSON lines then
-        reporter.result(objects=[s.to_json() for s in summaries])
+        reporter.result(up=up, objects=[s.to_json() for s in summaries])
     elif args.json:
-        _print_json([s.to_json() for s in summaries])
+        _print_json({"up": up, "objects": [s.to_json() for s in summaries]})
     else:
+        floor = "no floor found" if up["floor"] is None else f"floor at {up['floor']:.3f} m"
+        sys.stdout.write(f"up ({up['method']}, confidence {up['confidence']:.2f}): "
+                         f"{', '.join(f'{c:.3f}' for c in up['up'])}; {floor}\n")
         sys.stdout.write(objects_table(summaries) + "\n")
     return 0
 
@@ -264,6 +278,7 @@ def _add_inpaint_settings(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="in-painting and sketch simulation seed (default 0)")
     p.add_argument("--sketch-consensus", action="store_true",
                    help="drop sketched pixels that the other sketched frames rule out (see docs/inpaint.md)")
+    _add_up(p)
 
 
 def _inpaint_flags(args: argparse.Namespace) -> dict[str, Any]:
@@ -276,6 +291,8 @@ def _inpaint_flags(args: argparse.Namespace) -> dict[str, Any]:
         flags["inpaint.sketch_consensus"] = True
     if isinstance(args.simulate_sketch, str):
         flags["inpaint.sketch_level"] = args.simulate_sketch
+    if args.up is not None:
+        flags["inpaint.up"] = args.up
     return flags
 
 
@@ -293,12 +310,15 @@ def _run_inpaint(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.inpaint.sketch import sketched_views
     from o2recon_core.scan import open_scene
 
+    from o2recon_core.pipeline import given_up
+
     settings = _inpaint_config(args)
     config = settings.inpaint
     scene = open_scene(args.scene)
     views, sketches, amodal = sketched_views(scene, args.object, settings.selection, args.sketch,
                                              config.sketch_views if args.simulate_sketch else None, config.seed,
-                                             lambda s, t: reporter.progress("views", s, t), config.sketch_level)
+                                             lambda s, t: reporter.progress("views", s, t), config.sketch_level,
+                                             given_up(config))
     run_inpaint_stage(views, sketches, args.work, config, reporter, amodal)
     report = json.loads((args.work / "inpaint" / "report.json").read_text())
     line = f"wrote {args.work / 'inpaint'} (report.json, contact_sheet.png) and {args.work / 'views.npz'}"

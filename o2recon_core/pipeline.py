@@ -62,7 +62,7 @@ def prepare_views(scene_path: Path, object_id: int, work: Path, options: RunOpti
         reporter.progress("views", step, total)
 
     if not options.inpaint:
-        views = load_object_views(scene, object_id, selection, on_progress)
+        views = load_object_views(scene, object_id, selection, on_progress, up=given_up(config))
         _log_selection(views, reporter)
         reporter.log("in-painting off: training on the original (visible) masks")
         views.info = {**views.info, "stage": "objects", "inpaint": {"variant": "none"}}
@@ -71,7 +71,7 @@ def prepare_views(scene_path: Path, object_id: int, work: Path, options: RunOpti
     config.validate()
     simulate = config.sketch_views if options.simulate_sketch else None
     views, sketches, amodal = sketched_views(scene, object_id, selection, options.sketch_dir, simulate, config.seed,
-                                             on_progress, config.sketch_level)
+                                             on_progress, config.sketch_level, given_up(config))
     _log_selection(views, reporter)
     return run_inpaint_stage(views, sketches, work, config, reporter, amodal), scene
 
@@ -86,6 +86,13 @@ def _log_selection(views: ObjectViews, reporter: Reporter) -> None:
     if views.info.get("added_for_sketches"):
         reporter.log("frames added to the views for their sketches: "
                      + ", ".join(map(str, views.info["added_for_sketches"])))
+
+
+def given_up(config: InpaintConfig) -> Any:
+    """The up the user gave (`inpaint.up`, `--up`) as a unit vector, None to estimate it."""
+    from o2recon_core.scan.up import parse_up
+
+    return None if config.up is None else parse_up(config.up)
 
 
 def evaluate_against_groundtruth(scene: Any, object_id: int, meshes: dict[str, Path]) -> dict[str, dict]:

@@ -216,15 +216,17 @@ def test_sketch_suggestions_fall_where_the_object_is_hidden_and_need_no_gt(gt_sc
 
 def test_cli_objects_json_and_table(gt_scene_dir, capsys):
     assert main(["--progress", "quiet", "objects", str(gt_scene_dir), "--json"]) == 0
-    rows = json.loads(capsys.readouterr().out)
+    listing = json.loads(capsys.readouterr().out)
+    rows = listing["objects"]
+    assert set(listing["up"]) == {"up", "floor", "method", "confidence"}
     assert [r["id"] for r in rows] == [1, 2] and set(rows[0]) >= {"id", "label", "frames", "visible_px", "occlusion",
                                                                   "rule", "suggested_sketch_frames"}
     assert [r["rule"] for r in rows] == ["release", "release"] and rows[0]["suggested_sketch_frames"]
     assert main(["--progress", "quiet", "objects", str(gt_scene_dir), "--json", "--min-pixels", "200000",
                  "--set", "selection.relative=false"]) == 0
-    assert [r["rule"] for r in json.loads(capsys.readouterr().out)] == [None, None]
+    assert [r["rule"] for r in json.loads(capsys.readouterr().out)["objects"]] == [None, None]
     assert main(["--progress", "quiet", "objects", str(gt_scene_dir), "--json", "--min-frames", "24"]) == 0
-    assert [r["rule"] for r in json.loads(capsys.readouterr().out)] == ["release", "relative"]
+    assert [r["rule"] for r in json.loads(capsys.readouterr().out)["objects"]] == ["release", "relative"]
     assert main(["--progress", "quiet", "objects", str(gt_scene_dir), "--set", "inpaint.seed=1"]) == 2
     assert main(["--progress", "quiet", "objects", str(gt_scene_dir)]) == 0
     table = capsys.readouterr().out

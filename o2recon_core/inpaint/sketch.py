@@ -189,9 +189,11 @@ def simulate_sketches(views: ObjectViews, amodal: np.ndarray, frames: list[int],
 
 def sketched_views(scene: Scene, object_id: int, selection: ObjectSelection | None, sketch_dir: str | Path | None,
                    simulate_views: int | None, seed: int, on_progress: ProgressFn | None = None,
-                   level: SketchLevel = "tidy") -> tuple[ObjectViews, dict[int, np.ndarray], np.ndarray | None]:
+                   level: SketchLevel = "tidy", up: np.ndarray | None = None
+                   ) -> tuple[ObjectViews, dict[int, np.ndarray], np.ndarray | None]:
     """A run's object views with its sketched frames among them, the sketches, and the amodal
-    masks of the views (None without ground truth).
+    masks of the views (None without ground truth). `up`: the scan's up if the user gave it
+    (`load_object_views` estimates it otherwise).
 
     The sketches are read from `sketch_dir`, or simulated on the first `simulate_views`
     suggested frames (`suggest_sketch_frames`; needs amodal ground truth to paint them).
@@ -207,7 +209,7 @@ def sketched_views(scene: Scene, object_id: int, selection: ObjectSelection | No
                            "with gt/amodal); sketch the hidden parts and pass --sketch DIR instead")
     else:
         frames = suggest_sketch_frames(scene, object_id, selection, simulate_views)
-    views = load_object_views(scene, object_id, selection, on_progress, extra_frames=frames)
+    views = load_object_views(scene, object_id, selection, on_progress, extra_frames=frames, up=up)
     amodal = amodal_masks(scene, object_id, views.frame_ids)
     if sketch_dir is not None:
         return views, load_sketches(sketch_dir, views.frame_ids, views.intrinsics, scene.color_intrinsics), amodal
