@@ -98,11 +98,13 @@ def run_object(scene_path: str | Path, object_id: int, work: str | Path, config:
     timings["views_and_inpaint_s"] = time.monotonic() - t0
 
     t = time.monotonic()
-    result = Trainer(views, config, work, reporter).train(resume=options.resume)
+    trainer = Trainer(views, config, work, reporter)
+    result = trainer.train(resume=options.resume)
     timings["train_s"] = time.monotonic() - t
     summary: dict[str, Any] = {"object_id": int(object_id), "label": views.label, "work": str(work),
                                "iterations": result.iteration, "interrupted": result.interrupted,
-                               "checkpoint": str(result.checkpoint), "losses": result.losses}
+                               "checkpoint": str(result.checkpoint), "losses": result.losses,
+                               "priors": trainer.priors.report}
     if result.interrupted:
         summary["timings"] = timings
         return summary

@@ -116,6 +116,25 @@ class LossConfig:
     # observed-space SDF targets: the fused TSDF of the visible masks at every sample (train/observed.py);
     # not in the paper (0 = off)
     observed_sdf: float = 0.0
+    # shape priors for what nobody saw (o2recon_core/priors/; settings under `priors`), not in the paper:
+    # a confident vertical mirror plane's SDF and colour symmetry, and support on the floor (0 = off)
+    symmetry: float = 1.0
+    symmetry_color: float = 0.5
+    support: float = 1.0
+
+
+@dataclass
+class PriorConfig:
+    """How the priors find their evidence (their weights are `loss.symmetry*`, `loss.support`)."""
+
+    symmetry_min_confidence: float = 0.85  # share of reflected points the views allow
+    symmetry_min_support: float = 0.3  # share landing on a visible point (both halves seen)
+    symmetry_tolerance_m: float = 0.03  # "lands on a visible point"
+    symmetry_color_tolerance: float = 0.08  # median per-channel L1 of supported pairs' colours
+    symmetry_samples: int = 512  # point pairs per iteration, half near the visible surface
+    symmetry_noise: float = 0.03  # spread of those around the visible points (normalised units)
+    support_max_gap_m: float = 0.35  # a visible bottom higher above the floor does not stand on it
+    support_samples: int = 1024  # candidate points per iteration, contact and below the floor each
 
 
 @dataclass
@@ -151,6 +170,7 @@ class TrainConfig:
     loss: LossConfig = _field(default_factory=LossConfig)
     schedule: ScheduleConfig = _field(default_factory=ScheduleConfig)
     semantic: SemanticConfig = _field(default_factory=SemanticConfig)
+    priors: PriorConfig = _field(default_factory=PriorConfig)
     inpaint: InpaintConfig = _field(default_factory=InpaintConfig)  # `o2recon run`'s in-painting stage
     normal_model: str | None = None  # None: normals from the sensor depth
     fit_bounds: bool = True  # re-normalise to the updated masks' bounding sphere (train/bounds.py)

@@ -83,3 +83,24 @@ def observed_sdf_loss(sdf: torch.Tensor, target: torch.Tensor, valid: torch.Tens
 def linear_warmup(iteration: int, warmup_iters: int) -> float:
     """Weight factor ramping linearly from 0 to 1 over `warmup_iters`."""
     return 1.0 if warmup_iters <= 0 else min(1.0, iteration / warmup_iters)
+
+
+def symmetry_loss(sdf: torch.Tensor, sdf_mirrored: torch.Tensor, truncation: float) -> torch.Tensor:
+    """``|s(p) - s(reflect(p))|`` (L1) over the pairs of which at least one point lies within the
+    truncation band: a mirror plane asks the surface, not the far field, to match
+    (`priors/symmetry.py`). Unclipped, so the side that must move always gets a gradient."""
+    near = torch.minimum(sdf.detach().abs(), sdf_mirrored.detach().abs()) < truncation
+    return masked_mean((sdf - sdf_mirrored).abs(), near)
+
+
+def contact_loss(sdf: torch.Tensor, group: torch.Tensor, groups: int) -> torch.Tensor:
+    """Per group of candidate points some point should lie inside the object (min SDF <= 0):
+    mean over the groups that have points of relu(min). The gradient reaches only each group's
+    closest point, so the part already nearest the floor is the one that is pulled down to it."""
+    terms = [F.relu(sdf[group == g].min()) for g in range(groups) if bool((group == g).any())]
+    return torch.stack(terms).mean() if terms else sdf.sum() * 0.0
+
+
+def below_floor_loss(sdf: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+    """Under the floor nothing of the object lies: SDF >= the depth under it (a hinge)."""
+    return F.relu(depth - sdf).mean() if sdf.numel() else sdf.sum()

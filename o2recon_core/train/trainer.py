@@ -25,6 +25,7 @@ from o2recon_core.errors import ConfigError
 from o2recon_core.field.grid import param_groups
 from o2recon_core.field.model import NeuSField
 from o2recon_core.fileio import write_json
+from o2recon_core.priors.terms import ShapePriors
 from o2recon_core.progress import QUIET, Reporter
 from o2recon_core.render import RenderResult
 from o2recon_core.train import losses as L
@@ -96,6 +97,7 @@ class Trainer:
         self.observed = (ObservedSDF.fuse(self.views, config.fusion_voxel_m, self.device)
                          if config.loss.observed_sdf > 0 else None)
         self.semantic = _SemanticStep.create(self, reporter)
+        self.priors = ShapePriors.create(self.views, config, self.work, self.device, reporter)
         self._stop = False
 
     def _normal_prior(self, prior: object | None) -> tuple[np.ndarray | None, np.ndarray | None]:
@@ -140,6 +142,8 @@ class Trainer:
             pts = batch.origins[hit, None] + batch.dirs[hit, None] * out.t[..., None]
             target, valid = self.observed(pts.reshape(-1, 3))
             terms["observed_sdf"] = (w.observed_sdf, L.observed_sdf_loss(out.sdf.reshape(-1), target, valid))
+        for name, value in self.priors.terms(self.field, self.config, self.generator).items():
+            terms[name] = (getattr(w, name), value)
         return {k: weight * value for k, (weight, value) in terms.items() if weight > 0}
 
     def step(self) -> dict[str, float]:

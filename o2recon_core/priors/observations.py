@@ -1,0 +1,97 @@
+"""What the views say about points in space, for the priors: the fused visible points, and per
+point how many frames saw that it is not the object, saw it inside the object's (updated)
+masks or hid it.
+
+The priors reason about points the sensor did not measure (a reflected half, the floor under a
+hidden base), so they need the same three-way answer the fusion gives per voxel, at arbitrary
+points: empty (seen through by some frame's depth), claimed by the masks, or unknown.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from o2recon_core.camera import backproject_depth, project
+from o2recon_core.views import ObjectViews
+
+#: A frame's depth more than this behind a point means the frame saw through it; within it, the
+#: frame saw the point's surface (metres).
+FREE_MARGIN_M = 0.03
+#: Frames that must see a point empty before it counts as empty (one could be a stray pixel).
+FREE_MIN_FRAMES = 2
+
+
+def up_vector(views: ObjectViews) -> np.ndarray:
+    """The world's unit up: `views.info["up"]` where the scan's gravity was estimated, else z."""
+    up = np.asarray(views.info.get("up", (0.0, 0.0, 1.0)), dtype=np.float64)
+    return up / np.linalg.norm(up)
+
+
+def horizontal_basis(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors spanning the plane normal to `up` (right-handed with it)."""
+    helper = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(up, helper)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(up, e1)
+
+
+def visible_cloud(views: ObjectViews, max_points: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """World points (P, 3) of the visible masks' depth and their colours (P, 3) in [0, 1], at most
+    `max_points` of them (a fixed random subset)."""
+    pts, cols = [], []
+    for depth, pose, mask, color in zip(views.depths, views.poses, views.visible_masks, views.colors):
+        p, pix = backproject_depth(depth, views.intrinsics, pose, mask)
+        pts.append(p)
+        cols.append(color[pix[:, 0], pix[:, 1]].astype(np.float64) / 255.0)
+    points = np.concatenate(pts) if pts else np.zeros((0, 3))
+    colors = np.concatenate(cols) if cols else np.zeros((0, 3))
+    if len(points) > max_points:
+        keep = np.random.default_rng(seed).choice(len(points), max_points, replace=False)
+        points, colors = points[keep], colors[keep]
+    return points, colors
+
+
+@dataclass
+class Evidence:
+    """Per point, over the views: frames that saw it is not the object (their depth lies beyond
+    it, or on it outside the updated mask: another surface, such as the floor), frames where it
+    projects inside the updated mask, and frames where it is hidden (depth in front of it)
+    outside the updated mask."""
+
+    not_object: np.ndarray  # (P,) int
+    in_mask: np.ndarray  # (P,) int
+    hidden_outside_mask: np.ndarray  # (P,) int
+
+    @property
+    def empty(self) -> np.ndarray:
+        """Observed not to be the object: seen through, or seen to be something else."""
+        return self.not_object >= FREE_MIN_FRAMES
+
+    @property
+    def outside_masks(self) -> np.ndarray:
+        """The in-painted masks say "not the object" more often than "the object"."""
+        return self.hidden_outside_mask > self.in_mask
+
+
+def evidence(views: ObjectViews, points: np.ndarray, margin: float = FREE_MARGIN_M) -> Evidence:
+    """What the views' depth and updated masks say about world `points` (P, 3)."""
+    n = len(points)
+    not_object, inside, hidden_out = np.zeros(n, int), np.zeros(n, int), np.zeros(n, int)
+    K = views.intrinsics
+    for depth, pose, mask in zip(views.depths, views.poses, views.updated_masks):
+        uv, z = project(points, K, pose)
+        with np.errstate(invalid="ignore"):
+            u, v = np.round(uv[:, 0]), np.round(uv[:, 1])
+            ok = (z > 0) & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
+        idx = np.nonzero(ok)[0]
+        pu, pv = u[idx].astype(int), v[idx].astype(int)
+        d = depth[pv, pu]
+        valid = np.isfinite(d) & (d > 0)
+        m = mask[pv, pu]
+        behind = d - z[idx]
+        not_object[idx[valid & ((behind > margin) | (~m & (behind >= -margin)))]] += 1
+        inside[idx[m]] += 1
+        hidden_out[idx[valid & ~m & (behind < -margin)]] += 1
+    return Evidence(not_object, inside, hidden_out)

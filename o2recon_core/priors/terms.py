@@ -1,0 +1,137 @@
+"""The priors as loss terms of the trainer: found once from the views, sampled every iteration.
+
+`ShapePriors.create` runs the detectors (`symmetry.py`, `support.py`) on the trainer's views
+(normalised to the bounding sphere), writes `WORK/priors/priors.json` (what was found, the
+plane and its confidence, why a prior is off) and `WORK/priors/symmetry.png`, and keeps in the
+field's frame only what the terms need. `terms` returns the unweighted terms of one iteration;
+its random draws use the trainer's torch generator, so resuming reproduces them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from o2recon_core.field.model import NeuSField
+from o2recon_core.field.sdf import sdf_and_gradient
+from o2recon_core.fileio import write_json
+from o2recon_core.priors.observations import visible_cloud
+from o2recon_core.priors.support import build_support
+from o2recon_core.priors.symmetry import detect_mirror_plane, plane_figure
+from o2recon_core.progress import Reporter
+from o2recon_core.train import losses as L
+from o2recon_core.train.config import TrainConfig
+from o2recon_core.views import ObjectViews
+
+PRIORS_DIR = "priors"
+#: Visible points kept as the anchors of the symmetry pairs.
+ANCHOR_POINTS = 20_000
+
+
+def _tensor(a: np.ndarray, device: torch.device) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)
+
+
+class ShapePriors:
+    def __init__(self, device: torch.device) -> None:
+        self.device = device
+        self.report: dict[str, Any] = {}
+        self.plane: tuple[torch.Tensor, float] | None = None  # normalised frame: normal, offset
+        self.anchors: torch.Tensor | None = None  # (A, 3) normalised visible points
+        self.anchor_colors: torch.Tensor | None = None  # (A, 3) their observed colours
+        self.color = False
+        self.contact: tuple[torch.Tensor, torch.Tensor] | None = None  # points, quadrant
+        self.below: tuple[torch.Tensor, torch.Tensor] | None = None  # points, depth (normalised)
+
+    @classmethod
+    def create(cls, views: ObjectViews, config: TrainConfig, work: Path, device: torch.device,
+               reporter: Reporter) -> "ShapePriors":
+        priors = cls(device)
+        w, p = config.loss, config.priors
+        folder = Path(work) / PRIORS_DIR
+        if w.symmetry > 0 or w.symmetry_color > 0:
+            plane = detect_mirror_plane(views, p.symmetry_tolerance_m, min_confidence=p.symmetry_min_confidence,
+                                        min_support=p.symmetry_min_support,
+                                        color_tolerance=p.symmetry_color_tolerance, seed=config.seed)
+            if plane is None:
+                priors.report["symmetry"] = {"status": "off: no visible depth"}
+            else:
+                floor = views.info.get("floor")
+                plane_figure(views, plane, folder / "symmetry.png", None if floor is None else float(floor))
+                status = "on" if plane.confident else "off: no confident plane"
+                priors.report["symmetry"] = {"status": status, **plane.to_json(),
+                                             "figure": str(folder / "symmetry.png")}
+                reporter.log(f"symmetry: plane normal {np.round(plane.normal, 3).tolist()}, confidence "
+                             f"{plane.confidence:.2f}, support {plane.support:.2f}: {status}"
+                             + (" (colour too)" if plane.color_holds and w.symmetry_color > 0 else ""))
+                if plane.confident:
+                    normal, offset = plane.normalized(views.center, views.scale)
+                    priors.plane = (_tensor(normal, device), offset)
+                    pts, cols = visible_cloud(views, ANCHOR_POINTS, config.seed)
+                    priors.anchors = _tensor(views.to_normalized(pts), device)
+                    priors.anchor_colors = _tensor(cols, device)
+                    priors.color = plane.color_holds and w.symmetry_color > 0
+        if w.support > 0:
+            support, why = build_support(views, config.renderer.radius, p.support_max_gap_m, seed=config.seed)
+            priors.report["support"] = {"status": why, **({} if support is None else support.to_json())}
+            reporter.log(f"support: {why}" + ("" if support is None else
+                                              f" (floor {support.floor:.3f} m, {len(support.contact)} contact "
+                                              f"candidates in {len(np.unique(support.quadrant))} quadrants)"))
+            if support is not None:
+                priors.contact = (_tensor(views.to_normalized(support.contact), device),
+                                  torch.as_tensor(support.quadrant, device=device))
+                priors.below = (_tensor(views.to_normalized(support.below), device),
+                                _tensor(support.below_depth / views.scale, device))
+        if priors.report:
+            write_json(folder / "priors.json", priors.report)
+        return priors
+
+    def _reflect(self, x: torch.Tensor) -> torch.Tensor:
+        assert self.plane is not None
+        n, d = self.plane
+        return x - 2.0 * ((x @ n) - d)[:, None] * n
+
+    def _pick(self, n: int, k: int, generator: torch.Generator) -> torch.Tensor:
+        if n == 0:
+            return torch.zeros(0, dtype=torch.long, device=self.device)
+        return torch.randint(0, n, (min(n, k),), device=self.device, generator=generator)
+
+    def terms(self, field: NeuSField, config: TrainConfig, generator: torch.Generator) -> dict[str, torch.Tensor]:
+        """This iteration's unweighted prior terms (only those that are on)."""
+        out: dict[str, torch.Tensor] = {}
+        p = config.priors
+        if self.plane is not None and self.anchors is not None and config.loss.symmetry > 0:
+            half = max(1, p.symmetry_samples // 2)
+            idx = self._pick(len(self.anchors), half, generator)
+            near = self.anchors[idx] + p.symmetry_noise * torch.randn(
+                (len(idx), 3), device=self.device, generator=generator)
+            radius = config.renderer.radius
+            anywhere = (torch.rand((half, 3), device=self.device, generator=generator) * 2 - 1) * radius
+            x = torch.cat([near, anywhere])
+            s = field.sdf_only(torch.cat([x, self._reflect(x)]))
+            s_x, s_r = s[:len(x)], s[len(x):]
+            # near the visible surface the seen side is the template: only the mirrored side moves
+            s_x = torch.cat([s_x[:len(near)].detach(), s_x[len(near):]])
+            out["symmetry"] = L.symmetry_loss(s_x, s_r, config.loss.truncation)
+        if self.color and self.anchors is not None and self.anchor_colors is not None:
+            idx = self._pick(len(self.anchors), max(1, p.symmetry_samples // 4), generator)
+            x = self._reflect(self.anchors[idx])
+            # the geometry is the SDF terms' business: the normal (the colour branch's input) is a constant here
+            _, _, grad = sdf_and_gradient(field.sdf, x, field.gradient_method, False, field.fd_eps)
+            grad = grad.detach()
+            color = field.color(x, -F.normalize(grad, dim=-1), grad, field.sdf(x)[1])
+            out["symmetry_color"] = L.color_loss(color, self.anchor_colors[idx], torch.ones(len(idx), dtype=torch.bool,
+                                                                                           device=self.device))
+        if self.contact is not None and self.below is not None and config.loss.support > 0:
+            points, quadrant = self.contact
+            idx = self._pick(len(points), p.support_samples, generator)
+            below, depth = self.below
+            jdx = self._pick(len(below), p.support_samples, generator)
+            s = field.sdf_only(torch.cat([points[idx], below[jdx]]))
+            out["support"] = (L.contact_loss(s[:len(idx)], quadrant[idx], 4)
+                              + L.below_floor_loss(s[len(idx):], depth[jdx]))
+        return out
