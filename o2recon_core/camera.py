@@ -90,6 +90,18 @@ def project(points_world: np.ndarray, K: Intrinsics, cam_to_world: np.ndarray) -
     return np.stack([u, v], axis=1), z
 
 
+def project_to_pixels(points_world: np.ndarray, K: Intrinsics, cam_to_world: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The points (N, 3) that land in the image in front of the camera: their indices, nearest
+    pixel (u, v) as ints and z-depth, for looking them up in the frame's depth and masks."""
+    uv, z = project(points_world, K, cam_to_world)
+    with np.errstate(invalid="ignore"):
+        u, v = np.round(uv[:, 0]), np.round(uv[:, 1])
+        inside = (z > 0) & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
+    idx = np.nonzero(inside)[0]
+    return idx, u[idx].astype(int), v[idx].astype(int), z[idx]
+
+
 def pixel_grid(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
     """Integer pixel-centre coordinates (u, v), each of shape (height, width)."""
     return np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))

@@ -18,7 +18,7 @@ import numpy as np
 import trimesh
 from scipy.ndimage import map_coordinates, maximum_filter
 
-from o2recon_core.camera import backproject_depth, project
+from o2recon_core.camera import backproject_depth, project_to_pixels
 from o2recon_core.errors import ConfigError, O2ReconError
 from o2recon_core.mesh import Grid, color_vertices, marching_cubes_volume
 from o2recon_core.views import ObjectViews
@@ -128,17 +128,12 @@ def fuse_views(views: ObjectViews, voxel_size: float = 0.01, truncation: float |
     color_weight = np.zeros(n, np.float32)
     free = np.zeros(n, np.float32)
     for depth, pose, mask, color in zip(views.depths, views.poses, masks, views.colors):
-        uv, z = project(centres, K, pose)
-        with np.errstate(invalid="ignore"):
-            u, v = np.round(uv[:, 0]), np.round(uv[:, 1])
-            inside = (z > 0) & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
-        idx = np.nonzero(inside)[0]
-        pu, pv = u[idx].astype(int), v[idx].astype(int)
+        idx, pu, pv, z = project_to_pixels(centres, K, pose)
         d = depth[pv, pu]
         seen = np.isfinite(d) & (d > 0)
-        free[idx[seen & (d - z[idx] > trunc)]] += 1.0
+        free[idx[seen & (d - z > trunc)]] += 1.0
         ok = mask[pv, pu] & seen
-        sdf = np.where(ok, d - z[idx], -np.inf)
+        sdf = np.where(ok, d - z, -np.inf)
         ok &= sdf >= -trunc  # deeper than that behind the surface: occluded, no information
         idx, sdf, pu, pv = idx[ok], sdf[ok], pu[ok], pv[ok]
         obs = np.minimum(1.0, sdf / trunc).astype(np.float32)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from o2recon_core.camera import backproject_depth, project
+from o2recon_core.camera import backproject_depth, project_to_pixels
 from o2recon_core.views import ObjectViews
 
 #: A frame's depth more than this behind a point means the frame saw through it; within it, the
@@ -81,16 +81,11 @@ def evidence(views: ObjectViews, points: np.ndarray, margin: float = FREE_MARGIN
     not_object, inside, hidden_out = np.zeros(n, int), np.zeros(n, int), np.zeros(n, int)
     K = views.intrinsics
     for depth, pose, mask in zip(views.depths, views.poses, views.updated_masks):
-        uv, z = project(points, K, pose)
-        with np.errstate(invalid="ignore"):
-            u, v = np.round(uv[:, 0]), np.round(uv[:, 1])
-            ok = (z > 0) & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
-        idx = np.nonzero(ok)[0]
-        pu, pv = u[idx].astype(int), v[idx].astype(int)
+        idx, pu, pv, z = project_to_pixels(points, K, pose)
         d = depth[pv, pu]
         valid = np.isfinite(d) & (d > 0)
         m = mask[pv, pu]
-        behind = d - z[idx]
+        behind = d - z
         not_object[idx[valid & ((behind > margin) | (~m & (behind >= -margin)))]] += 1
         inside[idx[m]] += 1
         hidden_out[idx[valid & ~m & (behind < -margin)]] += 1

@@ -117,10 +117,12 @@ class LossConfig:
     # not in the paper (0 = off)
     observed_sdf: float = 0.0
     # shape priors for what nobody saw (o2recon_core/priors/; settings under `priors`), not in the paper:
-    # a confident vertical mirror plane's SDF and colour symmetry, and support on the floor (0 = off)
-    symmetry: float = 1.0
-    symmetry_color: float = 0.5
-    support: float = 1.0
+    # a confident vertical mirror plane's SDF and colour symmetry, and support on the floor (0 = off).
+    # Off by default until the fidelity ablation shows they pay (docs/reconstruction.md, "Priors");
+    # the ablation ran them at 1.0 / 0.5 / 1.0
+    symmetry: float = 0.0
+    symmetry_color: float = 0.0
+    support: float = 0.0
 
 
 @dataclass
