@@ -16,7 +16,7 @@ import torch
 from o2recon_core.camera import Intrinsics, camera_rays, look_at, ray_z_scale
 from o2recon_core.priors.observations import evidence
 from o2recon_core.priors.support import build_support
-from o2recon_core.priors.symmetry import detect_mirror_plane, plane_figure
+from o2recon_core.priors.symmetry import MirrorPlane, detect_mirror_plane, plane_figure
 from o2recon_core.priors.terms import ShapePriors
 from o2recon_core.progress import QUIET
 from o2recon_core.train import losses as L
@@ -108,6 +108,21 @@ def test_the_plane_follows_the_scans_up_direction() -> None:
     plane = detect_mirror_plane(turned, tolerance=0.03)
     assert plane is not None and plane.confident
     assert abs(plane.normal[1]) < 1e-9
+
+
+def test_the_plane_in_the_fields_rotated_frame_mirrors_the_same_points() -> None:
+    """Reflecting in the world then normalising = normalising then reflecting in the plane's
+    normalised form, with the canonical frame's rotation (views.rotation) in between."""
+    c, s = np.cos(0.7), np.sin(0.7)
+    rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    center, scale = np.array([0.4, -1.2, 0.5]), 0.8
+    plane = MirrorPlane(np.array([0.6, 0.8, 0.0]), 0.3, support=1.0, conflict=0.0, color_error=0.0)
+    normal, offset = plane.normalized(center, scale, rotation)
+    pts = np.random.default_rng(0).normal(size=(50, 3))
+    norm = lambda x: (x - center) @ rotation.T / scale  # noqa: E731
+    xn = norm(pts)
+    mirrored = xn - 2.0 * (xn @ normal - offset)[:, None] * normal
+    np.testing.assert_allclose(mirrored, norm(plane.reflect(pts)), atol=1e-9)
 
 
 def test_support_candidates_lie_where_the_floor_is_not_seen() -> None:

@@ -53,9 +53,11 @@ class MirrorPlane:
         p = np.asarray(points, dtype=np.float64)
         return p - 2.0 * (p @ self.normal - self.offset)[:, None] * self.normal
 
-    def normalized(self, center: np.ndarray, scale: float) -> tuple[np.ndarray, float]:
-        """The plane in the field's frame ``x_n = (x - center) / scale``: (normal, offset)."""
-        return self.normal, float((self.offset - self.normal @ np.asarray(center)) / scale)
+    def normalized(self, center: np.ndarray, scale: float, rotation: np.ndarray) -> tuple[np.ndarray, float]:
+        """The plane in the field's frame ``x_n = rotation (x - center) / scale``: (normal, offset).
+        n.x = d becomes (rotation n).x_n = (d - n.center) / scale."""
+        normal = np.asarray(rotation, dtype=np.float64) @ self.normal
+        return normal, float((self.offset - self.normal @ np.asarray(center)) / scale)
 
     def to_json(self) -> dict:
         return {"normal": [round(float(c), 5) for c in self.normal], "offset_m": round(self.offset, 4),

@@ -69,7 +69,7 @@ class ShapePriors:
                              f"{plane.confidence:.2f}, support {plane.support:.2f}: {status}"
                              + (" (colour too)" if plane.color_holds and w.symmetry_color > 0 else ""))
                 if plane.confident:
-                    normal, offset = plane.normalized(views.center, views.scale)
+                    normal, offset = plane.normalized(views.center, views.scale, views.rotation)
                     priors.plane = (_tensor(normal, device), offset)
                     pts, cols = visible_cloud(views, ANCHOR_POINTS, config.seed)
                     priors.anchors = _tensor(views.to_normalized(pts), device)
