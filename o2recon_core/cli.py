@@ -155,6 +155,7 @@ def _add_benchmark(sub: argparse._SubParsersAction) -> None:
                         "suite's cost checks assume; 2 for small and full on a 2-core CPU)")
     p.add_argument("--report-only", action="store_true",
                    help="run nothing: write the reports from the units finished so far")
+    _add_executor_flags(p)
     p.set_defaults(handler=_run_benchmark)
 
 
@@ -166,13 +167,30 @@ def _run_benchmark(args: argparse.Namespace, reporter: Reporter) -> int:
     settings = RunSettings(preset=args.preset, iterations=args.iterations, device=args.device,
                            clip_path=args.clip)
     results = run_benchmark(args.suite, args.out, args.methods, settings, reporter,
-                            force=args.force, report_only=args.report_only, jobs=args.jobs)
+                            force=args.force, report_only=args.report_only, execution=_execution(args))
     if "comparison" in results:
         for line in summary_lines(results["comparison"]):
             _say(reporter, line)
     reporter.result(results=str(args.out / "results.json"), run=results["run"],
                     **({"passed": results["comparison"]["passed"]} if "comparison" in results else {}))
     return 1 if results["run"]["failed"] else 0
+
+
+def _add_executor_flags(p: argparse.ArgumentParser) -> None:
+    """Where the units of `benchmark` and `run-scene` run (next to their own --jobs)."""
+    p.add_argument("--executor", choices=["local", "ray"], default="local",
+                   help="local: a pool of --jobs processes here (default); ray: Ray tasks, on a local Ray "
+                        "instance started for the run or, with --address, on a running cluster (docs/benchmark.md)")
+    p.add_argument("--address", default=None,
+                   help="a running Ray cluster: HEAD:6379 (from `ray start --head`), auto, or ray://HEAD:10001")
+    p.add_argument("--unit-cpus", type=int, default=None,
+                   help="CPUs (threads) each unit declares and uses (default: this machine's cores / --jobs)")
+
+
+def _execution(args: argparse.Namespace):
+    from o2recon_core.run.executors import Execution
+
+    return Execution(executor=args.executor, jobs=args.jobs, address=args.address, unit_cpus=args.unit_cpus)
 
 
 # --- inpaint -----------------------------------------------------------------------------------

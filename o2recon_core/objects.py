@@ -35,6 +35,10 @@ ProgressFn = Callable[[int, int], None]
 
 UNLABELLED = "object"
 
+#: What "occluded" means wherever objects are picked (the benchmark's suites, `o2recon run-scene`):
+#: at least a fifth of the amodal silhouette hidden, summed over the frames.
+MIN_OCCLUSION = 0.2
+
 
 @dataclass(frozen=True)
 class ObjectSelection:
@@ -99,6 +103,11 @@ class ObjectSummary:
 
     def to_json(self) -> dict:
         return asdict(self)
+
+
+def is_occluded(summary: "ObjectSummary", min_occlusion: float = MIN_OCCLUSION) -> bool:
+    """Usable and known (amodal ground truth) to be at least `min_occlusion` hidden."""
+    return summary.usable and summary.occlusion is not None and summary.occlusion >= min_occlusion
 
 
 def clean_mask(mask: np.ndarray, kernel: int = 3) -> np.ndarray:

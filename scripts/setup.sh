@@ -10,4 +10,4 @@ fi
 .venv/bin/python -m pip install -q --upgrade pip
 # torch first and pinned: 2.13.0 is the CPU build this kind of machine has on disk.
 .venv/bin/python -m pip install -q "torch==2.13.0"
-.venv/bin/python -m pip install -q -e ".[test,blender,diffusion]"
+.venv/bin/python -m pip install -q -e ".[all]"

@@ -30,6 +30,7 @@ from o2recon_core.camera import Intrinsics, look_at
 from o2recon_core.errors import ConfigError
 from o2recon_core.fileio import save_npz
 from o2recon_core.progress import QUIET
+from o2recon_core.run.executors import Execution
 from o2recon_core.views import ObjectViews
 
 
@@ -177,12 +178,12 @@ def test_parallel_isolated_units_each_report_their_own_process(tmp_path: Path) -
     """`jobs=2`: two real `tsdf` units run as child processes at once; each result carries its
     own peak memory and the finished set resumes as usual."""
     records = [_prepared_object(tmp_path, 3), _prepared_object(tmp_path, 5)]
-    summary = run_units(records, ["tsdf"], RunSettings(), tmp_path, QUIET, jobs=2)
+    summary = run_units(records, ["tsdf"], RunSettings(), tmp_path, QUIET, execution=Execution(jobs=2))
     assert (summary.ran, summary.failed) == (2, 0)
     units = [json.loads(unit_path(tmp_path, r, "tsdf").read_text()) for r in records]
     assert [u["object"] for u in units] == ["fake/3", "fake/5"]
     assert all(u["status"] == "ok" and u["peak_rss_mb"] > 50 and 0 <= u["complete"]["fscore"] <= 1 for u in units)
-    again = run_units(records, ["tsdf"], RunSettings(), tmp_path, QUIET, jobs=2)
+    again = run_units(records, ["tsdf"], RunSettings(), tmp_path, QUIET, execution=Execution(jobs=2))
     assert (again.ran, again.skipped) == (0, 2)
 
 

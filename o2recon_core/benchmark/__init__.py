@@ -14,6 +14,7 @@ from pathlib import Path
 from o2recon_core.benchmark.methods import RunSettings
 from o2recon_core.benchmark.suites import get_suite
 from o2recon_core.progress import Reporter
+from o2recon_core.run.executors import Execution
 
 
 def _previous_runs(out: Path) -> list[dict]:
@@ -24,9 +25,11 @@ def _previous_runs(out: Path) -> list[dict]:
 
 
 def run_benchmark(suite_name: str, out: Path, methods: list[str] | None, settings: RunSettings, reporter: Reporter,
-                  force: bool = False, isolate: bool = True, report_only: bool = False, jobs: int = 1) -> dict:
+                  force: bool = False, isolate: bool = True, report_only: bool = False,
+                  execution: Execution | None = None) -> dict:
     """Run the suite's unfinished units (none with `report_only`) of `methods` (None: the suite's)
-    and write the reports; returns results.json's content."""
+    through `execution` (default: one local unit at a time) and write the reports; returns
+    results.json's content."""
     from o2recon_core.benchmark.figures import write_figure
     from o2recon_core.benchmark.provenance import load_average
     from o2recon_core.benchmark.report import collect, write_reports
@@ -45,13 +48,15 @@ def run_benchmark(suite_name: str, out: Path, methods: list[str] | None, setting
         settings = replace(settings, iterations=settings.iterations or suite.iterations,
                            train_overrides={**suite.train_overrides, **settings.train_overrides})
     out = Path(out).resolve()
+    execution = execution or Execution()
     summary = run_suite(suite, methods, settings, out, reporter, force=force, isolate=isolate,
-                        report_only=report_only, jobs=jobs)
+                        report_only=report_only, execution=execution)
     results = collect(out, suite, summary.records, summary.methods, summary.not_run, settings)
     load = {"start": load_start, "end": load_average()}
     results["machine"]["load_average"] = load
     results["run"] = {"date": results["date"], "command": results["command"], "ran": summary.ran,
-                      "skipped": summary.skipped, "failed": summary.failed, "jobs": jobs, "load_average": load,
+                      "skipped": summary.skipped, "failed": summary.failed, "jobs": execution.jobs,
+                      "execution": execution.to_json(), "executor": summary.executor, "load_average": load,
                       "wall_s": round(time.monotonic() - start, 1)}
     results["runs"] = _previous_runs(out) + [results["run"]]  # every invocation that built this folder
     write_reports(out, results)

@@ -28,7 +28,7 @@ METHOD_COLOURS = [(70, 120, 200), (170, 170, 170), (150, 150, 210), (120, 190, 2
 SAMPLES = 40_000
 
 
-def _font(size: int) -> ImageFont.ImageFont:
+def label_font(size: int) -> ImageFont.ImageFont:
     try:
         return ImageFont.load_default(size=size)
     except TypeError:  # Pillow without FreeType sizes
@@ -45,9 +45,10 @@ def object_camera(center: np.ndarray, radius: float, size: int = CELL) -> tuple[
     return Intrinsics(f, f, (size - 1) / 2, (size - 1) / 2, size, size), look_at(center + distance * direction, center)
 
 
-def splat(points: np.ndarray, shade: np.ndarray, colour: tuple[int, int, int], K: Intrinsics,
+def splat(points: np.ndarray, shade: np.ndarray, colour: tuple[int, int, int] | np.ndarray, K: Intrinsics,
           pose: np.ndarray, radius_px: int = 1) -> np.ndarray:
-    """Nearest-point-wins splat of points with per-point shade in [0, 1]; returns (H, W, 3) uint8."""
+    """Nearest-point-wins splat of points with per-point shade in [0, 1] and one colour, or one
+    per point ((N, 3)); returns (H, W, 3) uint8."""
     image = np.full((K.height, K.width, 3), BG, np.uint8)
     if len(points) == 0:
         return image
@@ -62,7 +63,9 @@ def splat(points: np.ndarray, shade: np.ndarray, colour: tuple[int, int, int], K
     first = np.unique(pix[order], return_index=True)[1]
     nearest = order[first]
     flat = image.reshape(-1, 3)
-    rgb = np.asarray(colour, np.float64)[None] * (0.25 + 0.75 * np.clip(ss[ok][nearest], 0, 1))[:, None]
+    colours = np.broadcast_to(np.asarray(colour, np.float64).reshape(-1, 3), (len(points), 3))
+    source = np.tile(np.arange(len(points)), len(offsets))[ok][nearest]
+    rgb = colours[source] * (0.25 + 0.75 * np.clip(ss[ok][nearest], 0, 1))[:, None]
     flat[pix[nearest]] = np.clip(rgb, 0, 255).astype(np.uint8)
     return image
 
@@ -96,7 +99,7 @@ def _bar_panel(title: str, names: list[str], values: list[float | None], lower_b
     img = Image.new("RGB", (w, h), BG)
     draw = ImageDraw.Draw(img)
     draw.text((10, 6), title + (" (lower is better)" if lower_better else " (higher is better)"),
-              fill=(0, 0, 0), font=_font(13))
+              fill=(0, 0, 0), font=label_font(13))
     top, bottom, left = 32, h - 28, 12
     vmax = max([v for v in values if v is not None] + [1e-9]) * 1.15
     slot = (w - 2 * left) / max(len(names), 1)
@@ -106,10 +109,10 @@ def _bar_panel(title: str, names: list[str], values: list[float | None], lower_b
         if value is not None:
             y = bottom - (bottom - top) * value / vmax
             draw.rectangle([x0, y, x1, bottom], fill=METHOD_COLOURS[i % len(METHOD_COLOURS)])
-            draw.text((x0, y - 14), f"{value:.3f}" if value < 1.5 else f"{value:.1f}", fill=(0, 0, 0), font=_font(11))
+            draw.text((x0, y - 14), f"{value:.3f}" if value < 1.5 else f"{value:.1f}", fill=(0, 0, 0), font=label_font(11))
         else:
-            draw.text((x0, bottom - 14), "n/a", fill=(150, 0, 0), font=_font(11))
-        draw.text((x0, bottom + 6), name, fill=(0, 0, 0), font=_font(12))
+            draw.text((x0, bottom - 14), "n/a", fill=(150, 0, 0), font=label_font(11))
+        draw.text((x0, bottom + 6), name, fill=(0, 0, 0), font=label_font(12))
     draw.line([left, bottom, w - left, bottom], fill=(0, 0, 0))
     return img
 
@@ -156,10 +159,10 @@ def _object_row(out: Path, obj: dict) -> Image.Image:
     row = Image.new("RGB", (label_w + CELL * len(cells), CELL + 20), BG)
     draw = ImageDraw.Draw(row)
     draw.text((6, CELL // 2 - 10), f"{obj['key']}\n{obj['label']}\nocclusion {obj['occlusion']:.2f}",
-              fill=(0, 0, 0), font=_font(12))
+              fill=(0, 0, 0), font=label_font(12))
     for i, (title, image) in enumerate(cells):
         row.paste(Image.fromarray(image), (label_w + i * CELL, 20))
-        draw.text((label_w + i * CELL + 6, 3), title, fill=(0, 0, 0), font=_font(12))
+        draw.text((label_w + i * CELL + 6, 3), title, fill=(0, 0, 0), font=label_font(12))
     return row
 
 

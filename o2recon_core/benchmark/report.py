@@ -126,6 +126,15 @@ def _load(run: dict) -> str:
     return f" · load {load['start'][0]:.1f} at start, {load['end'][0]:.1f} at end"
 
 
+def _ran_by(run: dict) -> str:
+    """" on Ray (2 node(s), 32 CPUs, 1 CPU per unit)" or " on the local pool (2 at a time)"."""
+    chosen, used = run.get("execution") or {}, run.get("executor") or {}
+    if chosen.get("executor") == "ray" and used.get("executor") == "ray":
+        return (f" on Ray ({len(used['nodes'])} node(s), {used['cpus']:g} CPUs, "
+                f"{chosen['cpus_per_unit']} CPU(s) per unit)")
+    return f" on the local pool ({run['jobs']} at a time)" if "jobs" in run else ""
+
+
 def markdown(results: dict) -> str:
     avg, suite, m = results["averages"], results["suite"], results["machine"]
     methods = list(avg)
@@ -165,7 +174,7 @@ def markdown(results: dict) -> str:
     run = results.get("run", {})
     lines += ["", "## Time and memory per object", "",
               f"Unit processes (method + scoring + interpreter start) took {sum(u['process_s'] for u in units):.0f} s "
-              f"in all; this invocation ran {run.get('ran', '?')} unit(s), reused {run.get('skipped', '?')}"
+              f"in all; this invocation ran {run.get('ran', '?')} unit(s){_ran_by(run)}, reused {run.get('skipped', '?')}"
               + (f" and took {run['wall_s']:.0f} s" if "wall_s" in run else "") + "; "
               f"{len(results.get('runs', []))} invocation(s) built this folder "
               f"({sum(r['wall_s'] for r in results.get('runs', [])):.0f} s in all). "

@@ -14,9 +14,11 @@ A unit whose JSON says `"status": "ok"` with the same settings is skipped on the
 (another preset, budget or device), are run again. Sketches are simulated once per object with the
 suite's seed and read back by every method, so all methods see the same hidden parts.
 
-Each unit runs in its own `python -m o2recon_core.benchmark.unit` process by default: its wall
-time is measured around the method call, its peak memory is the child's peak resident set size
-from `os.wait4` (torch's CPU tensors included, which tracemalloc would miss). With
+Each unit runs in its own `python -m o2recon_core.benchmark.unit` process by default, on the
+executor `--executor` names (`o2recon_core/run/executors.py`: a local pool of `--jobs` processes,
+or Ray tasks on this machine or a cluster): its wall time is measured around the method call, its
+peak memory is the process's peak resident set size from `os.wait4`. The unit files are the same
+whichever executor ran them, so a folder started on one resumes on the other. With
 `isolate=False` units run in this process (used by the tests); memory is then not measured.
 """
 
@@ -25,12 +27,9 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import subprocess
-import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -41,6 +40,7 @@ from o2recon_core.camera import backproject_depth
 from o2recon_core.errors import O2ReconError
 from o2recon_core.fileio import save_npz, write_json
 from o2recon_core.progress import Reporter
+from o2recon_core.run.executors import Execution, Outcome, Task, open_executor, unit_progress, unit_task
 
 #: Points kept of the fused visible depth, for the figure's "input" column.
 VISIBLE_POINTS = 20_000
@@ -228,34 +228,16 @@ def execute_unit(out: Path, record: ObjectRecord, method: Method, settings: RunS
     }
 
 
-def _start_isolated(out: Path, record: ObjectRecord, method: Method, settings: RunSettings,
-                    progress_mode: str, eval_max_points: int | None, threads: int | None) -> subprocess.Popen:
-    """One unit's child process (its result lands in work/.../unit_result.json)."""
-    spec_path = work_dir(out, record, method.name) / "unit_spec.json"
-    result_path = _unit_result_path(out, record, method)
-    result_path.unlink(missing_ok=True)
+def _unit_task(out: Path, record: ObjectRecord, method: Method, settings: RunSettings, progress_mode: str,
+               eval_max_points: int | None, execution: Execution) -> Task:
+    """One unit as a task: its spec for `benchmark.unit`, its result in work/.../unit_result.json."""
+    work = work_dir(out, record, method.name)
+    spec_path, result_path = work / "unit_spec.json", work / "unit_result.json"
     write_json(spec_path, {"out": str(out), "record": record.to_json(), "method": method.name,
                            "settings": settings.to_json(), "result": str(result_path),
-                           "progress": progress_mode, "eval_max_points": eval_max_points})
-    env = dict(os.environ)
-    if threads is not None:  # parallel units share the cores instead of oversubscribing them
-        env["OMP_NUM_THREADS"] = env["MKL_NUM_THREADS"] = str(threads)
-    return subprocess.Popen([sys.executable, "-m", "o2recon_core.benchmark.unit", str(spec_path)], env=env)
-
-
-def _unit_result_path(out: Path, record: ObjectRecord, method: Method) -> Path:
-    """Where a unit's child process writes its result."""
-    return work_dir(out, record, method.name) / "unit_result.json"
-
-
-def _finish_isolated(out: Path, record: ObjectRecord, method: Method, code: int, usage: Any,
-                     process_s: float) -> dict:
-    """The child's result file, with its exit code, wall time and peak RSS (from os.wait4)."""
-    result_path = _unit_result_path(out, record, method)
-    result = json.loads(result_path.read_text()) if result_path.is_file() else {
-        "status": "failed", "error": f"unit process exited with status {code}"}
-    result.update(process_s=process_s, peak_rss_mb=usage.ru_maxrss / 1024.0, memory="peak RSS of the unit process")
-    return result
+                           "progress": unit_progress(execution, progress_mode), "eval_max_points": eval_max_points})
+    return unit_task(f"{record.key} {method.name}", "o2recon_core.benchmark.unit", spec_path, result_path,
+                     execution, settings.device)
 
 
 def _run_in_process(out: Path, record: ObjectRecord, method: Method, settings: RunSettings,
@@ -277,16 +259,20 @@ class RunSummary:
     ran: int
     skipped: int
     failed: int
+    executor: dict = field(default_factory=dict)  # what ran the units (`Executor.describe`)
 
 
 def run_units(records: list[ObjectRecord], method_names: list[str], settings: RunSettings, out: Path,
               reporter: Reporter, force: bool = False, isolate: bool = True,
-              eval_max_points: int | None = None, report_only: bool = False, jobs: int = 1) -> RunSummary:
+              eval_max_points: int | None = None, report_only: bool = False,
+              execution: Execution | None = None) -> RunSummary:
     """Run every unit of prepared objects not already finished; objects outer, methods inner.
-    With `report_only` nothing runs: the summary counts what is finished. `jobs` isolated units
-    run at once, each with cpu_count / jobs threads: the fast preset's small MLPs keep a second
-    thread poorly busy, so on 2 cores two 1-thread units beat one 2-thread unit."""
+    With `report_only` nothing runs: the summary counts what is finished. Isolated units run
+    through `execution`'s executor (default: one local unit at a time); with `--jobs N` each gets
+    cores / N threads: the fast preset's small MLPs keep a second thread poorly busy, so on 2
+    cores two 1-thread units beat one 2-thread unit."""
     out = Path(out).resolve()
+    execution = execution or Execution()
     methods = get_methods(method_names)
     not_run = {m.name: r for m in methods if (r := not_run_reason(m, settings)) is not None}
     runnable = [m for m in methods if m.name not in not_run]
@@ -318,43 +304,41 @@ def run_units(records: list[ObjectRecord], method_names: list[str], settings: Ru
                            f"CD {result['complete']['chamfer_cm']:.2f} cm")
         reporter.progress("benchmark", skipped + ran, total)
 
+    def summary(executor: dict) -> RunSummary:
+        return RunSummary(records, [m.name for m in methods], not_run, ran, skipped, failed, executor)
+
     if not isolate:
         for step, record, method in todo:
             reporter.log(f"[{step}/{total}] {record.key} ({record.label}) {method.name}")
             finish(record, method, _run_in_process(out, record, method, settings, reporter, eval_max_points))
-        return RunSummary(records, [m.name for m in methods], not_run, ran, skipped, failed)
-    jobs = max(1, int(jobs))
-    threads = max(1, (os.cpu_count() or 1) // jobs) if jobs > 1 else None
-    child_progress = reporter.mode if jobs == 1 else "quiet"  # interleaved bars would be noise
-    running: dict[int, tuple[ObjectRecord, Method, float, subprocess.Popen]] = {}
-    pending = list(todo)
-    try:
-        while pending or running:
-            while pending and len(running) < jobs:
-                step, record, method = pending.pop(0)
-                reporter.log(f"[{step}/{total}] {record.key} ({record.label}) {method.name}")
-                proc = _start_isolated(out, record, method, settings, child_progress, eval_max_points, threads)
-                running[proc.pid] = (record, method, time.perf_counter(), proc)
-            pid, status, usage = os.wait4(-1, 0)
-            if pid not in running:
-                continue
-            record, method, started, proc = running.pop(pid)
-            proc.returncode = os.waitstatus_to_exitcode(status)  # reaped here, not by Popen
-            finish(record, method, _finish_isolated(out, record, method, proc.returncode, usage,
-                                                    time.perf_counter() - started))
-    except KeyboardInterrupt:
-        for *_, proc in running.values():
-            proc.terminate()
-            proc.wait()
-        raise
-    return RunSummary(records, [m.name for m in methods], not_run, ran, skipped, failed)
+        return summary({"executor": "in-process"})
+    if not todo:  # nothing to run: no Ray cluster started for it
+        return summary({})
+    tasks, units = [], {}
+    for step, record, method in todo:
+        tasks.append(_unit_task(out, record, method, settings, reporter.mode, eval_max_points, execution))
+        units[tasks[-1].key] = (step, record, method)
+
+    def started(task: Task) -> None:
+        step, record, method = units[task.key]
+        reporter.log(f"[{step}/{total}] {record.key} ({record.label}) {method.name}")
+
+    def done(outcome: Outcome) -> None:
+        _, record, method = units[outcome.task.key]
+        finish(record, method, {**outcome.result, "process_s": outcome.process_s, "peak_rss_mb": outcome.peak_rss_mb,
+                                "memory": "peak RSS of the unit process", "node": outcome.node})
+
+    with open_executor(execution, reporter) as executor:
+        executor.run(tasks, started, done)
+        return summary(executor.describe())
 
 
 def run_suite(suite: Suite, method_names: list[str], settings: RunSettings, out: Path, reporter: Reporter,
-              force: bool = False, isolate: bool = True, report_only: bool = False, jobs: int = 1) -> RunSummary:
-    """Prepare the suite's objects (once), then run its unfinished units (`jobs` at a time)."""
+              force: bool = False, isolate: bool = True, report_only: bool = False,
+              execution: Execution | None = None) -> RunSummary:
+    """Prepare the suite's objects (once), then run its unfinished units through `execution`."""
     out = Path(out).resolve()
     get_methods(method_names)  # unknown names fail before any scene is generated
     records = prepare_suite(suite, out, reporter)
     return run_units(records, method_names, settings, out, reporter, force=force, isolate=isolate,
-                     eval_max_points=suite.eval_max_points, report_only=report_only, jobs=jobs)
+                     eval_max_points=suite.eval_max_points, report_only=report_only, execution=execution)

@@ -24,9 +24,7 @@ from o2recon_core.benchmark.acceptance import Rules
 from o2recon_core.benchmark.methods import DEFAULT_METHODS
 from o2recon_core.errors import ConfigError
 from o2recon_core.inpaint.config import InpaintConfig
-
-#: Occlusion threshold of both suites: at least a fifth of the object hidden.
-MIN_OCCLUSION = 0.2
+from o2recon_core.objects import MIN_OCCLUSION, is_occluded
 
 #: Iterations per object of both suites (the fast preset's schedule scaled by `schedule_for`).
 SUITE_ITERATIONS = 800
@@ -131,8 +129,6 @@ def get_suite(name: str) -> Suite:
 
 def pick_objects(suite: Suite, candidates: list[Candidate], has_ground_truth: set[int]) -> list[int]:
     """The suite's objects in one scene: occluded enough, usable, with both ground-truth meshes."""
-    eligible = [c for c in candidates
-                if c.usable and c.id in has_ground_truth
-                and c.occlusion is not None and c.occlusion >= suite.min_occlusion]
+    eligible = [c for c in candidates if c.id in has_ground_truth and is_occluded(c, suite.min_occlusion)]
     eligible.sort(key=lambda c: (-float(c.occlusion or 0.0), c.id))
     return [int(c.id) for c in eligible[:suite.objects_per_scene]]
