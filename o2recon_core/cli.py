@@ -411,6 +411,55 @@ def _say_metrics_and_result(reporter: Reporter, summary: dict, footer: str | Non
     return 0
 
 
+def _add_run_scene(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run-scene", help="every occluded object of a scan, one process each (local pool or Ray): "
+                                         "WORK/object-<id>/, WORK/scene.json, WORK/scene.png")
+    p.add_argument("scene", type=Path, help="ScanNet export folder or .sens file")
+    p.add_argument("--work", type=Path, required=True, help="the scene's work folder; re-running resumes it")
+    p.add_argument("--objects", type=int, nargs="+", default=None, metavar="ID",
+                   help="complete exactly these (default: every usable object amodal ground truth shows "
+                        "occluded, or with --sketch every object with a sketch folder)")
+    p.add_argument("--min-occlusion", type=float, default=None,
+                   help="the share of the silhouette hidden that makes an object occluded (default 0.2)")
+    how = p.add_mutually_exclusive_group()
+    how.add_argument("--sketch", type=Path, help="folder with one folder of sketch PNGs per object: DIR/<id>/<frame>.png")
+    how.add_argument("--simulate-sketch", action="store_true",
+                     help="simulate a user's sketches from amodal ground truth (generated scenes)")
+    how.add_argument("--no-inpaint", action="store_true", help="train on the original masks (ablation)")
+    _add_inpaint_settings(p)
+    p.add_argument("--no-baseline", action="store_true", help="skip the TSDF baselines")
+    p.add_argument("--no-metrics", action="store_true", help="skip scoring against the scene's ground truth")
+    p.add_argument("--force", action="store_true", help="run finished objects again")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="objects at once (local), each with cores/jobs threads (default 1; 2 on a 2-core CPU)")
+    _add_executor_flags(p)
+    _add_train_settings(p)
+    p.set_defaults(handler=_run_run_scene)
+
+
+def _run_run_scene(args: argparse.Namespace, reporter: Reporter) -> int:
+    from o2recon_core.errors import ConfigError
+    from o2recon_core.objects import MIN_OCCLUSION
+    from o2recon_core.run.scene import SceneOptions, run_scene
+
+    if not (args.sketch or args.simulate_sketch or args.no_inpaint):
+        raise ConfigError("say how the hidden parts are marked: --sketch DIR, --simulate-sketch or --no-inpaint")
+    options = SceneOptions(objects=args.objects, sketch_root=args.sketch, simulate_sketch=args.simulate_sketch,
+                           min_occlusion=MIN_OCCLUSION if args.min_occlusion is None else args.min_occlusion,
+                           inpaint=not args.no_inpaint, baseline=not args.no_baseline, metrics=not args.no_metrics,
+                           force=args.force)
+    config = _train_config(args, {**_inpaint_flags(args), "inpaint.device": args.device})
+    summary = run_scene(args.scene, args.work, config, options, _execution(args), reporter)
+    for line in summary["objects"]:
+        m = line.get("metrics", {}).get("o2recon", {}).get("complete")
+        _say(reporter, f"  object {line['id']:3d} {line['label']:12s} {line['status']:11s}"
+                       + (f" F@5cm {m['fscore']:.3f}, CD {m['chamfer_cm']:.2f} cm" if m else ""))
+    failed = [line["id"] for line in summary["objects"] if line["status"] != "ok"]
+    reporter.result(scene=str(args.work / "scene.json"), overview=summary["overview"] and str(args.work / summary["overview"]),
+                    objects=summary["objects"], run=summary["runs"][-1])
+    return 1 if failed else 0
+
+
 def _add_demo(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="generate a scene, complete its most hidden object, score it (quick start)")
     p.add_argument("out", type=Path, help="folder for the scene, the work folder and comparison.png")
@@ -439,7 +488,7 @@ COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_synth, _add_objects, _add_evaluate, _add_baseline_tsdf,
     _add_benchmark,
     _add_inpaint,
-    _add_train, _add_extract, _add_run,
+    _add_train, _add_extract, _add_run, _add_run_scene,
 ]
 
 
