@@ -361,17 +361,23 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("scene", type=Path, help="ScanNet export folder or .sens file")
     p.add_argument("--object", type=int, required=True, help="instance id (see `o2recon objects`)")
     p.add_argument("--work", type=Path, required=True, help="the object's work folder")
+    _add_object_run_flags(p, "folder of sketch PNGs named <frame id>.png")
+    p.add_argument("--resume", action="store_true", help="reuse WORK's views and continue its checkpoint")
+    _add_train_settings(p)
+    p.set_defaults(handler=_run_run)
+
+
+def _add_object_run_flags(p: argparse.ArgumentParser, sketch_help: str) -> None:
+    """How the hidden parts are marked, the in-painting flags and the scoring switches of `run`
+    and `run-scene`."""
     how = p.add_mutually_exclusive_group()
-    how.add_argument("--sketch", type=Path, help="folder of sketch PNGs named <frame id>.png")
+    how.add_argument("--sketch", type=Path, help=sketch_help)
     how.add_argument("--simulate-sketch", action="store_true",
                      help="simulate a user's sketches from amodal ground truth (generated scenes)")
     how.add_argument("--no-inpaint", action="store_true", help="train on the original masks (ablation)")
     _add_inpaint_settings(p)
     p.add_argument("--no-baseline", action="store_true", help="skip the TSDF baseline")
     p.add_argument("--no-metrics", action="store_true", help="skip scoring against the scene's ground truth")
-    p.add_argument("--resume", action="store_true", help="reuse WORK's views and continue its checkpoint")
-    _add_train_settings(p)
-    p.set_defaults(handler=_run_run)
 
 
 def _run_run(args: argparse.Namespace, reporter: Reporter) -> int:
@@ -421,14 +427,7 @@ def _add_run_scene(sub: argparse._SubParsersAction) -> None:
                         "occluded, or with --sketch every object with a sketch folder)")
     p.add_argument("--min-occlusion", type=float, default=None,
                    help="the share of the silhouette hidden that makes an object occluded (default 0.2)")
-    how = p.add_mutually_exclusive_group()
-    how.add_argument("--sketch", type=Path, help="folder with one folder of sketch PNGs per object: DIR/<id>/<frame>.png")
-    how.add_argument("--simulate-sketch", action="store_true",
-                     help="simulate a user's sketches from amodal ground truth (generated scenes)")
-    how.add_argument("--no-inpaint", action="store_true", help="train on the original masks (ablation)")
-    _add_inpaint_settings(p)
-    p.add_argument("--no-baseline", action="store_true", help="skip the TSDF baselines")
-    p.add_argument("--no-metrics", action="store_true", help="skip scoring against the scene's ground truth")
+    _add_object_run_flags(p, "folder with one folder of sketch PNGs per object: DIR/<id>/<frame id>.png")
     p.add_argument("--force", action="store_true", help="run finished objects again")
     p.add_argument("--jobs", type=int, default=1,
                    help="objects at once (local), each with cores/jobs threads (default 1; 2 on a 2-core CPU)")
