@@ -44,6 +44,10 @@ ProgressFn = Callable[[int, int], None]
 
 UNLABELLED = "object"
 
+#: What "occluded" means wherever objects are picked (the benchmark's suites, `o2recon run-scene`):
+#: at least a fifth of the amodal silhouette hidden, summed over the frames.
+MIN_OCCLUSION = 0.2
+
 
 #: `ObjectSummary.rule` / `info["selection_rule"]["rule"]`: which rule chose an object's frames.
 RELEASE, RELATIVE = "release", "relative"
@@ -147,6 +151,11 @@ class ObjectSummary:
 
     def to_json(self) -> dict:
         return asdict(self)
+
+
+def is_occluded(summary: "ObjectSummary", min_occlusion: float = MIN_OCCLUSION) -> bool:
+    """Usable and known (amodal ground truth) to be at least `min_occlusion` hidden."""
+    return summary.usable and summary.occlusion is not None and summary.occlusion >= min_occlusion
 
 
 def clean_mask(mask: np.ndarray, kernel: int = 3) -> np.ndarray:
