@@ -18,7 +18,7 @@ from o2recon_core.benchmark.runner import run_units, unit_path
 from o2recon_core.errors import ConfigError
 from o2recon_core.fileio import write_json
 from o2recon_core.progress import QUIET
-from o2recon_core.run.executors import Execution, LocalPool, Task, open_executor, unit_task
+from o2recon_core.run.executors import Execution, LocalPool, Task, open_executor, signal_handlers_kept, unit_task
 from test_benchmark import _prepared_object
 
 
@@ -75,9 +75,10 @@ def test_execution_settings_are_checked_and_give_each_unit_its_share() -> None:
 @pytest.fixture(scope="module")
 def ray_instance():
     ray = pytest.importorskip("ray")
-    ray.init(num_cpus=2, include_dashboard=False, object_store_memory=100 * 1024 ** 2)
-    yield ray
-    ray.shutdown()
+    with signal_handlers_kept():  # ray.init's handlers would outlive it and break later tests' Ctrl-C
+        ray.init(num_cpus=2, include_dashboard=False, object_store_memory=100 * 1024 ** 2)
+        yield ray
+        ray.shutdown()
 
 
 @pytest.mark.slow  # starting Ray takes 10-30 s
@@ -106,3 +107,14 @@ def test_benchmark_units_score_the_same_on_ray_and_resume_on_the_pool(tmp_path: 
         assert a["complete"] == b["complete"] and a["visible"] == b["visible"]
     again = run_units(records, ["tsdf"], RunSettings(), tmp_path / "ray", QUIET, execution=Execution(jobs=2))
     assert (again.ran, again.skipped) == (0, 2)  # what Ray finished, the pool reuses
+
+
+@pytest.mark.slow  # starting Ray takes 10-30 s
+def test_a_ray_executor_we_start_leaves_the_signal_handlers_as_it_found_them() -> None:
+    import signal
+
+    pytest.importorskip("ray")
+    before = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    with open_executor(Execution(executor="ray")):
+        pass
+    assert {sig: signal.getsignal(sig) for sig in before} == before

@@ -16,7 +16,7 @@ from o2recon_core.scan import open_scene
 from o2recon_core.synth.rotate import rotate_scene, y_up_with_yaw
 from o2recon_core.train.config import make_config, schedule_for
 
-pytestmark = pytest.mark.slow
+pytestmark = pytest.mark.acceptance  # two runs of a small scene: ~3.5 min alone, too long for CI
 
 
 def test_a_turned_scan_reconstructs_like_the_original(small_scene, tmp_path):

@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -263,12 +264,30 @@ class RayExecutor:
 
 
 @contextlib.contextmanager
+def signal_handlers_kept() -> Iterator[None]:
+    """Restore SIGINT's and SIGTERM's handlers on the way out: `ray.init` installs its own in the
+    driver and `ray.shutdown` leaves them, so a later training in this process would stop by
+    Ray's rules instead of finishing its iteration and saving (train/trainer.py)."""
+    saved = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in saved.items():
+            signal.signal(sig, handler)
+
+
+@contextlib.contextmanager
 def open_executor(execution: Execution, reporter: Reporter = QUIET) -> Iterator[Executor]:
     """The executor `execution` names; a Ray instance started here is stopped on the way out."""
     if execution.executor == "local":
         yield LocalPool(execution.jobs)
         return
     ray = _import_ray()
+    with signal_handlers_kept():
+        yield from _ray_executor(ray, execution, reporter)
+
+
+def _ray_executor(ray: Any, execution: Execution, reporter: Reporter) -> Iterator[Executor]:
     started = False
     if not ray.is_initialized():  # a caller (or a test) that already joined a cluster keeps it
         try:
