@@ -1,12 +1,14 @@
 """Headless O2-Recon in Blender: import a scan, complete objects, place them, save a .blend.
 
-    blender -b -P run.py -- SCENE --objects ID [ID ...] (--sketch-dir DIR | --simulate-sketch)
+    blender -b -P run.py -- SCENE --objects (ID [ID ...] | all) (--sketch-dir DIR | --simulate-sketch)
                             --out OUT.blend [--preset fast|extended|paper] [--iters N] [--render PREVIEW.png]
                             [--pack-images] [--fresh]
     python run.py SCENE ...            (the same, where the bpy module is installed)
 
 It drives o2recon_blender the way the panel does: the core runs in a subprocess of `--python`
-(default: this interpreter), blocking, since timers never fire in background mode. Ctrl-C
+(default: this interpreter), blocking, since timers never fire in background mode. `--objects all`
+is the panel's Complete All: one `o2recon run-scene` for every occluded object (with
+--simulate-sketch, those ground truth shows hidden; with --sketch-dir, those with DIR/<id>/). Ctrl-C
 stops the core the way Cancel does; the next run resumes from its checkpoint. Exit status
 0 when every object was completed and placed, 1 when some failed (the .blend is saved anyway,
 with what did complete), 2 for unusable arguments.
@@ -29,7 +31,8 @@ if str(ROOT) not in sys.path:
 def parse_args(argv: list[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="run.py", description=__doc__.splitlines()[0])
     p.add_argument("scene", type=Path, help="ScanNet export folder or .sens file")
-    p.add_argument("--objects", type=int, nargs="+", required=True, help="instance ids to complete")
+    p.add_argument("--objects", nargs="+", required=True, metavar="ID",
+                   help="instance ids to complete, or `all`: every occluded object, in one run-scene")
     how = p.add_mutually_exclusive_group(required=True)
     how.add_argument("--sketch-dir", type=Path,
                      help="sketch PNGs <frame>.png: DIR/<object>/ per object, or DIR itself for one object")
@@ -48,10 +51,17 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--camera-every", type=int, default=10, help="one camera every k-th frame")
     p.add_argument("--hide-points", action="store_true", help="hide the scan's points of completed objects")
     p.add_argument("--fresh", action="store_true",
-                   help="start stopped runs over instead of resuming them from their checkpoints")
+                   help="start stopped runs over instead of resuming them from their checkpoints "
+                        "(with --objects all: finished objects too)")
     p.add_argument("--pack-images", action="store_true",
                    help="store the camera background frames in the .blend (default: link the scan's files)")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.objects != ["all"]:
+        try:
+            args.objects = [int(v) for v in args.objects]
+        except ValueError:
+            p.error(f"--objects: instance ids or `all`, not {' '.join(args.objects)}")
+    return args
 
 
 def script_args() -> list[str]:
@@ -78,7 +88,6 @@ def main(argv: list[str]) -> int:
     signal.signal(signal.SIGINT, signal.default_int_handler)
     use_checkout_addon()
     from o2recon_core.errors import O2ReconError
-    from o2recon_blender.blender.complete import QUEUE, check_ready, requests_for
     from o2recon_blender.blender.import_scan import import_scan, set_points_hidden
     from o2recon_blender.blender.place import placed_object
     from o2recon_blender.blender.preferences import Settings
@@ -95,40 +104,69 @@ def main(argv: list[str]) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     state = context.scene.o2recon
-    known = {o.object_id for o in state.objects}
-    missing = [i for i in args.objects if i not in known]
-    if missing:
-        print(f"error: {args.scene}: no object(s) {missing}; objects: {sorted(known)}", file=sys.stderr)
-        return 2
     state.simulate_sketch, state.preset, state.iters = args.simulate_sketch, args.preset, args.iters
-    requests = requests_for(context, args.objects, s, args.sketch_dir.resolve() if args.sketch_dir else None,
-                            tuple(args.overrides), resume=not args.fresh)
-    problem = check_ready(requests, s)
-    if problem:
-        print(f"error: {problem}", file=sys.stderr)
+    complete = complete_all if args.objects == ["all"] else complete_listed
+    ids = complete(args, context, s)
+    if isinstance(ids, str):
+        print(f"error: {ids}", file=sys.stderr)
         return 2
-    for r in requests:
-        if r.resume_from is not None:
-            print(f"object {r.object_id}: resuming the stopped run in {r.resume_from}")
-    QUEUE.on_placed = lambda r, obj: print(f"placed {obj.name} at {tuple(round(v, 3) for v in obj.location)}")
-    QUEUE.submit(requests, s)
-    QUEUE.run_blocking()
-    placed = [o for o in (placed_object(i) for i in args.objects) if o is not None]
+    placed = [o for o in (placed_object(i) for i in ids) if o is not None]
     if args.hide_points and state.points is not None:
         for obj in placed:
             set_points_hidden(state.points, obj["o2r_object_id"], True)
     out.parent.mkdir(parents=True, exist_ok=True)
     bpy.ops.wm.save_as_mainfile(filepath=str(out))
-    print(f"saved {out} with {len(placed)} of {len(args.objects)} object(s)")
+    print(f"saved {out} with {len(placed)} of {len(ids)} object(s)")
     if args.render and placed:
         for path in render_previews(context.scene, placed, args.render.resolve()):
             print(f"rendered {path}")
     for item in state.objects:
-        if item.object_id in args.objects and item.status != "done":
+        if item.object_id in ids and item.status != "done":
             print(f"object {item.object_id}: {item.status}", file=sys.stderr)
     if state.last_error:
         print(f"error: {state.last_error}", file=sys.stderr)
-    return 0 if len(placed) == len(args.objects) else 1
+    return 0 if ids and len(placed) == len(ids) else 1
+
+
+def _say_placed(obj: bpy.types.Object) -> None:
+    print(f"placed {obj.name} at {tuple(round(v, 3) for v in obj.location)}")
+
+
+def complete_listed(args: argparse.Namespace, context: bpy.types.Context, s) -> list[int] | str:
+    """The listed objects, one `o2recon run` each (the panel's Complete); the ids, or why not."""
+    from o2recon_blender.blender.complete import QUEUE, check_ready, requests_for
+
+    known = {o.object_id for o in context.scene.o2recon.objects}
+    missing = [i for i in args.objects if i not in known]
+    if missing:
+        return f"{args.scene}: no object(s) {missing}; objects: {sorted(known)}"
+    requests = requests_for(context, args.objects, s, args.sketch_dir.resolve() if args.sketch_dir else None,
+                            tuple(args.overrides), resume=not args.fresh)
+    problem = check_ready(requests, s)
+    if problem:
+        return problem
+    for r in requests:
+        if r.resume_from is not None:
+            print(f"object {r.object_id}: resuming the stopped run in {r.resume_from}")
+    QUEUE.on_placed = lambda r, obj: _say_placed(obj)
+    QUEUE.submit(requests, s)
+    QUEUE.run_blocking()
+    return args.objects
+
+
+def complete_all(args: argparse.Namespace, context: bpy.types.Context, s) -> list[int] | str:
+    """Every occluded object in one `o2recon run-scene` (the panel's Complete All); the ids it
+    chose, or why it cannot run."""
+    from o2recon_blender.blender.complete_all import SCENE_RUN, scene_request
+
+    request, problem = scene_request(context, s, args.sketch_dir.resolve() if args.sketch_dir else None,
+                                     tuple(args.overrides), force=args.fresh)
+    if problem:
+        return problem
+    SCENE_RUN.on_placed = lambda oid, obj: _say_placed(obj)
+    SCENE_RUN.start(request, s)
+    SCENE_RUN.run_blocking()
+    return SCENE_RUN.chosen
 
 
 if __name__ == "__main__":

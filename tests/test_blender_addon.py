@@ -43,18 +43,60 @@ REPO_MODULE = "o2r_test"
 ADDON = f"bl_ext.{REPO_MODULE}.o2recon"
 
 FAKE_CORE = textwrap.dedent('''\
-    """Stands in for `python -m o2recon_core --progress json run ...` (any other use, such as the
-    import's `objects` listing: the real Python). Like the core's trainer, SIGTERM makes it save a checkpoint (after FAKE_CORE_STOP_S) and exit,
+    """Stands in for `python -m o2recon_core --progress json run ...` and `run-scene --sketch DIR`
+    (any other use, such as the import's `objects` listing: the real Python). Like the core's trainer, SIGTERM makes it save a checkpoint (after FAKE_CORE_STOP_S) and exit,
     and `--resume` continues from that checkpoint."""
     import json, os, signal, sys, time
+
+    def write_mesh(work):
+        os.makedirs(work, exist_ok=True)
+        center = [1.0, 2.0, 0.5]
+        verts = [(center[0] + dx, center[1] + dy, center[2] + dz) for dx, dy, dz in
+                 [(0.2, 0, 0), (-0.2, 0, 0), (0, 0.2, 0), (0, -0.2, 0), (0, 0, 0.2), (0, 0, -0.2)]]
+        faces = [(0, 2, 4), (2, 1, 4), (1, 3, 4), (3, 0, 4), (2, 0, 5), (1, 2, 5), (3, 1, 5), (0, 3, 5)]
+        with open(os.path.join(work, "mesh.ply"), "w") as fh:
+            fh.write("ply\\nformat ascii 1.0\\nelement vertex 6\\nproperty float x\\nproperty float y\\n"
+                     "property float z\\nproperty uchar red\\nproperty uchar green\\nproperty uchar blue\\n"
+                     "element face 8\\nproperty list uchar int vertex_indices\\nend_header\\n")
+            fh.writelines(f"{x} {y} {z} 200 100 50\\n" for x, y, z in verts)
+            fh.writelines(f"3 {a} {b} {c}\\n" for a, b, c in faces)
+        return os.path.join(work, "mesh.ply")
+
+    emit = lambda **e: print(json.dumps(e), flush=True)
+    stop = []
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
+    if "run-scene" in sys.argv[1:]:  # the sketched objects, one after another; finished ones skipped
+        args = sys.argv[sys.argv.index("run-scene") + 1:]
+        opt = lambda name, default=None: args[args.index(name) + 1] if name in args else default
+        work, root, steps = opt("--work"), opt("--sketch"), int(opt("--iters", "5"))
+        ids = sorted(int(n) for n in os.listdir(root) if n.isdigit())
+        lines = []
+        for i, oid in enumerate(ids):
+            owork = os.path.join(work, f"object-{oid}")
+            result = os.path.join(owork, "result.json")
+            if not (os.path.exists(result) and json.load(open(result))["status"] == "ok"):
+                emit(event="log", message=f"object {oid} (fake, 50% hidden): starting")
+                for step in range(1, steps + 1):
+                    if stop:
+                        break
+                    emit(event="progress", stage="train", step=step, total=steps, losses={"total": 1.0 / step})
+                    time.sleep(float(os.environ.get("FAKE_CORE_STEP_S", "0.01")))
+                os.makedirs(owork, exist_ok=True)
+                done = {"status": "interrupted"} if stop else {"status": "ok", "summary": {"mesh": write_mesh(owork)}}
+                with open(result, "w") as fh:
+                    json.dump(done, fh)
+                emit(event="progress", stage="scene", step=i + 1, total=len(ids))
+            if stop:
+                emit(event="error", message="interrupted")
+                sys.exit(130)
+            lines.append({"id": oid, "status": "ok"})
+        emit(event="result", objects=lines)
+        sys.exit(0)
     if "run" not in sys.argv[1:]:
         os.execv(sys.executable, [sys.executable] + sys.argv[1:])
     args = sys.argv[sys.argv.index("run") + 1:]
     opt = lambda name, default=None: args[args.index(name) + 1] if name in args else default
     work, oid, steps = opt("--work"), int(opt("--object")), int(opt("--iters", "5"))
-    emit = lambda **e: print(json.dumps(e), flush=True)
-    stop = []
-    signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
     if oid == 999:
         emit(event="error", message="object 999: not in this scan (fake core)")
         sys.exit(2)
@@ -70,17 +112,7 @@ FAKE_CORE = textwrap.dedent('''\
             sys.exit(130)
         emit(event="progress", stage="train", step=step, total=steps, losses={"total": 1.0 / step}, eta_s=0.1)
         time.sleep(float(os.environ.get("FAKE_CORE_STEP_S", "0.01")))
-    os.makedirs(work, exist_ok=True)
-    center = [1.0, 2.0, 0.5]
-    verts = [(center[0] + dx, center[1] + dy, center[2] + dz) for dx, dy, dz in
-             [(0.2, 0, 0), (-0.2, 0, 0), (0, 0.2, 0), (0, -0.2, 0), (0, 0, 0.2), (0, 0, -0.2)]]
-    faces = [(0, 2, 4), (2, 1, 4), (1, 3, 4), (3, 0, 4), (2, 0, 5), (1, 2, 5), (3, 1, 5), (0, 3, 5)]
-    with open(os.path.join(work, "mesh.ply"), "w") as fh:
-        fh.write("ply\\nformat ascii 1.0\\nelement vertex 6\\nproperty float x\\nproperty float y\\n"
-                 "property float z\\nproperty uchar red\\nproperty uchar green\\nproperty uchar blue\\n"
-                 "element face 8\\nproperty list uchar int vertex_indices\\nend_header\\n")
-        fh.writelines(f"{x} {y} {z} 200 100 50\\n" for x, y, z in verts)
-        fh.writelines(f"3 {a} {b} {c}\\n" for a, b, c in faces)
+    write_mesh(work)
     with open(os.path.join(work, "views.json"), "w") as fh:  # the visible part's centre, not the mesh's
         json.dump({"object_id": oid, "center": [1.0, 2.0, 0.35], "scale": 0.3, "resumed_from": start}, fh)
     emit(event="result", mesh=os.path.join(work, "mesh.ply"))
@@ -679,6 +711,75 @@ class _CheckingLayout:
         return call
 
 
+def test_complete_all_places_the_sketched_objects_and_cancel_keeps_the_finished(addon, scan, monkeypatch):
+    """Complete All stages each sketched object's sketches as all/sketches/<id>/, places every mesh
+    as run-scene reports it, and a cancel keeps the finished ones; the next Complete All finishes
+    the rest without redoing them."""
+    state, place = scan.state, addon.place
+    complete_all = importlib.import_module(f"{ADDON}.o2recon_blender.blender.complete_all")
+    s = addon.preferences.settings(bpy.context)
+    ids = [o.object_id for o in state.objects if o.usable][:3]
+    assert len(ids) == 3
+    written = []
+    for oid in ids:
+        png = s.sketch_dir(state.scan_name, oid) / "9001.png"
+        png.parent.mkdir(parents=True, exist_ok=True)
+        png.write_bytes(b"stroke %d" % oid)
+        written.append(png)
+    sketched = sorted(o.object_id for o in state.objects if o.usable and any(s.sketch_dir(state.scan_name, o.object_id).glob("*.png")))
+    work = s.work_dir / state.scan_name / "all"
+    shutil.rmtree(work, ignore_errors=True)
+    state.simulate_sketch, state.iters = False, 10
+    try:
+        monkeypatch.setenv("FAKE_CORE_STEP_S", "0.1")
+        request, problem = complete_all.scene_request(bpy.context, s)
+        assert problem is None and request.sketch_root == work / "sketches"
+        assert (work / "sketches" / str(ids[0]) / "9001.png").read_bytes() == b"stroke %d" % ids[0]
+        assert sorted(int(p.name) for p in request.sketch_root.iterdir()) == sketched
+        complete_all.SCENE_RUN.start(request, s)
+        job, deadline = complete_all.SCENE_RUN.job, time.monotonic() + 120
+        assert all(state.item(oid).status == "queued" for oid in sketched)
+        while state.item(sketched[1]).status != "running":  # the first done, the second started
+            assert time.monotonic() < deadline and complete_all.SCENE_RUN.drain(), state.last_error
+            time.sleep(0.02)
+        assert state.item(sketched[0]).status == "done" and state.job_object_id == sketched[1]
+        assert all(state.item(oid).status == "queued" for oid in sketched[2:])
+        first = place.placed_object(sketched[0])
+        assert first["o2r_result"] == str(work / f"object-{sketched[0]}")  # placed before the run ended
+        np.testing.assert_allclose(first["o2r_origin"], [1.0, 2.0, 0.5], atol=1e-6)  # the fake mesh's middle
+        assert bpy.ops.o2recon.complete_all.poll() is False and bpy.ops.o2recon.cancel.poll()
+        started = time.monotonic()
+        bpy.ops.o2recon.cancel()
+        assert time.monotonic() - started < 0.5 and job.running  # the UI thread did not wait
+        while complete_all.SCENE_RUN.drain():
+            assert time.monotonic() < deadline
+            time.sleep(0.02)
+        assert job.cancelled and state.item(sketched[0]).status == "done"
+        assert state.item(sketched[1]).status == "stopped" and "resumes" in state.job_message
+        assert all(state.item(oid).status == "stopped" for oid in sketched[2:])  # never started
+        assert place.placed_object(sketched[0]) == first
+        kept = (work / f"object-{sketched[0]}" / "result.json").stat().st_mtime_ns
+
+        monkeypatch.setenv("FAKE_CORE_STEP_S", "0.01")
+        assert bpy.ops.o2recon.complete_all() == {"FINISHED"}  # background: blocks until the end
+        assert all(state.item(oid).status == "done" for oid in sketched), state.last_error
+        assert all(place.placed_object(oid)["o2r_result"] == str(work / f"object-{oid}") for oid in sketched)
+        assert (work / f"object-{sketched[0]}" / "result.json").stat().st_mtime_ns == kept  # not redone
+        assert complete_all.SCENE_RUN.chosen == sketched
+    finally:
+        for png in written:
+            png.unlink()
+    scan_name, state.scan_name = state.scan_name, "nothing-sketched"  # a work folder without sketches
+    try:
+        assert complete_all.scene_request(bpy.context, s)[1].startswith("Sketch at least one object")
+        state.simulate_sketch = True  # unless sketches are simulated (the core picks the occluded objects)
+        request, problem = complete_all.scene_request(bpy.context, s)
+        assert problem is None and request.sketch_root is None
+        assert "--simulate-sketch" in complete_all.scene_argv("python", request, s)
+    finally:
+        state.scan_name, state.simulate_sketch = scan_name, False
+
+
 def test_panels_draw_with_existing_properties_and_operators(addon, scan):
     ui = importlib.import_module(f"{ADDON}.o2recon_blender.blender.ui")
     state = scan.state
@@ -704,7 +805,7 @@ def test_panels_draw_with_existing_properties_and_operators(addon, scan):
             return getattr(prefs, name)
 
     type(prefs).draw(DrawnPrefs(), bpy.context)
-    assert calls.count("operator") == 11 and "progress" in calls  # 9 in the panels; Set Up and Check in preferences
+    assert calls.count("operator") == 12 and "progress" in calls  # 10 in the panels; Set Up and Check in preferences
     state.job_running, state.last_error = False, ""
     staging.clean_runs(stopped.parent)
 

@@ -168,3 +168,34 @@ def test_run_py_completes_places_and_saves(small_scene: Path, tmp_path: Path):
     gt = read_ply(small_scene / "gt" / "complete" / f"{target.id}.ply").vertices
     assert np.all(center > gt.min(0) - 0.1) and np.all(center < gt.max(0) + 0.1)
     assert not list(result.parent.glob(".run-*"))
+
+
+@pytest.mark.slow  # ~2-4 min on a loaded 2-core machine: run-scene trains and meshes every occluded object
+def test_run_py_objects_all_places_every_occluded_object(small_scene: Path, tmp_path: Path):
+    """`--objects all` is Complete All: one run-scene, every mesh it finishes placed; a re-run resumes
+    (run-scene skips the finished objects) and places the same objects again."""
+    out, work = tmp_path / "all.blend", tmp_path / "work"
+    argv = [str(small_scene), "--objects", "all", "--simulate-sketch", "--out", str(out), "--work", str(work),
+            "--iters", "3", "--set", "rays.rays_per_iter=32", "--set", "extract_resolution=32"]
+    proc = _run_py(*argv)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "TORCH_IN_BLENDER False" in proc.stdout
+    (scene_path,) = work.glob("*/all/scene.json")
+    scene_json = json.loads(scene_path.read_text())
+    chosen = [o["id"] for o in scene_json["objects"]]
+    occluded = sorted(o.id for o in list_objects(open_scene(small_scene))
+                      if o.usable and o.occlusion is not None and o.occlusion >= 0.2)
+    assert sorted(chosen) == occluded and len(chosen) >= 2
+    placed = _reopen(out)["objects"]
+    assert sorted(p["id"] for p in placed) == sorted(chosen)
+    for p in placed:
+        assert p["faces"] > 0 and Path(p["result"]).name == f"object-{p['id']}"
+        from o2recon_blender.io.ply import read_ply
+
+        mesh = read_ply(Path(p["result"]) / "mesh.ply")
+        np.testing.assert_allclose(p["location"], (mesh.vertices.min(0) + mesh.vertices.max(0)) / 2, atol=1e-5)
+    again = _run_py(*argv)
+    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+    last = json.loads(scene_path.read_text())["runs"][-1]
+    assert last["skipped"] == len(chosen) and last["ran"] == 0
+    assert sorted(p["id"] for p in _reopen(out)["objects"]) == sorted(chosen)

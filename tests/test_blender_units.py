@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from o2recon_blender.io import staging
+from o2recon_blender.io import scene_run, staging
 from o2recon_blender.io.jobs import CoreJob, parse_line
 from o2recon_blender.io.ply import PlyError, read_ply
 from o2recon_blender.io.survey import outline_occlusion
@@ -177,3 +177,28 @@ def test_outline_occlusion_sees_a_nearer_occluder():
     depth[10:30, 20:40] = np.where(mask[10:30, 20:40], 2.0, 1.0)  # something nearer to the right
     depth[:, 30:] = 1.0
     assert 0.15 < outline_occlusion(mask, depth) < 0.35
+
+
+def test_complete_all_stages_sketches_per_object_and_reads_results(tmp_path: Path):
+    """Complete All's files: sketches staged as sketches/<id>/<frame>.png (a second staging replaces
+    the first, dropping objects no longer sketched), results read per object, start lines parsed."""
+    for oid, frames in ((3, (10, 20)), (7, (5,))):
+        for f in frames:
+            (tmp_path / "panel" / str(oid) / "sketches").mkdir(parents=True, exist_ok=True)
+            (tmp_path / "panel" / str(oid) / "sketches" / f"{f}.png").write_bytes(b"png%d" % f)
+    sources = {oid: tmp_path / "panel" / str(oid) / "sketches" for oid in (3, 7)}
+    root = scene_run.stage_sketches(sources, tmp_path / "all")
+    assert root == tmp_path / "all" / "sketches"
+    assert sorted(str(p.relative_to(root)) for p in root.rglob("*.png")) == ["3/10.png", "3/20.png", "7/5.png"]
+    assert (root / "3" / "20.png").read_bytes() == b"png20"
+    scene_run.stage_sketches({7: sources[7]}, tmp_path / "all")
+    assert sorted(p.name for p in root.iterdir()) == ["7"]
+    assert [p.name for p in (tmp_path / "all").iterdir()] == ["sketches"]  # no leftovers of the swap
+    (tmp_path / "all" / "object-7").mkdir()
+    (tmp_path / "all" / "object-7" / "result.json").write_text('{"status": "ok"}')
+    (tmp_path / "all" / "object-3").mkdir()
+    (tmp_path / "all" / "object-3" / "result.json").write_text('{"stat')  # being written: not yet
+    assert scene_run.object_results(tmp_path / "all", [3, 7, 9]) == {7: {"status": "ok"}}
+    assert scene_run.started_object("object 12 (chair, 40% hidden): starting") == 12
+    assert scene_run.started_object("object 4 (table): resuming from its checkpoint") == 4
+    assert scene_run.started_object("object 4 (table) done in 3 s") is None

@@ -47,17 +47,34 @@ def core_argv(python: str, request: Request, work: Path, s: Settings) -> list[st
             "--object", str(request.object_id), "--work", str(work), "--preset", request.preset,
             "--device", s.device, "--no-baseline"]  # the TSDF baseline is for benchmarks only
     argv += ["--sketch", str(request.sketch_dir)] if request.sketch_dir is not None else ["--simulate-sketch"]
-    if request.iters > 0:
-        argv += ["--iters", str(request.iters)]
-    for override in request.overrides:
-        argv += ["--set", override]
     if request.resume_from is not None:
         argv.append("--resume")
+    return argv + training_flags(request.iters, request.overrides, s)
+
+
+def training_flags(iters: int, overrides: tuple[str, ...], s: Settings) -> list[str]:
+    """The flags `run` and `run-scene` share: iterations, `--set` settings, the preferences' models."""
+    argv = ["--iters", str(iters)] if iters > 0 else []
+    for override in overrides:
+        argv += ["--set", override]
     if s.inpaint_model:
         argv += ["--backend", "diffusers", "--model", s.inpaint_model]
     if s.clip_model:
         argv += ["--clip", s.clip_model]
     return argv
+
+
+def show_progress(state, event: JobEvent) -> None:
+    """A core progress or log line on the panel's job fields."""
+    if event.kind == "progress":
+        state.job_stage = str(event.data.get("stage", ""))
+        state.job_percent = _percent(event.data)
+        losses = event.data.get("losses") or {}
+        state.job_loss = f"{losses['total']:.4g}" if "total" in losses else \
+            ", ".join(f"{k} {v:.3g}" for k, v in list(losses.items())[:2])
+        state.job_eta = _eta_text(event.data.get("eta_s"))
+    elif event.kind == "log":
+        state.job_message = str(event.data.get("message", ""))[:200]
 
 
 def _percent(data: dict) -> float:
@@ -72,7 +89,42 @@ def _eta_text(eta: float | None) -> str:
     return f"{eta // 60} min {eta % 60:02d} s" if eta >= 60 else f"{eta} s"
 
 
-class CompletionQueue:
+class JobRunner:
+    """What Complete's queue and Complete All share: a `job` whose events go to `handle`,
+    drained by a timer in the UI or waited for in background mode."""
+
+    job: CoreJob | None = None
+
+    @property
+    def busy(self) -> bool:
+        return self.job is not None
+
+    def handle(self, event: JobEvent) -> None:
+        raise NotImplementedError
+
+    def cancel(self) -> None:
+        raise NotImplementedError
+
+    def drain(self) -> bool:
+        """Handle what arrived; True while there is more to do (the timer's path)."""
+        if self.job is not None:
+            for event in self.job.events():
+                self.handle(event)
+        return self.busy
+
+    def run_blocking(self) -> None:
+        """Run to the end synchronously (background mode, headless scripts). Ctrl-C stops the
+        core the way Cancel does, so its checkpoint is kept for the next run."""
+        try:
+            while self.job is not None:
+                self.job.wait(on_event=self.handle)  # its exit event finishes it (and starts the next)
+        except KeyboardInterrupt:
+            self.cancel()
+            self.run_blocking()
+            raise
+
+
+class CompletionQueue(JobRunner):
     """Runs requests one after another; the state on the bpy scene mirrors the running one."""
 
     def __init__(self) -> None:
@@ -126,17 +178,8 @@ class CompletionQueue:
             self._finish()
             return
         state = self._state(self.current) if self.current is not None else None
-        if state is None:
-            return
-        if event.kind == "progress":
-            state.job_stage = str(event.data.get("stage", ""))
-            state.job_percent = _percent(event.data)
-            losses = event.data.get("losses") or {}
-            state.job_loss = f"{losses['total']:.4g}" if "total" in losses else \
-                ", ".join(f"{k} {v:.3g}" for k, v in list(losses.items())[:2])
-            state.job_eta = _eta_text(event.data.get("eta_s"))
-        elif event.kind == "log":
-            state.job_message = str(event.data.get("message", ""))[:200]
+        if state is not None:
+            show_progress(state, event)
 
     def _finish(self) -> None:
         request, job, run = self.current, self.job, self.run_dir
@@ -171,24 +214,6 @@ class CompletionQueue:
             state.job_stage = status
             state.job_percent = 100.0 if status == "done" else state.job_percent
         self._start_next()
-
-    def drain(self) -> bool:
-        """Handle what arrived; True while there is more to do (the timer's path)."""
-        if self.job is not None:
-            for event in self.job.events():
-                self.handle(event)
-        return self.busy
-
-    def run_blocking(self) -> None:
-        """Run the whole queue synchronously (background mode, headless scripts). Ctrl-C stops
-        the core the way Cancel does, so its checkpoint is kept for the next run."""
-        try:
-            while self.job is not None:
-                self.job.wait(on_event=self.handle)  # its exit event finishes it and starts the next
-        except KeyboardInterrupt:
-            self.cancel()
-            self.run_blocking()
-            raise
 
     def cancel(self) -> None:
         """Signal the running job and drop the queue, without waiting: the job's exit event
@@ -291,6 +316,11 @@ class O2RECON_OT_complete(bpy.types.Operator):
         self.layout.prop(self, "resume")
 
     def execute(self, context: bpy.types.Context) -> set[str]:
+        from .complete_all import SCENE_RUN  # it imports this module
+
+        if SCENE_RUN.busy:
+            self.report({"ERROR"}, "Complete All is running: cancel it first, or wait")
+            return {"CANCELLED"}
         state = context.scene.o2recon
         ids = self._ids(context)
         s = settings(context)
@@ -321,10 +351,15 @@ class O2RECON_OT_cancel(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context: bpy.types.Context) -> bool:
-        return QUEUE.busy
+        from .complete_all import SCENE_RUN  # it imports this module
+
+        return QUEUE.busy or SCENE_RUN.busy
 
     def execute(self, context: bpy.types.Context) -> set[str]:
+        from .complete_all import SCENE_RUN
+
         QUEUE.cancel()
+        SCENE_RUN.cancel()
         self.report({"INFO"}, "Stopping the completion")
         return {"FINISHED"}
 

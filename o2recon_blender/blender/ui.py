@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import bpy
 
+from .complete_all import O2RECON_OT_complete_all
 from .complete import O2RECON_OT_cancel, O2RECON_OT_complete, O2RECON_OT_discard_run, QUEUE, stopped_run
 from .import_scan import IMPORT_SCENE_OT_o2recon_scan, O2RECON_OT_list_frames, hidden_instances
 from .paint import O2RECON_OT_sketch_clear, O2RECON_OT_sketch_open, O2RECON_OT_sketch_save, sketch_count
@@ -101,6 +102,7 @@ class O2RECON_PT_complete(_ScanSubPanel, bpy.types.Panel):
         layout.prop(state, "simulate_sketch")
         row = layout.row(align=True)
         row.operator(O2RECON_OT_complete.bl_idname, icon="PLAY")
+        row.operator(O2RECON_OT_complete_all.bl_idname, icon="PLAY")
         row.operator(O2RECON_OT_cancel.bl_idname, icon="CANCEL")
         item = state.active_item()
         if item is not None and stopped_run(context, item.object_id) is not None:
@@ -108,7 +110,8 @@ class O2RECON_PT_complete(_ScanSubPanel, bpy.types.Panel):
             row.label(text=f"Object {item.object_id} stopped: Complete resumes it", icon="RECOVER_LAST")
             row.operator(O2RECON_OT_discard_run.bl_idname, text="", icon="TRASH")
         if state.job_running:
-            layout.label(text=f"Object {state.job_object_id}: {state.job_stage}")
+            running = f"Object {state.job_object_id}" if state.job_object_id >= 0 else "Complete All"
+            layout.label(text=f"{running}: {state.job_stage}")
             layout.progress(factor=state.job_percent / 100.0, text=f"{state.job_percent:.0f}%")
             if state.job_loss:
                 layout.label(text=f"loss {state.job_loss}")
