@@ -36,6 +36,7 @@ from o2recon_core.camera import backproject_depth
 from o2recon_core.errors import ConfigError, O2ReconError
 from o2recon_core.scan.groundtruth import amodal_dir, amodal_mask, amodal_object_ids
 from o2recon_core.scan.scene import Scene
+from o2recon_core.scan.seen_through import gather_seen_through
 from o2recon_core.scan.up import estimate_up
 from o2recon_core.views import ObjectViews
 
@@ -570,6 +571,7 @@ def load_object_views(scene: Scene, object_id: int, selection: ObjectSelection |
         scene_path=str(scene.path), frame_ids=frame_ids, intrinsics=K,
         poses=poses, colors=colors, depths=depths,
         visible_masks=masks, updated_masks=masks.copy(), center=center, scale=scale, rotation=rotation,
+        seen_through=gather_seen_through(scene.frame_ids, scene.depth, scene.poses, K),
         info={"stage": "objects", "candidate_frames": len(rule.frames), "flying_depth_px": dropped,
               "selection": selection.to_json(), "selection_rule": rule.to_json(), "added_for_sketches": added,
               "up": gravity.to_json()["up"], "floor": gravity.floor, "up_estimate": gravity.to_json()})

@@ -19,6 +19,7 @@ import numpy as np
 from o2recon_core.camera import Z_UP, Intrinsics
 from o2recon_core.errors import O2ReconError
 from o2recon_core.fileio import save_npz, write_json
+from o2recon_core.scan.seen_through import SeenThrough
 
 VIEWS_NPZ = "views.npz"
 VIEWS_JSON = "views.json"
@@ -46,6 +47,9 @@ class ObjectViews:
     inpainted_depths: np.ndarray | None = None
     #: (3, 3) world -> canonical object frame (rows: the frame's x, y, z = up in world coordinates)
     rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+    #: Every frame of the scan as free-space evidence (`scan/seen_through.py`), for extraction's
+    #: carving; None in views saved before it existed (extraction then carves with the views only).
+    seen_through: SeenThrough | None = None
 
     def __len__(self) -> int:
         return len(self.frame_ids)
@@ -82,6 +86,8 @@ class ObjectViews:
     def save(self, folder: str | Path) -> None:
         folder = Path(folder)
         extra = {} if self.inpainted_depths is None else {"inpainted_depths": self.inpainted_depths}
+        if self.seen_through is not None:
+            extra.update(self.seen_through.to_arrays())
         save_npz(folder / VIEWS_NPZ, poses=self.poses, colors=self.colors, depths=self.depths,
                  visible_masks=self.visible_masks, updated_masks=self.updated_masks, **extra)
         meta = {
@@ -90,6 +96,8 @@ class ObjectViews:
             "center": [float(c) for c in self.center], "scale": float(self.scale),
             "rotation": np.asarray(self.rotation, dtype=np.float64).tolist(), "info": self.info,
         }
+        if self.seen_through is not None:
+            meta["seen_through"] = self.seen_through.to_json()
         write_json(folder / VIEWS_JSON, meta)
 
     @classmethod
@@ -112,4 +120,5 @@ class ObjectViews:
                    updated_masks=arrays["updated_masks"].astype(bool),
                    center=np.asarray(meta["center"], dtype=np.float64), scale=float(meta["scale"]),
                    info=meta.get("info", {}), inpainted_depths=arrays.get("inpainted_depths"),
-                   rotation=np.asarray(meta.get("rotation", np.eye(3)), dtype=np.float64))
+                   rotation=np.asarray(meta.get("rotation", np.eye(3)), dtype=np.float64),
+                   seen_through=SeenThrough.from_saved(meta["seen_through"], arrays) if "seen_through" in meta else None)

@@ -27,14 +27,9 @@ import numpy as np
 from o2recon_core import camera
 from o2recon_core.camera import Intrinsics
 from o2recon_core.inpaint.morphology import dilate, fill_small_holes, majority, min_filter
+from o2recon_core.scan.seen_through import sensor_tolerance
 
 NO_DEPTH = np.float32(1e6)  # 'nothing projected here' in a z-buffer
-
-
-def sensor_tolerance(d: np.ndarray, margin: float) -> np.ndarray:
-    """Depth tolerance at sensor depth d: margin plus 3 sigma of structured-light noise."""
-    sigma = 0.0012 + 0.0019 * (np.asarray(d, dtype=np.float64) - 0.4) ** 2
-    return margin + 3.0 * sigma
 
 
 def contradicted(z: np.ndarray, sensor_depth: np.ndarray, margin: float,

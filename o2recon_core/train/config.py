@@ -194,6 +194,10 @@ class TrainConfig:
     extract_observed: bool = True
     fusion_voxel_m: float = 0.01  # the object's TSDF (observed SDF targets, extraction); truncation 4 voxels
     fusion_free_space_m: float = 0.15  # how far in front of the seen surface extraction knows space is empty
+    # no surface where two of the scan's frames saw through (fusion/carve.py), beyond this margin
+    # plus the sensor's noise; False keeps the field's level set there
+    extract_carve: bool = True
+    carve_margin_m: float = 0.02
     keep_unseen: bool = False  # keep faces no training camera sees
 
 
@@ -207,8 +211,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     # per ray (the paper says 64 points), NeuS's cos-annealing to 25k. Not the paper's either,
     # and kept because they are not losses or schedule: the z-depth depth loss (the release
     # compares ray distance with z-depth), the depth test of the mask projection, re-fitting the
-    # bounding sphere to the updated masks, and the mesh keeping the fused depth where it was
-    # seen (`fit_bounds`, `extract_observed`; docs/reconstruction.md).
+    # bounding sphere to the updated masks, the mesh keeping the fused depth where it was seen
+    # and losing what the scan's frames saw through (`fit_bounds`, `extract_observed`,
+    # `extract_carve`; docs/reconstruction.md).
     "paper": {
         "loss.sdf": 0.0, "loss.free_space": 0.0, "loss.normal_warmup": 0, "loss.depth_normals": False,
         "schedule.warmup_iters": 0,

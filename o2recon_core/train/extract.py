@@ -25,6 +25,7 @@ from o2recon_core import mesh as meshlib
 from o2recon_core.field.model import NeuSField
 from o2recon_core.field.sdf import sdf_and_gradient
 from o2recon_core.fusion.blend import keep_observed as keep_observed_sdf
+from o2recon_core.fusion.carve import carve_seen_through
 from o2recon_core.fusion.blend import vertex_observation
 from o2recon_core.fusion.tsdf import fuse_views
 from o2recon_core.progress import QUIET, Reporter
@@ -89,6 +90,11 @@ def extract_mesh(work: Path, out: Path | None = None, resolution: int | None = N
     if volume is not None:
         sdf, share = keep_observed_sdf(sdf, grid, volume, trained.center, trained.scale, rotation=trained.rotation)
         reporter.log(f"kept the fused depth in {share:.1%} of the grid (observed space)")
+    if cfg.extract_carve and views.seen_through is not None:
+        sdf, carved = carve_seen_through(sdf, grid, views.seen_through, trained.center, trained.scale,
+                                         trained.rotation, cfg.carve_margin_m)
+        reporter.log(f"carved {carved:.1%} of the grid: space {len(views.seen_through.frame_ids)} frames of "
+                     "the scan saw through")
     mesh = meshlib.marching_cubes_volume(sdf, grid.origin, grid.voxel_size)
     colors = vertex_colors(field, np.asarray(mesh.vertices), device)
     reporter.progress("extract", 1, 3, message="cleaning")
