@@ -56,6 +56,9 @@ class InpaintConfig:
     surface_check: SurfaceCheck = "floor"
     floor_band_m: float = 0.05
     free_space_margin_m: float = 0.05  # plus 3 sigma of the depth sensor's noise at that depth
+    # sketched pixels whose in-painted point two of the scan's frames saw through (any frame, not
+    # only the object's views: scan/seen_through.py) leave the mask before it is projected
+    scan_free_space: bool = True
     floor_check: bool = True  # sketched points below the estimated floor (along the scan's up) are dropped
     floor_margin_m: float = 0.03
     # sketched pixels whose in-painted point another sketched frame sees outside its sketch (and

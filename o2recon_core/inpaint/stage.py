@@ -31,6 +31,7 @@ from o2recon_core.inpaint.projection import (NO_DEPTH, clean_projected, contradi
                                              source_points, splat_points, unsupported_by)
 from o2recon_core.inpaint.prompts import color_prompt, depth_prompt
 from o2recon_core.progress import QUIET, Reporter
+from o2recon_core.scan.seen_through import SeenThrough
 from o2recon_core.views import ObjectViews
 
 STAGE = "inpaint"  # progress stages: "inpaint depth", "inpaint masks", "inpaint colour"
@@ -72,6 +73,17 @@ class _Timer:
         now = time.perf_counter()
         self.seconds[name] = round(self.seconds.get(name, 0.0) + now - self._start, 4)
         self._start = now
+
+
+def _seen_through_pixels(depth: np.ndarray, region: np.ndarray, K: Intrinsics, pose: np.ndarray,
+                         seen: SeenThrough, margin: float) -> np.ndarray:
+    """Pixels of `region` whose point at `depth` two of the scan's frames saw through."""
+    points, pix = camera.backproject_depth(depth, K, pose, mask=region)
+    out = np.zeros(region.shape, bool)
+    if len(points):
+        empty = seen.empty(points, margin)
+        out[pix[empty, 0], pix[empty, 1]] = True
+    return out
 
 
 def _surface_flags(config: InpaintConfig, floor: float | None, up: np.ndarray, points: np.ndarray) -> np.ndarray | None:
@@ -232,7 +244,15 @@ def _inpaint_masks(views: ObjectViews, sketches: dict[int, np.ndarray], backend:
         details["depth"][frame]["sketch_kept"] = int(masks[i].sum())
         if depths is not None:
             depths[i] = np.where(masks[i] & ~views.visible_masks[i], depth, 0.0)
-        points, size_m = source_points(depth, masks[i] | views.visible_masks[i], K, views.poses[i])
+        lifted = masks[i]
+        if config.scan_free_space and views.seen_through is not None:
+            # the sketch stays (it is the user's word on this frame); its depth there is a guess,
+            # and the points the scan saw through are not projected into the other frames
+            empty = _seen_through_pixels(depth, masks[i] & ~views.visible_masks[i], K, views.poses[i],
+                                         views.seen_through, margin)
+            details["depth"][frame]["seen_through_px"] = int(empty.sum())
+            lifted = masks[i] & ~empty
+        points, size_m = source_points(depth, lifted | views.visible_masks[i], K, views.poses[i])
         sources.append((points, size_m, _surface_flags(config, floor, up, points)))
     timer.lap("depth_inpainting")
     clean = _sizes(config.clean_dilations, W, ref)
