@@ -15,6 +15,7 @@ from o2recon_core import camera
 from o2recon_core.camera import Intrinsics
 from o2recon_core.inpaint import InpaintConfig, load_sketches, run_inpaint_stage, simulate_sketches
 from o2recon_core.errors import ConfigError, O2ReconError
+from o2recon_core.scan.seen_through import gather_seen_through
 from o2recon_core.views import ObjectViews
 from sketch_helpers import most_hidden_frames
 
@@ -277,3 +278,30 @@ def test_no_sketch_keeps_the_visible_masks_and_still_reports(scene, tmp_path):
     np.testing.assert_array_equal(out.updated_masks, views.visible_masks)
     report = json.loads((tmp_path / "inpaint" / "report.json").read_text())
     assert report["backend"] == "none" and report["sketched_frames"] == []
+
+
+def test_sketched_points_the_scan_saw_through_are_not_projected(scene, tmp_path):
+    """A rough sketch spills past the box; frames from behind the box (in front of the back wall, not among its views) see
+    through where that spill lands. Their evidence keeps the spill out of the other frames'
+    masks, and the sketch itself stays in its own frame."""
+    views, amodal = scene
+    sketches = simulate_sketches(views, amodal, most_hidden_frames(views, amodal), 0, level="rough")
+    behind = [camera.look_at([1.4 * np.sin(np.radians(a)), 1.4 * np.cos(np.radians(a)), 1.6], [0.0, 0.0, 0.3])
+              for a in np.linspace(-70, 70, 8)]
+    depths = {f: render(pose)[1] for f, pose in enumerate(behind)}
+    seen = gather_seen_through(sorted(depths), depths.__getitem__, dict(enumerate(behind)), K)
+    with_scan = dataclasses.replace(views, seen_through=seen)
+    on = run_inpaint_stage(with_scan, sketches, tmp_path / "on", InpaintConfig())
+    off = run_inpaint_stage(with_scan, sketches, tmp_path / "off", InpaintConfig(scan_free_space=False))
+    report = json.loads((tmp_path / "on" / "inpaint" / "report.json").read_text())
+    assert sum(d["seen_through_px"] for d in report["depth_inpainting"].values()) > 0
+    targets = [i for i, f in enumerate(views.frame_ids) if f not in sketches]
+    spill_on = sum(int((on.updated_masks[i] & ~amodal[i]).sum()) for i in targets)
+    spill_off = sum(int((off.updated_masks[i] & ~amodal[i]).sum()) for i in targets)
+    hit_on = sum(int((on.updated_masks[i] & amodal[i]).sum()) for i in targets)
+    hit_off = sum(int((off.updated_masks[i] & amodal[i]).sum()) for i in targets)
+    assert spill_on < 0.9 * spill_off, (spill_on, spill_off, hit_on, hit_off)
+    assert hit_on > 0.97 * hit_off, (hit_on, hit_off)  # the box's own hidden part still projects
+    for f in sketches:
+        i = views.frame_ids.index(f)
+        np.testing.assert_array_equal(on.updated_masks[i], off.updated_masks[i])

@@ -137,6 +137,11 @@ def test_object_views_save_and_load(gt_scene_dir, tmp_path):
     assert back.frame_ids == views.frame_ids and back.info == views.info and back.label == "coffee table"
     np.testing.assert_array_equal(back.visible_masks, views.visible_masks)
     assert open_scene(back.scene_path).name == "s"
+    # every usable frame of the scan rides along as free-space evidence, to the millimetre
+    scene = open_scene(gt_scene_dir)
+    assert back.seen_through.frame_ids == scene.frame_ids and back.seen_through.intrinsics == views.seen_through.intrinsics
+    np.testing.assert_allclose(back.seen_through.depths, views.seen_through.depths, atol=5e-4)
+    np.testing.assert_allclose(back.seen_through.poses, views.seen_through.poses)
 
 
 def test_load_object_views_errors(gt_scene_dir):

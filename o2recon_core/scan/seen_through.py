@@ -96,19 +96,24 @@ class SeenThrough:
                    intrinsics=Intrinsics(**meta["intrinsics"]))
 
 
+def pooled_intrinsics(K: Intrinsics, pool: int) -> Intrinsics:
+    """The camera of `nearest_depth_pooled`'s grid: cell (i, j) is pixel (pool i + pool // 2, pool j + pool // 2)."""
+    off = pool // 2
+    return Intrinsics(K.fx / pool, K.fy / pool, (K.cx - off) / pool, (K.cy - off) / pool,
+                      len(range(off, K.width, pool)), len(range(off, K.height, pool)))
+
+
 def gather_seen_through(frame_ids: list[int], read_depth, poses: dict[int, np.ndarray], K: Intrinsics,
                         max_frames: int = MAX_FRAMES) -> SeenThrough:
     """Every usable frame (at most `max_frames`, evenly spaced), pooled. `read_depth(frame_id)`
     gives metres on the grid `K` describes."""
     ids = list(frame_ids)
     if len(ids) > max_frames:
-        ids = [ids[int(i)] for i in np.linspace(0, len(ids) - 1, max_frames).round().astype(int)]
-        ids = list(dict.fromkeys(ids))
+        ids = list(dict.fromkeys(ids[int(i)] for i in np.linspace(0, len(ids) - 1, max_frames).round()))
     pool = max(1, int(round(K.width / POOLED_WIDTH)))
-    depths = [nearest_depth_pooled(read_depth(f), pool) for f in ids]
-    h, w = depths[0].shape if depths else (len(range(pool // 2, K.height, pool)), len(range(pool // 2, K.width, pool)))
-    # cell (i, j) is full-resolution pixel (pool * i + pool // 2, pool * j + pool // 2)
-    off = pool // 2
-    pooled = Intrinsics(K.fx / pool, K.fy / pool, (K.cx - off) / pool, (K.cy - off) / pool, w, h)
-    return SeenThrough(frame_ids=ids, poses=np.stack([poses[f] for f in ids]) if ids else np.zeros((0, 4, 4)),
-                       depths=np.stack(depths) if depths else np.zeros((0, h, w), np.float32), intrinsics=pooled)
+    pooled = pooled_intrinsics(K, pool)
+    depths = np.zeros((len(ids), pooled.height, pooled.width), np.float32)
+    for n, f in enumerate(ids):
+        depths[n] = nearest_depth_pooled(read_depth(f), pool)
+    poses_a = np.stack([poses[f] for f in ids]) if ids else np.zeros((0, 4, 4))
+    return SeenThrough(frame_ids=ids, poses=poses_a, depths=depths, intrinsics=pooled)
