@@ -93,6 +93,44 @@ def sample_volume(fn: Callable[[np.ndarray], np.ndarray], grid: Grid, chunk: int
     return volume.reshape(grid.shape)
 
 
+def sample_near_surface(fn: Callable[[np.ndarray], np.ndarray], grid: Grid, step: int = 4, safety: float = 1.5,
+                        chunk: int = 65536) -> tuple[np.ndarray, float]:
+    """`sample_volume` for a signed distance: exact near its zero level set, interpolated elsewhere.
+
+    `fn` is evaluated on every `step`-th sample first; a sample whose trilinear estimate from
+    those lies within `safety` coarse-cell diagonals of zero is evaluated itself, the rest keep
+    the estimate. Marching cubes only looks at the cells the surface crosses, whose corners are
+    all evaluated, so the mesh is the dense one's; what it can miss is a floater smaller than a
+    coarse cell far from the surface, which extraction drops as a fragment anyway. An SDF's
+    value bounds the distance to its surface, so the band (1.5 diagonals) holds every crossing
+    while the field stays within 1.5x of unit gradient, which the eikonal term keeps it at.
+    Returns the volume and the share of samples evaluated exactly.
+    """
+    from scipy.ndimage import map_coordinates
+
+    axes = [np.unique(np.r_[np.arange(0, n, step), n - 1]) for n in grid.shape]
+    coarse_grid_points = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    coarse = np.empty(len(coarse_grid_points), np.float32)
+    for start in range(0, len(coarse), chunk):
+        ijk = coarse_grid_points[start:start + chunk]
+        coarse[start:start + len(ijk)] = np.asarray(fn(grid.origin + ijk * grid.voxel_size), np.float32).reshape(-1)
+    coarse = coarse.reshape([len(a) for a in axes])
+    # each full-grid index as a fractional coarse index (the last coarse sample may be closer than `step`)
+    frac = [np.interp(np.arange(n), a, np.arange(len(a))) for n, a in zip(grid.shape, axes)]
+    band = np.float32(safety * step * grid.voxel_size * np.sqrt(3.0))
+    fi, fj, fk = np.meshgrid(*frac, indexing="ij", sparse=True)
+    shape = grid.shape
+    volume = map_coordinates(coarse, [np.broadcast_to(f, shape) for f in (fi, fj, fk)], order=1,
+                             mode="nearest").astype(np.float32).reshape(-1)
+    near = np.flatnonzero(np.abs(volume) < band)
+    for start in range(0, len(near), chunk):  # full chunks: the field's cost is per call as much as per point
+        idx = near[start:start + chunk]
+        volume[idx] = np.asarray(fn(grid.coords(idx)), np.float32).reshape(-1)
+    exact = len(near)
+    volume = volume.reshape(grid.shape)
+    return volume, exact / grid.size
+
+
 def marching_cubes_volume(volume: np.ndarray, bbox_min: Sequence[float], voxel_size: float,
                           level: float = 0.0, mask: np.ndarray | None = None) -> trimesh.Trimesh:
     """Iso-surface of a sampled field; sample (i, j, k) sits at bbox_min + voxel_size * (i, j, k).

@@ -10,7 +10,8 @@ from scipy.spatial import cKDTree
 from o2recon_core.camera import Intrinsics, look_at
 from o2recon_core.errors import O2ReconError
 from o2recon_core.mesh import (color_vertices, export_mesh, grid_points, keep_largest_components, make_grid,
-                               marching_cubes_volume, remove_unseen_faces, sdf_to_mesh, to_world)
+                               marching_cubes_volume, remove_unseen_faces, sample_near_surface, sample_volume,
+                               sdf_to_mesh, to_world)
 
 
 def sphere_sdf(radius: float, center=(0.0, 0.0, 0.0)):
@@ -43,6 +44,34 @@ def test_sphere_sdf_mesh_lies_on_the_sphere_and_faces_outwards():
     assert np.abs(radii - r).max() < voxel / 2
     assert max(calls) <= 10_000 and sum(calls) == 41 ** 3
     assert mesh.volume == pytest.approx(4 / 3 * np.pi * r ** 3, rel=0.05)  # positive: outward normals
+
+
+def test_sampling_near_the_surface_gives_the_dense_mesh_at_a_fraction_of_the_calls():
+    """Two balls and a thin slab (3 voxels thick, off the coarse samples): every crossing cell is
+    evaluated exactly, so marching cubes gives the dense grid's mesh, vertex for vertex."""
+    def fn(p):
+        balls = np.minimum(np.linalg.norm(p - [0.25, 0.0, 0.0], axis=1) - 0.2,
+                           np.linalg.norm(p - [-0.3, 0.1, 0.0], axis=1) - 0.12)
+        slab = np.maximum(np.abs(p[:, 2] + 0.37) - 0.015, np.abs(p[:, :2]).max(axis=1) - 0.3)
+        return np.minimum(balls, slab)
+
+    grid = make_grid((-0.5,) * 3, (0.5,) * 3, 101)  # voxel 1 cm; 101 is not a multiple of the step
+    calls = []
+
+    def counted(p):
+        calls.append(len(p))
+        return fn(p)
+
+    near, share = sample_near_surface(counted, grid, step=4, chunk=50_000)
+    dense = sample_volume(fn, grid)
+    assert sum(calls) < 0.5 * grid.size and share < 0.5 and max(calls) <= 50_000
+    assert (np.sign(near) == np.sign(dense)).all()
+    band = np.abs(dense) < 1.5 * 4 * grid.voxel_size * np.sqrt(3.0) * 0.9
+    np.testing.assert_array_equal(near[band], dense[band])  # exact wherever it matters
+    a = marching_cubes_volume(near, grid.origin, grid.voxel_size)
+    b = marching_cubes_volume(dense, grid.origin, grid.voxel_size)
+    np.testing.assert_array_equal(a.faces, b.faces)
+    np.testing.assert_allclose(a.vertices, b.vertices)
 
 
 def test_no_zero_crossing_is_a_clear_error():

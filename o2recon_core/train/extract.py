@@ -35,7 +35,9 @@ from o2recon_core.views import ObjectViews
 
 def field_volume(field: NeuSField, grid: meshlib.Grid, radius: float, device: torch.device | str = "cpu",
                  chunk: int = 65536) -> np.ndarray:
-    """The field's SDF on `grid` (normalised coordinates), clipped to the sphere of `radius`."""
+    """The field's SDF on `grid` (normalised coordinates), clipped to the sphere of `radius`:
+    exact near its surface, interpolated from every 4th sample elsewhere (`mesh.sample_near_surface`;
+    the same mesh at ~8% of the field evaluations on a full-size chair)."""
 
     def sdf_fn(points: np.ndarray) -> np.ndarray:
         x = torch.as_tensor(points, dtype=torch.float32, device=device)
@@ -43,7 +45,7 @@ def field_volume(field: NeuSField, grid: meshlib.Grid, radius: float, device: to
             s = torch.maximum(field.sdf_only(x), x.norm(dim=-1) - radius)
         return s.cpu().numpy()
 
-    return meshlib.sample_volume(sdf_fn, grid, chunk)
+    return meshlib.sample_near_surface(sdf_fn, grid, chunk=chunk)[0]
 
 
 def field_mesh(field: NeuSField, radius: float, resolution: int, device: torch.device | str = "cpu",
