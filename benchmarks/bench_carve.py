@@ -50,7 +50,8 @@ def main() -> int:
     grid = meshlib.make_grid((-radius,) * 3, (radius,) * 3, res)
     sdf = field_volume(trained.field, grid, radius)
     volume = fuse_views(views, cfg.fusion_voxel_m, free_space_m=cfg.fusion_free_space_m)
-    sdf, _ = keep_observed(sdf, grid, volume, trained.center, trained.scale, rotation=trained.rotation)
+    sdf, _ = keep_observed(sdf, grid, volume, trained.center, trained.scale, cfg.fusion_full_weight,
+                           rotation=trained.rotation)
     t0 = time.perf_counter()
     _, share = carve_seen_through(sdf, grid, seen, trained.center, trained.scale, trained.rotation, cfg.carve_margin_m)
     carve_s = time.perf_counter() - t0

@@ -412,6 +412,9 @@ def _add_extract(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--field-only", action="store_true",
                    help="the field's own surface, without keeping the fused depth where it was seen (ablation)")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="change a trained setting for this extraction, e.g. extract_carve=false, "
+                        "fusion_full_weight=3 (docs/reconstruction.md)")
     p.set_defaults(handler=_run_extract)
 
 
@@ -420,7 +423,8 @@ def _run_extract(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.train.trainer import resolve_device
 
     path = extract_mesh(args.work, args.out, args.resolution, True if args.keep_unseen else None,
-                        resolve_device(args.device), reporter, keep_observed=False if args.field_only else None)
+                        resolve_device(args.device), reporter, keep_observed=False if args.field_only else None,
+                        overrides=args.overrides)
     _say(reporter, f"wrote {path}")
     reporter.result(mesh=str(path))
     return 0

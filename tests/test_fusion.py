@@ -11,7 +11,10 @@ from o2recon_core.camera import look_at
 from o2recon_core.fusion.blend import keep_observed, vertex_observation
 from o2recon_core.fusion.tsdf import fuse_views
 from o2recon_core.mesh import make_grid, marching_cubes_volume
+from o2recon_core.train.config import TrainConfig
 from o2recon_core.train.observed import ObservedSDF
+
+FULL = TrainConfig().fusion_full_weight
 
 
 @pytest.fixture(scope="module")
@@ -68,11 +71,11 @@ def test_extraction_keeps_what_was_seen_and_completes_the_rest_without_a_double_
     pts = grid.points()
     # a field that is 4 cm too big all round: the completion a smooth field gives
     field = (np.linalg.norm(pts, axis=1) - (RADIUS + 0.04) / scale).reshape(grid.shape)
-    blended, share = keep_observed(field, grid, vol, center, scale)
+    blended, share = keep_observed(field, grid, vol, center, scale, FULL)
     assert 0 < share < 0.5
     # the same blend in a turned object frame: a half turn about z maps the grid onto itself
     half_turn = np.diag([-1.0, -1.0, 1.0])
-    turned, _ = keep_observed(field, grid, vol, center, scale, rotation=half_turn)
+    turned, _ = keep_observed(field, grid, vol, center, scale, FULL, rotation=half_turn)
     np.testing.assert_allclose(turned[::-1, ::-1, :], blended, atol=1e-5)
     mesh = marching_cubes_volume(blended, grid.origin, grid.voxel_size)
     world = np.asarray(mesh.vertices) * scale + center
@@ -89,5 +92,5 @@ def test_extraction_keeps_what_was_seen_and_completes_the_rest_without_a_double_
     assert (np.abs(r[seen] - RADIUS - 0.04) < 0.01).mean() < 0.002  # no second (field) surface there
     assert len(mesh.split(only_watertight=False)) == 1  # one surface: the fused patch and the completion joined
     # colours: the frames' own where seen, the field's (here black) elsewhere
-    col, _ = vertex_observation(np.zeros((len(world), 3)), world, vol)
+    col, _ = vertex_observation(np.zeros((len(world), 3)), world, vol, FULL)
     assert col[seen].mean() > 0.2 and np.abs(col[hidden]).max() < 1e-6

@@ -35,17 +35,14 @@ import numpy as np
 from o2recon_core.fusion.tsdf import TSDFVolume
 from o2recon_core.mesh import Grid
 
-FULL_WEIGHT = 3.0  # frames: below it the fusion is a noisy single look and shares with the field
-
-
-def observed_confidence(weight: np.ndarray, share: np.ndarray, full_weight: float = FULL_WEIGHT) -> np.ndarray:
+def observed_confidence(weight: np.ndarray, share: np.ndarray, full_weight: float) -> np.ndarray:
     """How far the fused distance is trusted at samples (0..1): frames that saw it, and 0 where
     fewer than half of the neighbouring voxels were observed."""
     return np.clip(weight / np.maximum(share, 1e-6) / full_weight, 0.0, 1.0) * np.clip(2.0 * share - 1.0, 0.0, 1.0)
 
 
 def keep_observed(field_sdf: np.ndarray, grid: Grid, volume: TSDFVolume, center: np.ndarray, scale: float,
-                  full_weight: float = FULL_WEIGHT, chunk: int = 1 << 20,
+                  full_weight: float, chunk: int = 1 << 20,
                   rotation: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """The blended SDF on `grid` (normalised coordinates, ``x_world = rotation^T x * scale + center``,
     `rotation` world -> normalised frame, identity when None) and the share of samples where the
@@ -72,7 +69,7 @@ def keep_observed(field_sdf: np.ndarray, grid: Grid, volume: TSDFVolume, center:
 
 
 def vertex_observation(field_colors: np.ndarray, vertices_world: np.ndarray, volume: TSDFVolume,
-                       full_weight: float = FULL_WEIGHT) -> tuple[np.ndarray, np.ndarray]:
+                       full_weight: float) -> tuple[np.ndarray, np.ndarray]:
     """One look-up at the mesh's vertices gives both what extraction needs of the fusion there:
     the vertex colours (the frames' own where the fusion saw the surface, the field's elsewhere)
     and which vertices lie on the fused surface itself (fully trusted, within a quarter

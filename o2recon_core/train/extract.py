@@ -30,6 +30,7 @@ from o2recon_core.fusion.blend import vertex_observation
 from o2recon_core.fusion.tsdf import fuse_views
 from o2recon_core.progress import QUIET, Reporter
 from o2recon_core.train.checkpoint import load_field
+from o2recon_core.train.config import apply_overrides
 from o2recon_core.views import ObjectViews
 
 
@@ -73,13 +74,16 @@ def vertex_colors(field: NeuSField, vertices: np.ndarray, device: torch.device |
 def extract_mesh(work: Path, out: Path | None = None, resolution: int | None = None,
                  keep_unseen: bool | None = None, device: torch.device | str = "cpu",
                  reporter: Reporter = QUIET, views: ObjectViews | None = None,
-                 keep_observed: bool | None = None) -> Path:
+                 keep_observed: bool | None = None, overrides: list[str] | None = None) -> Path:
     """Write the work folder's mesh (default `work/mesh.ply`); settings default to the trained config's.
 
-    `keep_observed` False gives the field's own level set (no fused depth), for ablations."""
+    `keep_observed` False gives the field's own level set (no fused depth), for ablations;
+    `overrides` ("KEY=VALUE", as `--set`) change the trained config's settings for this extraction."""
     work = Path(work)
     trained = load_field(work, device)
     field, cfg, iteration = trained.field, trained.config, trained.iteration
+    if overrides:
+        apply_overrides(cfg, overrides)
     views = views if views is not None else ObjectViews.load(work)
     res = resolution or cfg.extract_resolution
     keep = cfg.keep_unseen if keep_unseen is None else keep_unseen
@@ -90,7 +94,8 @@ def extract_mesh(work: Path, out: Path | None = None, resolution: int | None = N
     sdf = field_volume(field, grid, radius, device)
     volume = fuse_views(views, cfg.fusion_voxel_m, free_space_m=cfg.fusion_free_space_m) if observed else None
     if volume is not None:
-        sdf, share = keep_observed_sdf(sdf, grid, volume, trained.center, trained.scale, rotation=trained.rotation)
+        sdf, share = keep_observed_sdf(sdf, grid, volume, trained.center, trained.scale, cfg.fusion_full_weight,
+                                       rotation=trained.rotation)
         reporter.log(f"kept the fused depth in {share:.1%} of the grid (observed space)")
     if cfg.extract_carve and views.seen_through is not None:
         sdf, carved = carve_seen_through(sdf, grid, views.seen_through, trained.center, trained.scale,
@@ -103,7 +108,7 @@ def extract_mesh(work: Path, out: Path | None = None, resolution: int | None = N
     mesh = meshlib.to_world(mesh, trained.center, trained.scale, trained.rotation)
     seen = None
     if volume is not None:
-        colors, seen = vertex_observation(colors, mesh.vertices, volume)
+        colors, seen = vertex_observation(colors, mesh.vertices, volume, cfg.fusion_full_weight)
     mesh = meshlib.keep_largest_components(meshlib.color_vertices(mesh, colors), protected=seen)
     if not keep:
         mesh = meshlib.remove_unseen_faces(mesh, views.poses, views.intrinsics)

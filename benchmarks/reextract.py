@@ -1,0 +1,70 @@
+"""An extraction ablation over a benchmark folder's trained fields, without training again.
+
+    python benchmarks/reextract.py OUT --set fusion_full_weight=1 [--set KEY=VALUE ...] [--methods o2recon]
+
+Every finished unit of `--methods` (default: o2recon) in the benchmark folder OUT keeps its
+trained checkpoint in OUT/work/<scene>/<id>/<method>/; this extracts each again with the `--set`
+settings (`o2recon extract --set`, e.g. extract_carve=false, fusion_full_weight=3) to
+OUT/reextract/<tag>/, scores it with `o2recon evaluate`'s sampling against both ground truths,
+and prints, per object and as means, the unit's own figures beside the new ones: gt/visible
+recall@2cm and completion (the fidelity rules), gt/complete F@5cm and Chamfer.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+from o2recon_core.evaluate import evaluate_paths  # noqa: E402
+from o2recon_core.train.extract import extract_mesh  # noqa: E402
+
+
+def figures(visible: dict, complete: dict) -> tuple[float, float, float, float]:
+    return visible["at"]["2"]["recall"], visible["completion_cm"], complete["fscore"], complete["chamfer_cm"]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("out", type=Path, help="a benchmark folder (o2recon benchmark --out)")
+    ap.add_argument("--set", dest="overrides", action="append", required=True, metavar="KEY=VALUE")
+    ap.add_argument("--methods", nargs="+", default=["o2recon"])
+    args = ap.parse_args()
+    tag = re.sub(r"[^A-Za-z0-9_.=-]+", "_", ",".join(args.overrides))
+    rows = []
+    for unit in sorted(args.out.glob("units/*/*/*.json")):
+        result = json.loads(unit.read_text())
+        method = unit.stem
+        if method not in args.methods or result.get("status") != "ok":
+            continue
+        scene, oid = unit.parent.parent.name, unit.parent.name
+        spec = json.loads((args.out / "work" / scene / oid / method / "unit_spec.json").read_text())["record"]
+        mesh = extract_mesh(args.out / "work" / scene / oid / method,
+                            args.out / "reextract" / tag / scene / oid / f"{method}.ply", overrides=args.overrides)
+        new = figures(evaluate_paths(mesh, args.out / spec["visible_gt"]), evaluate_paths(mesh, args.out / spec["complete_gt"]))
+        old = figures(result["visible"], result["complete"])
+        rows.append((f"{scene}/{oid} {method}", spec["label"], old, new))
+        print(f"{rows[-1][0]} ({spec['label']}): " + ", ".join(
+            f"{name} {a:.3f} -> {b:.3f}" for name, a, b in zip(("recall@2cm", "comp cm", "F@5cm", "CD cm"), old, new)),
+            flush=True)
+    if not rows:
+        print(f"{args.out}: no finished unit of {', '.join(args.methods)}")
+        return 1
+    print("\n| object | category | recall@2cm (gt/visible) | completion cm (gt/visible) | F@5cm | Chamfer cm |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for name, label, old, new in rows:
+        print(f"| {name} | {label} | " + " | ".join(f"{a:.3f} -> {b:.3f}" for a, b in zip(old, new)) + " |")
+    old_m, new_m = np.mean([r[2] for r in rows], axis=0), np.mean([r[3] for r in rows], axis=0)
+    print(f"| mean of {len(rows)} | | " + " | ".join(f"{a:.3f} -> {b:.3f}" for a, b in zip(old_m, new_m)) + " |")
+    print(f"settings: {', '.join(args.overrides)}; meshes in {args.out / 'reextract' / tag}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
