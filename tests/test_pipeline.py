@@ -56,6 +56,14 @@ def test_train_and_extract_commands(small_scene, tmp_path, capsys):
     assert main(["--progress", "quiet", "extract", str(work), "--out", str(out), "--resolution", "24",
                  "--keep-unseen"]) == 0
     assert len(trimesh.load(out, process=False).faces) > 0
+    capsys.readouterr()
+    uncarved = tmp_path / "uncarved.obj"  # a trained setting changed for one extraction
+    assert main(["--progress", "json", "extract", str(work), "--out", str(uncarved), "--resolution", "24",
+                 "--keep-unseen", "--set", "extract_carve=false"]) == 0
+    said = [e.get("message", "") for e in map(json.loads, capsys.readouterr().out.splitlines())]
+    assert not any(m.startswith("carved") for m in said), said
+    assert main(["--progress", "quiet", "extract", str(work), "--out", str(uncarved), "--set", "nope=1"]) == 2
+    assert "unknown setting 'nope'" in capsys.readouterr().err
     assert main(["--progress", "quiet", "extract", str(tmp_path / "empty"), "--out", str(out)]) == 2
     if not torch.cuda.is_available():  # a clear error, not a crash, where there is no GPU
         assert main(["--progress", "quiet", "train", str(work), "--device", "cuda"]) == 2
