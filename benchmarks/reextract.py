@@ -22,6 +22,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
+from o2recon_core.benchmark.acceptance import check_lines, compare  # noqa: E402
+from o2recon_core.benchmark.suites import get_suite  # noqa: E402
 from o2recon_core.evaluate import evaluate_paths  # noqa: E402
 from o2recon_core.train.extract import extract_mesh  # noqa: E402
 
@@ -35,9 +37,10 @@ def main() -> int:
     ap.add_argument("out", type=Path, help="a benchmark folder (o2recon benchmark --out)")
     ap.add_argument("--set", dest="overrides", action="append", required=True, metavar="KEY=VALUE")
     ap.add_argument("--methods", nargs="+", default=["o2recon"])
+    ap.add_argument("--suite", default="fidelity", help="whose checks to print for the re-extracted meshes (o2recon only)")
     args = ap.parse_args()
     tag = re.sub(r"[^A-Za-z0-9_.=-]+", "_", ",".join(args.overrides))
-    rows = []
+    rows, objects, finished = [], [], {"tsdf": {}, "o2recon": {}}
     for unit in sorted(args.out.glob("units/*/*/*.json")):
         result = json.loads(unit.read_text())
         method = unit.stem
@@ -47,7 +50,15 @@ def main() -> int:
         spec = json.loads((args.out / "work" / scene / oid / method / "unit_spec.json").read_text())["record"]
         mesh = extract_mesh(args.out / "work" / scene / oid / method,
                             args.out / "reextract" / tag / scene / oid / f"{method}.ply", overrides=args.overrides)
-        new = figures(evaluate_paths(mesh, args.out / spec["visible_gt"]), evaluate_paths(mesh, args.out / spec["complete_gt"]))
+        scores = {"visible": evaluate_paths(mesh, args.out / spec["visible_gt"]),
+                  "complete": evaluate_paths(mesh, args.out / spec["complete_gt"])}
+        new = figures(scores["visible"], scores["complete"])
+        key = f"{scene}/{oid}"
+        baseline = args.out / "units" / scene / oid / "tsdf.json"
+        if method == "o2recon" and baseline.is_file():
+            objects.append({"key": key, "label": spec["label"], "occlusion": spec["occlusion"]})
+            finished["o2recon"][key] = {**result, **scores}
+            finished["tsdf"][key] = json.loads(baseline.read_text())
         old = figures(result["visible"], result["complete"])
         rows.append((f"{scene}/{oid} {method}", spec["label"], old, new))
         print(f"{rows[-1][0]} ({spec['label']}): " + ", ".join(
@@ -63,6 +74,10 @@ def main() -> int:
     old_m, new_m = np.mean([r[2] for r in rows], axis=0), np.mean([r[3] for r in rows], axis=0)
     print(f"| mean of {len(rows)} | | " + " | ".join(f"{a:.3f} -> {b:.3f}" for a, b in zip(old_m, new_m)) + " |")
     print(f"settings: {', '.join(args.overrides)}; meshes in {args.out / 'reextract' / tag}")
+    suite = get_suite(args.suite)
+    if objects and suite.rules is not None:
+        print(f"\n{args.suite} checks on the re-extracted meshes (time and memory: the units' own):")
+        print("\n".join(check_lines(compare(objects, finished, suite.rules, suite.min_objects))))
     return 0
 
 

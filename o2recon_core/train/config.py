@@ -195,8 +195,10 @@ class TrainConfig:
     fusion_voxel_m: float = 0.01  # the object's TSDF (observed SDF targets, extraction); truncation 4 voxels
     fusion_free_space_m: float = 0.15  # how far in front of the seen surface extraction knows space is empty
     # frames that must have seen a voxel for extraction to take the fused distance outright
-    # (fewer share it with the field in proportion; fusion/blend.py)
-    fusion_full_weight: float = 3.0
+    # (fewer share it with the field in proportion; fusion/blend.py). One look of the sensor is
+    # closer than the field: at 3, the visible legs of a chair seen by 1-2 frames went to the
+    # field and recall@2cm fell below TSDF's (docs/reconstruction.md)
+    fusion_full_weight: float = 1.0
     # no surface where two of the scan's frames saw through (fusion/carve.py), beyond this margin
     # plus the sensor's noise; False keeps the field's level set there
     extract_carve: bool = True
