@@ -10,6 +10,7 @@ run-scene resumes it) or `failed` with the error.
 from __future__ import annotations
 
 import json
+import signal
 import sys
 import traceback
 from pathlib import Path
@@ -41,6 +42,10 @@ def main(argv: list[str]) -> int:
         raise
     finally:
         reporter.close()
+    # the run is over: a late SIGINT/SIGTERM (run-scene stopping its pool after a Ctrl-C) must not
+    # kill the process before it says so, or the next run-scene would not know to resume
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
     write_json(result_path, {"status": "interrupted" if summary.get("interrupted") else "ok", "summary": summary})
     return 0
 

@@ -197,7 +197,8 @@ class Trainer:
                     break
                 if cfg.checkpoint_every > 0 and it % cfg.checkpoint_every == 0 and it < total:
                     self.save_checkpoint(logged)
-        self.save_checkpoint(logged)
+            # inside: a second signal (run-scene's SIGTERM after the Ctrl-C) must not kill the save
+            self.save_checkpoint(logged)
         if interrupted:
             self.reporter.log(f"stopped at iteration {self.iteration}; checkpoint saved to {ckpt} "
                               "(continue with --resume)")
