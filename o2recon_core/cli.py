@@ -407,7 +407,8 @@ def _add_extract(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("extract", help="the trained field's mesh in world coordinates (.ply, .obj or .glb)")
     p.add_argument("work", type=Path)
     p.add_argument("--out", type=Path, default=None, help="mesh to write (default WORK/mesh.ply)")
-    p.add_argument("--resolution", type=int, default=None, help="marching-cubes grid (default: the preset's)")
+    p.add_argument("--resolution", type=int, default=None,
+                   help="marching-cubes grid (default: the preset's, or finer for a large object: extract_voxel_m)")
     p.add_argument("--keep-unseen", action="store_true", help="keep faces no training camera sees")
     p.add_argument("--field-only", action="store_true",
                    help="the field's own surface, without keeping the fused depth where it was seen (ablation)")

@@ -182,3 +182,13 @@ def test_unseen_face_removal_on_a_generated_scene_keeps_every_visible_surface(sm
     m = score(sample_surface(kept, 20_000, rng), sample_surface(visible, 20_000, rng))
     assert m["at"]["2"]["recall"] > 0.98
     assert kept.area < 0.8 * complete.area
+
+
+def test_the_extraction_grid_is_fine_enough_for_a_large_object():
+    from o2recon_core.train.extract import MAX_RESOLUTION, grid_resolution
+
+    assert grid_resolution(1.0, 0.4, 128, 0.01) == 128  # a small object: the preset's grid
+    assert grid_resolution(1.0, 1.18, 128, 0.01) == 237  # a 2.4 m cube at 1 cm voxels
+    assert grid_resolution(1.0, 5.0, 128, 0.01) == MAX_RESOLUTION  # a room-sized box stays bounded
+    assert grid_resolution(1.0, 5.0, 512, 0.01) == 512  # the paper preset's own grid is kept
+    assert grid_resolution(1.0, 1.18, 128, 0.0) == 128  # no voxel bound

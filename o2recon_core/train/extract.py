@@ -34,6 +34,18 @@ from o2recon_core.train.config import apply_overrides
 from o2recon_core.views import ObjectViews
 
 
+#: Samples along the cube's side at most from `extract_voxel_m` (384^3 = 57M samples, ~0.2 GB per array).
+MAX_RESOLUTION = 384
+
+
+def grid_resolution(radius: float, scale: float, minimum: int, voxel_m: float) -> int:
+    """Marching-cubes samples along the side of the cube around the sphere of `radius` (normalised;
+    `scale` metres per unit): at least `minimum`, and enough for voxels of `voxel_m` metres, up to
+    `MAX_RESOLUTION` unless `minimum` asks for more."""
+    needed = int(np.ceil(2.0 * radius * scale / voxel_m)) + 1 if voxel_m > 0 else 0
+    return max(int(minimum), min(needed, MAX_RESOLUTION))
+
+
 def field_volume(field: NeuSField, grid: meshlib.Grid, radius: float, device: torch.device | str = "cpu",
                  chunk: int = 65536) -> np.ndarray:
     """The field's SDF on `grid` (normalised coordinates), clipped to the sphere of `radius`:
@@ -85,7 +97,7 @@ def extract_mesh(work: Path, out: Path | None = None, resolution: int | None = N
     if overrides:
         apply_overrides(cfg, overrides)
     views = views if views is not None else ObjectViews.load(work)
-    res = resolution or cfg.extract_resolution
+    res = resolution or grid_resolution(cfg.renderer.radius, trained.scale, cfg.extract_resolution, cfg.extract_voxel_m)
     keep = cfg.keep_unseen if keep_unseen is None else keep_unseen
     observed = cfg.extract_observed if keep_observed is None else keep_observed
     radius = cfg.renderer.radius
