@@ -118,17 +118,14 @@ def sample_near_surface(fn: Callable[[np.ndarray], np.ndarray], grid: Grid, step
     # each full-grid index as a fractional coarse index (the last coarse sample may be closer than `step`)
     frac = [np.interp(np.arange(n), a, np.arange(len(a))) for n, a in zip(grid.shape, axes)]
     band = np.float32(safety * step * grid.voxel_size * np.sqrt(3.0))
-    fi, fj, fk = np.meshgrid(*frac, indexing="ij", sparse=True)
-    shape = grid.shape
-    volume = map_coordinates(coarse, [np.broadcast_to(f, shape) for f in (fi, fj, fk)], order=1,
+    sparse = np.meshgrid(*frac, indexing="ij", sparse=True)
+    volume = map_coordinates(coarse, [np.broadcast_to(f, grid.shape) for f in sparse], order=1,
                              mode="nearest").astype(np.float32).reshape(-1)
     near = np.flatnonzero(np.abs(volume) < band)
     for start in range(0, len(near), chunk):  # full chunks: the field's cost is per call as much as per point
         idx = near[start:start + chunk]
         volume[idx] = np.asarray(fn(grid.coords(idx)), np.float32).reshape(-1)
-    exact = len(near)
-    volume = volume.reshape(grid.shape)
-    return volume, exact / grid.size
+    return volume.reshape(grid.shape), len(near) / grid.size
 
 
 def marching_cubes_volume(volume: np.ndarray, bbox_min: Sequence[float], voxel_size: float,

@@ -27,7 +27,7 @@ import numpy as np
 from o2recon_core import camera
 from o2recon_core.camera import Intrinsics
 from o2recon_core.inpaint.morphology import dilate, fill_small_holes, majority, min_filter
-from o2recon_core.scan.seen_through import sensor_tolerance
+from o2recon_core.scan.seen_through import saw_through, sensor_tolerance
 
 NO_DEPTH = np.float32(1e6)  # 'nothing projected here' in a z-buffer
 
@@ -42,11 +42,10 @@ def contradicted(z: np.ndarray, sensor_depth: np.ndarray, margin: float,
     the camera would see the object. Points behind the measured surface are never contradicted.
     """
     d = np.asarray(sensor_depth, dtype=np.float64)
-    z = np.asarray(z, dtype=np.float64)
-    tol = sensor_tolerance(d, margin)
-    bad = (d > 0) & (z < d - tol)
+    bad = saw_through(z, d, margin)
     if other_surface is not None:
-        bad |= (d > 0) & np.asarray(other_surface, bool) & (np.abs(z - d) <= tol)
+        z = np.asarray(z, dtype=np.float64)
+        bad |= (d > 0) & np.asarray(other_surface, bool) & (np.abs(z - d) <= sensor_tolerance(d, margin))
     return bad
 
 

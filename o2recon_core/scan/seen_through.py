@@ -43,6 +43,12 @@ def sensor_tolerance(d: np.ndarray, margin: float) -> np.ndarray:
     return margin + 3.0 * sigma
 
 
+def saw_through(z: np.ndarray, d: np.ndarray, margin: float) -> np.ndarray:
+    """True where a camera that measured depth d (0 = nothing) saw past a point at depth z."""
+    d = np.asarray(d, dtype=np.float64)
+    return (d > 0) & (np.asarray(z, dtype=np.float64) < d - sensor_tolerance(d, margin))
+
+
 def nearest_depth_pooled(depth: np.ndarray, pool: int) -> np.ndarray:
     """`depth` (metres, 0 = none) on a grid `pool` times coarser: per cell the nearest valid
     depth within `NEAREST_PX` pixels of any pixel the cell stands for (0 where none is valid)."""
@@ -72,9 +78,7 @@ class SeenThrough:
             part = points[start:start + chunk]
             for depth, pose in zip(self.depths, self.poses):
                 idx, pu, pv, z = camera.project_to_pixels(part, K, pose)
-                d = depth[pv, pu].astype(np.float64)
-                free = (d > 0) & (z < d - sensor_tolerance(d, margin))
-                counts[start + idx[free]] += 1
+                counts[start + idx[saw_through(z, depth[pv, pu], margin)]] += 1
         return counts
 
     def empty(self, points_world: np.ndarray, margin: float = 0.02, min_frames: int = MIN_FRAMES) -> np.ndarray:
