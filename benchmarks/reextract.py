@@ -8,6 +8,11 @@ settings (`o2recon extract --set`, e.g. extract_carve=false, fusion_full_weight=
 OUT/reextract/<tag>/, scores it with `o2recon evaluate`'s sampling against both ground truths,
 and prints, per object and as means, the unit's own figures beside the new ones: gt/visible
 recall@2cm and completion (the fidelity rules), gt/complete F@5cm and Chamfer.
+
+Each re-extracted unit is also written as a unit file, OUT/reextract/<tag>/units/<scene>/<id>/<method>.json
+(the unit's own record with the new scores and mesh), so the folder reads like a benchmark
+folder (e.g. as `priors_ablation.py table`'s baseline). A mesh already at its target path is
+scored, not extracted again (re-running resumes); `--force` extracts every one again.
 """
 
 from __future__ import annotations
@@ -24,7 +29,9 @@ import numpy as np  # noqa: E402
 
 from o2recon_core.benchmark.acceptance import check_lines, compare  # noqa: E402
 from o2recon_core.benchmark.suites import get_suite  # noqa: E402
+from o2recon_core.benchmark.provenance import git_commit  # noqa: E402
 from o2recon_core.evaluate import evaluate_paths  # noqa: E402
+from o2recon_core.fileio import write_json  # noqa: E402
 from o2recon_core.train.extract import extract_mesh  # noqa: E402
 
 
@@ -38,6 +45,7 @@ def main() -> int:
     ap.add_argument("--set", dest="overrides", action="append", required=True, metavar="KEY=VALUE")
     ap.add_argument("--methods", nargs="+", default=["o2recon"])
     ap.add_argument("--suite", default="fidelity", help="whose checks to print for the re-extracted meshes (o2recon only)")
+    ap.add_argument("--force", action="store_true", help="extract meshes already extracted with these settings again")
     args = ap.parse_args()
     tag = re.sub(r"[^A-Za-z0-9_.=-]+", "_", ",".join(args.overrides))
     rows, objects, finished = [], [], {"tsdf": {}, "o2recon": {}}
@@ -48,10 +56,14 @@ def main() -> int:
             continue
         scene, oid = unit.parent.parent.name, unit.parent.name
         spec = json.loads((args.out / "work" / scene / oid / method / "unit_spec.json").read_text())["record"]
-        mesh = extract_mesh(args.out / "work" / scene / oid / method,
-                            args.out / "reextract" / tag / scene / oid / f"{method}.ply", overrides=args.overrides)
+        mesh = args.out / "reextract" / tag / scene / oid / f"{method}.ply"
+        if args.force or not mesh.is_file():
+            mesh = extract_mesh(args.out / "work" / scene / oid / method, mesh, overrides=args.overrides)
         scores = {"visible": evaluate_paths(mesh, args.out / spec["visible_gt"]),
                   "complete": evaluate_paths(mesh, args.out / spec["complete_gt"])}
+        write_json(args.out / "reextract" / tag / "units" / scene / oid / f"{method}.json",
+                   {**result, **scores, "mesh": str(Path(mesh).resolve()), "reextracted": args.overrides,
+                    "reextract_commit": git_commit()})
         new = figures(scores["visible"], scores["complete"])
         key = f"{scene}/{oid}"
         baseline = args.out / "units" / scene / oid / "tsdf.json"
