@@ -200,18 +200,19 @@ def _run_baseline_tsdf(args: argparse.Namespace, reporter: Reporter) -> int:
 def _add_benchmark(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("benchmark", help="run a fixed suite of generated scenes through every method; "
                                          "results.json, results.md, results.png")
-    p.add_argument("--suite", choices=["small", "full", "fidelity"], default="small",
-                   help="small, full: the ablation ladder on small scenes; fidelity: the default pipeline "
-                        "against TSDF on full-size scenes, with issue 11's checks (docs/benchmark.md)")
+    p.add_argument("--suite", choices=["small", "ablation", "fidelity", "full"], default="small",
+                   help="small (tests), ablation: the paper's ablation ladder on small scenes; fidelity (10 "
+                        "objects), full (20): the default pipeline against TSDF on full-size scenes, with "
+                        "issue 11's checks (docs/benchmark.md)")
     p.add_argument("--out", type=Path, required=True, help="results folder; re-running resumes it")
     p.add_argument("--methods", nargs="+", default=None,
                    help="any of: tsdf v1 v2 v3 v4 full o2recon, and NAME@rough for v2-full and o2recon on "
-                        "rough sketches (default: the suite's; small and full: all but o2recon, "
-                        "fidelity: tsdf o2recon o2recon@rough)")
+                        "rough sketches (default: the suite's; small and ablation: all but o2recon, "
+                        "fidelity and full: tsdf o2recon o2recon@rough)")
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     p.add_argument("--preset", choices=PRESET_NAMES, default="fast")
     p.add_argument("--iterations", type=int, default=None,
-                   help="training iterations per object (default: the suite's budget; fidelity: the preset's own)")
+                   help="training iterations per object (default: the suite's budget; fidelity, full: the preset's own)")
     p.add_argument("--clip", type=Path, default=None,
                    help="CLIP model folder; without it `full` is reported as not run")
     p.add_argument("--force", action="store_true", help="re-run units that already finished")

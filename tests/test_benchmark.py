@@ -42,18 +42,18 @@ class _Summary:
 
 
 def test_suites_are_fixed_and_pick_deterministically() -> None:
-    small, full = get_suite("small"), get_suite("full")
+    small, ladder = get_suite("small"), get_suite("ablation")
     assert [s.seed for s in small.scenes] == [0] and small.scenes[0].small and small.scenes[0].noise
-    assert small.objects_per_scene == 2 and small.iterations == full.iterations == 800 and small.budget_s == 900
-    assert len(full.scenes) >= 4 and len(full.scenes) * full.objects_per_scene >= full.min_objects >= 20
-    assert all(s.noise for s in full.scenes) and len({s.name for s in full.scenes}) == len(full.scenes)
+    assert small.objects_per_scene == 2 and small.iterations == ladder.iterations == 800 and small.budget_s == 900
+    assert len(ladder.scenes) >= 4 and len(ladder.scenes) * ladder.objects_per_scene >= ladder.min_objects >= 20
+    assert all(s.noise and s.small for s in ladder.scenes) and len({s.name for s in ladder.scenes}) == len(ladder.scenes)
     candidates = [_Summary(1, 0.5), _Summary(2, 0.1), _Summary(3, 0.9, usable=False), _Summary(4, 0.5),
                   _Summary(5, None), _Summary(6, 0.7), _Summary(7, 0.95)]
     picks = [pick_objects(small, list(reversed(candidates)), {1, 2, 3, 4, 5, 6}) for _ in range(2)]
     assert picks[0] == picks[1] == [6, 1]  # 7 lacks ground truth, 3 is unusable, 1 before 4 on a tie
     with pytest.raises(ConfigError):
         get_suite("medium")
-    assert set(SUITES) == {"small", "full", "fidelity"}
+    assert set(SUITES) == {"small", "ablation", "fidelity", "full"}
 
 
 def _prepared_object(out: Path, object_id: int) -> ObjectRecord:
@@ -211,7 +211,7 @@ def test_learned_variants_share_the_budget_and_differ_only_in_their_switches() -
     assert {c.schedule.iters for c in configs.values()} == {100}
     assert {c.schedule.stage1_iters for c in configs.values()} == {round(base.schedule.stage1_iters * 100 / base.schedule.iters)}
     assert {c.extract_resolution for c in configs.values()} == {64}
-    suite = get_suite("full")  # the suites' single MLP has the cascade's size, and resumes
+    suite = get_suite("ablation")  # the ladder suites' single MLP has the cascade's size, and resumes
     plain = train_config(registry.Variant(True, True, False, False),
                          RunSettings.from_json(json.loads(json.dumps(RunSettings(train_overrides=suite.train_overrides).to_json()))))
     assert (plain.field.sdf.plain_hidden, plain.field.sdf.plain_layers, plain.field.sdf.plain_skip) == (
@@ -252,6 +252,19 @@ def test_fidelity_suite_is_full_size_and_picks_the_two_most_occluded_per_scene()
                   _Summary(5, 0.24), _Summary(6, None)]
     assert pick_objects(suite, candidates, {1, 2, 3, 4, 5, 6}) == [4, 1]
     assert pick_objects(suite, candidates, {2, 5}) == [5]  # 2 is under the occlusion threshold
+
+
+def test_full_suite_is_the_fidelity_suite_over_twenty_full_size_objects() -> None:
+    """Issue 14: `full` measures the product at ScanNet's resolution, and its first ten objects are
+    the fidelity suite's (same scenes, same settings, same checks)."""
+    full, fidelity = get_suite("full"), get_suite("fidelity")
+    assert [s.seed for s in full.scenes] == list(range(10)) and all(not s.small and s.noise for s in full.scenes)
+    assert full.min_objects == len(full.scenes) * full.objects_per_scene == 20
+    assert full.scenes[:5] == fidelity.scenes and full.methods == fidelity.methods and full.rules == fidelity.rules
+    assert (full.iterations, full.train_overrides, full.eval_max_points) == (None, {}, None)
+    assert (full.sketch_views, full.sketch_seed, full.min_occlusion) == (
+        fidelity.sketch_views, fidelity.sketch_seed, fidelity.min_occlusion)
+    assert full.budget_s == 3 * 3600
 
 
 def test_o2recon_method_trains_what_o2recon_run_trains(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

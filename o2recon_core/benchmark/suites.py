@@ -10,8 +10,9 @@ at least `min_occlusion` hidden (the fraction of the amodal silhouette not visib
 all frames, from `list_objects`); the most occluded come first, ties by id; at most
 `objects_per_scene` per scene.
 
-`small` and `full` run the ablation ladder at the suites' budget; `fidelity` runs the default
-`o2recon run` pipeline against TSDF on full-size scenes and checks issue 11's rules
+`small` (for tests) and `ablation` run the paper's ablation ladder on small scenes at the suites'
+budget; `full` (20 objects) and `fidelity` (its first 10) run the default `o2recon run` pipeline
+against TSDF on full-size scenes, ScanNet's resolution, and check issue 11's rules
 (`acceptance.py`). Every suite runs its sketch-reading methods on both levels of simulated
 sketches (tidy, and rough as `NAME@rough`); the checks use the tidy ones.
 """
@@ -27,7 +28,7 @@ from o2recon_core.errors import ConfigError
 from o2recon_core.inpaint.config import InpaintConfig
 from o2recon_core.objects import MIN_OCCLUSION, is_occluded
 
-#: Iterations per object of both suites (the fast preset's schedule scaled by `schedule_for`).
+#: Iterations per object of the ladder suites (the fast preset's schedule scaled by `schedule_for`).
 SUITE_ITERATIONS = 800
 
 #: The ablation's single MLP in the suites: the cascade's widths and depth (4 + 2 layers of 64)
@@ -96,28 +97,39 @@ def _suite(name: str, scenes: tuple[SceneSpec, ...], budget_s: int, what: str) -
                     f"single-MLP ablation at the cascade's size, meshes at 128^3")
 
 
-#: `o2recon run`'s own in-painting defaults: the fidelity suite's shared sketches are the ones the
+#: `o2recon run`'s own in-painting defaults: the pipeline suites' shared sketches are the ones the
 #: default pipeline simulates for itself (same frames count, same seed).
 _DEFAULT_INPAINT = InpaintConfig()
 
-#: Issue 11: the default pipeline, untouched (fast preset at its 2000 iterations, default
-#: in-painting and extraction, `o2recon evaluate`'s sampling), against TSDF on full-size scenes.
-FIDELITY = Suite(
-    name="fidelity", scenes=tuple(SceneSpec(seed=s, small=False) for s in range(5)), objects_per_scene=2,
-    min_objects=10, min_occlusion=MIN_OCCLUSION, iterations=None, train_overrides={}, eval_max_points=None,
-    sketch_views=_DEFAULT_INPAINT.sketch_views, sketch_seed=_DEFAULT_INPAINT.seed, budget_s=90 * 60,
-    description="5 full-size generated scenes (seeds 0-4; 640x480 depth, 1296x968 colour, 80 frames), the 2 most "
-                "occluded objects of each (10); the default `o2recon run` pipeline (`o2recon`: fast preset at its "
-                "own 2000 iterations, default in-painting with 2 simulated sketches, default extraction) against "
-                "`tsdf`, one unit at a time, scored with `o2recon evaluate`'s sampling",
-    methods=("tsdf", "o2recon", rough_name("o2recon")), rules=Rules(baseline="tsdf", candidate="o2recon"))
+
+def _pipeline_suite(name: str, seeds: range, budget_s: int) -> Suite:
+    """Issue 11's measurement: the default pipeline, untouched (fast preset at its 2000
+    iterations, default in-painting and extraction, `o2recon evaluate`'s sampling), on both
+    sketch levels, against TSDF on full-size scenes, the 2 most occluded objects of each, with
+    the fidelity checks."""
+    return Suite(
+        name=name, scenes=tuple(SceneSpec(seed=s, small=False) for s in seeds), objects_per_scene=2,
+        min_objects=2 * len(seeds), min_occlusion=MIN_OCCLUSION, iterations=None, train_overrides={},
+        eval_max_points=None, sketch_views=_DEFAULT_INPAINT.sketch_views, sketch_seed=_DEFAULT_INPAINT.seed,
+        budget_s=budget_s,
+        description=f"{len(seeds)} full-size generated scenes (seeds {seeds[0]}-{seeds[-1]}; 640x480 depth, "
+                    f"1296x968 colour, 80 frames), the 2 most occluded objects of each ({2 * len(seeds)}); the "
+                    "default `o2recon run` pipeline (`o2recon`: fast preset at its own 2000 iterations, default "
+                    "in-painting with 2 simulated sketches, default extraction) against `tsdf`, scored with "
+                    "`o2recon evaluate`'s sampling",
+        methods=("tsdf", "o2recon", rough_name("o2recon")), rules=Rules(baseline="tsdf", candidate="o2recon"))
+
 
 SUITES: dict[str, Suite] = {
     "small": _suite("small", (SceneSpec(seed=0, small=True),), 15 * 60,
                     "1 small generated scene (160x120 depth, 26 frames), its 2 most occluded objects"),
-    "full": _suite("full", tuple(SceneSpec(seed=s, small=True) for s in range(1, 11)), 3 * 3600,
-                   "10 small generated scenes, the 2 most occluded objects of each (20)"),
-    "fidelity": FIDELITY,
+    # the paper's ablation ladder over 20 objects; small scenes, so that every rung fits the budget
+    "ablation": _suite("ablation", tuple(SceneSpec(seed=s, small=True) for s in range(1, 11)), 3 * 3600,
+                       "10 small generated scenes, the 2 most occluded objects of each (20)"),
+    # issue 11's objects (the first 5 scenes of `full`), 90 min at --jobs 1 for the tidy units
+    "fidelity": _pipeline_suite("fidelity", range(5), 90 * 60),
+    # issue 14: the product at ScanNet's resolution, 20 objects, both sketch levels, 3 h at --jobs 2
+    "full": _pipeline_suite("full", range(10), 3 * 3600),
 }
 
 
