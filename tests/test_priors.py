@@ -46,13 +46,15 @@ def _hit_boxes(o: np.ndarray, d: np.ndarray, boxes: list[Box]) -> np.ndarray:
 
 
 def box_views(boxes: list[Box], n_views: int = 8, width: int = 64, height: int = 48,
-              arc_deg: float = 140.0) -> ObjectViews:
-    """Depth, masks and colours of `boxes` on a floor (z = 0) from a ring of cameras on one side."""
+              arc_deg: float = 140.0, occluders: tuple[Box, ...] = ()) -> ObjectViews:
+    """Depth, masks and colours of `boxes` on a floor (z = 0) from a ring of cameras on one side,
+    behind `occluders` (not the object): the visible masks are what the cameras see of the boxes,
+    the updated masks their whole silhouettes (what a perfect in-painting gives)."""
     K = Intrinsics(fx=width * 0.8, fy=width * 0.8, cx=(width - 1) / 2, cy=(height - 1) / 2, width=width, height=height)
     lo = np.min([b[0] for b in boxes], axis=0)
     hi = np.max([b[1] for b in boxes], axis=0)
     center = (lo + hi) / 2
-    poses, depths, masks, colors = [], [], [], []
+    poses, depths, masks, amodal, colors = [], [], [], [], []
     for a in np.deg2rad(np.linspace(-arc_deg / 2, arc_deg / 2, n_views)) - np.pi / 2:
         pose = look_at(center + np.array([2.2 * np.cos(a), 2.2 * np.sin(a), 1.0]), center)
         u, v = np.meshgrid(np.arange(width), np.arange(height))
@@ -60,17 +62,18 @@ def box_views(boxes: list[Box], n_views: int = 8, width: int = 64, height: int =
         t_obj = _hit_boxes(o, d, boxes)
         with np.errstate(divide="ignore", invalid="ignore"):
             t_floor = np.where(d[:, 2] < 0, -o[:, 2] / d[:, 2], np.inf)
-        t = np.minimum(t_obj, t_floor)
+        t = np.minimum(np.minimum(t_obj, t_floor), _hit_boxes(o, d, list(occluders)))
         z = np.where(np.isfinite(t), t * ray_z_scale(d, pose), 0.0)
-        obj = t_obj <= t_floor
+        obj = t_obj <= t
         poses.append(pose)
         depths.append(z.reshape(height, width).astype(np.float32))
         masks.append(obj.reshape(height, width))
+        amodal.append((t_obj <= t_floor).reshape(height, width))
         colors.append(np.where(obj[:, None], [200, 60, 40], [90, 90, 90]).reshape(height, width, 3).astype(np.uint8))
     m = np.stack(masks)
     return ObjectViews(object_id=1, label="table", scene_path="", frame_ids=list(range(n_views)), intrinsics=K,
                        poses=np.stack(poses), colors=np.stack(colors), depths=np.stack(depths), visible_masks=m,
-                       updated_masks=m.copy(), center=center, scale=float(np.linalg.norm(hi - lo) / 2))
+                       updated_masks=np.stack(amodal), center=center, scale=float(np.linalg.norm(hi - lo) / 2))
 
 
 def test_evidence_tells_seen_empty_from_hidden() -> None:
@@ -142,6 +145,28 @@ def test_support_candidates_lie_where_the_floor_is_not_seen() -> None:
     lifted = [((lo[0], lo[1], lo[2] + 0.5), (hi[0], hi[1], hi[2] + 0.5)) for lo, hi in ODD]
     none, why = build_support(dataclasses.replace(box_views(lifted), info={"floor": 0.0}), radius_norm=1.0)
     assert none is None and "not standing" in why
+
+
+#: A bookshelf 0.6 x 0.4 x 1.2 m on the floor, and a 0.8 m high wall around its front and sides
+#: that hides its lower part from every camera (a sofa in front of a bookshelf).
+BOOKSHELF: list[Box] = [((0.0, -0.3, 0.0), (0.6, 0.1, 1.2))]
+LOW_WALL = (((-0.6, -0.8, 0.0), (1.2, -0.7, 0.8)), ((-0.6, -0.7, 0.0), (-0.5, 0.4, 0.8)),
+            ((1.1, -0.7, 0.0), (1.2, 0.4, 0.8)))
+
+
+def test_an_object_hidden_down_to_the_floor_stands_on_it_a_hidden_hanging_one_does_not() -> None:
+    """Standing comes from the evidence, not from the visible bottom's height: the masks of a
+    bookshelf hidden behind a low wall reach the floor; those of one hanging above it do not."""
+    views = dataclasses.replace(box_views(BOOKSHELF, occluders=LOW_WALL, arc_deg=60), info={"floor": 0.0})
+    support, why = build_support(views, radius_norm=1.0)
+    assert support is not None, why
+    assert support.gap_m > 0.35  # the visible bottom is high: the old rule refused it
+    assert support.standing == "masks reach the floor" and support.floor_claimed > 0.5
+    assert support.to_json()["standing"] == "masks reach the floor"
+    hanging = [((0.0, -0.3, 0.9), (0.6, 0.1, 1.8))]
+    views = dataclasses.replace(box_views(hanging, occluders=LOW_WALL, arc_deg=60), info={"floor": 0.0})
+    none, why = build_support(views, radius_norm=1.0)
+    assert none is None and "not standing" in why and "claim 0%" in why
 
 
 def test_priors_report_and_terms(tmp_path) -> None:

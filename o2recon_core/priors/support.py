@@ -14,8 +14,13 @@ prior is a soft term on the field in space nobody saw:
   (between a chair's visible legs) holds no candidate, so the term never fills it.
 - *below*: nothing of the object lies under the floor (SDF >= the depth below it).
 
-An object whose visible bottom is more than `max_gap_m` above the floor does not stand on it
-(a wall cabinet, a monitor on a desk): no prior.
+Standing is decided from what the views say, not from the sketch's outline: an object whose
+visible bottom is within `max_gap_m` of the floor stands on it; one whose visible bottom is
+higher stands only if its updated masks reach the floor line under it, that is if at least
+`MIN_FLOOR_CLAIMED` of its visible footprint at floor level projects inside the masks more often
+than outside and is nowhere seen empty. That is the case of a cabinet or a bookshelf whose lower
+part hides behind a sofa (the sketch covers it down to the floor), and not of a wall cabinet or a
+monitor on a desk (the floor under them is seen, or lies outside their masks): no prior there.
 """
 
 from __future__ import annotations
@@ -30,6 +35,10 @@ from o2recon_core.views import ObjectViews
 #: Height of the contact candidates above the floor, and the depths of the below-floor points (m).
 CONTACT_HEIGHT_M = 0.015
 BELOW_DEPTHS_M = (0.02, 0.05)
+#: Share of the visible footprint at floor level the masks must claim for an object whose visible
+#: bottom is high above the floor to stand on it (measured: 0.51-0.96 for the generated
+#: cabinets, bookshelves and chairs hidden down to the floor).
+MIN_FLOOR_CLAIMED = 0.25
 
 
 @dataclass
@@ -39,6 +48,8 @@ class SupportPrior:
     floor: float  # height along up (metres)
     floor_source: str  # "views.info" or "estimated"
     gap_m: float  # the visible bottom's height above the floor
+    standing: str  # why it stands: "visible bottom near the floor" or "masks reach the floor"
+    floor_claimed: float | None  # share of the visible footprint at floor level the masks claim (high bottoms)
     contact: np.ndarray  # (C, 3) world points just above the floor, not seen empty
     quadrant: np.ndarray  # (C,) int 0..3
     below: np.ndarray  # (B, 3) world points under the floor
@@ -46,6 +57,8 @@ class SupportPrior:
 
     def to_json(self) -> dict:
         return {"floor_m": round(self.floor, 4), "floor_source": self.floor_source, "gap_m": round(self.gap_m, 4),
+                "standing": self.standing,
+                "floor_claimed": None if self.floor_claimed is None else round(self.floor_claimed, 3),
                 "contact_points": int(len(self.contact)),
                 "quadrants": sorted(int(q) for q in np.unique(self.quadrant))}
 
@@ -76,12 +89,17 @@ def build_support(views: ObjectViews, radius_norm: float, max_gap_m: float = 0.3
     gap = float((points @ up).min() - floor)
     if gap < -0.05:
         return None, f"the visible bottom is {-gap:.2f} m below the floor estimate: the floor is not this object's"
-    if gap > max_gap_m:
-        return None, f"the visible bottom is {gap:.2f} m above the floor (more than {max_gap_m} m): not standing"
     e1, e2 = horizontal_basis(up)
+    a, b = points @ e1, points @ e2
+    standing, claimed = "visible bottom near the floor", None
+    if gap > max_gap_m:
+        claimed = floor_claimed(views, a, b, e1, e2, up, floor + CONTACT_HEIGHT_M, cell_m)
+        if claimed < MIN_FLOOR_CLAIMED:
+            return None, (f"the visible bottom is {gap:.2f} m above the floor (more than {max_gap_m} m) and the masks "
+                          f"claim {claimed:.0%} of its footprint there (under {MIN_FLOOR_CLAIMED:.0%}): not standing")
+        standing = "masks reach the floor"
     center = np.asarray(views.center, dtype=np.float64)
     # the footprint: the visible points' horizontal box, grown to the bounding sphere's disc at floor level
-    a, b = points @ e1, points @ e2
     reach = np.sqrt(max((radius_norm * views.scale) ** 2 - (center @ up - floor) ** 2, 0.0))
     ca, cb = center @ e1, center @ e2
     lo = np.minimum([a.min(), b.min()], [ca - reach, cb - reach])
@@ -103,4 +121,16 @@ def build_support(views: ObjectViews, radius_norm: float, max_gap_m: float = 0.3
     below = np.concatenate([at(floor - d) for d in BELOW_DEPTHS_M])
     below_depth = np.repeat(BELOW_DEPTHS_M, len(ga))
     keep = np.linalg.norm((below - center) / views.scale, axis=1) < radius_norm
-    return SupportPrior(floor, source, gap, contact, quadrant, below[keep], below_depth[keep]), "on"
+    return SupportPrior(floor, source, gap, standing, claimed, contact, quadrant, below[keep], below_depth[keep]), "on"
+
+
+def floor_claimed(views: ObjectViews, a: np.ndarray, b: np.ndarray, e1: np.ndarray, e2: np.ndarray,
+                  up: np.ndarray, height: float, cell_m: float) -> float:
+    """Share of the visible points' horizontal box (coordinates `a`, `b` along `e1`, `e2`), at
+    `height` along `up`, that the updated masks claim and no frame sees empty: the masks reach
+    down to there under the object."""
+    ga, gb = np.meshgrid(np.arange(a.min(), a.max() + cell_m, cell_m), np.arange(b.min(), b.max() + cell_m, cell_m),
+                         indexing="ij")
+    cells = ga.ravel()[:, None] * e1 + gb.ravel()[:, None] * e2 + height * up
+    ev = evidence(views, cells)
+    return float(((ev.in_mask > 0) & ~ev.outside_masks & ~ev.empty).mean())

@@ -143,7 +143,7 @@ class PriorConfig:
     symmetry_color_tolerance: float = 0.08  # median per-channel L1 of supported pairs' colours
     symmetry_samples: int = 512  # point pairs per iteration, half near the visible surface
     symmetry_noise: float = 0.03  # spread of those around the visible points (normalised units)
-    support_max_gap_m: float = 0.35  # a visible bottom higher above the floor does not stand on it
+    support_max_gap_m: float = 0.35  # a visible bottom higher above the floor stands only where the masks reach it
     support_samples: int = 1024  # candidate points per iteration, contact and below the floor each
 
 
