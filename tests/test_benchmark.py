@@ -134,6 +134,8 @@ def test_reports_and_figure_from_a_results_set(tmp_path: Path, fake_method) -> N
     results = collect(tmp_path, suite, records, summary.methods, summary.not_run, settings)
     assert results["averages"]["full"] == {"status": "not run (no CLIP model)"}
     assert results["averages"]["v4"]["complete"]["fscore"] > results["averages"]["fake"]["complete"]["fscore"]
+    v4 = results["objects"][0]["units"]["v4"]  # one object: the mean is its figure (the figure's fidelity bar)
+    assert results["averages"]["v4"]["visible"]["recall_2cm"] == pytest.approx(v4["visible"]["at"]["2"]["recall"])
     assert {"cpu", "cores", "ram_gb"} <= set(results["machine"]) and "torch" in results["versions"]
     records.append(_prepared_object(tmp_path, 5))
     run_units(records, ["fake"], settings, tmp_path, QUIET, isolate=False, eval_max_points=suite.eval_max_points)

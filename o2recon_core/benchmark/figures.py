@@ -98,7 +98,7 @@ def _bar_panel(title: str, names: list[str], values: list[float | None], lower_b
     w, h = BAR_PANEL
     img = Image.new("RGB", (w, h), BG)
     draw = ImageDraw.Draw(img)
-    draw.text((10, 6), title + (" (lower is better)" if lower_better else " (higher is better)"),
+    draw.text((10, 6), title + (" (lower better)" if lower_better else " (higher better)"),
               fill=(0, 0, 0), font=label_font(13))
     top, bottom, left = 32, h - 28, 12
     vmax = max([v for v in values if v is not None] + [1e-9]) * 1.15
@@ -117,14 +117,22 @@ def _bar_panel(title: str, names: list[str], values: list[float | None], lower_b
     return img
 
 
+#: The bars: completion against gt/complete, then fidelity against gt/visible (what the sensor
+#: saw, kept: recall@2cm and GT -> mesh completion; a completed mesh's F or Chamfer against the
+#: visible part alone would count the completion itself as error).
+BAR_FIGURES = (("complete", "fscore", "F@5cm vs complete GT", False),
+               ("complete", "chamfer_cm", "Chamfer (cm) vs complete GT", True),
+               ("visible", "recall_2cm", "recall@2cm vs visible GT", False),
+               ("visible", "completion_cm", "completion (cm) vs visible GT", True))
+
+
 def _bars(results: dict) -> Image.Image:
     avg = results["averages"]
     names = list(avg)
     panels = []
-    for gt in ("complete", "visible"):
-        for key, title, lower in (("fscore", "F@5cm", False), ("chamfer_cm", "Chamfer (cm)", True)):
-            values = [avg[n][gt][key] if "n" in avg[n] else None for n in names]
-            panels.append(_bar_panel(f"{title} vs {gt} GT", names, values, lower))
+    for gt, key, title, lower in BAR_FIGURES:
+        values = [avg[n][gt].get(key) if "n" in avg[n] else None for n in names]
+        panels.append(_bar_panel(title, names, values, lower))
     row = Image.new("RGB", (BAR_PANEL[0] * len(panels), BAR_PANEL[1]), BG)
     for i, p in enumerate(panels):
         row.paste(p, (i * BAR_PANEL[0], 0))
@@ -167,9 +175,13 @@ def _object_row(out: Path, obj: dict) -> Image.Image:
 
 
 def write_figure(out: Path, results: dict, path: Path, max_objects: int = 3) -> None:
-    """Bar charts on top, then up to `max_objects` rows of renders; saved as a palette PNG."""
+    """Bar charts on top, then up to `max_objects` rows of renders (a category each where there
+    are enough); saved as a palette PNG."""
     bars = _bars(results)
-    objects = [o for o in results["objects"] if _ours(o["units"]) or "tsdf" in o["units"]][:max_objects]
+    ran = [o for o in results["objects"] if _ours(o["units"]) or "tsdf" in o["units"]]
+    # one object of each category first (suite order), so that three rows show three kinds of furniture
+    firsts = [o for i, o in enumerate(ran) if o["label"] not in {r["label"] for r in ran[:i]}]
+    objects = (firsts + [o for o in ran if o not in firsts])[:max_objects]
     rows = [_object_row(out, o) for o in objects]
     width = max([bars.width] + [r.width for r in rows])
     canvas = Image.new("RGB", (width, bars.height + sum(r.height for r in rows)), BG)

@@ -65,7 +65,9 @@ def collect(out: Path, suite: Suite, records: list[ObjectRecord], methods: list[
         averages[m] = {
             "status": "ok" if len(finished[m]) == len(records) else f"{len(finished[m])} of {len(records)} objects",
             "n": len(done), "finished": len(finished[m]),
-            **{gt: {k: _mean([u[gt][k] for u in done]) for k in METRICS} for gt in GROUND_TRUTHS},
+            **{gt: {**{k: _mean([u[gt][k] for u in done]) for k in METRICS},
+                    "recall_2cm": _mean([u[gt].get("at", {}).get("2", {}).get("recall") for u in done])}
+               for gt in GROUND_TRUTHS},
             "time_s": _mean([u["time_s"] for u in done]),
             "peak_rss_mb": max((u["peak_rss_mb"] for u in done if u.get("peak_rss_mb") is not None), default=None),
         }
