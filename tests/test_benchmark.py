@@ -197,6 +197,8 @@ def test_sketch_reading_methods_run_on_both_sketch_levels(tmp_path: Path, fake_m
     assert "## Simulated sketches: tidy / rough" in text
     f5 = [results["averages"][m]["complete"]["fscore"] for m in ("v4", "v4@rough")]
     assert f"| v4 | {f5[0]:.3f} / {f5[1]:.3f} |" in text
+    r2 = [results["averages"][m]["visible"]["recall_2cm"] for m in ("v4", "v4@rough")]
+    assert "| visible recall@2cm ↑ |" in text and f" {r2[0]:.3f} / {r2[1]:.3f} |" in text  # fidelity, not visible F
 
 
 def test_learned_variants_share_the_budget_and_differ_only_in_their_switches() -> None:

@@ -26,7 +26,8 @@ from o2recon_core.fileio import write_json, write_text
 
 GROUND_TRUTHS = ("complete", "visible")
 METRICS = ("fscore", "accuracy_cm", "completion_cm", "chamfer_cm")
-METRIC_TITLES = {"fscore": "F@5cm ↑", "accuracy_cm": "Acc ↓", "completion_cm": "Comp ↓", "chamfer_cm": "CD ↓"}
+METRIC_TITLES = {"fscore": "F@5cm ↑", "accuracy_cm": "Acc ↓", "completion_cm": "Comp ↓", "chamfer_cm": "CD ↓",
+                 "recall_2cm": "recall@2cm ↑"}
 ABLATION = ("v1", "v2", "v3", "v4", "full")
 #: The paper's ablation (Table 3) against complete (Scan2CAD) ground truth, 77 ScanNet objects.
 PAPER_ABLATION = {"v1": (0.502, 9.73), "v2": (0.511, 8.72), "v3": (0.553, 6.80), "v4": (0.560, 6.51),
@@ -86,7 +87,7 @@ def collect(out: Path, suite: Suite, records: list[ObjectRecord], methods: list[
 def _fmt(value: float | None, metric: str) -> str:
     if value is None:
         return "–"
-    return f"{value:.3f}" if metric == "fscore" else f"{value:.2f}"
+    return f"{value:.3f}" if metric in ("fscore", "recall_2cm") else f"{value:.2f}"
 
 
 def _row(cells: list[str]) -> str:
@@ -215,14 +216,15 @@ def _sketch_levels(avg: dict) -> list[str]:
     pairs = [(m, rough_name(m)) for m in avg if "n" in avg[m] and "n" in avg.get(rough_name(m), {})]
     if not pairs:
         return []
-    figures = [(gt, k) for gt in GROUND_TRUTHS for k in ("fscore", "chamfer_cm")]
+    # completion against gt/complete, fidelity (what the sensor saw, kept) against gt/visible
+    figures = [("complete", "fscore"), ("complete", "chamfer_cm"), ("visible", "recall_2cm"), ("visible", "completion_cm")]
     lines = ["", "## Simulated sketches: tidy / rough", "",
              "tidy: the hidden silhouette grown by 0.5-2 % of the image width; rough: offset, thin parts "
              "missed, 5-10 % of the object's width of spill (docs/inpaint.md).", "",
              _row(["Method", *[f"{gt} {METRIC_TITLES[k]}" for gt, k in figures], "n"]),
              _row(["---"] * (2 + len(figures)))]
     for tidy, rough in pairs:
-        cells = [" / ".join(_fmt(avg[m][gt][k], k) for m in (tidy, rough)) for gt, k in figures]
+        cells = [" / ".join(_fmt(avg[m][gt].get(k), k) for m in (tidy, rough)) for gt, k in figures]
         lines.append(_row([tidy, *cells, str(min(avg[tidy]["n"], avg[rough]["n"]))]))
     return lines
 
