@@ -36,7 +36,7 @@ from o2recon_core.views import ObjectViews
 CONTACT_HEIGHT_M = 0.015
 BELOW_DEPTHS_M = (0.02, 0.05)
 #: Share of the visible footprint at floor level the masks must claim for an object whose visible
-#: bottom is high above the floor to stand on it (measured: 0.51-0.96 for the generated
+#: bottom is high above the floor to stand on it (measured: 0.52-0.97 for the generated
 #: cabinets, bookshelves and chairs hidden down to the floor).
 MIN_FLOOR_CLAIMED = 0.25
 
