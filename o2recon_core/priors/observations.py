@@ -74,6 +74,12 @@ class Evidence:
         """The in-painted masks say "not the object" more often than "the object"."""
         return self.hidden_outside_mask > self.in_mask
 
+    @property
+    def claimed(self) -> np.ndarray:
+        """The updated masks say "the object" (at least once, and more often than not) and no
+        frame saw it empty."""
+        return (self.in_mask > 0) & ~self.outside_masks & ~self.empty
+
 
 def evidence(views: ObjectViews, points: np.ndarray, margin: float = FREE_MARGIN_M) -> Evidence:
     """What the views' depth and updated masks say about world `points` (P, 3)."""

@@ -36,7 +36,7 @@ from o2recon_core.views import ObjectViews
 CONTACT_HEIGHT_M = 0.015
 BELOW_DEPTHS_M = (0.02, 0.05)
 #: Share of the visible footprint at floor level the masks must claim for an object whose visible
-#: bottom is high above the floor to stand on it (measured: 0.52-0.97 for the generated
+#: bottom is high above the floor to stand on it (measured: 0.55-0.98 for the generated
 #: cabinets, bookshelves and chairs hidden down to the floor).
 MIN_FLOOR_CLAIMED = 0.25
 
@@ -91,13 +91,6 @@ def build_support(views: ObjectViews, radius_norm: float, max_gap_m: float = 0.3
         return None, f"the visible bottom is {-gap:.2f} m below the floor estimate: the floor is not this object's"
     e1, e2 = horizontal_basis(up)
     a, b = points @ e1, points @ e2
-    standing, claimed = "visible bottom near the floor", None
-    if gap > max_gap_m:
-        claimed = floor_claimed(views, a, b, e1, e2, up, floor + CONTACT_HEIGHT_M, cell_m)
-        if claimed < MIN_FLOOR_CLAIMED:
-            return None, (f"the visible bottom is {gap:.2f} m above the floor (more than {max_gap_m} m) and the masks "
-                          f"claim {claimed:.0%} of its footprint there (under {MIN_FLOOR_CLAIMED:.0%}): not standing")
-        standing = "masks reach the floor"
     center = np.asarray(views.center, dtype=np.float64)
     # the footprint: the visible points' horizontal box, grown to the bounding sphere's disc at floor level
     reach = np.sqrt(max((radius_norm * views.scale) ** 2 - (center @ up - floor) ** 2, 0.0))
@@ -113,7 +106,17 @@ def build_support(views: ObjectViews, radius_norm: float, max_gap_m: float = 0.3
     contact = at(floor + CONTACT_HEIGHT_M)
     inside = np.linalg.norm((contact - center) / views.scale, axis=1) < 0.98 * radius_norm
     contact = contact[inside]
-    contact = contact[~evidence(views, contact).empty] if len(contact) else contact
+    ev = evidence(views, contact)
+    standing, claimed = "visible bottom near the floor", None
+    if gap > max_gap_m:
+        # the share of the visible box at floor level that the masks claim
+        box = ((ga[inside] >= a.min()) & (ga[inside] <= a.max()) & (gb[inside] >= b.min()) & (gb[inside] <= b.max()))
+        claimed = float(ev.claimed[box].mean()) if box.any() else 0.0
+        if claimed < MIN_FLOOR_CLAIMED:
+            return None, (f"the visible bottom is {gap:.2f} m above the floor (more than {max_gap_m} m) and the masks "
+                          f"claim {claimed:.0%} of its footprint there (under {MIN_FLOOR_CLAIMED:.0%}): not standing")
+        standing = "masks reach the floor"
+    contact = contact[~ev.empty]
     if len(contact) == 0:
         return None, "the floor under the object is seen empty everywhere or lies outside the field's sphere"
     rel = contact - center
@@ -123,14 +126,3 @@ def build_support(views: ObjectViews, radius_norm: float, max_gap_m: float = 0.3
     keep = np.linalg.norm((below - center) / views.scale, axis=1) < radius_norm
     return SupportPrior(floor, source, gap, standing, claimed, contact, quadrant, below[keep], below_depth[keep]), "on"
 
-
-def floor_claimed(views: ObjectViews, a: np.ndarray, b: np.ndarray, e1: np.ndarray, e2: np.ndarray,
-                  up: np.ndarray, height: float, cell_m: float) -> float:
-    """Share of the visible points' horizontal box (coordinates `a`, `b` along `e1`, `e2`), at
-    `height` along `up`, that the updated masks claim and no frame sees empty: the masks reach
-    down to there under the object."""
-    ga, gb = np.meshgrid(np.arange(a.min(), a.max() + cell_m, cell_m), np.arange(b.min(), b.max() + cell_m, cell_m),
-                         indexing="ij")
-    cells = ga.ravel()[:, None] * e1 + gb.ravel()[:, None] * e2 + height * up
-    ev = evidence(views, cells)
-    return float(((ev.in_mask > 0) & ~ev.outside_masks & ~ev.empty).mean())
