@@ -91,6 +91,7 @@ def fake_method(monkeypatch: pytest.MonkeyPatch) -> list[tuple[int, str]]:
         def run(inputs: UnitInputs) -> Path:
             assert 1 in inputs.sketches  # the object's shared sketches reach every method
             calls.append((inputs.views.object_id, name))
+            inputs.stage_times["sample_s"] = 0.5
             path = inputs.work / "points.ply"  # a sparse cloud keeps the scoring fast
             box = trimesh.creation.box(extents=(0.1, 0.1, 0.1))
             trimesh.PointCloud(box.sample(2000, seed=0) + (offset, 0, 0)).export(path)
@@ -122,6 +123,8 @@ def test_resume_skips_finished_units_and_full_is_not_run_without_clip(tmp_path: 
     assert fake_method[7:] == [(3, "fake"), (5, "fake")]  # another budget: nothing to reuse
     unit = json.loads(unit_path(tmp_path, records[0], "fake").read_text())
     assert unit["status"] == "ok" and 0.5 < unit["complete"]["fscore"] < 1.0
+    assert unit["stages_s"] == {"sample_s": 0.5}  # what the method timed reaches the unit file
+    assert unit["finished"].endswith("+00:00")  # when: a killed invocation's span can be read from its units
     assert unit["visible"]["precision"] < unit["complete"]["precision"]  # the visible GT lacks sides
 
 
@@ -410,6 +413,8 @@ def test_fidelity_suite_end_to_end_on_a_small_scene(tmp_path: Path, monkeypatch:
     assert row["key"].startswith("synth-small-000/") and row["label"] == results["objects"][0]["label"]
     assert row["o2recon"]["peak_rss_mib"] > 100 and 0 <= row["o2recon"]["visible_recall_2cm"] <= 1
     scene, object_id = row["key"].split("/")
+    stages = json.loads((tmp_path / "units" / scene / object_id / "o2recon.json").read_text())["stages_s"]
+    assert {"views_and_inpaint_s", "train_s", "extract_s"} <= set(stages) and stages["train_s"] > 0
     report = json.loads((tmp_path / "work" / scene / object_id / "o2recon" / "inpaint" / "report.json").read_text())
     with np.load(tmp_path / "objects" / scene / object_id / "sketches.npz") as shared:
         assert report["sketched_frames"] == sorted(int(k) for k in shared.files)  # the pipeline's own = the shared
@@ -425,3 +430,25 @@ def test_fidelity_suite_end_to_end_on_a_small_scene(tmp_path: Path, monkeypatch:
     again = run_benchmark("tiny", tmp_path, None, RunSettings(), QUIET)
     assert (again["run"]["ran"], again["run"]["skipped"]) == (0, 3)
     assert again["comparison"]["objects"] == comparison["objects"]
+
+
+@pytest.mark.slow
+def test_scenes_are_prepared_side_by_side_as_units_with_the_serial_paths_result(tmp_path: Path) -> None:
+    """With units side by side, each unprepared scene is generated and prepared in its own
+    process; the records are the serial path's, their times and memory are kept, a re-run reads."""
+    from o2recon_core.benchmark.runner import prepare_suite
+    from o2recon_core.run.executors import Execution
+
+    two = replace(get_suite("small"), name="two", scenes=(SceneSpec(seed=0, small=True), SceneSpec(seed=1, small=True)),
+                  objects_per_scene=1, min_objects=2)
+    parallel = prepare_suite(two, tmp_path / "parallel", QUIET, Execution(jobs=2))
+    assert set(parallel.scenes) == {"synth-small-000", "synth-small-001"}
+    assert all(s["peak_rss_mb"] > 50 and s["time_s"] > 0 for s in parallel.scenes.values())
+    assert [r.scene for r in parallel.records] == ["synth-small-000", "synth-small-001"]
+    result = json.loads((tmp_path / "parallel" / "objects" / "synth-small-001" / "prepare_result.json").read_text())
+    assert result["status"] == "ok" and result["objects"] == [parallel.records[1].to_json()]
+    serial = prepare_suite(replace(two, scenes=two.scenes[1:], min_objects=1), tmp_path / "serial", QUIET,
+                           Execution(jobs=2))  # one scene pending: prepared here, not in a unit
+    assert serial.records == parallel.records[1:] and serial.scenes["synth-small-001"]["peak_rss_mb"] is None
+    again = prepare_suite(two, tmp_path / "parallel", QUIET, Execution(jobs=2))
+    assert again.scenes == {} and again.records == parallel.records

@@ -56,7 +56,8 @@ def run_benchmark(suite_name: str, out: Path, methods: list[str] | None, setting
     results["machine"]["load_average"] = load
     results["run"] = {"date": results["date"], "command": results["command"], "ran": summary.ran,
                       "skipped": summary.skipped, "failed": summary.failed, "jobs": execution.jobs,
-                      "execution": execution.to_json(), "executor": summary.executor, "load_average": load,
+                      "execution": execution.to_json(), "executor": summary.executor, "prepared": summary.prepared,
+                      "load_average": load,
                       "wall_s": round(time.monotonic() - start, 1)}
     results["runs"] = _previous_runs(out) + [results["run"]]  # every invocation that built this folder
     write_reports(out, results)

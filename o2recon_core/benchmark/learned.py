@@ -9,6 +9,7 @@ after a fifth of the run. Without a budget (the fidelity suite) the preset runs 
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +50,7 @@ def reconstruct(inputs: UnitInputs, variant: Variant) -> Path:
     from o2recon_core.train.trainer import Trainer
 
     settings, views = inputs.settings, inputs.views
+    start = time.monotonic()
     if variant.inpaints:
         config = InpaintConfig(seed=settings.seed, sketch_views=max(1, len(inputs.sketches)),
                                project_masks=variant.project_masks, inpaint_color=variant.inpaint_color)
@@ -56,10 +58,16 @@ def reconstruct(inputs: UnitInputs, variant: Variant) -> Path:
                                   amodal=inputs.amodal)
     else:
         views.save(inputs.work)
+    inputs.stage_times["inpaint_s"] = time.monotonic() - start
+    start = time.monotonic()
     result = Trainer(views, train_config(variant, settings), inputs.work, inputs.reporter).train()
+    inputs.stage_times["train_s"] = time.monotonic() - start
     inputs.reporter.log(f"trained {result.iteration} iterations in {result.seconds:.0f} s")
-    return extract_mesh(inputs.work, inputs.work / "mesh.ply", device=settings.device,
+    start = time.monotonic()
+    mesh = extract_mesh(inputs.work, inputs.work / "mesh.ply", device=settings.device,
                         reporter=inputs.reporter, views=views)
+    inputs.stage_times["extract_s"] = time.monotonic() - start
+    return mesh
 
 
 def run_pipeline(inputs: UnitInputs) -> Path:
@@ -74,6 +82,7 @@ def run_pipeline(inputs: UnitInputs) -> Path:
                          RunOptions(simulate_sketch=True, baseline=False, metrics=False), inputs.reporter)
     if summary.get("interrupted"):
         raise O2ReconError(f"training stopped at iteration {summary['iterations']}")
+    inputs.stage_times.update(summary["timings"])
     inputs.reporter.log(f"trained {summary['iterations']} iterations; stages "
                         + ", ".join(f"{k} {v:.0f}" for k, v in summary["timings"].items()))
     return Path(summary["mesh"])

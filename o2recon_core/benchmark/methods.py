@@ -74,6 +74,9 @@ class UnitInputs:
     settings: RunSettings
     reporter: Reporter
     sketch_level: SketchLevel = "tidy"  # which of the shared simulated sketches `sketches` reads
+    #: Seconds per stage, filled by the method as it runs (in-painting, training, extraction), so
+    #: that a unit's time can be taken apart without a profiler.
+    stage_times: dict[str, float] = field(default_factory=dict)
 
     @cached_property
     def views(self) -> ObjectViews:

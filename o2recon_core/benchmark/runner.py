@@ -4,6 +4,7 @@ Layout of the output folder (everything written atomically through `fileio`):
 
     scenes/<scene>/                  the generated scene (ScanNet export layout + gt/)
     objects/<scene>/selection.json   list_objects' summaries and the suite's picks
+    objects/<scene>/prepare_*.json   the scene's preparation unit (spec, result), where it ran as one
     objects/<scene>/<id>/            views/ (ObjectViews), sketches.npz (tidy), sketches-rough.npz,
                                      amodal.npz, visible_points.npy, object.json (written last)
     work/<scene>/<id>/<method>/      the method's own files (mesh.ply, checkpoints, ...)
@@ -15,7 +16,12 @@ A unit whose JSON says `"status": "ok"` with the same settings is skipped on the
 sketch level with the suite's seed and read back by every method of that level, so all methods
 see the same hidden parts.
 
-Each unit runs in its own `python -m o2recon_core.benchmark.unit` process by default, on the
+With units side by side (`--jobs N > 1`, Ray), the scenes not prepared yet are first prepared
+as units of their own, one `python -m o2recon_core.benchmark.prepare_unit` process per scene;
+the serial pass then only reads their folders. Each results.json run records what it prepared
+(`prepared`: seconds and peak memory per scene).
+
+Each method unit runs in its own `python -m o2recon_core.benchmark.unit` process by default, on the
 executor `--executor` names (`o2recon_core/run/executors.py`: a local pool of `--jobs` processes,
 or Ray tasks on this machine or a cluster): its wall time is measured around the method call, its
 peak memory is the process's peak resident set size from `os.wait4`. The unit files are the same
@@ -30,6 +36,7 @@ import os
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
@@ -43,7 +50,8 @@ from o2recon_core.errors import O2ReconError
 from o2recon_core.fileio import save_npz, write_json
 from o2recon_core.inpaint.config import SketchLevel
 from o2recon_core.progress import Reporter
-from o2recon_core.run.executors import Execution, Outcome, Task, open_executor, unit_progress, unit_task
+from o2recon_core.run.executors import (Execution, Outcome, Task, open_executor, runs_alone, unit_progress,
+                                        unit_task)
 from o2recon_core.views import ObjectViews
 
 #: Points kept of the fused visible depth, for the figure's "input" column.
@@ -208,21 +216,92 @@ def _occlusion_of(out: Path, spec: SceneSpec, object_id: int) -> float:
     return float(next(c["occlusion"] for c in cached["candidates"] if int(c["id"]) == object_id))
 
 
-def prepare_suite(suite: Suite, out: Path, reporter: Reporter) -> list[ObjectRecord]:
-    """Every object of the suite, prepared once (re-runs read the cached folders)."""
+def scene_prepared(suite: Suite, spec: SceneSpec, out: Path) -> bool:
+    """Whether the scene and every object the suite picks from it are prepared (read, not redone)."""
+    if not (scene_dir(out, spec.name) / "scene_meta.json").is_file():
+        return False
+    try:
+        cached = json.loads((out / "objects" / spec.name / "selection.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return cached.get("rule") == _rule(suite) and all(
+        (out / "objects" / spec.name / str(i) / "object.json").is_file() for i in cached["picked"])
+
+
+def prepare_scene(suite: Suite, spec: SceneSpec, out: Path, reporter: Reporter) -> list[ObjectRecord]:
+    """One scene generated (once) and the suite's objects of it prepared (once)."""
     from o2recon_core.scan import open_scene
 
+    scene = open_scene(_ensure_scene(spec, out, reporter))
+    return [_prepare_object(suite, spec, scene, object_id, out, reporter)
+            for object_id in _select(suite, spec, scene, out, reporter)]
+
+
+@dataclass
+class PreparedSuite:
+    records: list[ObjectRecord]
+    #: The scenes this invocation generated or prepared: seconds, and peak RSS where they ran as units.
+    scenes: dict[str, dict] = field(default_factory=dict)
+
+
+def prepare_suite(suite: Suite, out: Path, reporter: Reporter, execution: Execution | None = None) -> PreparedSuite:
+    """Every object of the suite, prepared once (re-runs read the cached folders). Where
+    `execution` runs units side by side, the scenes not prepared yet are first prepared as units of
+    their own (`prepare_unit`), one process per scene: a full-size scene is minutes of
+    single-threaded generation, ten of them serially most of an hour."""
+    out = Path(out).resolve()
+    pending = [spec for spec in suite.scenes if not scene_prepared(suite, spec, out)]
+    prepared: dict[str, dict] = {}
+    if execution is not None and len(pending) > 1 and not runs_alone(execution):
+        prepared = _prepare_in_units(suite, pending, out, reporter, execution)
     records: list[ObjectRecord] = []
     for spec in suite.scenes:
-        scene_dir = _ensure_scene(spec, out, reporter)
-        scene = open_scene(scene_dir)
-        for object_id in _select(suite, spec, scene, out, reporter):
-            records.append(_prepare_object(suite, spec, scene, object_id, out, reporter))
+        start = time.perf_counter()
+        records.extend(prepare_scene(suite, spec, out, reporter))
+        if spec in pending and spec.name not in prepared:
+            prepared[spec.name] = {"time_s": round(time.perf_counter() - start, 1), "peak_rss_mb": None}
     if len(records) < suite.min_objects:
         raise O2ReconError(
             f"suite {suite.name!r} needs at least {suite.min_objects} objects with occlusion >= "
             f"{suite.min_occlusion} but its scenes have {len(records)}; see {out / 'objects'}/*/selection.json")
-    return records
+    return PreparedSuite(records, prepared)
+
+
+def _prepare_in_units(suite: Suite, pending: list[SceneSpec], out: Path, reporter: Reporter,
+                      execution: Execution) -> dict[str, dict]:
+    """The pending scenes prepared by `execution`'s units; a failed one stops the suite, naming it."""
+    tasks, specs = [], {}
+    for spec in pending:
+        folder = out / "objects" / spec.name
+        folder.mkdir(parents=True, exist_ok=True)
+        spec_path, result_path = folder / "prepare_spec.json", folder / "prepare_result.json"
+        write_json(spec_path, {"out": str(out), "suite": suite.to_json(), "scene": asdict(spec),
+                               "result": str(result_path), "progress": unit_progress(execution, reporter.mode)})
+        tasks.append(unit_task(f"prepare {spec.name}", "o2recon_core.benchmark.prepare_unit", spec_path,
+                               result_path, execution, "cpu"))
+        specs[tasks[-1].key] = spec
+    times: dict[str, dict] = {}
+    failures: list[str] = []
+
+    def started(task: Task) -> None:
+        reporter.log(f"preparing {specs[task.key].name} in its own process")
+
+    def done(outcome: Outcome) -> None:
+        name = specs[outcome.task.key].name
+        if outcome.result.get("status") != "ok":
+            failures.append(f"{name}: {outcome.result.get('error')}")
+            return
+        times[name] = {"time_s": round(outcome.process_s, 1), "peak_rss_mb": outcome.peak_rss_mb,
+                       "node": outcome.node}
+        reporter.log(f"prepared {name}: {len(outcome.result['objects'])} object(s) in {outcome.process_s:.0f} s"
+                     + ("" if outcome.peak_rss_mb is None else f", peak RSS {outcome.peak_rss_mb:.0f} MiB"))
+        reporter.progress("preparing scenes", len(times) + len(failures), len(tasks))
+
+    with open_executor(execution, reporter) as executor:
+        executor.run(tasks, started, done)
+    if failures:
+        raise O2ReconError("preparing the suite's scenes failed: " + "; ".join(failures))
+    return times
 
 
 # --- units -------------------------------------------------------------------------------------
@@ -250,6 +329,7 @@ def execute_unit(out: Path, record: ObjectRecord, method: Method, settings: RunS
     return {
         "status": "ok", "time_s": elapsed, "mesh": str(Path(mesh).resolve().relative_to(out.resolve())),
         "sketch_level": method.sketch_level, "eval_max_points": cap, "git_commit": git_commit(),
+        "stages_s": {k: round(v, 1) for k, v in inputs.stage_times.items()},
         **{gt: score(pred, load_points(out / path, seed=1, max_points=cap))
            for gt, path in (("complete", record.complete_gt), ("visible", record.visible_gt))},
     }
@@ -287,6 +367,7 @@ class RunSummary:
     skipped: int
     failed: int
     executor: dict = field(default_factory=dict)  # what ran the units (`Executor.describe`)
+    prepared: dict = field(default_factory=dict)  # scene -> its preparation's seconds and memory, this run
 
 
 def run_units(records: list[ObjectRecord], method_names: list[str], settings: RunSettings, out: Path,
@@ -317,7 +398,8 @@ def run_units(records: list[ObjectRecord], method_names: list[str], settings: Ru
 
     def finish(record: ObjectRecord, method: Method, result: dict) -> None:
         nonlocal ran, failed
-        result.update(object=record.key, method=method.name, settings=settings.to_json())
+        result.update(object=record.key, method=method.name, settings=settings.to_json(),
+                      finished=datetime.now(timezone.utc).isoformat(timespec="seconds"))  # a killed run's span
         write_json(unit_path(out, record, method.name), result)
         ran += 1
         if result["status"] != "ok":
@@ -366,6 +448,8 @@ def run_suite(suite: Suite, method_names: list[str], settings: RunSettings, out:
     """Prepare the suite's objects (once), then run its unfinished units through `execution`."""
     out = Path(out).resolve()
     get_methods(method_names)  # unknown names fail before any scene is generated
-    records = prepare_suite(suite, out, reporter)
-    return run_units(records, method_names, settings, out, reporter, force=force, isolate=isolate,
-                     eval_max_points=suite.eval_max_points, report_only=report_only, execution=execution)
+    prepared = prepare_suite(suite, out, reporter, execution if isolate and not report_only else None)
+    summary = run_units(prepared.records, method_names, settings, out, reporter, force=force, isolate=isolate,
+                        eval_max_points=suite.eval_max_points, report_only=report_only, execution=execution)
+    summary.prepared = prepared.scenes
+    return summary

@@ -77,6 +77,15 @@ class Suite:
     def to_json(self) -> dict:
         return asdict(self)
 
+    @classmethod
+    def from_json(cls, data: dict) -> "Suite":
+        """The suite `to_json` wrote (a preparation unit's process rebuilds its caller's suite,
+        which a test may have changed from the registered one)."""
+        rules = data.get("rules")
+        return cls(**{**data, "scenes": tuple(SceneSpec(**s) for s in data["scenes"]),
+                      "methods": tuple(data["methods"]), "train_overrides": dict(data["train_overrides"]),
+                      "rules": None if rules is None else Rules(**rules)})
+
 
 class Candidate(Protocol):
     """What the rule reads from `o2recon_core.objects.ObjectSummary`."""

@@ -322,6 +322,26 @@ def unit_progress(execution: Execution, mode: str) -> str:
     return mode if runs_alone(execution) else "quiet"
 
 
+def unit_main(argv: Sequence[str], work: Callable[[dict[str, Any], Reporter], dict[str, Any]]) -> int:
+    """The body of a unit process: read SPEC (`argv[0]`), run `work` on it with a reporter in the
+    spec's progress mode, write what it returns to the spec's `result` atomically. A failure is
+    written as a result too, then re-raised so that its traceback reaches the terminal."""
+    from o2recon_core.fileio import write_json
+
+    spec = json.loads(Path(argv[0]).read_text())
+    reporter = Reporter(spec.get("progress", "quiet"))
+    result_path = Path(spec["result"])
+    try:
+        result = work(spec, reporter)
+    except BaseException as exc:
+        write_json(result_path, {"status": "failed", "error": f"{type(exc).__name__}: {exc}"})
+        raise
+    finally:
+        reporter.close()
+    write_json(result_path, result)
+    return 0
+
+
 def unit_task(key: str, module: str, spec: Path, result: Path, execution: Execution, device: str) -> Task:
     """The task of one unit whose process reads `spec` and writes `result`: its CPUs from
     `execution`, one GPU when `device` is CUDA."""
