@@ -93,6 +93,10 @@ def sample_volume(fn: Callable[[np.ndarray], np.ndarray], grid: Grid, chunk: int
     return volume.reshape(grid.shape)
 
 
+#: Samples per slab where a whole grid would be processed at once (4M: ~100 MB per float64 array).
+SLAB_SAMPLES = 1 << 22
+
+
 def sample_near_surface(fn: Callable[[np.ndarray], np.ndarray], grid: Grid, step: int = 4, safety: float = 1.5,
                         chunk: int = 65536) -> tuple[np.ndarray, float]:
     """`sample_volume` for a signed distance: exact near its zero level set, interpolated elsewhere.
@@ -118,9 +122,16 @@ def sample_near_surface(fn: Callable[[np.ndarray], np.ndarray], grid: Grid, step
     # each full-grid index as a fractional coarse index (the last coarse sample may be closer than `step`)
     frac = [np.interp(np.arange(n), a, np.arange(len(a))) for n, a in zip(grid.shape, axes)]
     band = np.float32(safety * step * grid.voxel_size * np.sqrt(3.0))
-    sparse = np.meshgrid(*frac, indexing="ij", sparse=True)
-    volume = map_coordinates(coarse, [np.broadcast_to(f, grid.shape) for f in sparse], order=1,
-                             mode="nearest").astype(np.float32).reshape(-1)
+    # interpolated in slabs along x: map_coordinates copies its coordinates as float64, which for
+    # a whole 384^3 grid would be 1.3 GB of the extraction's peak memory
+    volume = np.empty(grid.shape, np.float32)
+    rows = max(1, SLAB_SAMPLES // (grid.shape[1] * grid.shape[2]))
+    for i in range(0, grid.shape[0], rows):
+        slab = (len(frac[0][i:i + rows]), *grid.shape[1:])
+        sparse = np.meshgrid(frac[0][i:i + rows], *frac[1:], indexing="ij", sparse=True)
+        volume[i:i + rows] = map_coordinates(coarse, [np.broadcast_to(f, slab) for f in sparse], order=1,
+                                             mode="nearest")
+    volume = volume.reshape(-1)
     near = np.flatnonzero(np.abs(volume) < band)
     for start in range(0, len(near), chunk):  # full chunks: the field's cost is per call as much as per point
         idx = near[start:start + chunk]

@@ -73,6 +73,9 @@ def test_extraction_keeps_what_was_seen_and_completes_the_rest_without_a_double_
     field = (np.linalg.norm(pts, axis=1) - (RADIUS + 0.04) / scale).reshape(grid.shape)
     blended, share = keep_observed(field, grid, vol, center, scale, FULL)
     assert 0 < share < 0.5
+    chunked = keep_observed(field, grid, vol, center, scale, FULL, chunk=9_999)  # chunks are bounded memory only
+    np.testing.assert_array_equal(chunked[0], blended)
+    assert chunked[1] == share
     # the same blend in a turned object frame: a half turn about z maps the grid onto itself
     half_turn = np.diag([-1.0, -1.0, 1.0])
     turned, _ = keep_observed(field, grid, vol, center, scale, FULL, rotation=half_turn)

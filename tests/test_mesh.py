@@ -7,6 +7,7 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
+from o2recon_core import mesh as meshlib
 from o2recon_core.camera import Intrinsics, look_at
 from o2recon_core.errors import O2ReconError
 from o2recon_core.mesh import (color_vertices, export_mesh, grid_points, keep_largest_components, make_grid,
@@ -46,7 +47,7 @@ def test_sphere_sdf_mesh_lies_on_the_sphere_and_faces_outwards():
     assert mesh.volume == pytest.approx(4 / 3 * np.pi * r ** 3, rel=0.05)  # positive: outward normals
 
 
-def test_sampling_near_the_surface_gives_the_dense_mesh_at_a_fraction_of_the_calls():
+def test_sampling_near_the_surface_gives_the_dense_mesh_at_a_fraction_of_the_calls(monkeypatch):
     """Two balls and a thin slab (3 voxels thick, off the coarse samples): every crossing cell is
     evaluated exactly, so marching cubes gives the dense grid's mesh, vertex for vertex."""
     def fn(p):
@@ -64,6 +65,8 @@ def test_sampling_near_the_surface_gives_the_dense_mesh_at_a_fraction_of_the_cal
 
     near, share = sample_near_surface(counted, grid, step=4, chunk=50_000)
     dense = sample_volume(fn, grid)
+    monkeypatch.setattr(meshlib, "SLAB_SAMPLES", 7 * 101 * 101)  # interpolated in slabs of 7 x-rows, not one
+    np.testing.assert_array_equal(sample_near_surface(fn, grid, step=4, chunk=50_000)[0], near)
     assert sum(calls) < 0.5 * grid.size and share < 0.5 and max(calls) <= 50_000
     assert (np.sign(near) == np.sign(dense)).all()
     band = np.abs(dense) < 1.5 * 4 * grid.voxel_size * np.sqrt(3.0) * 0.9

@@ -82,6 +82,9 @@ def test_carving_cuts_a_bulge_back_to_the_seen_surface_and_keeps_what_was_seen()
     sdf = (np.linalg.norm(pts, axis=-1) - bulge).astype(np.float32)
     carved, share = carve_seen_through(sdf, grid, st, CENTER, 1.0, np.eye(3), margin_m=0.02)
     assert 0 < share < 0.5
+    chunked = carve_seen_through(sdf, grid, st, CENTER, 1.0, np.eye(3), margin_m=0.02, chunk=777)
+    np.testing.assert_array_equal(chunked[0], carved)
+    assert chunked[1] == share
     assert (carved >= sdf).all()  # carving only ever removes
     mesh = marching_cubes_volume(carved, grid.origin, grid.voxel_size)
     r = np.linalg.norm(np.asarray(mesh.vertices), axis=1)

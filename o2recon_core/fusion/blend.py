@@ -48,24 +48,32 @@ def keep_observed(field_sdf: np.ndarray, grid: Grid, volume: TSDFVolume, center:
     `rotation` world -> normalised frame, identity when None) and the share of samples where the
     fusion had any say."""
     R = np.eye(3) if rotation is None else np.asarray(rotation, dtype=np.float64)
-    t = np.zeros(grid.size, np.float32)
-    conf = np.zeros(grid.size, np.float32)
-    free = np.zeros(grid.size, np.float32)
-    for start in range(0, grid.size, chunk):
-        world = grid.points(start, start + chunk) @ R * scale + np.asarray(center)
-        sdf_m, weight, share = volume.sample(world)
-        t[start:start + len(world)] = sdf_m / volume.truncation
-        conf[start:start + len(world)] = observed_confidence(weight, share, full_weight)
-        free[start:start + len(world)] = np.clip(2.0 * volume.free_share(world) - 1.0, 0.0, 1.0)
-    t, conf, free = t.reshape(grid.shape), conf.reshape(grid.shape), free.reshape(grid.shape)
-    f = np.asarray(field_sdf, dtype=np.float32)
+    f = np.asarray(field_sdf, dtype=np.float32).reshape(-1)
+    out = np.empty(grid.size, np.float32)
     trunc = np.float32(volume.truncation / scale)
+    touched = 0
+    # chunk by chunk, blend included: a dozen whole-grid temporaries were GBs at 384^3
+    for start in range(0, grid.size, chunk):
+        stop = min(start + chunk, grid.size)
+        world = grid.points(start, stop) @ R * scale + np.asarray(center)
+        sdf_m, weight, share = volume.sample(world)
+        t = (sdf_m / volume.truncation).astype(np.float32)
+        conf = observed_confidence(weight, share, full_weight).astype(np.float32)
+        free = np.clip(2.0 * volume.free_share(world) - 1.0, 0.0, 1.0).astype(np.float32)
+        out[start:stop] = _blend(f[start:stop], t, conf, free, trunc)
+        touched += int(((conf > 0) | (free > 0)).sum())
+    return out.reshape(grid.shape), touched / grid.size
+
+
+def _blend(f: np.ndarray, t: np.ndarray, conf: np.ndarray, free: np.ndarray, trunc: np.float32) -> np.ndarray:
+    """The rules of the module docstring at samples: field `f`, fused distance `t` (truncation
+    units), confidence `conf`, seen-through share `free`; all float32, the result too."""
     g = t * trunc
     alpha = np.square(np.clip(2.0 * (1.0 + t), 0.0, 1.0))
     observed = np.where(t >= 0.999, np.maximum(f, g), np.where(t >= 0, g, alpha * g + (1 - alpha) * f))
     blended = conf * observed + (1 - conf) * f
     carved = np.where(free > 0, np.maximum(blended, free * trunc), blended)  # seen-through space holds no surface
-    return carved.astype(np.float32), float(((conf > 0) | (free > 0)).mean())
+    return carved.astype(np.float32)
 
 
 def vertex_observation(field_colors: np.ndarray, vertices_world: np.ndarray, volume: TSDFVolume,
