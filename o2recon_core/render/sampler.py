@@ -70,9 +70,10 @@ def up_sample(sdf_fn: SDFFunction, origins: torch.Tensor, dirs: torch.Tensor, z:
     sdf = sdf_at(z)
     for i in range(steps):
         new_z = importance_samples(z, sdf, 64.0 * 2 ** i, per_step)
-        new_sdf = sdf_at(new_z)
+        if i == steps - 1:  # the last round's samples need no SDF: nothing places samples after them
+            return torch.sort(torch.cat([z, new_z], dim=-1), dim=-1).values
         z, order = torch.sort(torch.cat([z, new_z], dim=-1), dim=-1)
-        sdf = torch.gather(torch.cat([sdf, new_sdf], dim=-1), 1, order)
+        sdf = torch.gather(torch.cat([sdf, sdf_at(new_z)], dim=-1), 1, order)
     return z
 
 
