@@ -17,7 +17,7 @@ from typing import Any
 from o2recon_core.fileio import write_json
 from o2recon_core.inpaint.config import InpaintConfig
 from o2recon_core.objects import RELATIVE, ObjectSelection
-from o2recon_core.progress import QUIET, Reporter
+from o2recon_core.progress import QUIET, Reporter, timed
 from o2recon_core.train.config import TrainConfig
 from o2recon_core.views import ObjectViews
 
@@ -121,14 +121,12 @@ def run_object(scene_path: str | Path, object_id: int, work: str | Path, config:
     work = Path(work)
     timings: dict[str, float] = {}
     t0 = time.monotonic()
-    views, scene = prepare_views(Path(scene_path), object_id, work, options, config.inpaint, config.selection,
-                                 reporter)
-    timings["views_and_inpaint_s"] = time.monotonic() - t0
-
-    t = time.monotonic()
-    trainer = Trainer(views, config, work, reporter)
-    result = trainer.train(resume=options.resume)
-    timings["train_s"] = time.monotonic() - t
+    with timed(timings, "views_and_inpaint_s"):
+        views, scene = prepare_views(Path(scene_path), object_id, work, options, config.inpaint, config.selection,
+                                     reporter)
+    with timed(timings, "train_s"):
+        trainer = Trainer(views, config, work, reporter)
+        result = trainer.train(resume=options.resume)
     summary: dict[str, Any] = {"object_id": int(object_id), "label": views.label, "work": str(work),
                                "iterations": result.iteration, "interrupted": result.interrupted,
                                "checkpoint": str(result.checkpoint), "losses": result.losses,
@@ -137,9 +135,8 @@ def run_object(scene_path: str | Path, object_id: int, work: str | Path, config:
         summary["timings"] = timings
         return summary
 
-    t = time.monotonic()
-    mesh_path = extract_mesh(work, work / MESH_PLY, device=config.device, reporter=reporter, views=views)
-    timings["extract_s"] = time.monotonic() - t
+    with timed(timings, "extract_s"):
+        mesh_path = extract_mesh(work, work / MESH_PLY, device=config.device, reporter=reporter, views=views)
     summary["mesh"] = str(mesh_path)
 
     meshes = {"o2recon": mesh_path}
@@ -147,13 +144,11 @@ def run_object(scene_path: str | Path, object_id: int, work: str | Path, config:
 
     has_gt = options.metrics and complete_mesh_path(scene, object_id) is not None
     if options.baseline and has_gt:
-        t = time.monotonic()
-        meshes["tsdf"] = export_mesh(fuse_object(views), work / TSDF_PLY)
-        timings["tsdf_s"] = time.monotonic() - t
+        with timed(timings, "tsdf_s"):
+            meshes["tsdf"] = export_mesh(fuse_object(views), work / TSDF_PLY)
         summary["tsdf_mesh"] = str(meshes["tsdf"])
-    t = time.monotonic()
-    metrics = evaluate_against_groundtruth(scene, object_id, meshes) if options.metrics else {}
-    timings["evaluate_s"] = time.monotonic() - t
+    with timed(timings, "evaluate_s"):
+        metrics = evaluate_against_groundtruth(scene, object_id, meshes) if options.metrics else {}
     timings["total_s"] = time.monotonic() - t0
     summary.update(timings=timings, peak_rss_mib=round(_peak_rss_mib(), 1))
     if any(metrics.values()):

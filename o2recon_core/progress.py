@@ -14,8 +14,9 @@ from __future__ import annotations
 import json
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any, Literal, TextIO
+from typing import Any, Iterator, Literal, TextIO
 
 from tqdm import tqdm
 
@@ -108,3 +109,11 @@ class Reporter:
 
 
 QUIET = Reporter("quiet")
+
+
+@contextmanager
+def timed(timings: dict[str, float], key: str) -> Iterator[None]:
+    """`timings[key]` = the block's wall seconds: the stage times of a run's summary and a unit's file."""
+    start = time.monotonic()
+    yield
+    timings[key] = time.monotonic() - start

@@ -9,12 +9,12 @@ after a fifth of the run. Without a budget (the fidelity suite) the preset runs 
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Any
 
 from o2recon_core.benchmark.methods import RunSettings, UnitInputs, Variant
 from o2recon_core.inpaint.config import SketchLevel
+from o2recon_core.progress import timed
 from o2recon_core.train.config import TrainConfig, make_config, schedule_for
 
 
@@ -50,23 +50,20 @@ def reconstruct(inputs: UnitInputs, variant: Variant) -> Path:
     from o2recon_core.train.trainer import Trainer
 
     settings, views = inputs.settings, inputs.views
-    start = time.monotonic()
-    if variant.inpaints:
-        config = InpaintConfig(seed=settings.seed, sketch_views=max(1, len(inputs.sketches)),
-                               project_masks=variant.project_masks, inpaint_color=variant.inpaint_color)
-        views = run_inpaint_stage(views, inputs.sketches, inputs.work, config, inputs.reporter,
-                                  amodal=inputs.amodal)
-    else:
-        views.save(inputs.work)
-    inputs.stage_times["inpaint_s"] = time.monotonic() - start
-    start = time.monotonic()
-    result = Trainer(views, train_config(variant, settings), inputs.work, inputs.reporter).train()
-    inputs.stage_times["train_s"] = time.monotonic() - start
+    with timed(inputs.stage_times, "inpaint_s"):
+        if variant.inpaints:
+            config = InpaintConfig(seed=settings.seed, sketch_views=max(1, len(inputs.sketches)),
+                                   project_masks=variant.project_masks, inpaint_color=variant.inpaint_color)
+            views = run_inpaint_stage(views, inputs.sketches, inputs.work, config, inputs.reporter,
+                                      amodal=inputs.amodal)
+        else:
+            views.save(inputs.work)
+    with timed(inputs.stage_times, "train_s"):
+        result = Trainer(views, train_config(variant, settings), inputs.work, inputs.reporter).train()
     inputs.reporter.log(f"trained {result.iteration} iterations in {result.seconds:.0f} s")
-    start = time.monotonic()
-    mesh = extract_mesh(inputs.work, inputs.work / "mesh.ply", device=settings.device,
-                        reporter=inputs.reporter, views=views)
-    inputs.stage_times["extract_s"] = time.monotonic() - start
+    with timed(inputs.stage_times, "extract_s"):
+        mesh = extract_mesh(inputs.work, inputs.work / "mesh.ply", device=settings.device,
+                            reporter=inputs.reporter, views=views)
     return mesh
 
 
