@@ -18,7 +18,6 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from o2recon_core import mesh as meshlib  # noqa: E402
 from o2recon_core.evaluate import evaluate_paths, summary_line  # noqa: E402
 from o2recon_core.fusion.blend import keep_observed  # noqa: E402
 from o2recon_core.fusion.carve import carve_seen_through  # noqa: E402
@@ -26,7 +25,7 @@ from o2recon_core.fusion.tsdf import fuse_views  # noqa: E402
 from o2recon_core.scan import open_scene  # noqa: E402
 from o2recon_core.scan.seen_through import gather_seen_through  # noqa: E402
 from o2recon_core.train.checkpoint import load_field  # noqa: E402
-from o2recon_core.train.extract import extract_mesh, field_volume  # noqa: E402
+from o2recon_core.train.extract import extract_mesh, field_volume, object_grid  # noqa: E402
 from o2recon_core.views import ObjectViews  # noqa: E402
 
 
@@ -45,23 +44,21 @@ def main() -> int:
     views = dataclasses.replace(views, seen_through=seen)
     trained = load_field(args.work)
     cfg = trained.config
-    res = args.resolution or cfg.extract_resolution
-    radius = cfg.renderer.radius
-    grid = meshlib.make_grid((-radius,) * 3, (radius,) * 3, res)
-    sdf = field_volume(trained.field, grid, radius)
     volume = fuse_views(views, cfg.fusion_voxel_m, free_space_m=cfg.fusion_free_space_m)
-    sdf, _ = keep_observed(sdf, grid, volume, trained.center, trained.scale, cfg.fusion_full_weight,
-                           rotation=trained.rotation)
+    grid = object_grid(trained, cfg, volume, args.resolution)
+    sdf = field_volume(trained, grid)
+    sdf, _ = keep_observed(sdf, grid, volume, cfg.fusion_full_weight)
     t0 = time.perf_counter()
-    _, share = carve_seen_through(sdf, grid, seen, trained.center, trained.scale, trained.rotation, cfg.carve_margin_m)
+    _, share = carve_seen_through(sdf, grid, seen, cfg.carve_margin_m)
     carve_s = time.perf_counter() - t0
     print(f"evidence: {len(seen.frame_ids)} frames at {seen.intrinsics.width}x{seen.intrinsics.height}, "
           f"{seen.depths.nbytes / 2 / 2**20:.1f} MiB in views.npz; gathered in {gather_s:.1f} s")
-    print(f"carve at {res}^3: {carve_s:.1f} s, {share:.2%} of the grid carved")
+    print(f"carve at {'x'.join(map(str, grid.shape))} ({grid.voxel_size * 100:.2f} cm): {carve_s:.1f} s, "
+          f"{share:.2%} of the grid carved")
     out = args.work / "bench-carve"
     out.mkdir(exist_ok=True)
     for name, carve in (("carved", True), ("not-carved", False)):
-        path = extract_mesh(args.work, out / f"{name}.ply", res,
+        path = extract_mesh(args.work, out / f"{name}.ply", args.resolution,
                             views=views if carve else dataclasses.replace(views, seen_through=None))
         for label, gt in (("complete", args.gt_complete), ("visible", args.gt_visible)):
             if gt is not None:

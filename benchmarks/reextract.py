@@ -10,7 +10,7 @@ and prints, per object and as means, the unit's own figures beside the new ones:
 recall@2cm and completion (the fidelity rules), gt/complete F@5cm and Chamfer.
 
 Each re-extracted unit is also written as a unit file, OUT/reextract/<tag>/units/<scene>/<id>/<method>.json
-(the unit's own record with the new scores and mesh), so the folder reads like a benchmark
+(the unit's own record with the new scores, mesh and extraction time, `reextract_s`), so the folder reads like a benchmark
 folder (e.g. as `priors_ablation.py table`'s baseline). A mesh already at its target path is
 scored, not extracted again (re-running resumes); `--force` extracts every one again.
 """
@@ -21,6 +21,7 @@ import argparse
 import json
 import re
 import sys
+import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -57,13 +58,16 @@ def main() -> int:
         scene, oid = unit.parent.parent.name, unit.parent.name
         spec = json.loads((args.out / "work" / scene / oid / method / "unit_spec.json").read_text())["record"]
         mesh = args.out / "reextract" / tag / scene / oid / f"{method}.ply"
+        extract_s = None
         if args.force or not mesh.is_file():
+            started = time.perf_counter()
             mesh = extract_mesh(args.out / "work" / scene / oid / method, mesh, overrides=args.overrides)
+            extract_s = time.perf_counter() - started
         scores = {"visible": evaluate_paths(mesh, args.out / spec["visible_gt"]),
                   "complete": evaluate_paths(mesh, args.out / spec["complete_gt"])}
         write_json(args.out / "reextract" / tag / "units" / scene / oid / f"{method}.json",
                    {**result, **scores, "mesh": str(Path(mesh).resolve()), "reextracted": args.overrides,
-                    "reextract_commit": git_commit()})
+                    "reextract_commit": git_commit(), "reextract_s": extract_s})
         new = figures(scores["visible"], scores["complete"])
         key = f"{scene}/{oid}"
         baseline = args.out / "units" / scene / oid / "tsdf.json"
@@ -74,8 +78,8 @@ def main() -> int:
         old = figures(result["visible"], result["complete"])
         rows.append((f"{scene}/{oid} {method}", spec["label"], old, new))
         print(f"{rows[-1][0]} ({spec['label']}): " + ", ".join(
-            f"{name} {a:.3f} -> {b:.3f}" for name, a, b in zip(("recall@2cm", "comp cm", "F@5cm", "CD cm"), old, new)),
-            flush=True)
+            f"{name} {a:.3f} -> {b:.3f}" for name, a, b in zip(("recall@2cm", "comp cm", "F@5cm", "CD cm"), old, new))
+            + (f"; extracted in {extract_s:.1f} s" if extract_s is not None else ""), flush=True)
     if not rows:
         print(f"{args.out}: no finished unit of {', '.join(args.methods)}")
         return 1

@@ -1,7 +1,7 @@
 """Meshes from fields and volumes, and what happens to them before they are saved.
 
-Used by the neural trainer (an SDF network in normalised coordinates -> `sdf_to_mesh` ->
-`to_world` -> `remove_unseen_faces` -> `color_vertices` -> `export_mesh`) and by the TSDF
+Used by extraction (an SDF sampled on a world grid -> `marching_cubes_volume` ->
+`remove_unseen_faces` -> `color_vertices` -> `export_mesh`) and by the TSDF
 baseline (`marching_cubes_volume` with a mask of observed voxels). Functions here are generic:
 they know nothing about networks or scans, only arrays, cameras (`camera.py`) and trimesh.
 
@@ -169,18 +169,6 @@ def marching_cubes_volume(volume: np.ndarray, bbox_min: Sequence[float], voxel_s
     mesh = trimesh.Trimesh(verts + np.asarray(bbox_min, dtype=np.float64), faces, process=False)
     mesh.remove_unreferenced_vertices()
     return mesh
-
-
-def to_world(mesh: trimesh.Trimesh, center: Sequence[float], scale: float,
-             rotation: np.ndarray | None = None) -> trimesh.Trimesh:
-    """Copy of a normalised mesh in world coordinates: x_world = rotation^T x_norm * scale + center
-    (`rotation`: world -> normalised frame, a proper rotation, so faces keep their orientation)."""
-    out = mesh.copy()
-    verts = np.asarray(mesh.vertices, dtype=np.float64)
-    if rotation is not None:
-        verts = verts @ np.asarray(rotation, dtype=np.float64)
-    out.vertices = verts * float(scale) + np.asarray(center, dtype=np.float64)
-    return out
 
 
 def _keep_faces(mesh: trimesh.Trimesh, keep: np.ndarray) -> trimesh.Trimesh:

@@ -5,12 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from scipy.spatial import cKDTree
 from recon_helpers import CENTER, RADIUS, hide_positive_x, sphere_views
 
 from o2recon_core.camera import look_at
 from o2recon_core.fusion.blend import keep_observed, vertex_observation
 from o2recon_core.fusion.tsdf import fuse_views
-from o2recon_core.mesh import make_grid, marching_cubes_volume
+from o2recon_core.mesh import marching_cubes_volume
+from o2recon_core.train.extract import extraction_grid
 from o2recon_core.train.config import TrainConfig
 from o2recon_core.train.observed import ObservedSDF
 
@@ -66,22 +68,17 @@ def test_training_targets_are_the_volume_in_the_fields_frame(half_seen, turned):
 
 def test_extraction_keeps_what_was_seen_and_completes_the_rest_without_a_double_surface(half_seen):
     vol = fuse_views(half_seen, voxel_size=0.01, free_space_m=0.1)
-    center, scale = CENTER, 0.5
-    grid = make_grid((-1,) * 3, (1,) * 3, 81)
+    grid = extraction_grid(CENTER, 0.5, 0.01, vol.grid)  # world, on the fusion's lattice
     pts = grid.points()
     # a field that is 4 cm too big all round: the completion a smooth field gives
-    field = (np.linalg.norm(pts, axis=1) - (RADIUS + 0.04) / scale).reshape(grid.shape)
-    blended, share = keep_observed(field, grid, vol, center, scale, FULL)
+    field = (np.linalg.norm(pts - CENTER, axis=1) - (RADIUS + 0.04)).reshape(grid.shape)
+    blended, share = keep_observed(field, grid, vol, FULL)
     assert 0 < share < 0.5
-    chunked = keep_observed(field, grid, vol, center, scale, FULL, chunk=9_999)  # chunks are bounded memory only
+    chunked = keep_observed(field, grid, vol, FULL, chunk=9_999)  # chunks are bounded memory only
     np.testing.assert_array_equal(chunked[0], blended)
     assert chunked[1] == share
-    # the same blend in a turned object frame: a half turn about z maps the grid onto itself
-    half_turn = np.diag([-1.0, -1.0, 1.0])
-    turned, _ = keep_observed(field, grid, vol, center, scale, FULL, rotation=half_turn)
-    np.testing.assert_allclose(turned[::-1, ::-1, :], blended, atol=1e-5)
     mesh = marching_cubes_volume(blended, grid.origin, grid.voxel_size)
-    world = np.asarray(mesh.vertices) * scale + center
+    world = np.asarray(mesh.vertices)
     r = np.linalg.norm(world - CENTER, axis=1)
     dirs = (world - CENTER) / r[:, None]
     _, weight, share = vol.sample(CENTER + dirs * RADIUS)
@@ -91,6 +88,11 @@ def test_extraction_keeps_what_was_seen_and_completes_the_rest_without_a_double_
     fused = np.asarray(vol.mesh().vertices)  # the baseline: what fusion alone makes of the views
     fused_err = np.median(np.abs(np.linalg.norm(fused - CENTER, axis=1) - RADIUS))
     assert np.median(np.abs(r[seen] - RADIUS)) < fused_err + 0.002  # the sensor's surface, not the field's
+    # on the fusion's lattice the trusted part of the surface is the fusion's own, vertex for vertex
+    _, w, sh = vol.sample(fused)
+    trusted = fused[(w >= 3) & (sh == 1) & (fused[:, 0] < CENTER[0] - 0.05)]
+    gap, _ = cKDTree(world).query(trusted)
+    assert len(trusted) > 100 and np.mean(gap < 1e-6) > 0.9  # the rest: grazing rays truncate
     assert np.median(np.abs(r[hidden] - RADIUS - 0.04)) < 0.004  # the field's completion
     assert (np.abs(r[seen] - RADIUS - 0.04) < 0.01).mean() < 0.002  # no second (field) surface there
     assert len(mesh.split(only_watertight=False)) == 1  # one surface: the fused patch and the completion joined

@@ -10,9 +10,9 @@ from scipy.spatial import cKDTree
 from o2recon_core import mesh as meshlib
 from o2recon_core.camera import Intrinsics, look_at
 from o2recon_core.errors import O2ReconError
-from o2recon_core.mesh import (color_vertices, export_mesh, grid_points, keep_largest_components, make_grid,
+from o2recon_core.mesh import (Grid, color_vertices, export_mesh, grid_points, keep_largest_components, make_grid,
                                marching_cubes_volume, remove_unseen_faces, sample_near_surface, sample_volume,
-                               sdf_to_mesh, to_world)
+                               sdf_to_mesh)
 
 
 def sphere_sdf(radius: float, center=(0.0, 0.0, 0.0)):
@@ -90,13 +90,6 @@ def test_mask_drops_faces_touching_unobserved_samples():
     mesh = marching_cubes_volume(vol, grid.origin, grid.voxel_size, mask=mask)
     assert mesh.vertices[:, 2].min() >= -1e-9
     assert not mesh.is_watertight
-
-
-def test_to_world_scales_then_shifts():
-    mesh = trimesh.creation.box(extents=(2, 2, 2))
-    world = to_world(mesh, center=[1, 2, 3], scale=0.5)
-    np.testing.assert_allclose(world.bounds, [[0.5, 1.5, 2.5], [1.5, 2.5, 3.5]])
-    np.testing.assert_allclose(mesh.bounds, [[-1, -1, -1], [1, 1, 1]])  # input untouched
 
 
 def test_keep_largest_components_drops_fragments_and_keeps_colours():
@@ -188,10 +181,30 @@ def test_unseen_face_removal_on_a_generated_scene_keeps_every_visible_surface(sm
 
 
 def test_the_extraction_grid_is_fine_enough_for_a_large_object():
-    from o2recon_core.train.extract import MAX_RESOLUTION, grid_resolution
+    from o2recon_core.train.extract import MAX_RESOLUTION, extraction_voxel
 
-    assert grid_resolution(1.0, 0.4, 128, 0.01) == 128  # a small object: the preset's grid
-    assert grid_resolution(1.0, 1.18, 128, 0.01) == 237  # a 2.4 m cube at 1 cm voxels
-    assert grid_resolution(1.0, 5.0, 128, 0.01) == MAX_RESOLUTION  # a room-sized box stays bounded
-    assert grid_resolution(1.0, 5.0, 512, 0.01) == 512  # the paper preset's own grid is kept
-    assert grid_resolution(1.0, 1.18, 128, 0.0) == 128  # no voxel bound
+    assert extraction_voxel(0.8, 128, 0.01) == 0.8 / 127  # a small object: the preset's grid
+    assert extraction_voxel(2.36, 128, 0.01) == 0.01  # a 2.4 m cube at 1 cm voxels
+    assert extraction_voxel(10.0, 128, 0.01) == 10.0 / (MAX_RESOLUTION - 1)  # a room-sized box stays bounded
+    assert extraction_voxel(10.0, 512, 0.01) == 10.0 / 511  # the paper preset's own grid is kept
+    assert extraction_voxel(2.36, 128, 0.0) == 2.36 / 127  # no voxel bound
+
+
+def test_the_extraction_grid_lies_on_the_fusion_lattice():
+    from o2recon_core.train.extract import MAX_RESOLUTION, extraction_grid, extraction_voxel
+
+    assert extraction_voxel(1.2, 128, 0.01, lattice_m=0.01) == 0.01  # 121 samples: the lattice, not 0.95 cm
+    assert extraction_voxel(0.4, 128, 0.01, lattice_m=0.01) == 0.01 / 3  # a small object: a third of it
+    assert extraction_voxel(1.2, 512, 0.01, lattice_m=0.01) == 0.01 / 4  # the paper preset's grid
+    assert extraction_voxel(10.0, 128, 0.01, lattice_m=0.01) == 10.0 / (MAX_RESOLUTION - 1)  # no fraction fits
+    lattice = Grid(np.array([0.003, -0.41, 1.2]), 0.01, (50, 50, 50))
+    for voxel in (0.01, 0.005):
+        grid = extraction_grid(np.array([0.2, 0.1, 1.5]), 0.3, voxel, lattice)
+        steps = (grid.origin - lattice.origin) / voxel  # whole: every fused voxel is a sample
+        np.testing.assert_allclose(steps, np.round(steps), atol=1e-9)
+        assert np.all(grid.origin <= np.array([-0.1, -0.2, 1.2]) + 1e-9)  # the whole cube
+        assert np.all(grid.origin + (np.array(grid.shape) - 1) * voxel >= np.array([0.5, 0.4, 1.8]) - 1e-9)
+    loose = extraction_grid(np.array([0.2, 0.1, 1.5]), 0.3, 0.007, lattice)  # not a fraction: the cube's own corner
+    np.testing.assert_allclose(loose.origin, [-0.1, -0.2, 1.2])
+
+

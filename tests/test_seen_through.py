@@ -77,19 +77,19 @@ def test_carving_cuts_a_bulge_back_to_the_seen_surface_and_keeps_what_was_seen()
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     assert not st.empty(CENTER + RADIUS * d, margin=0.02).any()
     bulge = RADIUS + 0.08
-    grid = make_grid((-0.5,) * 3, (0.5,) * 3, 64)  # normalised: world = x * 1 + CENTER
+    grid = make_grid(CENTER - 0.5, CENTER + 0.5, 64)  # world
     pts = grid.points().reshape(grid.shape + (3,))
-    sdf = (np.linalg.norm(pts, axis=-1) - bulge).astype(np.float32)
-    carved, share = carve_seen_through(sdf, grid, st, CENTER, 1.0, np.eye(3), margin_m=0.02)
+    sdf = (np.linalg.norm(pts - CENTER, axis=-1) - bulge).astype(np.float32)
+    carved, share = carve_seen_through(sdf, grid, st, margin_m=0.02)
     assert 0 < share < 0.5
-    chunked = carve_seen_through(sdf, grid, st, CENTER, 1.0, np.eye(3), margin_m=0.02, chunk=777)
+    chunked = carve_seen_through(sdf, grid, st, margin_m=0.02, chunk=777)
     np.testing.assert_array_equal(chunked[0], carved)
     assert chunked[1] == share
     assert (carved >= sdf).all()  # carving only ever removes
     mesh = marching_cubes_volume(carved, grid.origin, grid.voxel_size)
-    r = np.linalg.norm(np.asarray(mesh.vertices), axis=1)
-    sides = np.asarray(mesh.vertices)[:, 2] > -0.1  # what the ring of cameras (looking down) sees
+    r = np.linalg.norm(np.asarray(mesh.vertices) - CENTER, axis=1)
+    sides = np.asarray(mesh.vertices)[:, 2] - CENTER[2] > -0.1  # what the ring of cameras (looking down) sees
     assert np.percentile(r[sides], 95) < RADIUS + 0.02 + 0.01 + grid.voxel_size
     assert np.percentile(r[sides], 5) > RADIUS - grid.voxel_size
     uncarved = marching_cubes_volume(sdf, grid.origin, grid.voxel_size)
-    assert np.median(np.linalg.norm(np.asarray(uncarved.vertices), axis=1)) > bulge - grid.voxel_size
+    assert np.median(np.linalg.norm(np.asarray(uncarved.vertices) - CENTER, axis=1)) > bulge - grid.voxel_size

@@ -19,7 +19,7 @@ from o2recon_core.train.bounds import fit_bounding_sphere
 from o2recon_core.train.checkpoint import load_checkpoint_state
 from o2recon_core.train.config import RayConfig, config_from_dict, config_to_dict, make_config, schedule_for
 from o2recon_core.train.rays import RaySampler
-from o2recon_core.train.extract import extract_mesh, field_mesh
+from o2recon_core.train.extract import extract_mesh
 from o2recon_core.train.trainer import Trainer, learning_rate, stage_at
 
 TINY = {
@@ -188,9 +188,13 @@ def test_extract_untrained_sphere_lands_in_world_coordinates(tmp_path):
     trainer.save_checkpoint()
     out = extract_mesh(tmp_path, tmp_path / "m.ply", resolution=40, keep_unseen=True, views=views, keep_observed=False)
     mesh = trimesh.load(out, process=False)
-    normalised = field_mesh(trainer.field, 1.0, 40)
     center, scale = trainer.views.center, trainer.views.scale  # the fitted bounding sphere
-    np.testing.assert_allclose(mesh.vertices, normalised.vertices @ frame * scale + center, atol=1e-5)
+    # the world grid's vertices, taken into the turned frame, lie on the field's zero level set
+    x = torch.as_tensor(trainer.views.to_normalized(mesh.vertices), dtype=torch.float32)
+    with torch.no_grad():
+        on_surface = trainer.field.sdf_only(x).abs().numpy() * scale
+    voxel = 2.0 * scale / 39  # 40 samples along the sphere's cube
+    assert np.percentile(on_surface, 99) < 0.05 * voxel
     np.testing.assert_allclose(trainer.views.rotation, frame)  # the bounding sphere keeps the frame
     # the geometric init is a rough sphere of radius 0.5 (normalised) around the object centre
     r = np.linalg.norm(np.asarray(mesh.vertices) - center, axis=1)

@@ -19,7 +19,9 @@ the field's units and ``f`` the field:
 - space that at least two frames saw through (their depth, at any pixel, lies more than a
   truncation behind it) is carved: the result is at least ``free * truncation`` there, so a
   field that bulges where nothing was in the way loses the bulge, however far from the object's
-  own surface (up to `fusion_free_space_m`);
+  own surface (up to `fusion_free_space_m`). In front of the observed surface the lift is at
+  most the fused distance itself: grazing rays see through voxels a centimetre from the
+  surface, and lifting those to a whole truncation pulled the crossing inwards;
 - the confidence ``c`` mixes that with the field: ``c * observed + (1 - c) * f``. It counts the
   frames that saw the voxel, up to `full_weight`, and falls to 0 over one fusion voxel at the
   edge of observed space. At the edge of what was seen the count itself ramps down (fewer
@@ -41,21 +43,19 @@ def observed_confidence(weight: np.ndarray, share: np.ndarray, full_weight: floa
     return np.clip(weight / np.maximum(share, 1e-6) / full_weight, 0.0, 1.0) * np.clip(2.0 * share - 1.0, 0.0, 1.0)
 
 
-def keep_observed(field_sdf: np.ndarray, grid: Grid, volume: TSDFVolume, center: np.ndarray, scale: float,
-                  full_weight: float, chunk: int = 1 << 20,
-                  rotation: np.ndarray | None = None) -> tuple[np.ndarray, float]:
-    """The blended SDF on `grid` (normalised coordinates, ``x_world = rotation^T x * scale + center``,
-    `rotation` world -> normalised frame, identity when None) and the share of samples where the
-    fusion had any say."""
-    R = np.eye(3) if rotation is None else np.asarray(rotation, dtype=np.float64)
+def keep_observed(field_sdf: np.ndarray, grid: Grid, volume: TSDFVolume, full_weight: float,
+                  chunk: int = 1 << 20) -> tuple[np.ndarray, float]:
+    """The blended SDF (metres) on a world `grid` from the field's (metres), and the share of
+    samples where the fusion had any say. On a grid whose nodes include the volume's, the fused
+    surface is the volume's own where it is fully trusted (`train/extract.py` builds it so)."""
     f = np.asarray(field_sdf, dtype=np.float32).reshape(-1)
     out = np.empty(grid.size, np.float32)
-    trunc = np.float32(volume.truncation / scale)
+    trunc = np.float32(volume.truncation)
     touched = 0
     # chunk by chunk, blend included: a dozen whole-grid temporaries were GBs at 384^3
     for start in range(0, grid.size, chunk):
         stop = min(start + chunk, grid.size)
-        world = grid.points(start, stop) @ R * scale + np.asarray(center)
+        world = grid.points(start, stop)
         sdf_m, weight, share = volume.sample(world)
         t = (sdf_m / volume.truncation).astype(np.float32)
         conf = observed_confidence(weight, share, full_weight).astype(np.float32)
@@ -72,7 +72,10 @@ def _blend(f: np.ndarray, t: np.ndarray, conf: np.ndarray, free: np.ndarray, tru
     alpha = np.square(np.clip(2.0 * (1.0 + t), 0.0, 1.0))
     observed = np.where(t >= 0.999, np.maximum(f, g), np.where(t >= 0, g, alpha * g + (1 - alpha) * f))
     blended = conf * observed + (1 - conf) * f
-    carved = np.where(free > 0, np.maximum(blended, free * trunc), blended)  # seen-through space holds no surface
+    # seen-through space holds no surface; in front of the observed surface the fused distance
+    # already says how far it is, and a larger lift there would pull the crossing inwards
+    lift = np.where((t >= 0) & (conf > 0), np.minimum(free * trunc, g), free * trunc)
+    carved = np.where(free > 0, np.maximum(blended, lift), blended)
     return carved.astype(np.float32)
 
 

@@ -18,11 +18,10 @@ from o2recon_core.mesh import Grid
 from o2recon_core.scan.seen_through import MIN_FRAMES, SeenThrough
 
 
-def carve_seen_through(sdf: np.ndarray, grid: Grid, seen: SeenThrough, center: np.ndarray, scale: float,
-                       rotation: np.ndarray, margin_m: float, min_frames: int = MIN_FRAMES,
-                       chunk: int = 1 << 20) -> tuple[np.ndarray, float]:
-    """`sdf` on `grid` (normalised coordinates, ``x_world = rotation^T x * scale + center``) with
-    the seen-through samples lifted to at least one voxel, and the share of the grid carved."""
+def carve_seen_through(sdf: np.ndarray, grid: Grid, seen: SeenThrough, margin_m: float,
+                       min_frames: int = MIN_FRAMES, chunk: int = 1 << 20) -> tuple[np.ndarray, float]:
+    """`sdf` (metres) on a world `grid` with the seen-through samples lifted to at least one
+    voxel, and the share of the grid carved."""
     out = np.asarray(sdf, dtype=np.float32).copy()
     flat = out.reshape(-1)
     lift = np.float32(grid.voxel_size)
@@ -32,8 +31,7 @@ def carve_seen_through(sdf: np.ndarray, grid: Grid, seen: SeenThrough, center: n
     carved = 0
     for start in range(0, len(candidates), chunk):  # chunks: coordinates of every candidate were GBs at 384^3
         part = candidates[start:start + chunk]
-        world = grid.coords(part) @ np.asarray(rotation, dtype=np.float64) * scale + np.asarray(center)
-        empty = seen.empty(world, margin_m, min_frames)
+        empty = seen.empty(grid.coords(part), margin_m, min_frames)
         flat[part[empty]] = lift
         carved += int(empty.sum())
     return out, carved / flat.size

@@ -1,16 +1,18 @@
 """Trained field -> coloured mesh in world coordinates (`o2recon extract`).
 
-Marching cubes over the bounding sphere's cube in normalised coordinates (the completed object
-may reach beyond the box of what was seen; the field is clipped to the sphere the renderer
-used). Where the object's own depth saw the surface, the field's SDF is first replaced by the
-fused depth (`fusion/blend.py`: one level set, so no seam and no double surface), so the mesh
-keeps what the sensor saw to the precision of fusion and the field only completes the rest.
-Vertex colours come from the colour branch looking along the flipped normal (the most frontal
-view a camera could have), or from the frames themselves where the fusion saw the surface. Back
-to world by ``R^T x * scale + center`` (the normalisation stored in the checkpoint: the
-canonical object frame's rotation R, and the trainer re-fits centre and scale to the updated
-masks), floating fragments dropped, and, as in the paper, the faces that no training camera sees
-removed (the mesh itself is the only occluder, so completed surfaces behind other objects stay).
+Marching cubes runs over a world grid on the cube around the renderer's bounding sphere (the
+completed object may reach beyond the box of what was seen; the field is clipped to that
+sphere), its samples mapped into the field's normalised frame (``x = R (x_world - center) /
+scale``, the checkpoint's normalisation). Where the object's own depth saw the surface, the
+field's SDF is first replaced by the fused depth (`fusion/blend.py`: one level set, so no seam
+and no double surface), so the mesh keeps what the sensor saw and the field only completes the
+rest. The grid's nodes are the fusion's own voxels (`extraction_voxel`): resampled between them,
+thin parts the fusion holds, such as 2 cm shelf boards, were eroded by the interpolation, and
+the mesh fell below TSDF fusion's on the seen surface. Vertex colours come from the colour
+branch looking along the flipped normal (the most frontal view a camera could have), or from
+the frames themselves where the fusion saw the surface. Floating fragments are dropped and, as
+in the paper, the faces that no training camera sees removed (the mesh itself is the only
+occluder, so completed surfaces behind other objects stay).
 """
 
 from __future__ import annotations
@@ -19,7 +21,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import trimesh
 
 from o2recon_core import mesh as meshlib
 from o2recon_core.field.model import NeuSField
@@ -27,10 +28,10 @@ from o2recon_core.field.sdf import sdf_and_gradient
 from o2recon_core.fusion.blend import keep_observed as keep_observed_sdf
 from o2recon_core.fusion.carve import carve_seen_through
 from o2recon_core.fusion.blend import vertex_observation
-from o2recon_core.fusion.tsdf import fuse_views
+from o2recon_core.fusion.tsdf import TSDFVolume, fuse_views
 from o2recon_core.progress import QUIET, Reporter
-from o2recon_core.train.checkpoint import load_field
-from o2recon_core.train.config import apply_overrides
+from o2recon_core.train.checkpoint import TrainedField, load_field
+from o2recon_core.train.config import TrainConfig, apply_overrides
 from o2recon_core.views import ObjectViews
 
 
@@ -38,36 +39,64 @@ from o2recon_core.views import ObjectViews
 MAX_RESOLUTION = 384
 
 
-def grid_resolution(radius: float, scale: float, minimum: int, voxel_m: float) -> int:
-    """Marching-cubes samples along the side of the cube around the sphere of `radius` (normalised;
-    `scale` metres per unit): at least `minimum`, and enough for voxels of `voxel_m` metres, up to
-    `MAX_RESOLUTION` unless `minimum` asks for more."""
-    needed = int(np.ceil(2.0 * radius * scale / voxel_m)) + 1 if voxel_m > 0 else 0
-    return max(int(minimum), min(needed, MAX_RESOLUTION))
+def extraction_voxel(side_m: float, minimum: int, voxel_m: float, lattice_m: float | None = None) -> float:
+    """Voxel (metres) of the extraction grid over a cube of `side_m`: `voxel_m`, finer where that
+    gives fewer than `minimum` samples along the side, coarser where it gives more than
+    `MAX_RESOLUTION` (unless `minimum` asks for more). With the fusion's voxel `lattice_m`, the
+    nearest whole fraction of it within the cap instead, so that every fused voxel is a sample:
+    resampled between the fusion's nodes, a 2 cm shelf board on a 1 cm lattice is eroded away."""
+    cap = max(int(minimum), MAX_RESOLUTION)
+    voxel = min(voxel_m if voxel_m > 0 else np.inf, side_m / (int(minimum) - 1))
+    voxel = max(voxel, side_m / (cap - 1))
+    if lattice_m:
+        for k in range(max(1, round(lattice_m / voxel)), 0, -1):
+            if np.ceil(side_m / (lattice_m / k) - 1e-9) + 1 <= cap:
+                return lattice_m / k
+    return voxel
 
 
-def field_volume(field: NeuSField, grid: meshlib.Grid, radius: float, device: torch.device | str = "cpu",
+def extraction_grid(center: np.ndarray, half_m: float, voxel_m: float, lattice: meshlib.Grid | None = None) -> meshlib.Grid:
+    """World grid of `voxel_m` voxels over the cube of half side `half_m` around `center`; its
+    nodes include the `lattice`'s (the fusion's grid) where `voxel_m` divides the lattice's voxel."""
+    lo, hi = np.asarray(center, dtype=np.float64) - half_m, np.asarray(center, dtype=np.float64) + half_m
+    if lattice is not None and np.isclose(lattice.voxel_size / voxel_m, round(lattice.voxel_size / voxel_m)):
+        lo = lattice.origin + np.floor((lo - lattice.origin) / voxel_m + 1e-9) * voxel_m
+    shape = tuple(int(n) for n in np.ceil((hi - lo) / voxel_m - 1e-9).astype(int) + 1)
+    return meshlib.Grid(lo, float(voxel_m), shape)  # type: ignore[arg-type]
+
+
+def object_grid(trained: TrainedField, cfg: TrainConfig, volume: TSDFVolume | None,
+                resolution: int | None = None) -> meshlib.Grid:
+    """A trained object's extraction grid (world): `resolution` samples along the bounding
+    sphere's cube where given, else `cfg`'s voxel and minimum on the fusion's lattice (`volume`)."""
+    half = cfg.renderer.radius * trained.scale
+    if resolution:
+        voxel = 2.0 * half / (resolution - 1)
+    else:
+        voxel = extraction_voxel(2.0 * half, cfg.extract_resolution, cfg.extract_voxel_m,
+                                 volume.grid.voxel_size if volume is not None else None)
+    return extraction_grid(trained.center, half, voxel, volume.grid if volume is not None else None)
+
+
+def to_normalised(points_world: np.ndarray, trained: TrainedField) -> np.ndarray:
+    """World points in the frame the field was trained in (``x = R (x_world - center) / scale``)."""
+    return (np.asarray(points_world, dtype=np.float64) - trained.center) @ trained.rotation.T / trained.scale
+
+
+def field_volume(trained: TrainedField, grid: meshlib.Grid, device: torch.device | str = "cpu",
                  chunk: int = 65536) -> np.ndarray:
-    """The field's SDF on `grid` (normalised coordinates), clipped to the sphere of `radius`:
+    """The field's SDF in metres on a world `grid`, clipped to the renderer's bounding sphere:
     exact near its surface, interpolated from every 4th sample elsewhere (`mesh.sample_near_surface`;
     the same mesh at ~8% of the field evaluations on a full-size chair)."""
+    radius, scale = trained.config.renderer.radius, trained.scale
 
     def sdf_fn(points: np.ndarray) -> np.ndarray:
-        x = torch.as_tensor(points, dtype=torch.float32, device=device)
+        x = torch.as_tensor(to_normalised(points, trained), dtype=torch.float32, device=device)
         with torch.no_grad():
-            s = torch.maximum(field.sdf_only(x), x.norm(dim=-1) - radius)
-        return s.cpu().numpy()
+            s = torch.maximum(trained.field.sdf_only(x), x.norm(dim=-1) - radius)
+        return s.cpu().numpy() * scale
 
     return meshlib.sample_near_surface(sdf_fn, grid, chunk=chunk)[0]
-
-
-def field_mesh(field: NeuSField, radius: float, resolution: int, device: torch.device | str = "cpu",
-               chunk: int = 65536) -> trimesh.Trimesh:
-    """Zero level set of the field alone inside the sphere of `radius`, normalised coordinates, coloured."""
-    grid = meshlib.make_grid((-radius,) * 3, (radius,) * 3, resolution)
-    mesh = meshlib.marching_cubes_volume(field_volume(field, grid, radius, device, chunk), grid.origin,
-                                         grid.voxel_size)
-    return meshlib.color_vertices(mesh, vertex_colors(field, np.asarray(mesh.vertices), device, chunk))
 
 
 def vertex_colors(field: NeuSField, vertices: np.ndarray, device: torch.device | str = "cpu",
@@ -97,27 +126,23 @@ def extract_mesh(work: Path, out: Path | None = None, resolution: int | None = N
     if overrides:
         apply_overrides(cfg, overrides)
     views = views if views is not None else ObjectViews.load(work)
-    res = resolution or grid_resolution(cfg.renderer.radius, trained.scale, cfg.extract_resolution, cfg.extract_voxel_m)
     keep = cfg.keep_unseen if keep_unseen is None else keep_unseen
     observed = cfg.extract_observed if keep_observed is None else keep_observed
-    radius = cfg.renderer.radius
-    reporter.progress("extract", 0, 3, message=f"marching cubes at {res}^3 (iteration {iteration})")
-    grid = meshlib.make_grid((-radius,) * 3, (radius,) * 3, res)
-    sdf = field_volume(field, grid, radius, device)
     volume = fuse_views(views, cfg.fusion_voxel_m, free_space_m=cfg.fusion_free_space_m) if observed else None
+    grid = object_grid(trained, cfg, volume, resolution)
+    reporter.progress("extract", 0, 3, message=f"marching cubes at {'x'.join(map(str, grid.shape))}, "
+                                               f"{grid.voxel_size * 100:.2f} cm voxels (iteration {iteration})")
+    sdf = field_volume(trained, grid, device)
     if volume is not None:
-        sdf, share = keep_observed_sdf(sdf, grid, volume, trained.center, trained.scale, cfg.fusion_full_weight,
-                                       rotation=trained.rotation)
+        sdf, share = keep_observed_sdf(sdf, grid, volume, cfg.fusion_full_weight)
         reporter.log(f"kept the fused depth in {share:.1%} of the grid (observed space)")
     if cfg.extract_carve and views.seen_through is not None:
-        sdf, carved = carve_seen_through(sdf, grid, views.seen_through, trained.center, trained.scale,
-                                         trained.rotation, cfg.carve_margin_m)
+        sdf, carved = carve_seen_through(sdf, grid, views.seen_through, cfg.carve_margin_m)
         reporter.log(f"carved {carved:.1%} of the grid: space {len(views.seen_through.frame_ids)} frames of "
                      "the scan saw through")
     mesh = meshlib.marching_cubes_volume(sdf, grid.origin, grid.voxel_size)
-    colors = vertex_colors(field, np.asarray(mesh.vertices), device)
+    colors = vertex_colors(field, to_normalised(mesh.vertices, trained), device)
     reporter.progress("extract", 1, 3, message="cleaning")
-    mesh = meshlib.to_world(mesh, trained.center, trained.scale, trained.rotation)
     seen = None
     if volume is not None:
         colors, seen = vertex_observation(colors, mesh.vertices, volume, cfg.fusion_full_weight)
