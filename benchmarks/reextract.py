@@ -10,9 +10,9 @@ and prints, per object and as means, the unit's own figures beside the new ones:
 recall@2cm and completion (the fidelity rules), gt/complete F@5cm and Chamfer.
 
 Each re-extracted unit is also written as a unit file, OUT/reextract/<tag>/units/<scene>/<id>/<method>.json
-(the unit's own record with the new scores, mesh and extraction time, `reextract_s`), so the folder reads like a benchmark
-folder (e.g. as `priors_ablation.py table`'s baseline). A mesh already at its target path is
-scored, not extracted again (re-running resumes); `--force` extracts every one again.
+(the unit's own record with the new scores, mesh and extraction time `reextract_s`), so the
+folder reads like a benchmark folder (e.g. as `priors_ablation.py table`'s baseline). A mesh
+already at its target path is scored, not extracted again (re-running resumes); `--force` extracts every one again.
 """
 
 from __future__ import annotations

@@ -409,7 +409,8 @@ def _add_extract(sub: argparse._SubParsersAction) -> None:
     p.add_argument("work", type=Path)
     p.add_argument("--out", type=Path, default=None, help="mesh to write (default WORK/mesh.ply)")
     p.add_argument("--resolution", type=int, default=None,
-                   help="marching-cubes grid (default: the preset's, or finer for a large object: extract_voxel_m)")
+                   help="samples along the bounding cube's side (default: the object's fused voxels, "
+                        "extract_voxel_m = 1 cm, so that the seen surface is the fusion's own)")
     p.add_argument("--keep-unseen", action="store_true", help="keep faces no training camera sees")
     p.add_argument("--field-only", action="store_true",
                    help="the field's own surface, without keeping the fused depth where it was seen (ablation)")

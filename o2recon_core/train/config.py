@@ -189,9 +189,10 @@ class TrainConfig:
     device: str = "cpu"
     checkpoint_every: int = 1000
     log_every: int = 10
-    extract_resolution: int = 512  # marching-cubes samples along the bounding cube's side, at least
-    # and enough that a voxel is at most this in the world (the fusion's 1 cm): at 128 samples a
-    # 2.4 m bookshelf's cube had 1.85 cm voxels, and its shelves' visible faces fell out of 2 cm
+    extract_resolution: int = 512  # marching-cubes samples along the bounding cube's side, about
+    # at least (on the fusion's lattice: the nearest whole fraction of its voxel), and enough that
+    # a voxel is at most this in the world: at 128 samples a 2.4 m bookshelf's cube had 1.85 cm
+    # voxels, and its shelves' visible faces fell out of 2 cm (train/extract.py)
     extract_voxel_m: float = 0.01
     # the mesh keeps the fused depth where the object's own depth saw the surface (fusion/blend.py)
     extract_observed: bool = True
