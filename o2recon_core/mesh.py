@@ -132,7 +132,7 @@ def sample_near_surface(fn: Callable[[np.ndarray], np.ndarray], grid: Grid, step
         volume[i:i + rows] = map_coordinates(coarse, [np.broadcast_to(f, slab) for f in sparse], order=1,
                                              mode="nearest")
     volume = volume.reshape(-1)
-    near = np.flatnonzero(np.abs(volume) < band)
+    near = np.flatnonzero((volume < band) & (volume > -band))  # no float temporary of the whole grid
     for start in range(0, len(near), chunk):  # full chunks: the field's cost is per call as much as per point
         idx = near[start:start + chunk]
         volume[idx] = np.asarray(fn(grid.coords(idx)), np.float32).reshape(-1)

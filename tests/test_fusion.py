@@ -48,6 +48,14 @@ def test_the_volume_samples_the_signed_distance_to_what_was_seen(half_seen):
     assert share[1] == 0 and weight[1] == 0  # far away: never observed
 
 
+def test_fusion_in_chunks_of_voxels_is_the_same_volume(half_seen):
+    whole = fuse_views(half_seen, voxel_size=0.01, free_space_m=0.1)
+    chunked = fuse_views(half_seen, voxel_size=0.01, free_space_m=0.1, chunk=9_999)  # bounds memory only
+    for name in ("tsdf", "weight", "color_sum", "color_weight", "free"):
+        np.testing.assert_array_equal(getattr(chunked, name), getattr(whole, name))
+    assert whole.weight.max() >= 3
+
+
 @pytest.mark.parametrize("turned", [False, True])
 def test_training_targets_are_the_volume_in_the_fields_frame(half_seen, turned):
     vol = fuse_views(half_seen, voxel_size=0.01)

@@ -154,17 +154,23 @@ def test_fast_preset_completes_a_cabinet_behind_a_sofa(tmp_path):
 
 
 @pytest.mark.acceptance
-def test_completion_keeps_what_the_sensor_saw_on_a_chest_of_drawers(tmp_path):
-    """Acceptance, issue 11's fidelity rule on a thin-structure object at ScanNet's resolution:
-    the full-size seed 0 scene's chest of drawers (id 1, drawer fronts 1-1.8 cm proud with 1-2 cm
-    gaps and bar handles, about half hidden behind a sofa). Against gt/visible the default
-    pipeline's mesh keeps TSDF fusion's recall@2cm (within 0.02) and its completion distance
-    (within 0.2 cm). One full-size scene (~4 min of CPU) and one fast training."""
-    scene = generate_scene(tmp_path / "scene", seed=0, small=False, noise=True)
+@pytest.mark.parametrize("seed, object_id, label, variant", [
+    (0, 1, "cabinet", "drawers"),  # drawer fronts 1-1.8 cm proud with 1-2 cm gaps and bar handles
+    (5, 1, "bookshelf", "books"),  # open shelves of 2 cm boards: failed before extraction used the fusion's lattice
+])
+def test_completion_keeps_what_the_sensor_saw_on_a_thin_structure_object(tmp_path, seed, object_id, label, variant):
+    """Acceptance, issue 11's fidelity rule on thin-structure objects at ScanNet's resolution:
+    the full-size seed 0 scene's chest of drawers (about half hidden behind a sofa) and the seed 5
+    scene's open bookshelf (48% hidden; the full suite's tightest, synth-005/1: recall@2cm 0.809
+    against TSDF's 0.796). Against gt/visible the default pipeline's mesh keeps TSDF fusion's
+    recall@2cm (within 0.02) and its completion distance (within 0.2 cm). Each: one full-size
+    scene (~1.5-4 min of CPU) and one fast training."""
+    scene = generate_scene(tmp_path / "scene", seed=seed, small=False, noise=True)
     meta = json.loads((scene / "scene_meta.json").read_text())
-    drawers = next(o for o in meta["objects"] if o["id"] == 1)
-    assert drawers["label"] == "cabinet" and drawers["variant"] == "drawers" and drawers["occlusion"] > 0.4
-    metrics = run_object(scene, 1, tmp_path / "work", make_config("fast"), RunOptions(simulate_sketch=True))["metrics"]
+    target = next(o for o in meta["objects"] if o["id"] == object_id)
+    assert target["label"] == label and target["variant"] == variant and target["occlusion"] > 0.4
+    metrics = run_object(scene, object_id, tmp_path / "work", make_config("fast"),
+                         RunOptions(simulate_sketch=True))["metrics"]
     ours, tsdf = metrics["o2recon"]["visible"], metrics["tsdf"]["visible"]
     assert ours["at"]["2"]["recall"] >= tsdf["at"]["2"]["recall"] - 0.02, (ours["at"]["2"], tsdf["at"]["2"])
     assert ours["completion_cm"] <= tsdf["completion_cm"] + 0.2, (ours["completion_cm"], tsdf["completion_cm"])

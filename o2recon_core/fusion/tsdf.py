@@ -93,13 +93,14 @@ class TSDFVolume:
 
 
 def fuse_views(views: ObjectViews, voxel_size: float = 0.01, truncation: float | None = None,
-               use_updated_masks: bool = False, free_space_m: float = 0.0) -> TSDFVolume:
+               use_updated_masks: bool = False, free_space_m: float = 0.0, chunk: int = 1 << 19) -> TSDFVolume:
     """Fuse the object's depth inside its masks (visible masks unless `use_updated_masks`: then
     the in-painting stage's masks with whatever depth the views carry there).
 
     Voxels are updated within a truncation of the fused points; `free_space_m` widens that
     reach, so that the empty space up to that far in front of the observed surface is recorded
-    too (truncated at +1): what lets extraction carve a field that bulges into it."""
+    too (truncated at +1): what lets extraction carve a field that bulges into it. `chunk`
+    (voxels fused at a time) bounds memory only."""
     if not voxel_size > 0 or (truncation is not None and not truncation > 0) or free_space_m < 0:
         raise ConfigError(f"voxel size ({voxel_size}) and truncation ({truncation}) must be positive, "
                           f"free space ({free_space_m}) not negative")
@@ -119,14 +120,28 @@ def fuse_views(views: ObjectViews, voxel_size: float = 0.01, truncation: float |
                            f"use a larger voxel size (its box is {np.round(hi - lo, 2).tolist()} m)")
     grid = Grid(lo, float(voxel_size), shape)  # type: ignore[arg-type]
     band = _narrow_band(grid, cloud, reach)
-    centres = grid.coords(band)
-
+    del cloud, clouds
     n = len(band)
     tsdf = np.zeros(n, np.float32)
     weight = np.zeros(n, np.float32)
     color_sum = np.zeros((n, 3), np.float32)
     color_weight = np.zeros(n, np.float32)
     free = np.zeros(n, np.float32)
+    # the band in chunks, every frame per chunk: a voxel sees the frames in the same order, so the
+    # running means are the same to the bit, and the per-frame projections of a whole sofa's band
+    # (millions of voxels, a dozen float64 temporaries each) no longer set the run's peak memory
+    for start in range(0, n, chunk):
+        part = slice(start, min(start + chunk, n))
+        _fuse_chunk(grid.coords(band[part]), views, masks, trunc, tsdf[part], weight[part], color_sum[part],
+                    color_weight[part], free[part])
+    return TSDFVolume(grid, trunc, _scatter(grid, band, tsdf), _scatter(grid, band, weight),
+                      _scatter(grid, band, color_sum), _scatter(grid, band, color_weight), _scatter(grid, band, free))
+
+
+def _fuse_chunk(centres: np.ndarray, views: ObjectViews, masks: np.ndarray, trunc: float, tsdf: np.ndarray,
+                weight: np.ndarray, color_sum: np.ndarray, color_weight: np.ndarray, free: np.ndarray) -> None:
+    """Every frame into the voxels at `centres` (world), updating the arrays (views of the band's) in place."""
+    K = views.intrinsics
     for depth, pose, mask, color in zip(views.depths, views.poses, masks, views.colors):
         idx, pu, pv, z = project_to_pixels(centres, K, pose)
         d = depth[pv, pu]
@@ -142,8 +157,6 @@ def fuse_views(views: ObjectViews, voxel_size: float = 0.01, truncation: float |
         near = np.abs(sdf) < trunc
         color_sum[idx[near]] += color[pv[near], pu[near]].astype(np.float32) / 255.0
         color_weight[idx[near]] += 1.0
-    return TSDFVolume(grid, trunc, _scatter(grid, band, tsdf), _scatter(grid, band, weight),
-                      _scatter(grid, band, color_sum), _scatter(grid, band, color_weight), _scatter(grid, band, free))
 
 
 def fuse_object(views: ObjectViews, voxel_size: float = 0.01, truncation: float | None = None,
