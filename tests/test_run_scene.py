@@ -133,7 +133,10 @@ def test_an_interrupted_run_scene_resumes_on_ray_without_redoing_finished_object
             "--iters", "120", *SETS]
     root = str(Path(__file__).resolve().parents[1])
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True, env=env, start_new_session=True)
+    # SIGINT as a terminal's: a shell that starts the tests in the background (`pytest &`) makes
+    # them ignore it, and an ignored signal stays ignored in every process they start
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, text=True, env=env, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     seen = _follow(proc, lambda e: e.get("message", "").startswith(f"object {second} "))  # the second starts
     assert any(e.get("message", "").startswith(f"object {first} (") and " done in " in e["message"] for e in seen)
     _follow(proc, lambda e: e["event"] == "progress" and e["stage"] == "train" and e["step"] >= 20)
