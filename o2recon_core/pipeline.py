@@ -8,6 +8,7 @@ and the Blender add-on (through the CLI's JSON progress lines).
 
 from __future__ import annotations
 
+import gc
 import resource
 import time
 from dataclasses import dataclass
@@ -134,6 +135,10 @@ def run_object(scene_path: str | Path, object_id: int, work: str | Path, config:
     if result.interrupted:
         summary["timings"] = timings
         return summary
+    # extraction reloads the field from the checkpoint; the trainer's buffers (prior normals,
+    # observed-SDF volume, optimiser state: ~0.4 GB on a full-size sofa) would only raise its peak
+    del trainer, result
+    gc.collect()  # the semantic step refers back to the trainer
 
     with timed(timings, "extract_s"):
         mesh_path = extract_mesh(work, work / MESH_PLY, device=config.device, reporter=reporter, views=views)

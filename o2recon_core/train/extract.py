@@ -141,6 +141,7 @@ def extract_mesh(work: Path, out: Path | None = None, resolution: int | None = N
         reporter.log(f"carved {carved:.1%} of the grid: space {len(views.seen_through.frame_ids)} frames of "
                      "the scan saw through")
     mesh = meshlib.marching_cubes_volume(sdf, grid.origin, grid.voxel_size)
+    del sdf  # a sofa's grid is 0.2 GB a volume; the colour pass below needs its own working memory
     colors = vertex_colors(field, to_normalised(mesh.vertices, trained), device)
     reporter.progress("extract", 1, 3, message="cleaning")
     seen = None
