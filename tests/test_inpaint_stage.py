@@ -113,7 +113,8 @@ def test_full_stage_improves_unsketched_masks_and_writes_the_work_folder(scene, 
     assert changed.any() and (changed <= out.updated_masks).all()
     loaded = ObjectViews.load(tmp_path)
     np.testing.assert_array_equal(loaded.updated_masks, out.updated_masks)
-    assert report["depth_fill"]["chosen"] == "depth" and loaded.inpainted_depths is None  # untrusted: not kept
+    # a z-depth fill's depth is untrusted and not kept; the level range's feeds the normal prior
+    assert (report["depth_fill"]["chosen"] == "upright") == (loaded.inpainted_depths is not None), report["depth_fill"]
     for sub in ("sketches", "depth"):
         assert sorted(int(p.stem) for p in (tmp_path / "inpaint" / sub).glob("*.png")) == sorted(sketches)
     assert len(list((tmp_path / "inpaint" / "updated").glob("*.png"))) == len(views)
@@ -155,7 +156,9 @@ def test_sketch_consensus_trims_spill_and_helps(scene, tmp_path):
     ious, spill, dropped = {}, {}, {}
     for consensus in (True, False):
         work = tmp_path / str(consensus)
-        out = run_inpaint_stage(views, sketches, work, InpaintConfig(sketch_consensus=consensus), amodal=amodal)
+        # the sketch as painted (no trim): what consensus judges is its spill
+        out = run_inpaint_stage(views, sketches, work, InpaintConfig(sketch_consensus=consensus, sketch_trim=0.0),
+                                amodal=amodal)
         report = json.loads((work / "inpaint" / "report.json").read_text())
         ious[consensus] = report["iou"]["mean_unsketched"]["updated"]
         dropped[consensus] = [d.get("consensus_dropped") for d in report["depth_inpainting"].values()]
@@ -164,6 +167,25 @@ def test_sketch_consensus_trims_spill_and_helps(scene, tmp_path):
     assert spill[True] < spill[False], spill  # the sketched frames lose spill ...
     assert ious[True] > ious[False], ious  # ... and so do the masks projected from them
     assert sum(dropped[True]) > 0 and dropped[False] == [None, None], dropped  # reported when it ran
+
+
+def test_sketch_trim_takes_the_brush_spill_off_and_writes_the_sketch_as_painted(scene, tmp_path):
+    views, amodal = scene
+    sketches = simulate(views, amodal, 1)
+    spill, kept = {}, {}
+    for trim in (0.0, 0.025):
+        work = tmp_path / str(trim)
+        out = run_inpaint_stage(views, sketches, work, InpaintConfig(sketch_trim=trim), amodal=amodal)
+        idx = [views.frame_ids.index(f) for f in sketches]
+        spill[trim] = sum(int((out.updated_masks[i] & ~amodal[i]).sum()) for i in idx)
+        kept[trim] = sum(int((out.updated_masks[i] & amodal[i]).sum()) for i in idx)
+        for f in sketches:  # the user's sketch is written back untouched, so a re-run reads the same
+            written = np.asarray(Image.open(work / "inpaint" / "sketches" / f"{f}.png")) > 0
+            assert (written == sketches[f]).all()
+    assert spill[0.025] < spill[0.0], spill
+    assert kept[0.025] > 0.8 * kept[0.0], kept  # the object itself stays
+    with pytest.raises(ConfigError, match="sketch_trim"):
+        InpaintConfig(sketch_trim=0.7).validate()
 
 
 def _object_depth(pose: np.ndarray) -> np.ndarray:
@@ -241,8 +263,9 @@ def test_floor_is_found_and_stops_sketch_spill_below_the_object(scene, tmp_path)
     assert estimate_floor(wall_only) is None
     sketches = simulate(views, amodal, 0)
     means = {}
-    for check in (True, False):
-        run_inpaint_stage(views, sketches, tmp_path / str(check), InpaintConfig(floor_check=check), amodal=amodal)
+    for check in (True, False):  # on the sketch as painted (no trim): its spill below the base is the test
+        run_inpaint_stage(views, sketches, tmp_path / str(check), InpaintConfig(floor_check=check, sketch_trim=0.0),
+                          amodal=amodal)
         report = json.loads((tmp_path / str(check) / "inpaint" / "report.json").read_text())
         means[check] = report["iou"]["mean_unsketched"]["updated"]
         assert (report["floor"] is not None) == check
@@ -291,8 +314,9 @@ def test_sketched_points_the_scan_saw_through_are_not_projected(scene, tmp_path)
     depths = {f: render(pose)[1] for f, pose in enumerate(behind)}
     seen = gather_seen_through(sorted(depths), depths.__getitem__, dict(enumerate(behind)), K)
     with_scan = dataclasses.replace(views, seen_through=seen)
-    on = run_inpaint_stage(with_scan, sketches, tmp_path / "on", InpaintConfig())
-    off = run_inpaint_stage(with_scan, sketches, tmp_path / "off", InpaintConfig(scan_free_space=False))
+    # the sketch as painted (no trim), so that its spill reaches where the scan saw through
+    on = run_inpaint_stage(with_scan, sketches, tmp_path / "on", InpaintConfig(sketch_trim=0.0))
+    off = run_inpaint_stage(with_scan, sketches, tmp_path / "off", InpaintConfig(scan_free_space=False, sketch_trim=0.0))
     report = json.loads((tmp_path / "on" / "inpaint" / "report.json").read_text())
     assert sum(d["seen_through_px"] for d in report["depth_inpainting"].values()) > 0
     targets = [i for i, f in enumerate(views.frame_ids) if f not in sketches]

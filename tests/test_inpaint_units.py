@@ -8,7 +8,7 @@ import pytest
 from o2recon_core.errors import ModelError
 from o2recon_core.inpaint.backends import ClassicalInpainter, Inpainter, square_crop_box, validate_model_folder
 from o2recon_core.inpaint.depth import depth_to_grey, grey_to_depth, inpaint_depth, select_sample
-from o2recon_core.inpaint.morphology import dilate, majority, mask_iou, min_filter, scaled_kernel
+from o2recon_core.inpaint.morphology import dilate, majority, mask_iou, min_filter, scaled_kernel, shrink_outline
 from o2recon_core.inpaint.prompts import article, color_prompt, depth_prompt
 
 
@@ -175,3 +175,17 @@ def test_fill_small_holes_fills_enclosed_pinholes_only():
     assert out[5, 5] and out[10, 10] and out[10, 11]
     assert not out[12:17, 5:10].any() and not out[0, 0]
     np.testing.assert_array_equal(fill_small_holes(m, 0), m)
+
+
+def test_shrink_outline_trims_the_outer_edge_but_not_where_the_part_meets_the_rest():
+    whole = np.zeros((40, 40), bool)
+    whole[5:35, 5:35] = True
+    rest = np.zeros_like(whole)
+    rest[5:15, 5:35] = True  # the visible upper part; the part is the lower 20 rows
+    part = whole & ~rest
+    out = shrink_outline(part, whole, 3)
+    assert not (out & ~part).any()  # only ever removes
+    cols, rows = np.flatnonzero(out[20]), np.flatnonzero(out[:, 20])
+    assert (cols[0], cols[-1]) == (8, 31)  # 3 px off each side
+    assert (rows[0], rows[-1]) == (15, 31)  # joined to the rest at row 15, 3 px off the bottom
+    assert (shrink_outline(part, whole, 0) == part).all()

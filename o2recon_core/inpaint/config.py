@@ -68,6 +68,12 @@ class InpaintConfig:
     # px at kernel_reference_width: another sketched frame's (sketch OR visible) mask is dilated by
     # this before it judges a point (sketch consensus and depth_fill='select')
     consensus_tolerance: int = 5
+    # fraction of the image width taken off the sketch's outer outline before anything reads it:
+    # people paint over the edges (the simulated tidy sketch grows 0.5-2 % and adds dabs,
+    # inpaint/sketch.py), and behind an occluder nothing else can take that spill back, so the
+    # hidden part came out wider than the object (docs/inpaint.md). Where the sketch meets the
+    # visible mask nothing is taken. 0: the sketch as painted
+    sketch_trim: float = 0.02
     depth_fill_dilations: tuple[int, ...] = (3, 3)
     majority_min_count: int = 5  # of 9 in a 3x3 window
     clean_dilations: tuple[int, ...] = (5, 5, 3)  # before subtracting the visible mask
@@ -96,6 +102,8 @@ class InpaintConfig:
             raise ConfigError(f"depth_samples must be at least 1, not {self.depth_samples}")
         if self.sketch_level not in ("tidy", "rough"):
             raise ConfigError(f"sketch_level must be 'tidy' or 'rough', not {self.sketch_level!r}")
+        if not 0.0 <= self.sketch_trim < 0.5:
+            raise ConfigError(f"sketch_trim is a fraction of the image width in [0, 0.5), not {self.sketch_trim}")
         if self.sketch_views < 1:
             raise ConfigError(f"sketch views must be at least 1, not {self.sketch_views}")
         if not 0 <= self.dark_threshold <= 255:

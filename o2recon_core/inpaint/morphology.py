@@ -38,6 +38,16 @@ def dilate(mask: np.ndarray, sizes: Iterable[int]) -> np.ndarray:
     return out.astype(bool)
 
 
+def shrink_outline(part: np.ndarray, whole: np.ndarray, radius: int) -> np.ndarray:
+    """`part` minus what lies within `radius` px of `whole`'s outer outline (a disc erosion of
+    `whole`): where `part` meets the rest of `whole` nothing is taken, so the two stay joined."""
+    if radius <= 0:
+        return part.astype(bool)
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1,) * 2)
+    inner = cv2.erode(whole.astype(np.uint8), disc, borderType=cv2.BORDER_REPLICATE).astype(bool)
+    return part.astype(bool) & inner
+
+
 def min_filter(values: np.ndarray, sizes: Iterable[int]) -> np.ndarray:
     """Grey erosion (minimum over square windows) of a float32 map: spreads the nearest depth."""
     out = values.astype(np.float32, copy=True)

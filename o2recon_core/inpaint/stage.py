@@ -26,7 +26,7 @@ from o2recon_core.inpaint.contact_sheet import (AMODAL_COLOR, PROJECTED_COLOR, S
                                                 FrameTiles, outline, render_contact_sheet, tint)
 from o2recon_core.inpaint.depth import DepthInpainting, inpaint_depth, inpaint_upright_depth
 from o2recon_core.inpaint.floor import below_floor, estimate_floor
-from o2recon_core.inpaint.morphology import dilate, mask_iou, scaled_kernel
+from o2recon_core.inpaint.morphology import dilate, mask_iou, scaled_kernel, shrink_outline
 from o2recon_core.inpaint.projection import (NO_DEPTH, clean_projected, contradicted, smooth_projected_depth,
                                              source_points, splat_points, unsupported_by)
 from o2recon_core.inpaint.prompts import color_prompt, depth_prompt
@@ -109,6 +109,17 @@ def _surface_pixels(config: InpaintConfig, floor: float | None, up: np.ndarray, 
         near[pix[:, 0], pix[:, 1]] = np.abs(points @ up - floor) < config.floor_band_m
         other = near
     return other
+
+
+def _trim_sketches(views: ObjectViews, sketches: dict[int, np.ndarray],
+                   config: InpaintConfig) -> dict[int, np.ndarray]:
+    """Each sketch less `config.sketch_trim` of the image width along its outer outline (the
+    brush's spill past the object's edge), never where it meets the visible mask."""
+    radius = int(round(config.sketch_trim * views.intrinsics.width))
+    if radius <= 0:
+        return sketches
+    index = {f: i for i, f in enumerate(views.frame_ids)}
+    return {f: shrink_outline(s, s | views.visible_masks[index[f]], radius) for f, s in sketches.items()}
 
 
 def _sketch_supports(views: ObjectViews, sketches: dict[int, np.ndarray],
@@ -347,7 +358,8 @@ def run_inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work:
     config.validate()
     work = Path(work)
     out = work / "inpaint"
-    sketches = _check_sketches(views, sketches)
+    painted = _check_sketches(views, sketches)  # what is written back: the sketches as painted
+    sketches = _trim_sketches(views, painted, config)
     if amodal is not None:
         amodal = np.asarray(amodal, dtype=bool)
         if amodal.shape != views.visible_masks.shape:
@@ -393,7 +405,7 @@ def run_inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work:
     images: dict[str, dict[int, np.ndarray]] = {sub: {} for sub in SUBFOLDERS}
     for i, f in enumerate(views.frame_ids):
         if f in sketches:
-            images["sketches"][f] = sketches[f]
+            images["sketches"][f] = painted[f]
             if f in details["depth"]:
                 mm = np.clip(np.round(details["depth"][f]["depth"] * 1000.0), 0, 65535).astype(np.uint16)
                 images["depth"][f] = mm
