@@ -69,11 +69,12 @@ class InpaintConfig:
     # this before it judges a point (sketch consensus and depth_fill='select')
     consensus_tolerance: int = 5
     # fraction of the image width taken off the sketch's outer outline before anything reads it:
-    # people paint over the edges (the simulated tidy sketch grows 0.5-2 % and adds dabs,
+    # people paint over the edges (the simulated tidy sketch grows 0.5-2 % and adds dabs of 1-3 %,
     # inpaint/sketch.py), and behind an occluder nothing else can take that spill back, so the
-    # hidden part came out wider than the object (docs/inpaint.md). Where the sketch meets the
-    # visible mask nothing is taken. 0: the sketch as painted
-    sketch_trim: float = 0.02
+    # hidden part came out wider than the object. Full suite, mean F@5cm at 0 / 0.02 / 0.03:
+    # 0.577 / 0.639 / 0.675 (docs/inpaint.md). Where the sketch meets the visible mask nothing
+    # is taken. 0: the sketch as painted, for a sketch that traces the hidden outline exactly
+    sketch_trim: float = 0.03
     depth_fill_dilations: tuple[int, ...] = (3, 3)
     majority_min_count: int = 5  # of 9 in a 3x3 window
     clean_dilations: tuple[int, ...] = (5, 5, 3)  # before subtracting the visible mask
