@@ -61,7 +61,9 @@ def test_depth_fill_selection_keeps_vertical_fronts_for_a_bookshelf_and_z_depth_
         ious = {}
         for fill in ("depth", "select"):
             work = tmp_path / f"{object_id}-{fill}"
-            run_inpaint_stage(views, sketches, work, InpaintConfig(depth_fill=fill), amodal=amodal)
+            # on the sketch as painted: the choice's own effect, as docs/inpaint.md measured it (the
+            # trim narrows the bookshelf's masks under both fills, and the gap between them with it)
+            run_inpaint_stage(views, sketches, work, InpaintConfig(depth_fill=fill, sketch_trim=0.0), amodal=amodal)
             report = json.loads((work / "inpaint" / "report.json").read_text())
             ious[fill] = report["iou"]["mean_unsketched"]["updated"]
         assert report["depth_fill"]["chosen"] == expected, report["depth_fill"]
