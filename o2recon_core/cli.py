@@ -148,20 +148,25 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("pred", type=Path)
     p.add_argument("gt", type=Path)
     p.add_argument("--threshold-cm", type=float, default=5.0)
+    p.add_argument("--visible", type=Path, metavar="GT_VISIBLE",
+                   help="the visible ground truth (gt/visible): adds the score against it and the seen/hidden "
+                        "split (made-up precision, hidden recall, hidden NC)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(handler=_run_evaluate)
 
 
 def _run_evaluate(args: argparse.Namespace, reporter: Reporter) -> int:
-    from o2recon_core.evaluate import evaluate_paths, summary_line
+    from o2recon_core.evaluate import evaluate_paths, split_line, summary_line
 
-    metrics = evaluate_paths(args.pred, args.gt, threshold_cm=args.threshold_cm)
+    metrics = evaluate_paths(args.pred, args.gt, threshold_cm=args.threshold_cm, visible=args.visible)
     if reporter.mode == "json":  # stdout carries only JSON lines then
         reporter.result(pred=str(args.pred), gt=str(args.gt), metrics=metrics)
     elif args.json:
         _print_json(metrics)
     else:
         sys.stdout.write(summary_line(metrics) + "\n")
+        if "split" in metrics:
+            sys.stdout.write(f"vs gt/visible: {summary_line(metrics['visible'])}\n{split_line(metrics['split'])}\n")
     return 0
 
 

@@ -1,4 +1,5 @@
-"""evaluate.py: known answers for the paper's metrics, file loading and the CLI."""
+"""evaluate.py: known answers for the paper's metrics, normal consistency, the seen/hidden split,
+file loading and the CLI."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ from scipy.spatial import cKDTree
 
 from o2recon_core.cli import main
 from o2recon_core.errors import O2ReconError
-from o2recon_core.evaluate import evaluate_paths, load_points, nearest_distances, sample_surface, score
+from o2recon_core.evaluate import (Samples, evaluate_paths, load_points, load_samples, nearest_neighbours, sample_mesh,
+                                   sample_surface, score, score_split)
 
 
 @pytest.fixture(scope="module")
@@ -30,6 +32,8 @@ def test_identical_meshes_score_perfectly(spheres):
     assert m["accuracy_cm"] > 0  # two independent samplings, not the same points
     assert m["n_pred"] >= 10_000 and m["n_gt"] >= 10_000
     assert set(m["at"]) == {"2", "5", "10"}
+    assert 0.99 < m["normal_consistency"] <= 1.0  # neighbours on adjacent facets of the icosphere differ a little
+    assert m["normals"] == {"pred": "mesh faces", "gt": "mesh faces"}
     json.dumps(m)
 
 
@@ -99,11 +103,13 @@ def test_far_points_keep_exact_threshold_tests_and_near_exact_distances():
     rng = np.random.default_rng(2)
     ref = rng.random((20_000, 3)) * [1.0, 1.0, 0.0]  # a dense 1 m square
     query = rng.random((3000, 3)) * [1.2, 1.2, 0.3]  # up to 30 cm above it and 20 cm beyond its edges
-    exact, _ = cKDTree(ref).query(query)
-    d, within = nearest_distances(query, ref, [0.02, 0.1, 0.2])
+    exact, nearest = cKDTree(ref).query(query)
+    d, index, within = nearest_neighbours(query, ref, [0.02, 0.1, 0.2])
     assert np.all(d >= exact - 1e-12)
     near = exact < 0.05
     np.testing.assert_allclose(d[near], exact[near])
+    np.testing.assert_array_equal(index[near], nearest[near])
+    np.testing.assert_allclose(np.linalg.norm(query - ref[index], axis=1), d)  # the index is the point measured
     assert np.max(d - exact) < 0.01 * np.sqrt(3) and np.mean(d - exact) < 1e-3
     for t, hit in within.items():
         np.testing.assert_array_equal(hit, exact < t)
@@ -115,3 +121,96 @@ def test_cli_json_progress_mode_prints_one_result_line(spheres, capsys):
     assert len(lines) == 1
     event = json.loads(lines[0])
     assert event["event"] == "result" and event["metrics"]["fscore"] == 1.0
+
+
+def _patch(angle_deg: float = 0.0, side: float = 1.0) -> trimesh.Trimesh:
+    """A square in the xy-plane, turned by `angle_deg` about the x axis through its centre."""
+    h = side / 2
+    patch = trimesh.Trimesh([[-h, -h, 0], [h, -h, 0], [h, h, 0], [-h, h, 0]], [[0, 1, 2], [0, 2, 3]])
+    return patch.apply_transform(trimesh.transformations.rotation_matrix(np.radians(angle_deg), [1, 0, 0]))
+
+
+def test_normal_consistency_is_one_for_the_same_plane_and_the_cosine_for_a_turned_one():
+    rng = np.random.default_rng(0)
+    flat = sample_mesh(_patch(), 20_000, rng)
+    assert score(flat, sample_mesh(_patch(), 20_000, rng))["normal_consistency"] == pytest.approx(1.0, abs=1e-12)
+    turned = score(flat, sample_mesh(_patch(30.0), 20_000, rng))
+    assert turned["normal_consistency"] == pytest.approx(np.cos(np.radians(30.0)), abs=1e-9)
+    flipped = trimesh.Trimesh(_patch().vertices, _patch().faces[:, ::-1])  # orientation does not count
+    assert score(flat, sample_mesh(flipped, 20_000, rng))["normal_consistency"] == pytest.approx(1.0, abs=1e-12)
+    bare = score(flat.points, flat.points)  # arrays without normals: NC null, and says so
+    assert bare["normal_consistency"] is None and bare["normals"] == {"pred": "none", "gt": "none"}
+
+
+def test_point_clouds_get_estimated_normals(tmp_path):
+    rng = np.random.default_rng(1)
+    cloud = sample_mesh(_patch(40.0, 0.3), 10_000, rng).points + rng.normal(0.0, 0.001, (10_000, 3))  # 1 mm noise
+    trimesh.PointCloud(cloud).export(tmp_path / "cloud.ply")
+    _patch(0.0, 0.3).export(tmp_path / "flat.ply")
+    samples = load_samples(tmp_path / "cloud.ply")
+    assert samples.normals_from == "estimated (PCA)"
+    np.testing.assert_allclose(np.linalg.norm(samples.normals, axis=1), 1.0)
+    m = evaluate_paths(tmp_path / "cloud.ply", tmp_path / "flat.ply")
+    assert m["normal_consistency"] == pytest.approx(np.cos(np.radians(40.0)), abs=0.01)
+
+
+@pytest.fixture(scope="module")
+def half_box():
+    """A 40 cm box (complete), its x < 0 half (visible), and 30k samples of each."""
+    box = trimesh.creation.box(extents=(0.4, 0.4, 0.4)).subdivide_to_size(0.1)  # edges split at x = 0
+    seen = trimesh.Trimesh(box.vertices, box.faces[box.triangles_center[:, 0] < 0])
+    rng = np.random.default_rng(3)
+    return box, seen, sample_mesh(box, 30_000, rng), sample_mesh(seen, 30_000, rng)
+
+
+#: The hidden points a prediction of the seen half alone recalls at 5 cm: the band 2-5 cm from
+#: its edge (4 sides x 40 cm x 3 cm) over the hidden area (half the box less the 2 cm band).
+_BAND = 4 * 0.4 * 0.03 / (0.48 - 4 * 0.4 * 0.02)
+
+
+def test_split_tells_the_right_hidden_half_from_a_wrong_blob(half_box):
+    box, seen, complete, visible = half_box
+    rng = np.random.default_rng(4)
+    right = score_split(sample_mesh(box, 30_000, rng), complete, visible)["split"]
+    assert right["made_up_share"] == pytest.approx(0.5 - 4 * 0.4 * 0.02 / 0.96, abs=0.01)  # less a 2 cm band
+    assert right["made_up_precision"] == 1.0 and right["hidden_recall"] == 1.0
+    assert right["hidden_nc"] > 0.98 and right["made_up_nc"] > 0.98  # < 1 at the edges and right["unavailable"] == {}
+    assert right["hidden_share"] == pytest.approx(right["n_hidden"] / len(complete.points))
+    blob = trimesh.creation.icosphere(subdivisions=3, radius=0.1).apply_translation([0.45, 0.0, 0.0])
+    wrong = score_split(sample_mesh(trimesh.util.concatenate([seen, blob]), 30_000, rng), complete, visible)["split"]
+    assert wrong["made_up_precision"] == 0.0  # the blob lies 15 cm beyond the hidden face
+    assert wrong["made_up_share"] == pytest.approx(blob.area / (blob.area + seen.area), abs=0.02)
+    assert wrong["hidden_recall"] == pytest.approx(_BAND, abs=0.01)
+    assert wrong["made_up_nc"] == pytest.approx(0.5, abs=0.05)  # a sphere against flat faces: |cos| of a random direction
+
+
+def test_split_with_nothing_made_up_is_null_with_a_reason(half_box):
+    _, seen, complete, visible = half_box
+    result = score_split(sample_mesh(seen, 20_000, np.random.default_rng(5)), complete, visible)
+    split = result["split"]
+    assert split["n_made_up"] == 0 and split["made_up_share"] == 0.0
+    assert split["made_up_precision"] is None and split["made_up_nc"] is None
+    assert "nothing made up" in split["unavailable"]["made_up_precision"]
+    assert split["hidden_recall"] == pytest.approx(_BAND, abs=0.01) and split["hidden_nc"] is not None
+    assert result["visible"]["fscore"] == 1.0 and result["complete"]["recall"] < 0.7
+    json.loads(json.dumps(result, allow_nan=False))
+    everything_seen = score_split(complete, complete, complete)["split"]  # nothing hidden either
+    assert everything_seen["hidden_recall"] is None and "nothing hidden" in everything_seen["unavailable"]["hidden_nc"]
+    bare = score_split(complete.points, complete, visible)["split"]  # a prediction without normals
+    assert bare["made_up_precision"] == 1.0 and bare["made_up_nc"] is None
+    assert bare["unavailable"]["made_up_nc"].startswith("no normals")
+
+
+def test_cli_visible_adds_the_split(half_box, tmp_path, capsys):
+    box, seen, _, _ = half_box
+    for name, mesh in (("box", box), ("seen", seen)):
+        mesh.export(tmp_path / f"{name}.ply")
+    args = ["evaluate", str(tmp_path / "seen.ply"), str(tmp_path / "box.ply"), "--visible", str(tmp_path / "seen.ply")]
+    assert main([*args, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["split"]["made_up_precision"] is None and out["visible"]["fscore"] == 1.0
+    assert 0.9 < out["normal_consistency"] <= 1.0
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "made up (>= 2 cm from gt/visible): 0.0% of the prediction, precision@5cm n/a" in text
+    assert "vs gt/visible: F@5cm 1.000" in text
