@@ -126,6 +126,14 @@ def test_resume_skips_finished_units_and_full_is_not_run_without_clip(tmp_path: 
     assert unit["stages_s"] == {"sample_s": 0.5}  # what the method timed reaches the unit file
     assert unit["finished"].endswith("+00:00")  # when: a killed invocation's span can be read from its units
     assert unit["visible"]["precision"] < unit["complete"]["precision"]  # the visible GT lacks sides
+    # shape (issue 23): the cloud's estimated normals against the boxes' faces, and the seen/hidden split
+    assert unit["complete"]["normals"] == {"pred": "estimated (PCA)", "gt": "mesh faces"}
+    assert 0.5 < unit["complete"]["normal_consistency"] <= 1.0 and unit["visible"]["normal_consistency"] is not None
+    split = unit["split"]
+    assert {"made_up_share", "made_up_precision", "made_up_nc", "hidden_share", "hidden_recall", "hidden_nc",
+            "n_made_up", "n_hidden", "unavailable"} <= set(split)
+    assert 0.5 < split["made_up_share"] < 1.0 and split["hidden_share"] > 0.5  # only the top is visible
+    assert 0.3 < split["made_up_precision"] < 0.9  # 7 cm off: part of what it makes up misses the box
 
 
 def test_reports_and_figure_from_a_results_set(tmp_path: Path, fake_method) -> None:
@@ -154,8 +162,16 @@ def test_reports_and_figure_from_a_results_set(tmp_path: Path, fake_method) -> N
     write_figure(tmp_path, results, png)
     image = Image.open(png)
     assert image.width > 1000 and png.stat().st_size < 500_000
-    row = np.asarray(image.convert("RGB"))[260:, :]
+    row = np.asarray(image.convert("RGB"))[520:, :]  # below the two rows of bars
     assert (row < 200).any()  # rendered points, not a blank grid
+    shape = results["shape"]  # every method that ran, with the shape figures
+    assert set(shape["means"]) == {"fake", "v4"} and shape["categories"]["box"]["n"] == 1
+    assert shape["objects"][0]["v4"]["complete_nc"] == pytest.approx(v4["complete"]["normal_consistency"])
+    assert shape["means"]["v4"]["hidden_recall"]["mean"] == pytest.approx(v4["split"]["hidden_recall"])
+    assert results["averages"]["v4"]["split"]["made_up_precision"] == pytest.approx(v4["split"]["made_up_precision"])
+    assert v4["split"]["made_up_precision"] == 1.0  # the v4 stand-in is the box itself
+    assert "## Shape: normal consistency and the seen/hidden split" in text and "| box | 1 | v4 | " in text
+    assert f"| fake/3 | box | v4 | {v4['complete']['at']['2']['fscore']:.3f} | " in text
 
 
 def test_sketch_reading_methods_run_on_both_sketch_levels(tmp_path: Path, fake_method,

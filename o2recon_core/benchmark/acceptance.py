@@ -13,15 +13,18 @@ the sensor saw, at a bounded cost:
 - coverage: every suite object finished by both methods, at least the suite's minimum, of at
   least `min_categories` categories.
 
-Everything here is a pure function of the finished units, so the checks are tested on made-up
-results; the runner and the report only call `compare`.
+The shape figures of issue 23 (normal consistency, the seen/hidden split) are carried beside
+them for both methods, not checked yet. `tabulate` lays any methods' figures out the same way
+(the report's shape section, every method). Everything here is a pure function of the finished
+units, so the checks are tested on made-up results; the runner and the report only call
+`compare` and `tabulate`.
 """
 
 from __future__ import annotations
 
 from collections import defaultdict
 from dataclasses import asdict, dataclass
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -33,6 +36,12 @@ FIGURES: dict[str, tuple[str, tuple[str, ...]]] = {
     "complete_f5": ("F@5cm ↑", ("complete", "at", "5", "fscore")),
     "complete_f10": ("F@10cm ↑", ("complete", "at", "10", "fscore")),
     "complete_chamfer_cm": ("CD cm ↓", ("complete", "chamfer_cm")),
+    "complete_nc": ("NC ↑", ("complete", "normal_consistency")),
+    "visible_nc": ("gt/visible NC ↑", ("visible", "normal_consistency")),
+    "made_up_share": ("made-up share", ("split", "made_up_share")),
+    "made_up_precision": ("made-up P@5cm ↑", ("split", "made_up_precision")),
+    "hidden_recall": ("hidden R@5cm ↑", ("split", "hidden_recall")),
+    "hidden_nc": ("hidden NC ↑", ("split", "hidden_nc")),
     "time_s": ("time s", ("time_s",)),
     "peak_rss_mib": ("peak RSS MiB", ("peak_rss_mb",)),
 }
@@ -64,7 +73,8 @@ def format_figure(key: str, value: float | None) -> str:
     return f"{value:.3f}"
 
 
-def _figures(unit: dict) -> dict[str, float | None]:
+def unit_figures(unit: dict) -> dict[str, float | None]:
+    """Every figure of `FIGURES` of one finished unit; None where the unit lacks it."""
     out: dict[str, float | None] = {}
     for key, (_, path) in FIGURES.items():
         value = unit
@@ -74,7 +84,7 @@ def _figures(unit: dict) -> dict[str, float | None]:
     return out
 
 
-def _spread(values: list[float | None]) -> dict[str, float | None]:
+def spread_of(values: list[float | None]) -> dict[str, float | None]:
     vals = np.array([v for v in values if v is not None], dtype=np.float64)
     if len(vals) == 0:
         return {"mean": None, "std": None, "min": None, "max": None}
@@ -141,25 +151,35 @@ def checks(rows: list[dict], means: dict, rules: Rules, n_suite: int, min_object
     ]
 
 
+def tabulate(objects: list[dict], finished: dict[str, dict[str, dict]], methods: Sequence[str]) -> dict:
+    """Every method's figures on the objects all of them finished (`finished`: method -> object
+    key -> unit): "objects" (rows), "means" (method -> figure -> spread) and "categories"
+    (label -> {"n", method -> figure -> spread}); JSON-ready."""
+    rows = []
+    for obj in objects:
+        units = [finished.get(m, {}).get(obj["key"]) for m in methods]
+        if all(u is not None for u in units):
+            rows.append({"key": obj["key"], "label": obj["label"], "occlusion": obj["occlusion"],
+                         **{m: unit_figures(u) for m, u in zip(methods, units)}})
+    by_label: dict[str, list[dict]] = defaultdict(list)
+    for row in rows:
+        by_label[row["label"]].append(row)
+    return {"objects": rows,
+            "means": {m: {k: spread_of([row[m][k] for row in rows]) for k in FIGURES} for m in methods},
+            "categories": {label: {"n": len(group), **{m: {k: spread_of([r[m][k] for r in group]) for k in FIGURES}
+                                                       for m in methods}}
+                           for label, group in sorted(by_label.items())}}
+
+
 def compare(objects: list[dict], finished: dict[str, dict[str, dict]], rules: Rules, min_objects: int) -> dict:
     """Both methods' figures on the objects both finished (`finished`: method -> object key -> unit),
     their means with spread, the means per category, and every check; JSON-ready."""
     pair = (rules.baseline, rules.candidate)
-    rows = []
-    for obj in objects:
-        units = [finished.get(m, {}).get(obj["key"]) for m in pair]
-        if all(u is not None for u in units):
-            rows.append({"key": obj["key"], "label": obj["label"], "occlusion": obj["occlusion"],
-                         **{m: _figures(u) for m, u in zip(pair, units)}})
-    means = {m: {k: _spread([row[m][k] for row in rows]) for k in FIGURES} for m in pair}
-    by_label: dict[str, list[dict]] = defaultdict(list)
-    for row in rows:
-        by_label[row["label"]].append(row)
-    categories = {label: {"n": len(group), **{m: {k: _spread([r[m][k] for r in group])["mean"] for k in FIGURES}
-                                              for m in pair}}
-                  for label, group in sorted(by_label.items())}
-    results = checks(rows, means, rules, len(objects), min_objects)
-    return {"rules": asdict(rules), "objects": rows, "means": means, "categories": categories,
+    table = tabulate(objects, finished, pair)
+    categories = {label: {"n": cat["n"], **{m: {k: s["mean"] for k, s in cat[m].items()} for m in pair}}
+                  for label, cat in table["categories"].items()}
+    results = checks(table["objects"], table["means"], rules, len(objects), min_objects)
+    return {"rules": asdict(rules), "objects": table["objects"], "means": table["means"], "categories": categories,
             "checks": results, "passed": all(c["passed"] for c in results)}
 
 

@@ -5,7 +5,10 @@ with a z-buffer from one fixed viewpoint per object (azimuth -60 deg, elevation 
 at the centre of the complete ground truth, z-up), Lambert-shaded by the sampled face normals.
 The input column shows the fused visible depth points, shaded by distance. Columns: input
 (visible points), TSDF, ours (the default pipeline `o2recon` where it ran, else the most
-complete variant: full, v4, v3, ...), complete ground truth.
+complete variant: full, v4, v3, ...), complete ground truth; the method columns name their
+normal consistency against the complete ground truth. The bars: F@5cm, Chamfer and the fidelity
+figures, then a row of shape figures (normal consistency, made-up precision, hidden recall and
+NC).
 """
 
 from __future__ import annotations
@@ -124,19 +127,24 @@ BAR_FIGURES = (("complete", "fscore", "F@5cm vs complete GT", False),
                ("complete", "chamfer_cm", "Chamfer (cm) vs complete GT", True),
                ("visible", "recall_2cm", "recall@2cm vs visible GT", False),
                ("visible", "completion_cm", "completion (cm) vs visible GT", True))
+#: The second row, shape (issue 23): normal consistency and the seen/hidden split's means.
+SHAPE_BAR_FIGURES = (("complete", "normal_consistency", "normal consistency vs complete GT", False),
+                     ("split", "made_up_precision", "made-up precision@5cm", False),
+                     ("split", "hidden_recall", "hidden recall@5cm", False),
+                     ("split", "hidden_nc", "hidden NC", False))
 
 
 def _bars(results: dict) -> Image.Image:
+    """Two rows of bar panels: `BAR_FIGURES`, then `SHAPE_BAR_FIGURES`."""
     avg = results["averages"]
     names = list(avg)
-    panels = []
-    for gt, key, title, lower in BAR_FIGURES:
-        values = [avg[n][gt].get(key) if "n" in avg[n] else None for n in names]
-        panels.append(_bar_panel(title, names, values, lower))
-    row = Image.new("RGB", (BAR_PANEL[0] * len(panels), BAR_PANEL[1]), BG)
-    for i, p in enumerate(panels):
-        row.paste(p, (i * BAR_PANEL[0], 0))
-    return row
+    rows = [BAR_FIGURES, SHAPE_BAR_FIGURES]
+    canvas = Image.new("RGB", (BAR_PANEL[0] * max(map(len, rows)), BAR_PANEL[1] * len(rows)), BG)
+    for r, figures in enumerate(rows):
+        for i, (group, key, title, lower) in enumerate(figures):
+            values = [avg[n].get(group, {}).get(key) if "n" in avg[n] else None for n in names]
+            canvas.paste(_bar_panel(title, names, values, lower), (i * BAR_PANEL[0], r * BAR_PANEL[1]))
+    return canvas
 
 
 def _ours(units: dict) -> str | None:
@@ -158,7 +166,8 @@ def _object_row(out: Path, obj: dict) -> Image.Image:
         unit = obj["units"].get(method) if method else None
         if unit is not None and unit.get("status") == "ok":
             pts, shade = surface_points(out / unit["mesh"], pose)
-            cells.append((title, splat(pts, shade, COLUMN_COLOURS[colour], K, pose)))
+            nc = unit["complete"].get("normal_consistency")
+            cells.append((title if nc is None else f"{title} · NC {nc:.2f}", splat(pts, shade, COLUMN_COLOURS[colour], K, pose)))
         else:
             cells.append((title if method else "ours", np.full((CELL, CELL, 3), BG, np.uint8)))
     pts, shade = surface_points(gt_path, pose)

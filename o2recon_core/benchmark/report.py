@@ -5,7 +5,9 @@ machine, the versions, the settings and the date. results.md lays the averages o
 paper's Table 1 (methods x {complete GT, visible GT} x {F@5cm, Acc, Comp, CD}) and its ablation
 table (v1..v4, full against complete GT, with the paper's numbers beside them), the methods on
 tidy against rough simulated sketches (`NAME` against `NAME@rough`), then time and memory and
-the per-object figures. A suite with acceptance rules (fidelity) starts with them:
+the per-object figures. The shape section (issue 23: normal consistency, the seen/hidden split)
+gives every method's means, per category (mean ± std) and per object. A suite with acceptance
+rules (fidelity) starts with them:
 PASS/FAIL per check, both methods per object, their means with spread and per category.
 """
 
@@ -17,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from o2recon_core.benchmark.acceptance import FIGURES, check_lines, compare, format_figure, spread_text
+from o2recon_core.benchmark.acceptance import FIGURES, check_lines, compare, format_figure, spread_text, tabulate
 from o2recon_core.benchmark.methods import METHODS, RunSettings, rough_name
 from o2recon_core.benchmark.provenance import machine_info, versions
 from o2recon_core.benchmark.runner import ObjectRecord, is_finished, read_unit
@@ -28,6 +30,10 @@ GROUND_TRUTHS = ("complete", "visible")
 METRICS = ("fscore", "accuracy_cm", "completion_cm", "chamfer_cm")
 METRIC_TITLES = {"fscore": "F@5cm ↑", "accuracy_cm": "Acc ↓", "completion_cm": "Comp ↓", "chamfer_cm": "CD ↓",
                  "recall_2cm": "recall@2cm ↑"}
+SPLIT_MEANS = ("made_up_share", "made_up_precision", "made_up_nc", "hidden_share", "hidden_recall", "hidden_nc")
+#: The shape figures (issue 23) of the shape section, beside Table 1's; titles from `FIGURES`.
+SHAPE_FIGURES = ("complete_f2", "complete_nc", "visible_nc", "made_up_share", "made_up_precision", "hidden_recall",
+                 "hidden_nc")
 ABLATION = ("v1", "v2", "v3", "v4", "full")
 #: The paper's ablation (Table 3) against complete (Scan2CAD) ground truth, 77 ScanNet objects.
 PAPER_ABLATION = {"v1": (0.502, 9.73), "v2": (0.511, 8.72), "v3": (0.553, 6.80), "v4": (0.560, 6.51),
@@ -67,8 +73,11 @@ def collect(out: Path, suite: Suite, records: list[ObjectRecord], methods: list[
             "status": "ok" if len(finished[m]) == len(records) else f"{len(finished[m])} of {len(records)} objects",
             "n": len(done), "finished": len(finished[m]),
             **{gt: {**{k: _mean([u[gt][k] for u in done]) for k in METRICS},
-                    "recall_2cm": _mean([u[gt].get("at", {}).get("2", {}).get("recall") for u in done])}
+                    "recall_2cm": _mean([u[gt].get("at", {}).get("2", {}).get("recall") for u in done]),
+                    "normal_consistency": _mean([u[gt].get("normal_consistency") for u in done])}
                for gt in GROUND_TRUTHS},
+            # over the objects where each is defined (made-up precision: where anything is made up)
+            "split": {k: _mean([u.get("split", {}).get(k) for u in done]) for k in SPLIT_MEANS},
             "time_s": _mean([u["time_s"] for u in done]),
             "peak_rss_mb": max((u["peak_rss_mb"] for u in done if u.get("peak_rss_mb") is not None), default=None),
         }
@@ -79,6 +88,7 @@ def collect(out: Path, suite: Suite, records: list[ObjectRecord], methods: list[
         "methods": {m: {"summary": METHODS[m].summary, **METHODS[m].details} for m in methods if m in METHODS},
         "not_run": not_run, "objects": objects, "averaged_over": common, "averages": averages,
     }
+    results["shape"] = tabulate(objects, finished, ran)
     if suite.rules is not None:
         results["comparison"] = compare(objects, finished, suite.rules, suite.min_objects)
     return results
@@ -174,6 +184,7 @@ def markdown(results: dict) -> str:
         for i, (key, title) in enumerate((("fscore", "F@5cm"), ("chamfer_cm", "CD"))):
             lines.append(_row([f"paper {title}", *[_fmt(PAPER_ABLATION[v][i], key) for v in ladder]]))
 
+    lines += _shape(results["shape"]) if results.get("shape", {}).get("objects") else []
     lines += _sketch_levels(avg)
 
     units = [u for o in results["objects"] for u in o["units"].values()]
@@ -209,6 +220,38 @@ def markdown(results: dict) -> str:
                 cells.append(f"{u['complete']['fscore']:.3f} / {u['complete']['chamfer_cm']:.2f}")
         lines.append(_row([obj["key"], obj["label"], f"{obj['occlusion']:.2f}", *cells]))
     return "\n".join(lines) + "\n"
+
+
+def _mean_std(key: str, spread: dict[str, float | None]) -> str:
+    if spread["mean"] is None:
+        return "–"
+    return f"{format_figure(key, spread['mean'])} ± {format_figure(key, spread['std'])}"
+
+
+def _shape(shape: dict) -> list[str]:
+    """The shape figures of every method: means, per category (mean ± std over the objects), per object."""
+    methods = list(shape["means"])
+    titles = [FIGURES[k][0] for k in SHAPE_FIGURES]
+    lines = ["", "## Shape: normal consistency and the seen/hidden split", "",
+             "NC = mean |cos| between nearest-neighbour normals, both directions; made-up = mesh samples 2 cm or "
+             "more from gt/visible (share of the mesh; P@5cm = share of them within 5 cm of gt/complete); hidden = "
+             "gt/complete samples 2 cm or more from gt/visible (R@5cm = share within 5 cm of the mesh; hidden NC = "
+             "their |cos| to the nearest mesh normal). Against gt/complete unless named; – = not defined (nothing "
+             "made up or hidden) or not measured (docs/evaluation.md).", "",
+             f"### Means over the {len(shape['objects'])} objects: mean ± std", "",
+             _row(["Method", *titles]), _row(["---"] * (1 + len(titles)))]
+    for m in methods:
+        lines.append(_row([m, *[_mean_std(k, shape["means"][m][k]) for k in SHAPE_FIGURES]]))
+    lines += ["", "### Per category: mean ± std", "", _row(["category", "n", "Method", *titles]),
+              _row(["---"] * (3 + len(titles)))]
+    for label, cat in shape["categories"].items():
+        for m in methods:
+            lines.append(_row([label, str(cat["n"]), m, *[_mean_std(k, cat[m][k]) for k in SHAPE_FIGURES]]))
+    lines += ["", "### Per object", "", _row(["Object", "label", "Method", *titles]), _row(["---"] * (3 + len(titles)))]
+    for row in shape["objects"]:
+        for m in methods:
+            lines.append(_row([row["key"], row["label"], m, *[format_figure(k, row[m][k]) for k in SHAPE_FIGURES]]))
+    return lines
 
 
 def _sketch_levels(avg: dict) -> list[str]:

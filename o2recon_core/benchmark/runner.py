@@ -316,22 +316,24 @@ def load_inputs(out: Path, record: ObjectRecord, method: str, settings: RunSetti
 
 def execute_unit(out: Path, record: ObjectRecord, method: Method, settings: RunSettings,
                  reporter: Reporter, eval_max_points: int | None = None) -> dict:
-    """Run one method on one object and score its mesh against both ground truths, as
-    `o2recon evaluate` does (surface samples, same seeds), at most `eval_max_points` per surface."""
-    from o2recon_core.evaluate import MAX_POINTS, load_points, score
+    """Run one method on one object and score its mesh against both ground truths and by the
+    seen/hidden split, as `o2recon evaluate --visible` does (surface samples, same seeds), at
+    most `eval_max_points` per surface."""
+    from o2recon_core.evaluate import MAX_POINTS, load_samples, score_split
 
     inputs = load_inputs(out, record, method.name, settings, reporter, method.sketch_level or "tidy")
     start = time.perf_counter()
     mesh = method.run(inputs)
     elapsed = time.perf_counter() - start
     cap = eval_max_points or MAX_POINTS
-    pred = load_points(mesh, seed=0, max_points=cap)  # the seeds of `evaluate_paths`
+    pred = load_samples(mesh, seed=0, max_points=cap)  # the seeds of `evaluate_paths`
+    complete, visible = (load_samples(out / path, seed=1, max_points=cap)
+                         for path in (record.complete_gt, record.visible_gt))
     return {
         "status": "ok", "time_s": elapsed, "mesh": str(Path(mesh).resolve().relative_to(out.resolve())),
         "sketch_level": method.sketch_level, "eval_max_points": cap, "git_commit": git_commit(),
         "stages_s": {k: round(v, 1) for k, v in inputs.stage_times.items()},
-        **{gt: score(pred, load_points(out / path, seed=1, max_points=cap))
-           for gt, path in (("complete", record.complete_gt), ("visible", record.visible_gt))},
+        **score_split(pred, complete, visible),  # "complete", "visible", "split"
     }
 
 
