@@ -134,6 +134,14 @@ def test_resume_skips_finished_units_and_full_is_not_run_without_clip(tmp_path: 
             "n_made_up", "n_hidden", "unavailable"} <= set(split)
     assert 0.5 < split["made_up_share"] < 1.0 and split["hidden_share"] > 0.5  # only the top is visible
     assert 0.3 < split["made_up_precision"] < 0.9  # 7 cm off: part of what it makes up misses the box
+    older = {k: v for k, v in unit.items() if k != "split"}  # a unit scored before the shape figures
+    older["complete"] = {k: v for k, v in unit["complete"].items() if k != "normal_consistency"}
+    unit_path(tmp_path, records[0], "fake").write_text(json.dumps(older))
+    again = run_units(records, ["fake"], RunSettings(iterations=20), tmp_path, QUIET, isolate=False)
+    assert (again.ran, again.skipped, len(fake_method)) == (0, 2, 9)  # rescored from its mesh, not run again
+    rescored = json.loads(unit_path(tmp_path, records[0], "fake").read_text())
+    assert rescored["split"] == split and rescored["rescored"] and rescored["time_s"] == unit["time_s"]
+    assert rescored["complete"]["normal_consistency"] == unit["complete"]["normal_consistency"]
 
 
 def test_reports_and_figure_from_a_results_set(tmp_path: Path, fake_method) -> None:

@@ -11,7 +11,8 @@ Layout of the output folder (everything written atomically through `fileio`):
     units/<scene>/<id>/<method>.json one finished unit: metrics, time, memory
 
 A unit whose JSON says `"status": "ok"` with the same settings is skipped on the next run
-(resume, or adding a method) unless `force`; failed units, and units made with other settings
+(resume, or adding a method) unless `force` (one scored before the shape figures of issue 23
+gets them from its mesh, without running its method); failed units, and units made with other settings
 (another preset, budget or device), are run again. Sketches are simulated once per object and
 sketch level with the suite's seed and read back by every method of that level, so all methods
 see the same hidden parts.
@@ -316,25 +317,42 @@ def load_inputs(out: Path, record: ObjectRecord, method: str, settings: RunSetti
 
 def execute_unit(out: Path, record: ObjectRecord, method: Method, settings: RunSettings,
                  reporter: Reporter, eval_max_points: int | None = None) -> dict:
-    """Run one method on one object and score its mesh against both ground truths and by the
-    seen/hidden split, as `o2recon evaluate --visible` does (surface samples, same seeds), at
-    most `eval_max_points` per surface."""
-    from o2recon_core.evaluate import MAX_POINTS, load_samples, score_split
+    """Run one method on one object and score its mesh (`score_mesh`)."""
+    from o2recon_core.evaluate import MAX_POINTS
 
     inputs = load_inputs(out, record, method.name, settings, reporter, method.sketch_level or "tidy")
     start = time.perf_counter()
     mesh = method.run(inputs)
     elapsed = time.perf_counter() - start
     cap = eval_max_points or MAX_POINTS
-    pred = load_samples(mesh, seed=0, max_points=cap)  # the seeds of `evaluate_paths`
-    complete, visible = (load_samples(out / path, seed=1, max_points=cap)
-                         for path in (record.complete_gt, record.visible_gt))
     return {
         "status": "ok", "time_s": elapsed, "mesh": str(Path(mesh).resolve().relative_to(out.resolve())),
         "sketch_level": method.sketch_level, "eval_max_points": cap, "git_commit": git_commit(),
         "stages_s": {k: round(v, 1) for k, v in inputs.stage_times.items()},
-        **score_split(pred, complete, visible),  # "complete", "visible", "split"
+        **score_mesh(out, record, Path(mesh), cap),
     }
+
+
+def score_mesh(out: Path, record: ObjectRecord, mesh: Path, cap: int) -> dict[str, dict]:
+    """A method's mesh against both ground truths and by the seen/hidden split ("complete",
+    "visible", "split"), as `o2recon evaluate --visible` scores it (surface samples, same seeds),
+    at most `cap` samples per surface."""
+    from o2recon_core.evaluate import load_samples, score_split
+
+    pred = load_samples(mesh, seed=0, max_points=cap)  # the seeds of `evaluate_paths`
+    complete, visible = (load_samples(out / path, seed=1, max_points=cap)
+                         for path in (record.complete_gt, record.visible_gt))
+    return score_split(pred, complete, visible)
+
+
+def _rescore_if_older(out: Path, record: ObjectRecord, method: str, unit: dict, reporter: Reporter) -> None:
+    """A finished unit scored before the shape figures (issue 23) gets them from its own mesh,
+    without running its method again."""
+    if "split" in unit or not (out / unit.get("mesh", "")).is_file():
+        return
+    reporter.log(f"{record.key} {method}: adding the shape figures to its unit file")
+    unit.update(score_mesh(out, record, out / unit["mesh"], unit["eval_max_points"]), rescored=True)
+    write_json(unit_path(out, record, method), unit)
 
 
 def _unit_task(out: Path, record: ObjectRecord, method: Method, settings: RunSettings, progress_mode: str,
@@ -392,7 +410,10 @@ def run_units(records: list[ObjectRecord], method_names: list[str], settings: Ru
     todo: list[tuple[int, ObjectRecord, Method]] = []
     skipped = 0
     for step, (record, method) in enumerate(((r, m) for r in records for m in runnable), start=1):
-        if not force and is_finished(read_unit(out, record, method.name), settings, eval_max_points):
+        unit = read_unit(out, record, method.name)
+        if not force and is_finished(unit, settings, eval_max_points):
+            if not report_only:
+                _rescore_if_older(out, record, method.name, unit, reporter)
             skipped += 1
         elif not report_only:
             todo.append((step, record, method))
