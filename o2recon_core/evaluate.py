@@ -283,7 +283,8 @@ def score_split(pred: Samples | np.ndarray, complete: Samples | np.ndarray, visi
     pred_to_c, c_to_pred = _Matched.of(p, c, thresholds), _Matched.of(c, p, thresholds)
     pred_to_v, v_to_pred = _Matched.of(p, v, thresholds), _Matched.of(v, p, thresholds)
     made_up = ~pred_to_v.near.within[seen]
-    hidden = ~nearest_neighbours(c.points, v.points, [seen]).within[seen]
+    # only the test is needed here: a search bounded at `seen` is exact and stops early
+    hidden = ~np.isfinite(cKDTree(v.points).query(c.points, distance_upper_bound=seen, workers=-1)[0])
     split = {
         "seen_cm": SEEN_CM, "threshold_cm": SPLIT_AT_CM,
         "made_up_share": float(made_up.mean()),
