@@ -436,6 +436,7 @@ def test_fidelity_suite_end_to_end_on_a_small_scene(tmp_path: Path, monkeypatch:
     row = comparison["objects"][0]
     assert row["key"].startswith("synth-small-000/") and row["label"] == results["objects"][0]["label"]
     assert row["o2recon"]["peak_rss_mib"] > 100 and 0 <= row["o2recon"]["visible_recall_2cm"] <= 1
+    assert 0 < row["o2recon"]["complete_nc"] <= 1 and 0 <= row["tsdf"]["hidden_recall"] <= 1  # shape (#23)
     scene, object_id = row["key"].split("/")
     stages = json.loads((tmp_path / "units" / scene / object_id / "o2recon.json").read_text())["stages_s"]
     assert {"views_and_inpaint_s", "train_s", "extract_s"} <= set(stages) and stages["train_s"] > 0
@@ -444,6 +445,7 @@ def test_fidelity_suite_end_to_end_on_a_small_scene(tmp_path: Path, monkeypatch:
         assert report["sketched_frames"] == sorted(int(k) for k in shared.files)  # the pipeline's own = the shared
     text = (tmp_path / "results.md").read_text()
     assert "## Acceptance: `o2recon` against `tsdf`" in text and f"| {row['key']} | {row['label']} |" in text
+    assert f"| {row['key']} | {row['label']} | o2recon@rough | " in text.split("## Shape")[1]
     assert (tmp_path / "results.png").is_file()
     assert "## Simulated sketches: tidy / rough" in text and "| o2recon | " in text.split("tidy / rough")[-1]
     rough_work = tmp_path / "work" / scene / object_id / "o2recon@rough"
