@@ -126,6 +126,22 @@ def test_resume_skips_finished_units_and_full_is_not_run_without_clip(tmp_path: 
     assert unit["stages_s"] == {"sample_s": 0.5}  # what the method timed reaches the unit file
     assert unit["finished"].endswith("+00:00")  # when: a killed invocation's span can be read from its units
     assert unit["visible"]["precision"] < unit["complete"]["precision"]  # the visible GT lacks sides
+    # shape (issue 23): the cloud's estimated normals against the boxes' faces, and the seen/hidden split
+    assert unit["complete"]["normals"] == {"pred": "estimated (PCA)", "gt": "mesh faces"}
+    assert 0.5 < unit["complete"]["normal_consistency"] <= 1.0 and unit["visible"]["normal_consistency"] is not None
+    split = unit["split"]
+    assert {"made_up_share", "made_up_precision", "made_up_nc", "hidden_share", "hidden_recall", "hidden_nc",
+            "n_made_up", "n_hidden", "unavailable"} <= set(split)
+    assert 0.5 < split["made_up_share"] < 1.0 and split["hidden_share"] > 0.5  # only the top is visible
+    assert 0.3 < split["made_up_precision"] < 0.9  # 7 cm off: part of what it makes up misses the box
+    older = {k: v for k, v in unit.items() if k != "split"}  # a unit scored before the shape figures
+    older["complete"] = {k: v for k, v in unit["complete"].items() if k != "normal_consistency"}
+    unit_path(tmp_path, records[0], "fake").write_text(json.dumps(older))
+    again = run_units(records, ["fake"], RunSettings(iterations=20), tmp_path, QUIET, isolate=False)
+    assert (again.ran, again.skipped, len(fake_method)) == (0, 2, 9)  # rescored from its mesh, not run again
+    rescored = json.loads(unit_path(tmp_path, records[0], "fake").read_text())
+    assert rescored["split"] == split and rescored["rescored"] and rescored["time_s"] == unit["time_s"]
+    assert rescored["complete"]["normal_consistency"] == unit["complete"]["normal_consistency"]
 
 
 def test_reports_and_figure_from_a_results_set(tmp_path: Path, fake_method) -> None:
@@ -154,8 +170,16 @@ def test_reports_and_figure_from_a_results_set(tmp_path: Path, fake_method) -> N
     write_figure(tmp_path, results, png)
     image = Image.open(png)
     assert image.width > 1000 and png.stat().st_size < 500_000
-    row = np.asarray(image.convert("RGB"))[260:, :]
+    row = np.asarray(image.convert("RGB"))[520:, :]  # below the two rows of bars
     assert (row < 200).any()  # rendered points, not a blank grid
+    shape = results["shape"]  # every method that ran, with the shape figures
+    assert set(shape["means"]) == {"fake", "v4"} and shape["categories"]["box"]["n"] == 1
+    assert shape["objects"][0]["v4"]["complete_nc"] == pytest.approx(v4["complete"]["normal_consistency"])
+    assert shape["means"]["v4"]["hidden_recall"]["mean"] == pytest.approx(v4["split"]["hidden_recall"])
+    assert results["averages"]["v4"]["split"]["made_up_precision"] == pytest.approx(v4["split"]["made_up_precision"])
+    assert v4["split"]["made_up_precision"] == 1.0  # the v4 stand-in is the box itself
+    assert "## Shape: normal consistency and the seen/hidden split" in text and "| box | 1 | v4 | " in text
+    assert f"| fake/3 | box | v4 | {v4['complete']['at']['2']['fscore']:.3f} | " in text
 
 
 def test_sketch_reading_methods_run_on_both_sketch_levels(tmp_path: Path, fake_method,
@@ -412,6 +436,7 @@ def test_fidelity_suite_end_to_end_on_a_small_scene(tmp_path: Path, monkeypatch:
     row = comparison["objects"][0]
     assert row["key"].startswith("synth-small-000/") and row["label"] == results["objects"][0]["label"]
     assert row["o2recon"]["peak_rss_mib"] > 100 and 0 <= row["o2recon"]["visible_recall_2cm"] <= 1
+    assert 0 < row["o2recon"]["complete_nc"] <= 1 and 0 <= row["tsdf"]["hidden_recall"] <= 1  # shape (#23)
     scene, object_id = row["key"].split("/")
     stages = json.loads((tmp_path / "units" / scene / object_id / "o2recon.json").read_text())["stages_s"]
     assert {"views_and_inpaint_s", "train_s", "extract_s"} <= set(stages) and stages["train_s"] > 0
@@ -420,6 +445,7 @@ def test_fidelity_suite_end_to_end_on_a_small_scene(tmp_path: Path, monkeypatch:
         assert report["sketched_frames"] == sorted(int(k) for k in shared.files)  # the pipeline's own = the shared
     text = (tmp_path / "results.md").read_text()
     assert "## Acceptance: `o2recon` against `tsdf`" in text and f"| {row['key']} | {row['label']} |" in text
+    assert f"| {row['key']} | {row['label']} | o2recon@rough | " in text.split("## Shape")[1]
     assert (tmp_path / "results.png").is_file()
     assert "## Simulated sketches: tidy / rough" in text and "| o2recon | " in text.split("tidy / rough")[-1]
     rough_work = tmp_path / "work" / scene / object_id / "o2recon@rough"
