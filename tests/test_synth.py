@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -16,8 +17,10 @@ from o2recon_core.camera import Intrinsics
 from o2recon_core.cli import main
 from o2recon_core.synth import describe_scene, generate_scene, settings_for
 from o2recon_core.synth.groundtruth import bisect_to_size
-from o2recon_core.synth.layout import _fits, _materials, make_layout
-from o2recon_core.synth.shapes import VARIANTS, Box, Cylinder, Furniture, Primitive, Variant
+from o2recon_core.synth.frames import ScenePlan
+from o2recon_core.synth.layout import FIRST_CURVED_SEED, _fits, _materials, make_layout
+from o2recon_core.synth.shapes import (VARIANTS, Box, Cylinder, Furniture, Lathe, Primitive, RoundedBox, Variant,
+                                       is_curved, pouf)
 from o2recon_core.synth.texture import Material
 
 MAT = Material((0.5, 0.5, 0.5), (0.2, 0.2, 0.2))
@@ -139,20 +142,19 @@ def _scene_labels_on_depth_grid(scene: Path, frame: int, name: str) -> np.ndarra
     return camera.resample_to_camera(img, Kc, Kd, nearest=True)
 
 
-def test_clean_depth_lies_on_complete_ground_truth(small_scene_clean: Path):
-    """Noise-free depth back-projected through an object's mask lies on gt/complete (exact geometry)."""
-    _, Kd = _cameras(small_scene_clean)
-    frames = _valid_frames(small_scene_clean)[::4]
+def _assert_clean_depth_on_complete_ground_truth(scene: Path) -> None:
+    """Noise-free depth back-projected through each object's mask lies on its gt/complete (exact geometry)."""
+    _, Kd = _cameras(scene)
+    frames = _valid_frames(scene)[::4]
     rng = np.random.default_rng(0)
-    for obj in _meta(small_scene_clean)["objects"]:
-        mesh = trimesh.load(small_scene_clean / "gt" / "complete" / f"{obj['id']}.ply")
+    for obj in _meta(scene)["objects"]:
+        mesh = trimesh.load(scene / "gt" / "complete" / f"{obj['id']}.ply")
         assert mesh.is_watertight
         pts = []
         for f in frames:
-            depth = _img(small_scene_clean / "depth" / f"{f}.png").astype(np.float64) / 1000.0
-            inst = _scene_labels_on_depth_grid(small_scene_clean, f, "instance-filt")
-            p, _ = camera.backproject_depth(depth, Kd, np.loadtxt(small_scene_clean / "pose" / f"{f}.txt"),
-                                            mask=inst == obj["id"])
+            depth = _img(scene / "depth" / f"{f}.png").astype(np.float64) / 1000.0
+            inst = _scene_labels_on_depth_grid(scene, f, "instance-filt")
+            p, _ = camera.backproject_depth(depth, Kd, np.loadtxt(scene / "pose" / f"{f}.txt"), mask=inst == obj["id"])
             pts.append(p)
         pts = np.concatenate(pts)
         if len(pts) == 0:
@@ -160,6 +162,10 @@ def test_clean_depth_lies_on_complete_ground_truth(small_scene_clean: Path):
         pts = pts[rng.choice(len(pts), min(len(pts), 300), replace=False)]
         dist = _distance_to_mesh(mesh, pts)
         assert np.median(dist) < 0.002 and np.quantile(dist, 0.9) < 0.01, (obj["label"], np.quantile(dist, [0.5, 0.9]))
+
+
+def test_clean_depth_lies_on_complete_ground_truth(small_scene_clean: Path):
+    _assert_clean_depth_on_complete_ground_truth(small_scene_clean)
 
 
 def test_clean_depth_of_floor_and_walls_is_the_room(small_scene_clean: Path):
@@ -254,21 +260,49 @@ def test_same_seed_same_files_whatever_the_frame_workers(small_scene: Path, tmp_
 
 
 def test_layouts_are_collision_free_and_vary_with_the_seed():
-    layouts = [make_layout(np.random.default_rng(s)) for s in range(6)]
-    for lay in layouts:
-        assert _fits(lay.objects, lay.room) and 6 <= len(lay.objects) <= 8
-    assert len({tuple(o.category for o in lay.objects) for lay in layouts}) > 1
-    assert len({round(lay.room.width, 6) for lay in layouts}) == len(layouts)
+    for curved in (False, True):
+        layouts = [make_layout(np.random.default_rng(s), curved=curved) for s in range(6)]
+        for lay in layouts:
+            assert _fits(lay.objects, lay.room) and 6 <= len(lay.objects) <= 8
+        assert len({tuple(o.category for o in lay.objects) for lay in layouts}) > 1 or curved
+        assert len({round(lay.room.width, 6) for lay in layouts}) == len(layouts)
 
 
 def test_layouts_use_every_variant_and_record_it():
     used: dict[str, set[str]] = {}
     for seed in range(30):
-        objects = make_layout(np.random.default_rng(seed)).objects
-        assert (objects[3].category, objects[3].variant) == ("chair", "panel")  # behind the table: a solid back
-        for obj in objects:
-            used.setdefault(obj.category, set()).add(obj.variant)
+        for curved in (False, True):
+            objects = make_layout(np.random.default_rng(seed), curved=curved).objects
+            assert (objects[3].category, objects[3].variant) == ("chair", "panel")  # behind the table: a solid back
+            for obj in objects:
+                used.setdefault(obj.category, set()).add(obj.variant)
+                assert is_curved(obj.category, obj.variant) == (curved and obj.category in ("sofa", "ottoman", "lamp"))
+            assert not curved or {"sofa", "ottoman", "lamp"} <= {o.category for o in objects}
     assert used == {c: {v.name for v in vs} for c, vs in VARIANTS.items()}
+
+
+#: Seeds 0 and 5 as generated before the curved furniture existed (category, variant, position).
+_PUBLISHED_LAYOUTS = {
+    0: [("cabinet", "drawers", (3.9076, 4.0982)), ("sofa", "upholstered", (3.8858, 3.3344)),
+        ("table", "thin legs", (2.4644, 1.8607)), ("chair", "panel", (2.3592, 2.5448)),
+        ("armchair", "upholstered", (0.7039, 3.5957)), ("ottoman", "round", (1.1054, 2.849)),
+        ("lamp", "floor", (2.6592, 3.945)), ("cabinet", "doors", (0.2679, 2.0681))],
+    5: [("bookshelf", "books", (1.1557, 4.554)), ("sofa", "upholstered", (1.124, 3.8592)),
+        ("table", "thin legs", (2.3559, 2.0176)), ("chair", "panel", (2.2168, 2.7284)),
+        ("armchair", "upholstered", (4.124, 3.9538)), ("ottoman", "round", (3.6516, 3.1824)),
+        ("cabinet", "drawers", (4.6024, 2.2264))],
+}
+
+
+def test_seeds_before_the_curved_rooms_keep_their_published_furniture():
+    for seed, published in _PUBLISHED_LAYOUTS.items():
+        objects = ScenePlan.from_seed(seed, small=True, noise=True).layout.objects
+        assert [(o.category, o.variant) for o in objects] == [(c, v) for c, v, _ in published]
+        assert np.allclose([o.position for o in objects], [p for _, _, p in published], atol=1e-4)
+    assert not any(is_curved(o.category, o.variant)
+                   for o in ScenePlan.from_seed(FIRST_CURVED_SEED - 1, small=True, noise=True).layout.objects)
+    assert any(is_curved(o.category, o.variant)
+               for o in ScenePlan.from_seed(FIRST_CURVED_SEED, small=True, noise=True).layout.objects)
 
 
 def test_scene_meta_names_each_objects_variant(small_scene: Path):
@@ -294,7 +328,7 @@ def test_every_variant_is_one_watertight_solid_of_few_faces(category: str, varia
         mesh.export(tmp_path / "m.ply")
         back = trimesh.load(tmp_path / "m.ply")  # as gt/complete is read: vertices merged
         assert back.is_watertight and back.is_volume and len(back.split(only_watertight=False)) == 1
-        assert len(back.faces) < 1500, len(back.faces)
+        assert len(back.faces) < (30_000 if variant.curved else 1500), len(back.faces)
 
 
 def _runs(hit: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
@@ -377,14 +411,21 @@ def test_drawer_fronts_are_proud_with_gaps_and_handles(category: str, variant: V
         assert np.all((body > 0.0099) & (body < 0.0181)), body  # fronts 1-1.8 cm proud of the body
 
 
-@pytest.mark.parametrize("prim", [
-    Box(np.array([0.3, 0.2, 0.5]), np.array([0.4, 0.2, 0.3]), 0.7, MAT),
-    Cylinder(np.array([-0.2, 0.1, 0.0]), 0.25, 0.1, 0.9, MAT),
-])
-def test_ray_hits_lie_on_the_primitive_mesh(prim):
+_POUF = replace(pouf(np.random.default_rng(3), {"cushion": MAT})[0], center=np.array([0.1, -0.2, 0.0]))
+
+
+@pytest.mark.parametrize("prim, inscribed", [
+    (Box(np.array([0.3, 0.2, 0.5]), np.array([0.4, 0.2, 0.3]), 0.7, MAT), 0.2),
+    (Cylinder(np.array([-0.2, 0.1, 0.0]), 0.25, 0.1, 0.9, MAT), 0.25),
+    (RoundedBox(np.array([0.3, 0.2, 0.5]), np.array([0.4, 0.2, 0.3]), 0.7, MAT, 0.12), 0.2),
+    (RoundedBox(np.array([0.3, 0.2, 0.5]), np.array([0.12, 0.45, 0.3]), -0.3, MAT, 0.115), 0.12),  # a rolled arm
+    (_POUF, min(_POUF.radius, 0.5 * float(_POUF.profile[:, 1].max()))),  # a superellipse holds its ellipse
+], ids=["box", "cylinder", "rounded box", "rolled arm", "pouf"])
+def test_ray_hits_lie_on_the_primitive_mesh(prim, inscribed):
     rng = np.random.default_rng(2)
     origin = np.array([2.0, -2.5, 1.4])
-    targets = prim.corners().mean(axis=0) + rng.uniform(-0.4, 0.4, (500, 3))
+    centre = prim.corners().mean(axis=0)
+    targets = centre + rng.uniform(-0.4, 0.4, (500, 3))
     dirs = targets - origin
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     t = prim.intersect(origin, dirs)
@@ -393,12 +434,120 @@ def test_ray_hits_lie_on_the_primitive_mesh(prim):
     pts = origin + t[hit, None] * dirs[hit]
     assert _distance_to_mesh(prim.mesh(), pts).max() < 1e-3
     n = prim.normals(pts)
+    assert np.allclose(np.linalg.norm(n, axis=1), 1.0)
     assert np.all(np.sum(n * dirs[hit], axis=1) < 0)  # outward normals face the camera at the first hit
-    centre = prim.corners().mean(axis=0)
-    inscribed = float(np.min(prim.half)) if isinstance(prim, Box) else min(prim.radius, 0.5 * (prim.z1 - prim.z0))
     to_centre = centre - origin
     miss_dist = np.linalg.norm(np.cross(dirs[~hit], to_centre), axis=1)
     assert np.all(miss_dist > inscribed)  # a ray through the inscribed sphere cannot miss
+
+
+def _rounded_box_sdf(box: RoundedBox, points: np.ndarray) -> np.ndarray:
+    q = np.abs((points - box.center) @ _rot(box.yaw)) - box.inner
+    return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0) - box.radius
+
+
+def _rot(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def test_rounded_box_hits_are_where_its_distance_field_says():
+    """Against sphere tracing of the exact distance field, on a thin bolster: rays that enter the
+    bounding box over one half of the rounding and hit the other must not be lost."""
+    box = RoundedBox(np.array([0.2, 0.1, 0.4]), np.array([0.12, 0.47, 0.29]), 0.3, MAT, 0.1146)
+    rng = np.random.default_rng(0)
+    origin = np.array([-1.2, -2.0, 1.4])
+    dirs = box.center + rng.uniform(-1.2, 1.2, (20000, 3)) * box.half - origin
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    t = box.intersect(origin, dirs)
+    traced = np.zeros(len(dirs))
+    for _ in range(600):  # a missing ray marches off to 10 m
+        traced = np.minimum(traced + _rounded_box_sdf(box, origin + traced[:, None] * dirs), 10.0)
+    traced[~(np.abs(_rounded_box_sdf(box, origin + traced[:, None] * dirs)) < 1e-6)] = np.inf
+    assert np.array_equal(np.isfinite(t), np.isfinite(traced)) and np.isfinite(t).sum() > 10000
+    hit = np.isfinite(t)
+    assert np.abs(t[hit] - traced[hit]).max() < 1e-4
+
+
+def _ray_mesh_depth(mesh: trimesh.Trimesh, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance along each ray to the mesh's first triangle, and that triangle (Moller-Trumbore;
+    trimesh's own ray intersector needs rtree, which the project does not install)."""
+    tri = mesh.triangles
+    v0, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    best, which = np.full(len(dirs), np.inf), np.full(len(dirs), -1)
+    s = origin - v0
+    q = np.cross(s, e1)
+    t_num = np.einsum("tc,tc->t", e2, q)
+    for c in range(0, len(tri), 1024):
+        sl = slice(c, c + 1024)
+        p = np.cross(dirs[:, None, :], e2[None, sl])
+        det = np.einsum("rtc,tc->rt", p, e1[sl])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.einsum("rtc,tc->rt", p, s[sl]) / det
+            v = (dirs @ q[sl].T) / det
+            t = t_num[None, sl] / det
+        ok = (np.abs(det) > 1e-14) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-9)
+        t = np.where(ok, t, np.inf)
+        k = t.argmin(axis=1)
+        closer = t[np.arange(len(dirs)), k] < best
+        best = np.where(closer, t[np.arange(len(dirs)), k], best)
+        which = np.where(closer, c + k, which)
+    return best, which
+
+
+@_each_variant("cushioned", "pouf", "turned")
+def test_curved_variants_hit_where_their_ground_truth_mesh_is(category: str, variant: Variant):
+    """Rays cast at the object: the analytic first hit agrees with the union mesh's within a
+    millimetre (where the ray meets the surface at more than 17 degrees: the facets' chords tilt the
+    grazing hits), and the normals are unit, outward and the mesh's."""
+    for seed in range(2):
+        obj = _built(category, variant, seed)
+        obj.yaw = 0.4
+        mesh = obj.mesh()
+        lo, hi = obj.bounds()
+        origin = np.array([lo[0] - 1.2, lo[1] - 1.8, 1.5])
+        dirs = lo + np.random.default_rng(seed).random((400, 3)) * (hi - lo) - origin
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+        per_part = np.array([p.intersect(origin, dirs) for p in obj.parts])
+        t, part = per_part.min(axis=0), per_part.argmin(axis=0)
+        t_mesh, face = _ray_mesh_depth(mesh, origin, dirs)
+        assert np.array_equal(np.isfinite(t), np.isfinite(t_mesh)) or \
+            np.mean(np.isfinite(t) != np.isfinite(t_mesh)) < 0.01  # rays that graze an outline
+        hit = np.flatnonzero(np.isfinite(t) & np.isfinite(t_mesh))
+        assert len(hit) > 100
+        pts = origin + t[hit, None] * dirs[hit]
+        n = np.zeros_like(pts)
+        for i, p in enumerate(obj.parts):
+            mine = part[hit] == i
+            if mine.any():
+                n[mine] = p.normals(pts[mine])
+        assert np.allclose(np.linalg.norm(n, axis=1), 1.0)
+        cos = -np.sum(n * dirs[hit], axis=1)
+        assert np.all(cos > 0)  # outward: they face the camera at the first hit
+        steep = cos > 0.3
+        assert steep.mean() > 0.6 and np.abs(t[hit] - t_mesh[hit])[steep].max() < 1e-3
+        assert np.quantile(np.sum(n * mesh.face_normals[face[hit]], axis=1), 0.02) > 0.97
+
+
+@pytest.fixture(scope="module")
+def curved_scene_clean(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small curved room (the first seed after the held-out ones), noise off."""
+    return generate_scene(tmp_path_factory.mktemp("synth") / "curved_clean", seed=24, small=True, noise=False)
+
+
+def test_a_curved_room_renders_its_round_objects_and_lists_them(curved_scene_clean: Path, capsys):
+    meta = _meta(curved_scene_clean)
+    curved = {o["id"]: o for o in meta["objects"] if is_curved(o["category"], o["variant"])}
+    assert {o["variant"] for o in curved.values()} == {"cushioned", "pouf", "turned"}
+    frames = _valid_frames(curved_scene_clean)
+    for oid, obj in curved.items():
+        seen = [f for f in frames if np.any(_img(curved_scene_clean / "instance-filt" / f"{f}.png") == oid)]
+        assert len(seen) >= 5 and obj["frames_visible"] == len(seen), obj
+        assert obj["seen_surface"] > 0.1 and (curved_scene_clean / "gt" / "visible" / f"{oid}.ply").is_file()
+    assert main(["--progress", "quiet", "objects", str(curved_scene_clean), "--json"]) == 0
+    listed = {o["id"]: o["label"] for o in json.loads(capsys.readouterr().out)["objects"]}
+    assert all(listed[oid] == obj["label"] for oid, obj in curved.items())
+    _assert_clean_depth_on_complete_ground_truth(curved_scene_clean)
 
 
 def test_bisection_keeps_the_surface_and_bounds_edges():

@@ -18,9 +18,10 @@ from o2recon_core.synth.labels import LABEL_ID, LABELS
 from o2recon_core.synth.layout import Layout
 from o2recon_core.synth.noise import ColorNoise, DepthNoise
 from o2recon_core.synth.settings import SynthSettings, settings_for
+from o2recon_core.synth.shapes import is_curved
 from o2recon_core.synth.writer import META, SceneWriter
 
-__all__ = ["generate_scene", "describe_scene", "SynthSettings", "settings_for"]
+__all__ = ["generate_scene", "describe_scene", "curved_object_ids", "SynthSettings", "settings_for"]
 
 
 def _nyu40class(label_id: int) -> str:
@@ -103,3 +104,13 @@ def describe_scene(scene: Path, seconds: float | None = None) -> str:
             f"({len(st['invalid_pose_frames'])} with invalid poses), colour {c['width']}x{c['height']}, "
             f"depth {d['width']}x{d['height']}, sensor noise {'on' if st['noise'] else 'off'}. "
             f"{len(meta['objects'])} objects: {objs}. Ground truth in {Path(scene) / 'gt'}.")
+
+
+def curved_object_ids(scene: Path) -> set[int]:
+    """Ids of a generated scene's curved objects (round or soft variants, by its scene_meta.json);
+    none for a scan that is not a generated scene."""
+    path = Path(scene) / META
+    if not path.is_file():
+        return set()
+    return {int(o["id"]) for o in json.loads(path.read_text())["objects"]
+            if is_curved(o.get("category", o["label"]), o.get("variant", ""))}

@@ -20,7 +20,7 @@ import numpy as np
 import trimesh
 
 from o2recon_core.synth.groundtruth import Occlusion, VisibleSurface
-from o2recon_core.synth.layout import Layout, make_layout
+from o2recon_core.synth.layout import FIRST_CURVED_SEED, Layout, make_layout
 from o2recon_core.synth.noise import ColorNoise, DepthNoise, depth_to_millimetres
 from o2recon_core.synth.render import Renderer
 from o2recon_core.synth.settings import SynthSettings, settings_for
@@ -49,7 +49,7 @@ class ScenePlan:
     def from_seed(cls, seed: int, small: bool, noise: bool) -> "ScenePlan":
         cfg = settings_for(small)
         layout_ss, path_ss, noise_ss = np.random.SeedSequence(seed).spawn(3)
-        layout = make_layout(np.random.default_rng(layout_ss))
+        layout = make_layout(np.random.default_rng(layout_ss), curved=seed >= FIRST_CURVED_SEED)
         path_rng = np.random.default_rng(path_ss)
         poses = camera_path(path_rng, layout.room, cfg.n_frames)
         invalid = set(invalid_frames(path_rng, cfg.n_frames, cfg.n_invalid_poses))

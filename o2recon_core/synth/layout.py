@@ -5,6 +5,11 @@ bookshelf or cabinet against the back wall behind a sofa, a solid-backed chair b
 or desk, an armchair in a corner behind an ottoman, optionally a second chair (any back) at the
 table's end, a lamp beside the sofa and a cabinet by the right wall (cut by the frame border).
 The camera path (trajectory.py) stays near the front wall, so the backs of objects are never seen.
+
+A curved room (`make_layout(..., curved=True)`; every scene from seed FIRST_CURVED_SEED on) has
+the same template with the curved variants where a category has them: a cushioned sofa, a floor
+lamp on a turned base, always there, and a pouf, which stands behind a back corner of the table
+(on the chair's other side) instead of in front of the armchair, so that the table hides part of it.
 """
 
 from __future__ import annotations
@@ -18,6 +23,10 @@ from o2recon_core.synth.shapes import Box, Furniture, build
 from o2recon_core.synth.texture import Material
 
 FLOOR, WALL, CEILING = "floor", "wall", "ceiling"
+
+#: Scenes of this seed and later are furnished as curved rooms; the earlier ones keep the furniture
+#: they were published with (the benchmark suites' seeds 0-10 among them), file for file.
+FIRST_CURVED_SEED = 20
 FACE_SURFACES = (WALL, WALL, WALL, WALL, FLOOR, CEILING)  # per room face index (-x +x -y +y -z +z)
 
 
@@ -130,14 +139,16 @@ def _room(rng: np.random.Generator) -> Room:
 
 # --- placement --------------------------------------------------------------------------------
 
-def _make(rng: np.random.Generator, category: str, yaw: float, only: tuple[str, ...] | None = None) -> Furniture:
-    """A new piece of furniture at the origin (moved into place by `_moved`), of any variant or one in `only`.
+def _make(rng: np.random.Generator, category: str, yaw: float, only: tuple[str, ...] | None = None,
+          curved: bool = False) -> Furniture:
+    """A new piece of furniture at the origin (moved into place by `_moved`), of any of its curved
+    variants or of any other (`curved`), or of one in `only`.
 
     Its shape and materials come from a stream of their own, so a builder that draws more or
     fewer numbers (a new variant) moves no other object of the layout.
     """
     own = np.random.default_rng(int(rng.integers(1 << 62)))
-    variant, parts = build(category, own, _materials(own), only)
+    variant, parts = build(category, own, _materials(own), only, curved)
     return Furniture(category, variant, parts, np.zeros(2), yaw)
 
 
@@ -179,7 +190,7 @@ def _fits(objects: list[Furniture], room: Room, margin: float = 0.03) -> bool:
     return True
 
 
-def _template(rng: np.random.Generator, room: Room) -> list[Furniture]:
+def _template(rng: np.random.Generator, room: Room, curved: bool = False) -> list[Furniture]:
     W, D = room.width, room.depth
     objs: list[Furniture] = []
     # back wall: tall piece behind a sofa
@@ -187,7 +198,7 @@ def _template(rng: np.random.Generator, room: Room) -> list[Furniture]:
     back_x = float(rng.uniform(0.9, 1.5))
     back = _moved(back, back_x, D - _half_depth(back) - 0.02)
     objs.append(back)
-    sofa = _make(rng, "sofa", float(rng.normal(0, 0.04)))
+    sofa = _make(rng, "sofa", float(rng.normal(0, 0.04)), curved=curved)
     sofa_x = max(back_x + float(rng.uniform(-0.2, 0.3)), _half_width(sofa) + 0.12)
     sofa = _moved(sofa, sofa_x, D - 2 * _half_depth(back) - 0.12 - _half_depth(sofa))
     objs.append(sofa)
@@ -200,8 +211,9 @@ def _template(rng: np.random.Generator, room: Room) -> list[Furniture]:
     # a solid back: above a table, a slatted or spindle back never fills the share of the frame
     # an object needs to be reconstructed (objects.ObjectSelection.min_pixels_at_full_res)
     chair = _make(rng, "chair", float(rng.normal(0, 0.15)), only=("panel",))
-    chair = _moved(chair, top_x + float(rng.uniform(-0.2, 0.2)),
-                   top_y + _half_depth(top) + _half_depth(chair) + float(rng.uniform(0.06, 0.14)))
+    chair_dx = float(rng.uniform(-0.2, 0.2))
+    chair_y = top_y + _half_depth(top) + _half_depth(chair) + float(rng.uniform(0.06, 0.14))
+    chair = _moved(chair, top_x + chair_dx, chair_y)
     objs.append(chair)
     if rng.random() < 0.6:  # a second chair at one end of the table, facing it, partly in front of it
         side = 1.0 if rng.random() < 0.5 else -1.0
@@ -214,12 +226,17 @@ def _template(rng: np.random.Generator, room: Room) -> list[Furniture]:
     arm_x, arm_y = W - _half_width(arm) - 0.3, D - _half_depth(arm) - 0.35
     arm = _moved(arm, arm_x, arm_y)
     objs.append(arm)
-    front = np.array([math.sin(yaw), -math.cos(yaw)])
-    ott = _make(rng, "ottoman", yaw)
-    dist = _half_depth(arm) + _half_depth(ott) + float(rng.uniform(0.03, 0.12))
-    objs.append(_moved(ott, arm_x + dist * front[0], arm_y + dist * front[1]))
-    if rng.random() < 0.7:  # floor lamp at the sofa's end
-        lamp = _make(rng, "lamp", 0.0)
+    ott = _make(rng, "ottoman", 0.0 if curved else yaw, curved=curved)
+    if curved:  # a pouf behind the table's corner on the chair's other side: the corner hides a part
+        side = -1.0 if chair_dx >= 0 else 1.0
+        x = top_x + side * (_half_width(top) + float(rng.uniform(-0.12, 0.08)))
+        objs.append(_moved(ott, x, top_y + _half_depth(top) + _half_depth(ott) + float(rng.uniform(0.02, 0.1))))
+    else:  # an ottoman in front of the armchair
+        front = np.array([math.sin(yaw), -math.cos(yaw)])
+        dist = _half_depth(arm) + _half_depth(ott) + float(rng.uniform(0.03, 0.12))
+        objs.append(_moved(ott, arm_x + dist * front[0], arm_y + dist * front[1]))
+    if rng.random() < 0.7 or curved:  # floor lamp at the sofa's end
+        lamp = _make(rng, "lamp", 0.0, curved=curved)
         objs.append(_moved(lamp, sofa_x + _half_width(sofa) + 0.3, D - 0.4))
     if len(objs) < 8 and rng.random() < 0.5:  # cabinet by the right wall, mostly cut by the frame border
         side = _make(rng, "cabinet", -math.pi / 2 + float(rng.normal(0, 0.02)))
@@ -236,11 +253,12 @@ def _mirrored(obj: Furniture, width: float) -> Furniture:
     return replace(obj, local_parts=parts, position=np.array([width - obj.position[0], obj.position[1]]), yaw=-obj.yaw)
 
 
-def make_layout(rng: np.random.Generator, max_tries: int = 50) -> Layout:
-    """A room with 6-8 pieces of furniture that do not intersect; instance ids 1..K."""
+def make_layout(rng: np.random.Generator, max_tries: int = 50, curved: bool = False) -> Layout:
+    """A room with 6-8 pieces of furniture that do not intersect; instance ids 1..K. A `curved`
+    room has the curved variants (see the module's docstring)."""
     room = _room(rng)
     for _ in range(max_tries):
-        objs = _template(rng, room)
+        objs = _template(rng, room, curved)
         if _fits(objs, room):
             break
     else:  # the template's jitter is bounded, so this means the template itself is broken

@@ -1,4 +1,8 @@
-"""Analytic primitives (z-rotated boxes, vertical cylinders) and procedural furniture built from them.
+"""Analytic primitives and procedural furniture built from them.
+
+The primitives: z-rotated boxes, vertical cylinders, z-rotated rounded boxes (soft cushions,
+rolled arms) and solids of revolution about a vertical axis (`Lathe`: a turned lamp base, a
+pouf), every one with an exact ray intersection.
 
 Each primitive answers what the ray caster needs (ray hits, normals, texture coordinates, a
 screen-space bound) and what the ground truth needs (a closed triangle mesh). Furniture is
@@ -16,6 +20,7 @@ from typing import Callable
 
 import numpy as np
 import trimesh
+from scipy.interpolate import PchipInterpolator
 
 from o2recon_core.synth.texture import Material
 
@@ -23,6 +28,11 @@ _EPS = 1e-6
 _FACE_NORMALS = np.zeros((6, 3))  # a box's one-hot local normals: -x +x -y +y -z +z
 _FACE_NORMALS[np.arange(6), np.arange(6) // 2] = np.tile([-1.0, 1.0], 3)
 MESH_CHORD_ERROR = 3e-4  # metres: how far a cylinder's facets may lie inside the true surface
+
+
+def _sections(radius: float) -> int:
+    """Facets round a circle of `radius` whose chords lie at most MESH_CHORD_ERROR inside it."""
+    return max(8, math.ceil(math.pi / math.acos(1.0 - min(MESH_CHORD_ERROR / radius, 1.0))))
 
 
 def _rot_z(yaw: float) -> np.ndarray:
@@ -162,11 +172,229 @@ class Cylinder:
     def mesh(self) -> trimesh.Trimesh:
         T = np.eye(4)
         T[:3, 3] = [self.center[0], self.center[1], 0.5 * (self.z0 + self.z1)]
-        sections = max(8, math.ceil(math.pi / math.acos(1.0 - min(MESH_CHORD_ERROR / self.radius, 1.0))))
-        return trimesh.creation.cylinder(radius=self.radius, height=self.z1 - self.z0, sections=sections, transform=T)
+        return trimesh.creation.cylinder(radius=self.radius, height=self.z1 - self.z0,
+                                         sections=_sections(self.radius), transform=T)
 
 
-Primitive = Box | Cylinder
+@dataclass(frozen=True)
+class RoundedBox(Box):
+    """A box whose edges and corners are rounded with `radius` (the set of points within `radius`
+    of the inner box of half extents `half - radius`): a cushion, a rolled arm.
+
+    `half` is the outer half extent, as for a box, so placing, bounds and texture space are the
+    box's. Radius up to the smallest half extent (a capsule-like bolster).
+    """
+
+    radius: float = 0.0
+
+    @property
+    def inner(self) -> np.ndarray:
+        return self.half - self.radius
+
+    def intersect(self, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        """The outer box's slab entry where that lands on a flat face; elsewhere the nearest first hit
+        on the 8 corner spheres and the 12 edge cylinders. Each of those pieces lies inside the solid
+        and together with the flat faces they cover its surface, so the nearest is the hit. (Testing
+        only the entry's octant, as a well-known shader does, misses rays that cross the rounding
+        of a thin box from one octant into the next.)"""
+        t = Box.intersect(self, origin, dirs)
+        todo = np.flatnonzero(np.isfinite(t))
+        if not len(todo):
+            return t
+        o, d = self._local(origin, dirs.take(todo, axis=0))
+        tt = t.take(todo)
+        s, r = self.inner, self.radius
+        q = np.abs(o + tt[:, None] * d) - s  # > 0 along the axes where the entry is off the flat part
+        flat = np.minimum(np.minimum(np.maximum(q[:, 0], q[:, 1]), np.maximum(q[:, 1], q[:, 2])),
+                          np.maximum(q[:, 2], q[:, 0])) < 0.0  # at most one axis off: on a face
+        curved = np.flatnonzero(~flat)
+        d = d.take(curved, axis=0)
+        best = np.full(len(curved), np.inf)
+        signs = (-1.0, 1.0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            for corner in ([sx, sy, sz] for sx in signs for sy in signs for sz in signs):
+                oc = o - s * np.array(corner)
+                b = d[:, 0] * oc[0] + d[:, 1] * oc[1] + d[:, 2] * oc[2]
+                h = b * b - (float(oc @ oc) - r * r)
+                tc = -b - np.sqrt(np.maximum(h, 0.0))
+                best = np.where((h > 0.0) & (tc > _EPS) & (tc < best), tc, best)
+            for axis in range(3):  # the four edge cylinders along `axis`
+                u, v = (axis + 1) % 3, (axis + 2) % 3
+                a = d[:, u] * d[:, u] + d[:, v] * d[:, v]
+                a_safe = np.maximum(a, 1e-18)
+                for su in signs:
+                    for sv in signs:
+                        ou, ov = o[u] - su * s[u], o[v] - sv * s[v]
+                        b = ou * d[:, u] + ov * d[:, v]
+                        h = b * b - a * (ou * ou + ov * ov - r * r)
+                        te = (-b - np.sqrt(np.maximum(h, 0.0))) / a_safe
+                        ok = (h > 0.0) & (a > 1e-12) & (te > _EPS) & (te < best) & (np.abs(o[axis] + d[:, axis] * te) <= s[axis])
+                        best = np.where(ok, te, best)
+        tt[curved] = best
+        t[todo] = tt
+        return t
+
+    def normals(self, points: np.ndarray) -> np.ndarray:
+        """The direction from the nearest point of the inner box: the exact normal, unit."""
+        R = _rot_z(self.yaw)
+        local = self._offsets(points) @ R
+        s = self.inner
+        out = local - np.clip(local, -s, s)
+        length = np.linalg.norm(out, axis=1)
+        n = out / np.maximum(length, 1e-12)[:, None]
+        inside = length < 1e-9  # only a point off the surface, inside the inner box: the box's face
+        if inside.any():
+            n[inside] = Box.normals(self, points[inside]) @ R
+        return n @ R.T
+
+    def mesh(self) -> trimesh.Trimesh:
+        """The outer box's faces on a grid that is fine in the rounded bands (nodes at equal angles),
+        pushed onto the rounded surface: closed, chords at most MESH_CHORD_ERROR inside it."""
+        s, r = self.inner, self.radius
+        # each band turns 45 degrees (an eighth of a circle); the corners' triangles sag more than chords
+        steps = max(2, math.ceil(1.3 * _sections(r) / 8))
+        tan = r * np.tan(np.linspace(0.0, math.pi / 4, steps + 1))
+        nodes = [np.unique(np.concatenate([-(sk + tan), sk + tan])) for sk in s]
+        verts, faces = [], []
+        for axis in range(3):
+            u, v = (axis + 1) % 3, (axis + 2) % 3
+            gu, gv = np.meshgrid(nodes[u], nodes[v], indexing="ij")
+            nu, nv = gu.shape
+            q = np.arange(nu * nv).reshape(nu, nv)
+            a, b, c, d = q[:-1, :-1].ravel(), q[1:, :-1].ravel(), q[1:, 1:].ravel(), q[:-1, 1:].ravel()
+            quad = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])  # counter-clockwise about +axis
+            for side in (-1.0, 1.0):
+                p = np.empty((nu * nv, 3))
+                p[:, axis], p[:, u], p[:, v] = side * (s[axis] + r), gu.ravel(), gv.ravel()
+                faces.append(sum(map(len, verts)) + (quad if side > 0 else quad[:, ::-1]))
+                verts.append(p)
+        v = np.concatenate(verts)
+        inner = np.clip(v, -s, s)
+        out = v - inner
+        v = inner + r * out / np.linalg.norm(out, axis=1, keepdims=True)
+        mesh = trimesh.Trimesh(v @ _rot_z(self.yaw).T + self.center, np.concatenate(faces), process=True)
+        mesh.update_faces(mesh.nondegenerate_faces())
+        mesh.remove_unreferenced_vertices()
+        return mesh
+
+
+@dataclass(frozen=True)
+class Lathe:
+    """A solid of revolution about the vertical axis through (x, y) = center[:2]: the closed profile
+    polygon `profile` ((r, z) vertices, counter-clockwise in the (r, z) half-plane, first and last on
+    the axis) turned once round. Each profile edge sweeps a cone frustum, a cylinder or a flat ring,
+    so rays meet it exactly (one quadratic per edge)."""
+
+    center: np.ndarray  # (x, y, ignored z)
+    profile: np.ndarray  # (n, 2) (r, z), r >= 0, profile[0] and profile[-1] on the axis (r = 0)
+    material: Material
+
+    def placed(self, offset: np.ndarray, yaw: float) -> "Lathe":
+        c = _rot_z(yaw) @ self.center + offset
+        return replace(self, center=np.array([c[0], c[1], 0.0]))
+
+    @property
+    def radius(self) -> float:
+        return float(self.profile[:, 0].max())
+
+    def _edges(self) -> list[tuple[float, float, float, float]]:
+        p = self.profile
+        return [(float(p[i, 0]), float(p[i, 1]), float(p[i + 1, 0]), float(p[i + 1, 1]))
+                for i in range(len(p) - 1) if not (p[i, 0] == 0.0 and p[i + 1, 0] == 0.0)]
+
+    def intersect(self, origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        """Nearest positive root over the edges' surfaces: a ring where the edge is level, else the
+        cone (x^2 + y^2 = w(z)^2, with w the edge's radius along z, w >= 0 and z on the edge)."""
+        ox, oy, oz = origin[0] - self.center[0], origin[1] - self.center[1], origin[2]
+        dx, dy, dz = dirs[:, 0], dirs[:, 1], dirs[:, 2]
+        a_xy = dx * dx + dy * dy
+        b_xy = ox * dx + oy * dy  # half the linear coefficient
+        c_xy = ox * ox + oy * oy
+        best = np.full(len(dirs), np.inf)
+        dz_safe = np.where(np.abs(dz) < 1e-12, 1e-12, dz)
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            for ra, za, rb, zb in self._edges():
+                if za == zb:  # a flat ring
+                    t = (za - oz) / dz_safe
+                    rho2 = c_xy + t * (2.0 * b_xy + t * a_xy)
+                    ok = (t > _EPS) & (rho2 >= min(ra, rb) ** 2) & (rho2 <= max(ra, rb) ** 2) & (t < best)
+                    best = np.where(ok, t, best)
+                    continue
+                k = (rb - ra) / (zb - za)
+                w0, kd = ra + k * (oz - za), k * dz  # the edge's radius at the ray's t: w0 + kd t
+                A = a_xy - kd * kd
+                B = b_xy - w0 * kd
+                C = c_xy - w0 * w0
+                disc = B * B - A * C
+                q = -(B + np.copysign(np.sqrt(np.maximum(disc, 0.0)), B))  # stable roots q / A and C / q
+                lo, hi = min(za, zb), max(za, zb)
+                for t in (q / A, C / q):
+                    z = oz + t * dz
+                    ok = (disc >= 0.0) & (t > _EPS) & (z >= lo) & (z <= hi) & (w0 + kd * t >= 0.0) & (t < best)
+                    best = np.where(ok, t, best)
+        return best
+
+    def local_coords(self, points: np.ndarray) -> np.ndarray:
+        """(arc length round the axis at the widest radius, height above the base, radial distance)."""
+        rel = points[:, :2] - self.center[:2]
+        ang = np.arctan2(rel[:, 1], rel[:, 0])
+        z0 = float(self.profile[:, 1].min())
+        return np.stack([ang * self.radius, points[:, 2] - z0, np.linalg.norm(rel, axis=1)], axis=1)
+
+    def normals(self, points: np.ndarray) -> np.ndarray:
+        """The outward normal of the profile edge nearest to the point in its (r, z) half-plane, turned round."""
+        rel = points[:, :2] - self.center[:2]
+        rho = np.hypot(rel[:, 0], rel[:, 1])
+        z = points[:, 2]
+        best = np.full(len(points), np.inf)
+        n_r, n_z = np.zeros(len(points)), np.zeros(len(points))
+        for ra, za, rb, zb in self._edges():
+            er, ez = rb - ra, zb - za
+            length2 = er * er + ez * ez
+            f = np.clip(((rho - ra) * er + (z - za) * ez) / length2, 0.0, 1.0)
+            dist2 = (rho - ra - f * er) ** 2 + (z - za - f * ez) ** 2
+            closer = dist2 < best
+            best = np.where(closer, dist2, best)
+            length = math.sqrt(length2)
+            n_r = np.where(closer, ez / length, n_r)  # counter-clockwise profile: outward is (ez, -er)
+            n_z = np.where(closer, -er / length, n_z)
+        radial = rel / np.maximum(rho, 1e-12)[:, None]
+        return np.stack([n_r * radial[:, 0], n_r * radial[:, 1], n_z], axis=1)
+
+    def corners(self) -> np.ndarray:
+        r, (z0, z1) = self.radius, (float(self.profile[:, 1].min()), float(self.profile[:, 1].max()))
+        return np.array([[self.center[0] + sx * r, self.center[1] + sy * r, z]
+                         for sx in (-1, 1) for sy in (-1, 1) for z in (z0, z1)])
+
+    def mesh(self) -> trimesh.Trimesh:
+        """Each profile vertex off the axis becomes a ring of facets (chords at most MESH_CHORD_ERROR
+        inside the widest circle), those on it a single vertex; rings joined by quads and fans."""
+        n = _sections(self.radius)
+        ang = 2.0 * math.pi * np.arange(n) / n
+        cos, sin = np.cos(ang), np.sin(ang)
+        verts, rings = [], []
+        for r, z in self.profile:
+            start = sum(map(len, verts))
+            if r == 0.0:
+                verts.append(np.array([[0.0, 0.0, z]]))
+                rings.append(np.full(n, start))
+            else:
+                verts.append(np.stack([r * cos, r * sin, np.full(n, z)], axis=1))
+                rings.append(start + np.arange(n))
+        faces = []
+        for a, b in zip(rings, rings[1:]):
+            a1, b1 = np.roll(a, -1), np.roll(b, -1)
+            faces += [np.stack([a, a1, b1], 1), np.stack([a, b1, b], 1)]
+        v = np.concatenate(verts) + np.array([self.center[0], self.center[1], 0.0])
+        mesh = trimesh.Trimesh(v, np.concatenate(faces), process=True)
+        mesh.update_faces(mesh.nondegenerate_faces())
+        mesh.remove_unreferenced_vertices()
+        if mesh.volume < 0:
+            mesh.invert()
+        return mesh
+
+
+Primitive = Box | Cylinder | RoundedBox | Lathe
 
 
 @dataclass
@@ -480,37 +708,122 @@ def legged_ottoman(rng: np.random.Generator, m: dict[str, Material]) -> list[Pri
     return _legs(s, s, 0.04, 0.05, 0.04, m["frame"], round_=True) + [_box(0, 0, 0.049, s, s, h - 0.049, m["cushion"])]
 
 
+# --- curved furniture: soft cushions, turned and upholstered solids of revolution ---------------
+
+def _rounded(x: float, y: float, z: float, sx: float, sy: float, sz: float, radius: float, mat: Material) -> RoundedBox:
+    """Rounded box from its centre (x, y) and bottom z, with full sizes."""
+    return RoundedBox(np.array([x, y, z + sz / 2.0]), np.array([sx, sy, sz]) / 2.0, 0.0, mat, radius)
+
+
+def _turned(z: np.ndarray, r: np.ndarray, mat: Material, samples: int = 40) -> Lathe:
+    """A turned solid through control radii `r` at heights `z` (a smooth, overshoot-free PCHIP curve),
+    closed by its flat base and top."""
+    zs = np.linspace(z[0], z[-1], samples)
+    rs = PchipInterpolator(z, r)(zs)
+    profile = np.concatenate([[[0.0, zs[0]]], np.stack([rs, zs], axis=1), [[0.0, zs[-1]]]])
+    return Lathe(np.zeros(3), profile, mat)
+
+
+def pouf(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
+    """A round upholstered pouf: a superellipse (|r/R|^p + |2(z - h/2)/h|^p = 1, p 2.6-3.6) turned
+    round, so the side bulges and the top and bottom edges roll over softly."""
+    radius, h, p = rng.uniform(0.26, 0.34), rng.uniform(0.36, 0.44), rng.uniform(2.6, 3.6)
+    theta = np.linspace(-math.pi / 2, math.pi / 2, 49)
+    c, s = np.cos(theta), np.sin(theta)
+    r = radius * np.abs(c) ** (2.0 / p)
+    z = 0.5 * h * (1.0 + np.sign(s) * np.abs(s) ** (2.0 / p))
+    r[0] = r[-1] = 0.0
+    return [Lathe(np.zeros(3), np.stack([r, z], axis=1), m["cushion"])]
+
+
+def turned_lamp(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
+    """A floor lamp on a lathe-turned, vase-like base (foot, belly, neck, lip), a thin stem and a
+    conical shade."""
+    h, base_h = rng.uniform(1.4, 1.6), rng.uniform(0.5, 0.7)
+    belly, neck = rng.uniform(0.16, 0.22), rng.uniform(0.045, 0.07)
+    foot, lip = rng.uniform(0.08, 0.12), neck + rng.uniform(0.015, 0.03)
+    zc = base_h * np.array([0.0, rng.uniform(0.35, 0.5), rng.uniform(0.78, 0.86), 1.0])
+    base = _turned(zc, np.array([foot, belly, neck, lip]), m["body"])
+    shade_h, shade_lo = rng.uniform(0.24, 0.3), rng.uniform(0.19, 0.24)
+    shade_hi = shade_lo * rng.uniform(0.6, 0.75)
+    z0 = h - shade_h
+    shade = Lathe(np.zeros(3), np.array([[0.0, z0], [shade_lo, z0], [shade_hi, h], [0.0, h]]), m["shade"])
+    return [base, _cyl(0, 0, base_h - 0.005, z0 + 0.02, 0.013, m["frame"]), shade]
+
+
+def cushioned_sofa(rng: np.random.Generator, m: dict[str, Material]) -> list[Primitive]:
+    """A soft sofa: a rounded base, rolled arms (rounded to half their width), a rounded back and
+    2-3 pillowy seat and back cushions, on short round legs."""
+    w, d = rng.uniform(1.8, 2.1), rng.uniform(0.88, 0.98)
+    arm_w, back_t, base_z = rng.uniform(0.2, 0.26), rng.uniform(0.18, 0.24), 0.1
+    seat_t, seat_h = rng.uniform(0.14, 0.18), rng.uniform(0.44, 0.48)
+    base_top = seat_h - seat_t + 0.01  # the cushions sink 1 cm into the base
+    inner = w - 2 * arm_w
+    parts: list[Primitive] = [_cyl(sx * (inner / 2 - 0.05), sy * (d / 2 - 0.08), 0.0, base_z + 0.02, 0.022, m["frame"])
+                              for sx in (-1, 1) for sy in (-1, 1)]
+    parts.append(_rounded(0, 0, base_z, inner + 0.06, d - 0.02, base_top - base_z, 0.03, m["body"]))
+    arm_h = rng.uniform(0.58, 0.66)
+    for sx in (-1, 1):
+        parts.append(_rounded(sx * (w - arm_w) / 2, 0, base_z - 0.02, arm_w, d, arm_h - base_z + 0.02,
+                              0.48 * arm_w, m["body"]))
+    back_h = rng.uniform(0.8, 0.88)
+    parts.append(_rounded(0, d / 2 - back_t / 2, base_z, inner + 0.06, back_t, back_h - base_z, 0.07, m["body"]))
+    n = 3 if w > 1.95 else 2
+    cushion_r = rng.uniform(0.4, 0.48) * seat_t
+    back_c, seat_d = rng.uniform(0.14, 0.18), d - back_t - 0.02
+    for i in range(n):
+        cx, cw = -inner / 2 + inner * (i + 0.5) / n, inner / n - 0.005
+        parts.append(_rounded(cx, -d / 2 + seat_d / 2 + 0.01, seat_h - seat_t, cw, seat_d, seat_t, cushion_r, m["cushion"]))
+        parts.append(_rounded(cx, d / 2 - back_t - back_c / 2 + 0.03, seat_h - 0.02, cw, back_c,
+                              back_h - seat_h + 0.04, 0.45 * back_c, m["cushion"]))
+    return parts
+
+
 Builder = Callable[[np.random.Generator, dict[str, Material]], list[Primitive]]
 
 
 @dataclass(frozen=True)
 class Variant:
-    """One way of building a category; `weight` is its share of the category's objects."""
+    """One way of building a category; `weight` is its share of the category's objects (in the
+    rooms that furnish with it: a `curved` variant, whose surfaces are round or soft rather than
+    flat, stands only in the layout's curved rooms, see layout.py)."""
 
     name: str
     weight: float
     build: Builder
+    curved: bool = False
 
 
 VARIANTS: dict[str, tuple[Variant, ...]] = {
     "chair": (Variant("panel", 0.3, panel_chair), Variant("slatted", 0.35, slatted_chair),
               Variant("spindle", 0.35, spindle_chair)),
     "armchair": (Variant("upholstered", 1.0, armchair),),
-    "sofa": (Variant("upholstered", 1.0, sofa),),
+    "sofa": (Variant("upholstered", 1.0, sofa), Variant("cushioned", 1.0, cushioned_sofa, curved=True)),
     "table": (Variant("pedestal", 0.3, pedestal_table), Variant("block legs", 0.2, block_leg_table),
               Variant("thin legs", 0.5, thin_leg_table)),
     "desk": (Variant("drawer unit", 1.0, desk),),
     "cabinet": (Variant("doors", 0.5, door_cabinet), Variant("drawers", 0.5, drawer_cabinet)),
     "bookshelf": (Variant("books", 0.5, bookshelf), Variant("open", 0.5, open_bookshelf)),
-    "lamp": (Variant("floor", 1.0, lamp),),
-    "ottoman": (Variant("round", 0.5, round_ottoman), Variant("legged", 0.5, legged_ottoman)),
+    "lamp": (Variant("floor", 1.0, lamp), Variant("turned", 1.0, turned_lamp, curved=True)),
+    "ottoman": (Variant("round", 0.5, round_ottoman), Variant("legged", 0.5, legged_ottoman),
+                Variant("pouf", 1.0, pouf, curved=True)),
 }
 
 
+def is_curved(category: str, variant: str) -> bool:
+    """Whether the named variant is one of the curved ones (the benchmark's non-box objects)."""
+    return any(v.curved for v in VARIANTS.get(category, ()) if v.name == variant)
+
+
 def build(category: str, rng: np.random.Generator, m: dict[str, Material],
-          only: tuple[str, ...] | None = None) -> tuple[str, list[Primitive]]:
-    """A seeded pick among the category's variants (or those named in `only`), built: (name, object-frame parts)."""
-    variants = tuple(v for v in VARIANTS[category] if only is None or v.name in only)
+          only: tuple[str, ...] | None = None, curved: bool = False) -> tuple[str, list[Primitive]]:
+    """A seeded pick among the category's variants that are `curved` or not (or those named in
+    `only`), built: (name, object-frame parts)."""
+    pool = VARIANTS[category]
+    if only is not None:
+        variants = tuple(v for v in pool if v.name in only)
+    else:  # a category without curved variants has its usual ones in a curved room too
+        variants = tuple(v for v in pool if v.curved == curved) or pool
     weights = np.array([v.weight for v in variants])
     variant = variants[int(rng.choice(len(variants), p=weights / weights.sum()))]
     return variant.name, variant.build(rng, m)
