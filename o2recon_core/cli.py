@@ -200,10 +200,11 @@ def _run_baseline_tsdf(args: argparse.Namespace, reporter: Reporter) -> int:
 def _add_benchmark(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("benchmark", help="run a fixed suite of generated scenes through every method; "
                                          "results.json, results.md, results.png")
-    p.add_argument("--suite", choices=["small", "ablation", "fidelity", "full"], default="small",
+    p.add_argument("--suite", choices=["small", "ablation", "fidelity", "full", "heldout"], default="small",
                    help="small (tests), ablation: the paper's ablation ladder on small scenes; fidelity (10 "
-                        "objects), full (20): the default pipeline against TSDF on full-size scenes, with "
-                        "issue 11's checks (docs/benchmark.md)")
+                        "objects), full (seeds 0-9 and 4 curved rooms): the default pipeline against TSDF on "
+                        "full-size scenes, with issue 11's checks; heldout: issue 23's held-out seeds 20-23 "
+                        "under full's rule (docs/benchmark.md)")
     p.add_argument("--out", type=Path, required=True, help="results folder; re-running resumes it")
     p.add_argument("--methods", nargs="+", default=None,
                    help="any of: tsdf v1 v2 v3 v4 full o2recon, and NAME@rough for v2-full and o2recon on "

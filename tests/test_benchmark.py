@@ -25,12 +25,13 @@ from o2recon_core.benchmark.figures import write_figure
 from o2recon_core.benchmark.methods import Method, RunSettings, UnitInputs
 from o2recon_core.benchmark.report import collect, markdown
 from o2recon_core.benchmark.runner import ObjectRecord, run_units, unit_path
-from o2recon_core.benchmark.suites import MIN_OCCLUSION, SUITES, SceneSpec, get_suite, pick_objects
+from o2recon_core.benchmark.suites import HELDOUT_SEEDS, MIN_OCCLUSION, SUITES, SceneSpec, get_suite, pick_objects
 from o2recon_core.camera import Intrinsics, look_at
 from o2recon_core.errors import ConfigError
 from o2recon_core.fileio import save_npz
 from o2recon_core.progress import QUIET
 from o2recon_core.run.executors import Execution
+from o2recon_core.synth.layout import FIRST_CURVED_SEED
 from o2recon_core.views import ObjectViews
 
 
@@ -53,7 +54,7 @@ def test_suites_are_fixed_and_pick_deterministically() -> None:
     assert picks[0] == picks[1] == [6, 1]  # 7 lacks ground truth, 3 is unusable, 1 before 4 on a tie
     with pytest.raises(ConfigError):
         get_suite("medium")
-    assert set(SUITES) == {"small", "ablation", "fidelity", "full"}
+    assert set(SUITES) == {"small", "ablation", "fidelity", "full", "heldout"}
 
 
 def _prepared_object(out: Path, object_id: int) -> ObjectRecord:
@@ -261,17 +262,70 @@ def test_fidelity_suite_is_full_size_and_picks_the_two_most_occluded_per_scene()
     assert pick_objects(suite, candidates, {2, 5}) == [5]  # 2 is under the occlusion threshold
 
 
-def test_full_suite_is_the_fidelity_suite_over_twenty_full_size_objects() -> None:
+def test_full_suite_is_the_fidelity_suite_grown_with_curved_rooms() -> None:
     """Issue 14: `full` measures the product at ScanNet's resolution, and its first ten objects are
-    the fidelity suite's (same scenes, same settings, same checks)."""
+    the fidelity suite's (same scenes, same settings, same checks); issue 23: it grows past 24
+    objects with curved rooms, whose most occluded curved object it also takes."""
     full, fidelity = get_suite("full"), get_suite("fidelity")
-    assert [s.seed for s in full.scenes] == list(range(10)) and all(not s.small and s.noise for s in full.scenes)
-    assert full.min_objects == len(full.scenes) * full.objects_per_scene == 20
+    seeds = [s.seed for s in full.scenes]
+    assert seeds[:10] == list(range(10)) and all(not s.small and s.noise for s in full.scenes)
+    assert len(set(seeds)) == len(seeds) and [s for s in seeds if s >= 10] == [s for s in seeds if s >= FIRST_CURVED_SEED]
+    assert full.min_objects == len(full.scenes) * full.objects_per_scene >= 24 and full.curved_per_scene == 1
     assert full.scenes[:5] == fidelity.scenes and full.methods == fidelity.methods and full.rules == fidelity.rules
     assert (full.iterations, full.train_overrides, full.eval_max_points) == (None, {}, None)
     assert (full.sketch_views, full.sketch_seed, full.min_occlusion) == (
         fidelity.sketch_views, fidelity.sketch_seed, fidelity.min_occlusion)
-    assert full.budget_s == 3 * 3600
+    assert "seeds 0-9, 24-27" in full.description
+
+
+def test_heldout_seeds_are_used_by_the_heldout_suite_only() -> None:
+    """Issue 23: seeds 20-23 at full size, under `full`'s rule, methods and checks, and in no other suite."""
+    full, heldout = get_suite("full"), get_suite("heldout")
+    assert [s.seed for s in heldout.scenes] == list(HELDOUT_SEEDS) == [20, 21, 22, 23]
+    assert all(not s.small and s.noise for s in heldout.scenes) and heldout.min_objects == 8
+    same = ("objects_per_scene", "curved_per_scene", "min_occlusion", "iterations", "train_overrides",
+            "eval_max_points", "sketch_views", "sketch_seed", "methods", "rules")
+    assert {k: getattr(heldout, k) for k in same} == {k: getattr(full, k) for k in same}
+    for name, suite in SUITES.items():
+        if name != "heldout":
+            assert not {s.seed for s in suite.scenes} & set(HELDOUT_SEEDS), name
+
+
+def test_the_curved_rule_adds_the_most_occluded_curved_object_not_picked() -> None:
+    full = get_suite("full")
+    candidates = [_Summary(1, 0.6), _Summary(2, 0.5), _Summary(3, 0.45), _Summary(4, 0.3), _Summary(5, 0.9, usable=False),
+                  _Summary(6, 0.1)]
+    everything = {1, 2, 3, 4, 5, 6}
+    assert pick_objects(full, candidates, everything) == [1, 2]
+    assert pick_objects(full, candidates, everything, curved={4, 3}) == [1, 2, 3]  # the most occluded curved one
+    assert pick_objects(full, candidates, everything, curved={2, 4}) == [1, 2, 4]  # 2 came in on its own
+    assert pick_objects(full, candidates, everything, curved={5, 6}) == [1, 2]  # unusable, under the threshold
+    assert pick_objects(get_suite("fidelity"), candidates, everything, curved={4}) == [1, 2]
+
+
+@pytest.mark.slow
+def test_full_suite_picks_four_curved_objects_on_small_versions_of_its_curved_rooms(tmp_path: Path) -> None:
+    """`full`'s rule on the small versions of its curved rooms (the full-size scenes take minutes
+    each): every scene gives up at least one curved object, 4 or more in all."""
+    from o2recon_core.objects import list_objects
+    from o2recon_core.scan import open_scene
+    from o2recon_core.scan.groundtruth import complete_mesh_path, visible_mesh_path
+    from o2recon_core.synth import curved_object_ids, generate_scene
+
+    full = get_suite("full")
+    curved_picked = 0
+    for spec in full.scenes:
+        if spec.seed < FIRST_CURVED_SEED:
+            continue
+        folder = generate_scene(tmp_path / spec.name, seed=spec.seed, small=True, noise=True)
+        scene = open_scene(folder)
+        summaries = list_objects(scene)
+        curved = curved_object_ids(folder)
+        with_gt = {s.id for s in summaries if complete_mesh_path(scene, s.id) and visible_mesh_path(scene, s.id)}
+        picked = pick_objects(full, summaries, with_gt, curved)
+        assert len(picked) >= 2 and curved & set(picked), (spec.seed, picked, summaries)
+        curved_picked += len(curved & set(picked))
+    assert curved_picked >= 4
 
 
 def test_o2recon_method_trains_what_o2recon_run_trains(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

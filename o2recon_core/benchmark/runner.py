@@ -130,6 +130,7 @@ def _select(suite: Suite, spec: SceneSpec, scene, out: Path, reporter: Reporter)
     """The suite's objects of one scene, cached in selection.json with every candidate's summary."""
     from o2recon_core.objects import list_objects
     from o2recon_core.scan.groundtruth import complete_mesh_path, visible_mesh_path
+    from o2recon_core.synth import curved_object_ids
 
     path = out / "objects" / spec.name / "selection.json"
     if path.is_file():
@@ -140,13 +141,14 @@ def _select(suite: Suite, spec: SceneSpec, scene, out: Path, reporter: Reporter)
     summaries = list_objects(scene, on_progress=lambda s, t: reporter.progress(f"objects {spec.name}", s, t))
     with_gt = {s.id for s in summaries
                if complete_mesh_path(scene, s.id) is not None and visible_mesh_path(scene, s.id) is not None}
-    picked = pick_objects(suite, summaries, with_gt)
+    picked = pick_objects(suite, summaries, with_gt, curved_object_ids(scene.path))
     write_json(path, {"rule": _rule(suite), "picked": picked, "candidates": [s.to_json() for s in summaries]})
     return picked
 
 
 def _rule(suite: Suite) -> dict:
-    return {"min_occlusion": suite.min_occlusion, "objects_per_scene": suite.objects_per_scene}
+    return {"min_occlusion": suite.min_occlusion, "objects_per_scene": suite.objects_per_scene,
+            "curved_per_scene": suite.curved_per_scene}
 
 
 def _ensure_sketches(suite: Suite, folder: Path, views: ObjectViews | None = None,

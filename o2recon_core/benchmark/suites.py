@@ -8,12 +8,16 @@ function of `list_objects`), hence the same numbers up to training non-determini
 Object rule: objects that are `usable` (enough frames), have both ground-truth meshes, and are
 at least `min_occlusion` hidden (the fraction of the amodal silhouette not visible, summed over
 all frames, from `list_objects`); the most occluded come first, ties by id; at most
-`objects_per_scene` per scene.
+`objects_per_scene` per scene. A suite with `curved_per_scene` also takes that many of the most
+occluded eligible curved objects (the generator's round and soft variants: a pouf, a turned lamp,
+a cushioned sofa; `synth.curved_object_ids`) that are not among those already, so that a prior
+that turns everything into boxes shows up as a loss.
 
 `small` (for tests) and `ablation` run the paper's ablation ladder on small scenes at the suites'
-budget; `full` (20 objects) and `fidelity` (its first 10) run the default `o2recon run` pipeline
-against TSDF on full-size scenes, ScanNet's resolution, and check issue 11's rules
-(`acceptance.py`). Every suite runs its sketch-reading methods on both levels of simulated
+budget; `full` (seeds 0-9 and the curved rooms of seeds 24-27) and `fidelity` (the first 10
+objects) run the default `o2recon run` pipeline against TSDF on full-size scenes, ScanNet's
+resolution, and check issue 11's rules (`acceptance.py`); `heldout` is issue 23's held-out set
+(seeds 20-23, curved rooms) under `full`'s rule and methods, and no other suite uses those seeds. Every suite runs its sketch-reading methods on both levels of simulated
 sketches (tidy, and rough as `NAME@rough`); the checks use the tidy ones.
 """
 
@@ -73,6 +77,8 @@ class Suite:
     description: str
     methods: tuple[str, ...] = DEFAULT_METHODS  # what runs without --methods
     rules: Rules | None = None  # the acceptance checks its report ends with (None: none)
+    #: Further objects per scene: the most occluded eligible curved ones not picked already.
+    curved_per_scene: int = 0
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -111,22 +117,39 @@ def _suite(name: str, scenes: tuple[SceneSpec, ...], budget_s: int, what: str) -
 _DEFAULT_INPAINT = InpaintConfig()
 
 
-def _pipeline_suite(name: str, seeds: range, budget_s: int) -> Suite:
+def _seed_ranges(seeds: tuple[int, ...]) -> str:
+    """"0-9, 24-27": the seeds as runs of consecutive numbers."""
+    runs: list[list[int]] = []
+    for s in seeds:
+        if runs and s == runs[-1][-1] + 1:
+            runs[-1].append(s)
+        else:
+            runs.append([s])
+    return ", ".join(f"{r[0]}-{r[-1]}" if len(r) > 1 else str(r[0]) for r in runs)
+
+
+def _pipeline_suite(name: str, seeds: tuple[int, ...], budget_s: int, curved_per_scene: int = 0) -> Suite:
     """Issue 11's measurement: the default pipeline, untouched (fast preset at its 2000
     iterations, default in-painting and extraction, `o2recon evaluate`'s sampling), on both
-    sketch levels, against TSDF on full-size scenes, the 2 most occluded objects of each, with
-    the fidelity checks."""
+    sketch levels, against TSDF on full-size scenes, the 2 most occluded objects of each (and
+    `curved_per_scene` curved ones), with the fidelity checks."""
+    curved = (f" and the most occluded curved object not among them ({curved_per_scene} per scene at most)"
+              if curved_per_scene else "")
     return Suite(
         name=name, scenes=tuple(SceneSpec(seed=s, small=False) for s in seeds), objects_per_scene=2,
         min_objects=2 * len(seeds), min_occlusion=MIN_OCCLUSION, iterations=None, train_overrides={},
         eval_max_points=None, sketch_views=_DEFAULT_INPAINT.sketch_views, sketch_seed=_DEFAULT_INPAINT.seed,
-        budget_s=budget_s,
-        description=f"{len(seeds)} full-size generated scenes (seeds {seeds[0]}-{seeds[-1]}; 640x480 depth, "
-                    f"1296x968 colour, 80 frames), the 2 most occluded objects of each ({2 * len(seeds)}); the "
+        budget_s=budget_s, curved_per_scene=curved_per_scene,
+        description=f"{len(seeds)} full-size generated scenes (seeds {_seed_ranges(seeds)}; 640x480 depth, "
+                    f"1296x968 colour, 80 frames), the 2 most occluded objects of each{curved}; the "
                     "default `o2recon run` pipeline (`o2recon`: fast preset at its own 2000 iterations, default "
                     "in-painting with 2 simulated sketches, default extraction) against `tsdf`, scored with "
                     "`o2recon evaluate`'s sampling",
         methods=("tsdf", "o2recon", rough_name("o2recon")), rules=Rules(baseline="tsdf", candidate="o2recon"))
+
+
+#: Issue 23's held-out scenes: named before any tuning, used by the `heldout` suite and nothing else.
+HELDOUT_SEEDS = (20, 21, 22, 23)
 
 
 SUITES: dict[str, Suite] = {
@@ -136,9 +159,12 @@ SUITES: dict[str, Suite] = {
     "ablation": _suite("ablation", tuple(SceneSpec(seed=s, small=True) for s in range(1, 11)), 3 * 3600,
                        "10 small generated scenes, the 2 most occluded objects of each (20)"),
     # issue 11's objects (the first 5 scenes of `full`), 90 min at --jobs 1 for the tidy units
-    "fidelity": _pipeline_suite("fidelity", range(5), 90 * 60),
-    # issue 14: the product at ScanNet's resolution, 20 objects, both sketch levels, 3 h at --jobs 2
-    "full": _pipeline_suite("full", range(10), 3 * 3600),
+    "fidelity": _pipeline_suite("fidelity", tuple(range(5)), 90 * 60),
+    # issue 14: the product at ScanNet's resolution, both sketch levels, 3 h at --jobs 2 for the 20
+    # objects of seeds 0-9; issue 23: and curved rooms, whose round and soft objects it must not box
+    "full": _pipeline_suite("full", (*range(10), 24, 25, 26, 27), 5 * 3600, curved_per_scene=1),
+    # issue 23's held-out set, under `full`'s rule, methods and checks
+    "heldout": _pipeline_suite("heldout", HELDOUT_SEEDS, 2 * 3600, curved_per_scene=1),
 }
 
 
@@ -149,8 +175,12 @@ def get_suite(name: str) -> Suite:
         raise ConfigError(f"unknown suite {name!r}; choose one of: {', '.join(SUITES)}") from None
 
 
-def pick_objects(suite: Suite, candidates: list[Candidate], has_ground_truth: set[int]) -> list[int]:
-    """The suite's objects in one scene: occluded enough, usable, with both ground-truth meshes."""
+def pick_objects(suite: Suite, candidates: list[Candidate], has_ground_truth: set[int],
+                 curved: set[int] = frozenset()) -> list[int]:
+    """The suite's objects in one scene: occluded enough, usable, with both ground-truth meshes; the
+    most occluded first, then (`curved_per_scene`) the most occluded of the `curved` ids left."""
     eligible = [c for c in candidates if c.id in has_ground_truth and is_occluded(c, suite.min_occlusion)]
     eligible.sort(key=lambda c: (-float(c.occlusion or 0.0), c.id))
-    return [int(c.id) for c in eligible[:suite.objects_per_scene]]
+    picked = [int(c.id) for c in eligible[:suite.objects_per_scene]]
+    extra = [int(c.id) for c in eligible if c.id in curved and c.id not in picked]
+    return picked + extra[:suite.curved_per_scene]
