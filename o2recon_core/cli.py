@@ -202,7 +202,7 @@ def _add_benchmark(sub: argparse._SubParsersAction) -> None:
                                          "results.json, results.md, results.png")
     p.add_argument("--suite", choices=["small", "ablation", "fidelity", "full", "heldout"], default="small",
                    help="small (tests), ablation: the paper's ablation ladder on small scenes; fidelity (10 "
-                        "objects), full (seeds 0-9 and 4 curved rooms): the default pipeline against TSDF on "
+                        "objects), full (seeds 0-9 and 4 curved rooms, 28+ objects): the default pipeline against TSDF on "
                         "full-size scenes, with issue 11's checks; heldout: issue 23's held-out seeds 20-23 "
                         "under full's rule (docs/benchmark.md)")
     p.add_argument("--out", type=Path, required=True, help="results folder; re-running resumes it")

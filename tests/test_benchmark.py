@@ -275,7 +275,7 @@ def test_full_suite_is_the_fidelity_suite_grown_with_curved_rooms() -> None:
     assert (full.iterations, full.train_overrides, full.eval_max_points) == (None, {}, None)
     assert (full.sketch_views, full.sketch_seed, full.min_occlusion) == (
         fidelity.sketch_views, fidelity.sketch_seed, fidelity.min_occlusion)
-    assert "seeds 0-9, 24-27" in full.description
+    assert "seeds 0-9, 24, 26-27, 29" in full.description
 
 
 def test_heldout_seeds_are_used_by_the_heldout_suite_only() -> None:

@@ -14,11 +14,12 @@ a cushioned sofa; `synth.curved_object_ids`) that are not among those already, s
 that turns everything into boxes shows up as a loss.
 
 `small` (for tests) and `ablation` run the paper's ablation ladder on small scenes at the suites'
-budget; `full` (seeds 0-9 and the curved rooms of seeds 24-27) and `fidelity` (the first 10
-objects) run the default `o2recon run` pipeline against TSDF on full-size scenes, ScanNet's
-resolution, and check issue 11's rules (`acceptance.py`); `heldout` is issue 23's held-out set
-(seeds 20-23, curved rooms) under `full`'s rule and methods, and no other suite uses those seeds. Every suite runs its sketch-reading methods on both levels of simulated
-sketches (tidy, and rough as `NAME@rough`); the checks use the tidy ones.
+budget; `full` (seeds 0-9 and the curved rooms of seeds 24, 26, 27, 29) and `fidelity` (the
+first 10 objects) run the default `o2recon run` pipeline against TSDF on full-size scenes,
+ScanNet's resolution, and check issue 11's rules (`acceptance.py`); `heldout` is issue 23's
+held-out set (seeds 20-23, curved rooms) under `full`'s rule and methods, and no other suite uses
+those seeds. Every suite runs its sketch-reading methods on both levels of simulated sketches
+(tidy, and rough as `NAME@rough`); the checks use the tidy ones.
 """
 
 from __future__ import annotations
@@ -162,7 +163,9 @@ SUITES: dict[str, Suite] = {
     "fidelity": _pipeline_suite("fidelity", tuple(range(5)), 90 * 60),
     # issue 14: the product at ScanNet's resolution, both sketch levels, 3 h at --jobs 2 for the 20
     # objects of seeds 0-9; issue 23: and curved rooms, whose round and soft objects it must not box
-    "full": _pipeline_suite("full", (*range(10), 24, 25, 26, 27), 5 * 3600, curved_per_scene=1),
+    # (the first after the held-out ones whose full-size scene gives the rule a curved object), 28
+    # objects or more: 4.5 h
+    "full": _pipeline_suite("full", (*range(10), 24, 26, 27, 29), 9 * 1800, curved_per_scene=1),
     # issue 23's held-out set, under `full`'s rule, methods and checks
     "heldout": _pipeline_suite("heldout", HELDOUT_SEEDS, 2 * 3600, curved_per_scene=1),
 }
