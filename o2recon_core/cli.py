@@ -388,15 +388,25 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train the object's field from WORK/views.npz; checkpoints in WORK/train/")
     p.add_argument("work", type=Path, help="the object's work folder (after `o2recon inpaint`)")
     _add_train_settings(p)
-    p.add_argument("--resume", action="store_true", help="continue from WORK/train/checkpoint.pt")
+    _add_resume_or_force(p, "continue from WORK/train/checkpoint.pt")
     p.set_defaults(handler=_run_train)
+
+
+def _add_resume_or_force(p: argparse.ArgumentParser, resume_help: str) -> None:
+    """`--resume` or `--force` of `train` and `run`: a trained work folder needs one of them."""
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--resume", action="store_true", help=resume_help)
+    which.add_argument("--force", action="store_true",
+                       help="start over where WORK has a checkpoint, discarding it (without --resume or --force, "
+                            "a trained work folder is refused)")
 
 
 def _run_train(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.train.trainer import Trainer
     from o2recon_core.views import ObjectViews
 
-    result = Trainer(ObjectViews.load(args.work), _train_config(args), args.work, reporter).train(resume=args.resume)
+    result = Trainer(ObjectViews.load(args.work), _train_config(args), args.work, reporter).train(
+        resume=args.resume, force=args.force)
     _say(reporter, f"{'stopped' if result.interrupted else 'trained'} at iteration {result.iteration} "
                    f"({result.seconds:.0f} s); checkpoint {result.checkpoint}")
     reporter.result(iteration=result.iteration, checkpoint=str(result.checkpoint), losses=result.losses,
@@ -439,7 +449,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--object", type=int, required=True, help="instance id (see `o2recon objects`)")
     p.add_argument("--work", type=Path, required=True, help="the object's work folder")
     _add_object_run_flags(p, "folder of sketch PNGs named <frame id>.png")
-    p.add_argument("--resume", action="store_true", help="reuse WORK's views and continue its checkpoint")
+    _add_resume_or_force(p, "reuse WORK's views and continue its checkpoint")
     _add_train_settings(p)
     p.set_defaults(handler=_run_run)
 
@@ -464,7 +474,8 @@ def _run_run(args: argparse.Namespace, reporter: Reporter) -> int:
     if not (args.sketch or args.simulate_sketch or args.no_inpaint or args.resume):
         raise ConfigError("say how the hidden parts are marked: --sketch DIR, --simulate-sketch or --no-inpaint")
     options = RunOptions(sketch_dir=args.sketch, simulate_sketch=bool(args.simulate_sketch),
-                         inpaint=not args.no_inpaint, baseline=not args.no_baseline, metrics=not args.no_metrics, resume=args.resume)
+                         inpaint=not args.no_inpaint, baseline=not args.no_baseline, metrics=not args.no_metrics,
+                         resume=args.resume, force=args.force)
     # --device runs the in-painting's diffusion model too
     config = _train_config(args, {**_inpaint_flags(args), **_selection_flags(args),
                                   "inpaint.device": args.device})

@@ -36,7 +36,15 @@ def pick_object(scene: Any) -> Any:
 
 
 def run_demo(out: Path, seed: int, small: bool, config: TrainConfig, reporter: Reporter) -> dict[str, Any]:
-    """Generate (or reuse) the scene under `out`, complete its most hidden object, draw the result."""
+    """Generate (or reuse) the scene under `out`, complete its most hidden object, draw the result
+    (`out` claimed meanwhile: `workfolder.claim_work_folder`)."""
+    from o2recon_core.workfolder import claim_work_folder
+
+    with claim_work_folder(out):
+        return _run_demo(Path(out), seed, small, config, reporter)
+
+
+def _run_demo(out: Path, seed: int, small: bool, config: TrainConfig, reporter: Reporter) -> dict[str, Any]:
     from o2recon_core.pipeline import RunOptions, run_object
     from o2recon_core.scan import open_scene
     from o2recon_core.synth import generate_scene

@@ -22,5 +22,13 @@ class ModelError(O2ReconError):
     """A model folder given by the user is missing, incomplete or broken."""
 
 
+class CheckpointError(O2ReconError):
+    """A checkpoint is not one o2recon wrote, or belongs to other views than the ones beside it."""
+
+
+class WorkFolderError(O2ReconError):
+    """A work folder cannot be written: another process holds it, or a sub-folder leads out of it."""
+
+
 class ConfigError(O2ReconError):
     """A setting or a combination of arguments makes no sense."""

@@ -38,7 +38,8 @@ class RunOptions:
     inpaint: bool = True  # False: train on the original masks (the ablation without in-painting)
     baseline: bool = True  # TSDF baseline for comparison when ground truth exists
     metrics: bool = True  # score against the scene's ground truth, where it has one
-    resume: bool = False
+    resume: bool = False  # reuse the work folder's views and continue its checkpoint
+    force: bool = False  # start over where the work folder has a checkpoint (else refused without `resume`)
 
 
 def _peak_rss_mib() -> float:
@@ -55,7 +56,7 @@ def prepare_views(scene_path: Path, object_id: int, work: Path, options: RunOpti
     from o2recon_core.scan import open_scene
 
     scene = open_scene(scene_path)
-    if options.resume and (work / "views.npz").is_file():
+    if options.resume and ObjectViews.saved_in(work):
         reporter.log(f"resuming: reusing the object views in {work}")
         return ObjectViews.load(work), scene
 
@@ -111,15 +112,38 @@ def run_object(scene_path: str | Path, object_id: int, work: str | Path, config:
     """Every stage for one object; returns paths, per-stage seconds, metrics and peak memory.
 
     Writes `work/views.*`, `work/inpaint/`, `work/train/`, `work/mesh.ply`, and with ground truth
-    `work/tsdf.ply` and `work/metrics.json`.
+    `work/tsdf.ply` and `work/metrics.json`; claims `work` meanwhile (`workfolder`). A work folder
+    with a checkpoint needs `options.resume` (continue it) or `options.force` (start over).
     """
+    from o2recon_core.workfolder import claim_work_folder
+
+    options = options or RunOptions()
+    with claim_work_folder(work):
+        if not options.resume:
+            start_over(Path(work), options.force)
+        return _run_object(scene_path, object_id, Path(work), config, options, reporter)
+
+
+def start_over(work: Path, force: bool) -> None:
+    """Before a run that does not resume: refused where `work` has a checkpoint, unless `force`;
+    then the earlier run's outputs are removed first, so that nothing a kill leaves can pass for
+    this run's (the old checkpoint resumed, the old views.json beside new views, a stale mesh)."""
+    from o2recon_core.train.checkpoint import checkpoint_path, refuse_to_start_over
+    from o2recon_core.views import VIEWS_JSON
+
+    if not force:
+        refuse_to_start_over(work)
+    for stale in (checkpoint_path(work), work / VIEWS_JSON, work / MESH_PLY, work / TSDF_PLY, work / METRICS_JSON):
+        stale.unlink(missing_ok=True)
+
+
+def _run_object(scene_path: Path, object_id: int, work: Path, config: TrainConfig, options: RunOptions,
+                reporter: Reporter) -> dict[str, Any]:
     from o2recon_core.fusion.tsdf import fuse_object
     from o2recon_core.mesh import export_mesh
     from o2recon_core.train.extract import extract_mesh
     from o2recon_core.train.trainer import Trainer
 
-    options = options or RunOptions()
-    work = Path(work)
     timings: dict[str, float] = {}
     t0 = time.monotonic()
     with timed(timings, "views_and_inpaint_s"):
@@ -127,7 +151,7 @@ def run_object(scene_path: str | Path, object_id: int, work: str | Path, config:
                                      reporter)
     with timed(timings, "train_s"):
         trainer = Trainer(views, config, work, reporter)
-        result = trainer.train(resume=options.resume)
+        result = trainer.train(resume=options.resume, force=options.force)
     summary: dict[str, Any] = {"object_id": int(object_id), "label": views.label, "work": str(work),
                                "iterations": result.iteration, "interrupted": result.interrupted,
                                "checkpoint": str(result.checkpoint), "losses": result.losses,

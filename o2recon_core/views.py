@@ -84,7 +84,10 @@ class ObjectViews:
         return out
 
     def save(self, folder: str | Path) -> None:
+        """views.npz, then views.json: the JSON goes first and comes back last, so that where it is,
+        both files are one complete save (`saved_in`), even after a kill in the middle."""
         folder = Path(folder)
+        (folder / VIEWS_JSON).unlink(missing_ok=True)
         extra = {} if self.inpainted_depths is None else {"inpainted_depths": self.inpainted_depths}
         if self.seen_through is not None:
             extra.update(self.seen_through.to_arrays())
@@ -99,6 +102,11 @@ class ObjectViews:
         if self.seen_through is not None:
             meta["seen_through"] = self.seen_through.to_json()
         write_json(folder / VIEWS_JSON, meta)
+
+    @staticmethod
+    def saved_in(folder: str | Path) -> bool:
+        """Whether `folder` holds a complete save (see `save`)."""
+        return (Path(folder) / VIEWS_JSON).is_file() and (Path(folder) / VIEWS_NPZ).is_file()
 
     @classmethod
     def load(cls, folder: str | Path) -> "ObjectViews":

@@ -52,6 +52,10 @@ def test_train_and_extract_commands(small_scene, tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith(f"error: {work / 'train' / 'checkpoint.pt'}: cannot resume: the views' masks")
     assert err.count("\n") == 1
+    assert main(["--progress", "quiet", "extract", str(work)]) == 2  # nor a mesh from the field and other views
+    assert "not trained on these views" in capsys.readouterr().err
+    views.updated_masks[0, 0, 0] = not views.updated_masks[0, 0, 0]  # the views it was trained on again
+    views.save(work)
     out = tmp_path / "m.obj"
     assert main(["--progress", "quiet", "extract", str(work), "--out", str(out), "--resolution", "24",
                  "--keep-unseen"]) == 0

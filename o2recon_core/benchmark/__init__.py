@@ -34,6 +34,7 @@ def run_benchmark(suite_name: str, out: Path, methods: list[str] | None, setting
     from o2recon_core.benchmark.provenance import load_average
     from o2recon_core.benchmark.report import collect, write_reports
     from o2recon_core.benchmark.runner import run_suite
+    from o2recon_core.workfolder import claim_work_folder
 
     start, load_start = time.monotonic(), load_average()
     suite = get_suite(suite_name)
@@ -48,20 +49,21 @@ def run_benchmark(suite_name: str, out: Path, methods: list[str] | None, setting
         settings = replace(settings, iterations=settings.iterations or suite.iterations,
                            train_overrides={**suite.train_overrides, **settings.train_overrides})
     out = Path(out).resolve()
-    execution = execution or Execution()
-    summary = run_suite(suite, methods, settings, out, reporter, force=force, isolate=isolate,
-                        report_only=report_only, execution=execution)
-    results = collect(out, suite, summary.records, summary.methods, summary.not_run, settings)
-    load = {"start": load_start, "end": load_average()}
-    results["machine"]["load_average"] = load
-    results["run"] = {"date": results["date"], "command": results["command"], "ran": summary.ran,
-                      "skipped": summary.skipped, "failed": summary.failed, "jobs": execution.jobs,
-                      "execution": execution.to_json(), "executor": summary.executor, "prepared": summary.prepared,
-                      "load_average": load,
-                      "wall_s": round(time.monotonic() - start, 1)}
-    results["runs"] = _previous_runs(out) + [results["run"]]  # every invocation that built this folder
-    write_reports(out, results)
-    write_figure(out, results, out / "results.png")
-    reporter.log(f"{summary.ran} unit(s) run, {summary.skipped} reused, {summary.failed} failed; "
-                 f"results in {out / 'results.md'}")
+    with claim_work_folder(out):  # one benchmark per output folder; its units claim their own
+        execution = execution or Execution()
+        summary = run_suite(suite, methods, settings, out, reporter, force=force, isolate=isolate,
+                            report_only=report_only, execution=execution)
+        results = collect(out, suite, summary.records, summary.methods, summary.not_run, settings)
+        load = {"start": load_start, "end": load_average()}
+        results["machine"]["load_average"] = load
+        results["run"] = {"date": results["date"], "command": results["command"], "ran": summary.ran,
+                          "skipped": summary.skipped, "failed": summary.failed, "jobs": execution.jobs,
+                          "execution": execution.to_json(), "executor": summary.executor, "prepared": summary.prepared,
+                          "load_average": load,
+                          "wall_s": round(time.monotonic() - start, 1)}
+        results["runs"] = _previous_runs(out) + [results["run"]]  # every invocation that built this folder
+        write_reports(out, results)
+        write_figure(out, results, out / "results.png")
+        reporter.log(f"{summary.ran} unit(s) run, {summary.skipped} reused, {summary.failed} failed; "
+                     f"results in {out / 'results.md'}")
     return results

@@ -59,7 +59,8 @@ def reconstruct(inputs: UnitInputs, variant: Variant) -> Path:
         else:
             views.save(inputs.work)
     with timed(inputs.stage_times, "train_s"):
-        result = Trainer(views, train_config(variant, settings), inputs.work, inputs.reporter).train()
+        # force: the runner runs a unit again only when its earlier result is stale or failed
+        result = Trainer(views, train_config(variant, settings), inputs.work, inputs.reporter).train(force=True)
     inputs.reporter.log(f"trained {result.iteration} iterations in {result.seconds:.0f} s")
     with timed(inputs.stage_times, "extract_s"):
         mesh = extract_mesh(inputs.work, inputs.work / "mesh.ply", device=settings.device,
@@ -76,7 +77,7 @@ def run_pipeline(inputs: UnitInputs) -> Path:
 
     config = pipeline_config(inputs.settings, inputs.sketch_level)
     summary = run_object(inputs.scene, inputs.object_id, inputs.work, config,
-                         RunOptions(simulate_sketch=True, baseline=False, metrics=False), inputs.reporter)
+                         RunOptions(simulate_sketch=True, baseline=False, metrics=False, force=True), inputs.reporter)
     if summary.get("interrupted"):
         raise O2ReconError(f"training stopped at iteration {summary['iterations']}")
     inputs.stage_times.update(summary["timings"])

@@ -33,6 +33,7 @@ from o2recon_core.inpaint.prompts import color_prompt, depth_prompt
 from o2recon_core.progress import QUIET, Reporter
 from o2recon_core.scan.seen_through import SeenThrough
 from o2recon_core.views import ObjectViews
+from o2recon_core.workfolder import claim_work_folder
 
 STAGE = "inpaint"  # progress stages: "inpaint depth", "inpaint masks", "inpaint colour"
 SUBFOLDERS = ("sketches", "depth", "masks", "inpainted", "updated")
@@ -354,9 +355,15 @@ def _write_frame_folders(out: Path, images: dict[str, dict[int, np.ndarray]]) ->
 
 def run_inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work: Path, config: InpaintConfig,
                       reporter: Reporter = QUIET, amodal: np.ndarray | None = None) -> ObjectViews:
-    """In-paint one object's views; see the module docstring for what is written under `work`."""
+    """In-paint one object's views; see the module docstring for what is written under `work`
+    (claimed for the stage: `workfolder.claim_work_folder`)."""
     config.validate()
-    work = Path(work)
+    with claim_work_folder(work):
+        return _inpaint_stage(views, sketches, Path(work), config, reporter, amodal)
+
+
+def _inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work: Path, config: InpaintConfig,
+                   reporter: Reporter, amodal: np.ndarray | None) -> ObjectViews:
     out = work / "inpaint"
     painted = _check_sketches(views, sketches)  # what is written back: the sketches as painted
     sketches = _trim_sketches(views, painted, config)
@@ -428,8 +435,6 @@ def run_inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work:
         hidden_depths = np.where(updated & ~views.visible_masks, hidden_depths, 0.0).astype(np.float32)
     result = dataclasses.replace(views, colors=colors, updated_masks=updated, inpainted_depths=hidden_depths,
                                  info=info)
-    result.save(work)
-    timer.lap("save_views")
     report = {
         "object_id": views.object_id, "label": views.label, "variant": variant, "backend": backend_name,
         "sketched_frames": sorted(sketches), "timings_s": timer.seconds,
@@ -444,6 +449,7 @@ def run_inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work:
         "settings": config.to_dict(),
     }
     write_json(out / "report.json", report)
+    result.save(work)  # last: complete views mean a finished stage (what a resume reuses)
     reporter.result(stage=STAGE, work=str(work), report=str(out / "report.json"),
                     contact_sheet=str(out / "contact_sheet.png"), variant=variant, backend=backend_name,
                     mean_iou_unsketched=summary)

@@ -26,7 +26,7 @@ def options_from_json(data: dict) -> RunOptions:
     sketch = data.get("sketch_dir")
     return RunOptions(sketch_dir=None if sketch is None else Path(sketch), simulate_sketch=bool(data["simulate_sketch"]),
                       inpaint=bool(data["inpaint"]), baseline=bool(data["baseline"]), metrics=bool(data["metrics"]),
-                      resume=bool(data["resume"]))
+                      resume=bool(data["resume"]), force=bool(data.get("force", False)))
 
 
 def main(argv: list[str]) -> int:

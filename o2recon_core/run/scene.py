@@ -62,8 +62,9 @@ class SceneOptions:
 
     def run_options(self, object_id: int, resume: bool) -> RunOptions:
         sketch = None if self.sketch_root is None else self.sketch_root / str(object_id)
+        # not resuming, run-scene has decided to start the object over (`run_scene`)
         return RunOptions(sketch_dir=sketch, simulate_sketch=self.simulate_sketch, inpaint=self.inpaint,
-                          baseline=self.baseline, metrics=self.metrics, resume=resume)
+                          baseline=self.baseline, metrics=self.metrics, resume=resume, force=not resume)
 
 
 def object_work(work: Path, object_id: int) -> Path:
@@ -82,9 +83,10 @@ def _options_json(options: RunOptions) -> dict[str, Any]:
 
 
 def object_settings(config: TrainConfig, options: RunOptions) -> dict[str, Any]:
-    """What decides an object's result: every setting and option but whether it resumed; as
-    JSON values (tuples as lists), to compare with what a result file says."""
-    return json.loads(json.dumps({"config": config_to_dict(config), "options": {**_options_json(options), "resume": None}}))
+    """What decides an object's result: every setting and option but whether it resumed (or
+    started over); as JSON values (tuples as lists), to compare with what a result file says."""
+    chosen = {k: v for k, v in _options_json(options).items() if k != "force"}
+    return json.loads(json.dumps({"config": config_to_dict(config), "options": {**chosen, "resume": None}}))
 
 
 # --- which objects --------------------------------------------------------------------------------
@@ -180,15 +182,20 @@ def run_scene(scene_path: str | Path, work: str | Path, config: TrainConfig, opt
               execution: Execution | None = None, reporter: Reporter | None = None) -> dict[str, Any]:
     """Complete the chosen objects of the scan (those not finished yet) through `execution`'s
     executor; writes and returns scene.json's content, and draws scene.png."""
+    from o2recon_core.workfolder import claim_work_folder
+
+    with claim_work_folder(work):  # each object's process claims its own object-<id>/
+        return _run_scene(Path(scene_path).resolve(), Path(work).resolve(), config, options,
+                          execution or Execution(), reporter or Reporter("quiet"))
+
+
+def _run_scene(scene_path: Path, work: Path, config: TrainConfig, options: SceneOptions, execution: Execution,
+               reporter: Reporter) -> dict[str, Any]:
     from o2recon_core.benchmark.provenance import git_commit, load_average
     from o2recon_core.scan import open_scene
     from o2recon_core.train.checkpoint import checkpoint_path
 
-    reporter = reporter or Reporter("quiet")
-    execution = execution or Execution()
     start, load_start = time.monotonic(), load_average()
-    scene_path, work = Path(scene_path).resolve(), Path(work).resolve()
-    work.mkdir(parents=True, exist_ok=True)
     scene = open_scene(scene_path)
     chosen = choose_objects(scene_objects(scene, work, reporter, config.selection), options, scene_path)
     previous = _read_json(work / SCENE_JSON) or {}

@@ -5,12 +5,18 @@ One torch file with everything that decides the next iteration (iteration, field
 random generators) and what it was trained on: the config, the views' normalisation (center,
 scale, rotation into the canonical object frame) and a fingerprint of the views (frame ids and a
 hash of their pixels). A resume that would continue on other views or another normalisation,
-e.g. after in-painting was re-run, is refused.
+e.g. after in-painting was re-run, is refused, and so is an extraction from views the field
+was not trained on.
+
+The file holds tensors, numbers, strings and plain containers only, and is read with
+`torch.load(weights_only=True)`: work folders travel (shared disks, clusters, a colleague's
+folder), and a pickled object in a crafted checkpoint would otherwise run code when loaded.
 """
 
 from __future__ import annotations
 
 import hashlib
+import pickle
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from o2recon_core.errors import ConfigError, O2ReconError
+from o2recon_core.errors import CheckpointError, ConfigError, O2ReconError
 from o2recon_core.field.model import NeuSField
 from o2recon_core.fileio import atomic_path
 from o2recon_core.train.config import TrainConfig, config_from_dict, config_to_dict
@@ -30,6 +36,15 @@ CHECKPOINT = "checkpoint.pt"
 
 def checkpoint_path(work: Path) -> Path:
     return Path(work) / TRAIN_DIR / CHECKPOINT
+
+
+def refuse_to_start_over(work: Path) -> None:
+    """Training from scratch where a checkpoint is would throw its training away (and leave the
+    mesh made from it beside a new field): refused, naming the two ways on."""
+    path = checkpoint_path(work)
+    if path.is_file():
+        raise ConfigError(f"{path}: this work folder is trained already; continue its training with --resume, "
+                          "or start over with --force (which discards it)")
 
 
 @dataclass
@@ -98,6 +113,22 @@ def _resume_mismatch(state: dict, config: TrainConfig, views: ObjectViews) -> st
     network settings count among the config: the schedule, losses and in-painting may change."""
     if config_from_dict(state["config"]).field != config.field:
         return "the network settings differ from this run's (e.g. --no-cascade or field.* changed)"
+    problem = views_mismatch(state, views)
+    if problem:
+        return problem
+    center, scale = np.asarray(state["center"]), float(state["scale"])
+    if not (np.allclose(center, views.center, rtol=0, atol=1e-6 * scale) and np.isclose(scale, views.scale, rtol=1e-6)):
+        return (f"its normalisation (center {np.round(center, 4).tolist()}, scale {scale:.4f}) differs from "
+                f"this run's ({np.round(views.center, 4).tolist()}, {views.scale:.4f}; e.g. fit_bounds changed)")
+    if not np.allclose(_rotation(state), views.rotation, rtol=0, atol=1e-6):
+        return ("its object frame's rotation differs from this run's (e.g. the scan's up was given with --up, "
+                "or estimated before it was)")
+    return None
+
+
+def views_mismatch(state: dict, views: ObjectViews) -> str | None:
+    """How `views` differ from the ones the checkpoint's field was trained on (None: the same
+    frames and pixels). The normalisation is not compared: the field is used in its own."""
     saved = state.get("views")
     if saved is None:
         return "the checkpoint records no fingerprint of its views (an older version wrote it)"
@@ -107,13 +138,6 @@ def _resume_mismatch(state: dict, config: TrainConfig, views: ObjectViews) -> st
     if saved["digest"] != now["digest"]:
         return ("the views' masks, depth, colours or poses differ from the ones it was trained on "
                 "(e.g. in-painting was re-run)")
-    center, scale = np.asarray(state["center"]), float(state["scale"])
-    if not (np.allclose(center, views.center, rtol=0, atol=1e-6 * scale) and np.isclose(scale, views.scale, rtol=1e-6)):
-        return (f"its normalisation (center {np.round(center, 4).tolist()}, scale {scale:.4f}) differs from "
-                f"this run's ({np.round(views.center, 4).tolist()}, {views.scale:.4f}; e.g. fit_bounds changed)")
-    if not np.allclose(_rotation(state), views.rotation, rtol=0, atol=1e-6):
-        return ("its object frame's rotation differs from this run's (e.g. the scan's up was given with --up, "
-                "or estimated before it was)")
     return None
 
 
@@ -126,14 +150,28 @@ def _frames(ids: list[int]) -> str:
     return f"{len(ids)} frames ({', '.join(map(str, ids[:6]))}{', ...' if len(ids) > 6 else ''})"
 
 
+#: What every checkpoint `save_checkpoint` writes holds (a torch file without them is someone else's).
+_KEYS = ("iteration", "field", "optimizer", "numpy_rng", "torch_generator", "config", "center", "scale")
+
+
 def load_checkpoint_state(path: Path, device: torch.device | str = "cpu") -> dict:
+    """The checkpoint's content, read without running any code it might carry; a file that is
+    not an o2recon checkpoint, or is truncated, is a `CheckpointError` naming it."""
     path = Path(path)
     if not path.is_file():
         raise O2ReconError(f"{path}: no checkpoint; run `o2recon train` (or `o2recon run`) for this work folder first")
     try:
-        return torch.load(path, map_location=device, weights_only=False)
-    except Exception as exc:  # a truncated or foreign file: say which
-        raise O2ReconError(f"{path}: unreadable checkpoint ({exc})") from exc
+        state = torch.load(path, map_location=device, weights_only=True)
+    except pickle.UnpicklingError as exc:  # weights_only met a class or function: refused, not called
+        raise CheckpointError(f"{path}: not a checkpoint o2recon wrote: it holds Python objects other than "
+                              "tensors and plain data, and was not loaded (loading it could run code)") from exc
+    except Exception as exc:  # truncated, or not a torch file at all
+        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(f"{path}: unreadable checkpoint ({first_line})") from exc
+    missing = [k for k in _KEYS if k not in state] if isinstance(state, dict) else list(_KEYS)
+    if missing:
+        raise CheckpointError(f"{path}: not a checkpoint o2recon wrote (no {', '.join(missing)})")
+    return state
 
 
 @dataclass
@@ -146,9 +184,15 @@ class TrainedField:
     rotation: np.ndarray  # R (3, 3): world -> normalised frame
 
 
-def load_field(work: Path, device: torch.device | str = "cpu") -> TrainedField:
-    """The trained field of a work folder (eval mode) with its config, iteration and normalisation."""
-    state = load_checkpoint_state(checkpoint_path(work), device)
+def load_field(work: Path, device: torch.device | str = "cpu", views: ObjectViews | None = None) -> TrainedField:
+    """The trained field of a work folder (eval mode) with its config, iteration and normalisation;
+    with `views`, refused unless it was trained on them (the check a resume makes)."""
+    path = checkpoint_path(work)
+    state = load_checkpoint_state(path, device)
+    problem = None if views is None else views_mismatch(state, views)
+    if problem:
+        raise ConfigError(f"{path}: not trained on these views: {problem}; extract in the work folder it was "
+                          "trained in, or train on these views first (`o2recon train WORK --force`)")
     cfg = config_from_dict(state["config"])
     fld = cfg.field.build().to(device)
     fld.load_state_dict(state["field"])

@@ -17,6 +17,7 @@ occluder, so completed surfaces behind other objects stay).
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +34,7 @@ from o2recon_core.progress import QUIET, Reporter
 from o2recon_core.train.checkpoint import TrainedField, load_field
 from o2recon_core.train.config import TrainConfig, apply_overrides
 from o2recon_core.views import ObjectViews
+from o2recon_core.workfolder import claim_work_folder
 
 
 #: Samples along the cube's side at most from `extract_voxel_m` (384^3 = 57M samples, ~0.2 GB per array).
@@ -119,13 +121,23 @@ def extract_mesh(work: Path, out: Path | None = None, resolution: int | None = N
     """Write the work folder's mesh (default `work/mesh.ply`); settings default to the trained config's.
 
     `keep_observed` False gives the field's own level set (no fused depth), for ablations;
-    `overrides` ("KEY=VALUE", as `--set`) change the trained config's settings for this extraction."""
+    `overrides` ("KEY=VALUE", as `--set`) change the trained config's settings for this extraction.
+    A mesh written into the work folder claims it (`workfolder.claim_work_folder`)."""
     work = Path(work)
-    trained = load_field(work, device)
+    out = Path(out) if out is not None else work / "mesh.ply"
+    inside = out.parent.resolve().is_relative_to(work.resolve())  # not the file: it may be a link
+    with claim_work_folder(work) if inside else contextlib.nullcontext():
+        return _extract_mesh(work, out, resolution, keep_unseen, device, reporter, views, keep_observed, overrides)
+
+
+def _extract_mesh(work: Path, out: Path, resolution: int | None, keep_unseen: bool | None,
+                  device: torch.device | str, reporter: Reporter, views: ObjectViews | None,
+                  keep_observed: bool | None, overrides: list[str] | None) -> Path:
+    views = views if views is not None else ObjectViews.load(work)
+    trained = load_field(work, device, views)
     field, cfg, iteration = trained.field, trained.config, trained.iteration
     if overrides:
         apply_overrides(cfg, overrides)
-    views = views if views is not None else ObjectViews.load(work)
     keep = cfg.keep_unseen if keep_unseen is None else keep_unseen
     observed = cfg.extract_observed if keep_observed is None else keep_observed
     volume = fuse_views(views, cfg.fusion_voxel_m, free_space_m=cfg.fusion_free_space_m) if observed else None
@@ -150,6 +162,6 @@ def extract_mesh(work: Path, out: Path | None = None, resolution: int | None = N
     mesh = meshlib.keep_largest_components(meshlib.color_vertices(mesh, colors), protected=seen)
     if not keep:
         mesh = meshlib.remove_unseen_faces(mesh, views.poses, views.intrinsics)
-    path = meshlib.export_mesh(mesh, out or work / "mesh.ply")
+    path = meshlib.export_mesh(mesh, out)
     reporter.progress("extract", 3, 3, message=f"{len(mesh.faces)} faces -> {path}")
     return path

@@ -30,12 +30,13 @@ from o2recon_core.progress import QUIET, Reporter
 from o2recon_core.render import RenderResult
 from o2recon_core.train import losses as L
 from o2recon_core.train.bounds import fit_bounding_sphere
-from o2recon_core.train.checkpoint import (TRAIN_DIR, TrainingParts, checkpoint_path, resume_checkpoint,
-                                           save_checkpoint)
+from o2recon_core.train.checkpoint import (TRAIN_DIR, TrainingParts, checkpoint_path, refuse_to_start_over,
+                                           resume_checkpoint, save_checkpoint)
 from o2recon_core.train.config import TrainConfig, config_to_dict
 from o2recon_core.train.observed import ObservedSDF
 from o2recon_core.train.rays import RayBatch, RaySampler
 from o2recon_core.views import ObjectViews
+from o2recon_core.workfolder import claim_work_folder
 
 CONFIG_JSON = "config.json"
 
@@ -173,7 +174,14 @@ class Trainer:
 
     # --- the loop -------------------------------------------------------------------------------
 
-    def train(self, resume: bool = False) -> TrainResult:
+    def train(self, resume: bool = False, force: bool = False) -> TrainResult:
+        """Train to the schedule's end, or until SIGINT/SIGTERM; `resume` continues the work
+        folder's checkpoint, `force` discards it (without either, one is refused). Claims the
+        work folder meanwhile (`workfolder.claim_work_folder`)."""
+        with claim_work_folder(self.work):
+            return self._train(resume, force)
+
+    def _train(self, resume: bool, force: bool) -> TrainResult:
         cfg = self.config
         ckpt = checkpoint_path(self.work)
         if resume:
@@ -182,6 +190,10 @@ class Trainer:
                 self.reporter.log(f"resumed from {ckpt} at iteration {self.iteration}")
             else:
                 self.reporter.log(f"no checkpoint at {ckpt}: starting from scratch")
+        elif force:
+            ckpt.unlink(missing_ok=True)  # a kill before the first new save must not resume the old one
+        else:
+            refuse_to_start_over(self.work)
         write_json(self.work / TRAIN_DIR / CONFIG_JSON, config_to_dict(cfg))
         total = cfg.schedule.iters
         start, logged, interrupted = time.monotonic(), {}, False
