@@ -15,6 +15,7 @@ import fcntl
 import hashlib
 import os
 import random
+from collections import Counter
 import shutil
 import signal
 import subprocess
@@ -26,7 +27,9 @@ from pathlib import Path
 import pytest
 
 import o2recon_core
+from o2recon_core.fileio import is_temporary
 from o2recon_core.train.checkpoint import checkpoint_path, load_checkpoint_state
+from o2recon_core.views import ObjectViews
 from o2recon_core.workfolder import LOCK_FILE
 
 pytestmark = pytest.mark.slow
@@ -109,7 +112,7 @@ def _copy_views(src: Path, dst: Path) -> None:
 def _chains(scene: Path, straight: dict, seed: int, kills: int, from_empty: bool) -> list[dict]:
     """Chains of killed and resumed runs until `kills` kills; what each chain ended with."""
     rng = random.Random(seed)
-    root, ended, made = straight["root"], [], 0
+    root, ended, made, where = straight["root"], [], 0, []
     while made < kills:
         work = root / f"chain-{seed}-{len(ended)}"
         empty = from_empty and not ended
@@ -124,10 +127,26 @@ def _chains(scene: Path, straight: dict, seed: int, kills: int, from_empty: bool
                 assert code == 0, f"{work.name}: exit {code} after {chain_kills} kill(s): {log.read_text()[-2000:]}"
                 break
             made, chain_kills, resume = made + 1, chain_kills + 1, True
+            where.append(_where_killed(work))
             left = max(1.0, left - ran + 1.0)  # about what is left: a resume starts up again, at its checkpoint
         ended.append({"work": work, "kills": chain_kills, "hash": _mesh_hash(work), "files": _files(work),
-                      "lock_free": _lock_is_free(work), "lock_text": (work / LOCK_FILE).read_text()})
+                      "lock_free": _lock_is_free(work), "lock_text": (work / LOCK_FILE).read_text(), "where": where})
+        where = []
     return ended
+
+
+def _where_killed(work: Path) -> str:
+    """Which stage a kill cut short, from what it left (for the test's report)."""
+    leftovers = sum(1 for p in work.rglob("*") if is_temporary(p))
+    if not ObjectViews.saved_in(work):
+        stage = "views/in-painting"
+    elif not checkpoint_path(work).is_file():
+        stage = "training, before its first checkpoint"
+    elif load_checkpoint_state(checkpoint_path(work))["iteration"] < ITERS:
+        stage = "training"
+    else:
+        stage = "extraction" if not (work / "mesh.ply").is_file() else "after the mesh"
+    return stage + (f", {leftovers} temporary file(s) left" if leftovers else "")
 
 
 def test_killed_runs_resume_to_the_same_mesh_and_leave_nothing_behind(small_scene, straight):
@@ -136,6 +155,7 @@ def test_killed_runs_resume_to_the_same_mesh_and_leave_nothing_behind(small_scen
                                [(1, KILLS // 2, True), (2, KILLS - KILLS // 2, False)]))
     chains = halves[0] + halves[1]
     assert sum(c["kills"] for c in chains) == KILLS
+    print("kills:", dict(Counter(w for c in chains for w in c["where"])))  # where they landed (-s shows it)
     expected_hash, expected_files = _mesh_hash(straight["work"]), _files(straight["work"])
     for chain in chains:
         assert chain["hash"] == expected_hash, f"{chain['work'].name} ({chain['kills']} kills): another mesh"

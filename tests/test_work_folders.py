@@ -198,3 +198,19 @@ def test_nested_claims_of_different_folders_do_not_wait_on_each_other(tmp_path):
         assert claim_in_a_child_process(child).stdout.strip() == "claimed"
         taken = claim_in_a_child_process(parent)
         assert taken.returncode != 0 and f"in use by pid {os.getpid()}" in taken.stderr
+
+
+def test_views_a_kill_cut_in_half_are_not_taken_for_whole(tmp_path, monkeypatch):
+    import o2recon_core.views as views_module
+    from o2recon_core.views import ObjectViews
+
+    sphere_views(n_views=3, width=16, height=12).save(tmp_path)
+    assert ObjectViews.saved_in(tmp_path)
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt  # stands in for a SIGKILL while views.npz is written
+
+    monkeypatch.setattr(views_module, "save_npz", killed)
+    with pytest.raises(KeyboardInterrupt):
+        sphere_views(n_views=4, width=16, height=12).save(tmp_path)
+    assert not ObjectViews.saved_in(tmp_path)  # so `run --resume` makes them again instead of mixing two saves

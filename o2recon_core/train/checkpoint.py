@@ -16,6 +16,7 @@ folder), and a pickled object in a crafted checkpoint would otherwise run code w
 from __future__ import annotations
 
 import hashlib
+import io
 import pickle
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +27,7 @@ import torch
 
 from o2recon_core.errors import CheckpointError, ConfigError, O2ReconError
 from o2recon_core.field.model import NeuSField
-from o2recon_core.fileio import atomic_path
+from o2recon_core.fileio import write_bytes
 from o2recon_core.train.config import TrainConfig, config_from_dict, config_to_dict
 from o2recon_core.views import ObjectViews
 
@@ -88,8 +89,9 @@ def save_checkpoint(path: Path, parts: TrainingParts, iteration: int, config: Tr
         "views": views_fingerprint(views),
         "losses": dict(losses or {}),
     }
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
+    buffer = io.BytesIO()  # torch's own file writer reports a full disk as a RuntimeError, not ENOSPC
+    torch.save(state, buffer)
+    write_bytes(path, buffer.getvalue())
     return Path(path)
 
 
