@@ -4,9 +4,10 @@ during a checkpoint save leaves the previous checkpoint.
 
 The kills come in chains: a work folder is run, killed, resumed, killed again... until a run ends
 on its own (or a chain has had `CHAIN_KILLS`), so later kills land in resumed runs too. Chains
-start from the uninterrupted run's views (the in-painting is the costly part on two cores), one
-of them from an empty folder, so that kills also land in the in-painting. Kill times are drawn
-uniformly over what is left of the run, from its first progress line on (imports are no fault).
+start from the uninterrupted run's views (the in-painting is the costly part on two cores), the
+first of each thread from an empty folder, so that kills also land in the in-painting. Kill times
+are drawn uniformly over an uninterrupted run's length from its first progress line on (imports
+are no fault), so a resume near the end may finish first: its chain ends there.
 """
 
 from __future__ import annotations
@@ -122,13 +123,13 @@ def _chains(scene: Path, straight: dict, seed: int, kills: int, from_empty: bool
         while True:
             final = made >= kills or chain_kills >= CHAIN_KILLS
             log = root / f"{work.name}-{chain_kills}.log"
-            code, ran, killed = _segment(_argv(scene, work, resume), log, None if final else rng.uniform(0, 1.2 * left))
+            code, _, killed = _segment(_argv(scene, work, resume), log, None if final else rng.uniform(0, left))
             if not killed:
                 assert code == 0, f"{work.name}: exit {code} after {chain_kills} kill(s): {log.read_text()[-2000:]}"
                 break
             made, chain_kills, resume = made + 1, chain_kills + 1, True
             where.append(_where_killed(work))
-            left = max(1.0, left - ran + 1.0)  # about what is left: a resume starts up again, at its checkpoint
+            left = straight["rest_s"]  # a resume may end before the kill: the chain ends there, another begins
         ended.append({"work": work, "kills": chain_kills, "hash": _mesh_hash(work), "files": _files(work),
                       "lock_free": _lock_is_free(work), "lock_text": (work / LOCK_FILE).read_text(), "where": where})
         where = []
@@ -152,7 +153,7 @@ def _where_killed(work: Path) -> str:
 def test_killed_runs_resume_to_the_same_mesh_and_leave_nothing_behind(small_scene, straight):
     with ThreadPoolExecutor(2) as pool:  # two chains at a time: one per core
         halves = list(pool.map(lambda args: _chains(small_scene, straight, *args),
-                               [(1, KILLS // 2, True), (2, KILLS - KILLS // 2, False)]))
+                               [(1, KILLS // 2, True), (2, KILLS - KILLS // 2, True)]))
     chains = halves[0] + halves[1]
     assert sum(c["kills"] for c in chains) == KILLS
     print("kills:", dict(Counter(w for c in chains for w in c["where"])))  # where they landed (-s shows it)
