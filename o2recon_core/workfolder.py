@@ -93,7 +93,10 @@ def _holder(fd: int, wait_s: float = 1.0) -> str:
     while True:
         try:
             record = json.loads(os.pread(fd, 65536, 0).decode())
-            return f"pid {record['pid']} ({record['command']}, since {record['since']})"
+            command = " ".join(str(record["command"]).split())  # one line, whatever the command held
+            if len(command) > 300:
+                command = command[:297] + "..."
+            return f"pid {record['pid']} ({command}, since {record['since']})"
         except (ValueError, KeyError, TypeError):
             if time.monotonic() > deadline:
                 return "another process (it did not say which)"

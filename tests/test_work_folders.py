@@ -214,3 +214,21 @@ def test_views_a_kill_cut_in_half_are_not_taken_for_whole(tmp_path, monkeypatch)
     with pytest.raises(KeyboardInterrupt):
         sphere_views(n_views=4, width=16, height=12).save(tmp_path)
     assert not ObjectViews.saved_in(tmp_path)  # so `run --resume` makes them again instead of mixing two saves
+
+
+def test_run_run_scene_and_benchmark_refuse_a_folder_another_process_holds(small_scene, tmp_path, capsys):
+    work = tmp_path / "w"
+    code = ("import sys, time\nfrom o2recon_core.workfolder import claim_work_folder\n"
+            f"with claim_work_folder({str(work)!r}):\n    print('held', flush=True)\n    time.sleep(120)")
+    holder = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        for argv in (["run", str(small_scene), "--object", "4", "--work", str(work), "--no-inpaint"],
+                     ["run-scene", str(small_scene), "--work", str(work), "--no-inpaint"],
+                     ["benchmark", "--suite", "small", "--out", str(work)]):
+            assert main(["--progress", "quiet", *argv]) == 2, argv
+            assert f"in use by pid {holder.pid} (" in _one_error_line(capsys)
+        assert sorted(p.name for p in work.iterdir()) == [LOCK_FILE]  # nothing written beside it
+    finally:
+        holder.kill()
+        holder.wait()
