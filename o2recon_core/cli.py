@@ -121,14 +121,14 @@ def _stage_config(args: argparse.Namespace, flags: dict[str, Any], sections: tup
 def _run_objects(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.objects import list_objects, objects_table
     from o2recon_core.scan import open_scene
+    from o2recon_core.scan.calibration import skipped_summary
     from o2recon_core.scan.up import estimate_up, parse_up
 
     selection = _stage_config(args, _selection_flags(args), ("selection",), "objects").selection
     given = None if args.up is None else parse_up(args.up)
     scene = open_scene(args.scene)
     if scene.skipped:
-        reporter.log(f"{len(scene.skipped)} frame(s) skipped, e.g. frame {min(scene.skipped)}: "
-                     f"{scene.skipped[min(scene.skipped)]}")
+        reporter.log(skipped_summary(scene.skipped))
     summaries = list_objects(scene, selection, lambda step, total: reporter.progress("objects", step, total))
     up = estimate_up(scene, given).to_json()
     if reporter.mode == "json":  # stdout carries only JSON lines then

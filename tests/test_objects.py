@@ -271,8 +271,8 @@ def test_generated_scene_agrees_with_its_metadata(small_scene):
 
 def test_a_bad_frame_stops_the_survey_with_its_name(tmp_path):
     root = write_export_scene(tmp_path / "s", n_frames=20)
-    (root / "instance-filt" / "3.png").write_bytes(b"broken")
     scene = open_scene(root)
+    (root / "instance-filt" / "3.png").write_bytes(b"broken")  # after open, which would skip it
     with pytest.raises(ScanError, match=r"instance-filt/3\.png: not a readable image"):
         list_objects(scene)
 

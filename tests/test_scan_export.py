@@ -157,3 +157,61 @@ def test_frames_without_instance_or_label_image_are_skipped(tmp_path):
     scene = open_scene(root)
     assert scene.frame_ids == [0, 3]
     assert scene.skipped == {1: "no instance image", 2: "no label image"}
+
+
+def _resize(path: Path, size: tuple[int, int]) -> None:
+    with Image.open(path) as im:
+        resized = im.resize(size)
+    resized.save(path)
+
+
+def test_every_frames_image_size_is_checked_at_open(tmp_path, scene_dir):
+    root = _copy(scene_dir, tmp_path / "s")
+    _resize(root / "color" / "0.jpg", (64, 48))  # the first frame: its size must not become the scan's
+    _resize(root / "depth" / "3.png", (32, 24))
+    _resize(root / "instance-filt" / "5.png", (64, 48))
+    (root / "label-filt" / "6.png").write_bytes(b"not a png")
+    scene = open_scene(root)
+    assert scene.frame_ids == [1, 2, 4, 7]
+    assert scene.color_intrinsics == COLOR_K and scene.depth_intrinsics == DEPTH_K
+    assert scene.label_size == (COLOR_K.width, COLOR_K.height)
+    assert scene.skipped[0] == "colour image is 64x48, expected 128x96 like the scan's other colour images"
+    assert scene.skipped[3] == "depth image is 32x24, expected 64x48 like the scan's other depth images"
+    assert scene.skipped[5].startswith("instance image is 64x48, expected 128x96")
+    assert scene.skipped[6].startswith("unreadable label image (not a readable image")
+
+
+def test_images_that_disagree_with_the_calibration_refuse_the_scan(tmp_path, scene_dir):
+    root = _copy(scene_dir, tmp_path / "s")
+    for p in (root / "color").iterdir():  # every colour image halved, the intrinsics left as they were
+        _resize(p, (64, 48))
+    with pytest.raises(ScanError, match=r"intrinsic_color\.txt: does not fit the colour images \(64x48\): "
+                                        r"the intrinsics put the principal point at \(64\.0, 47\.0\)"):
+        open_scene(root)
+    root = _copy(scene_dir, tmp_path / "t")
+    for i in range(4):  # half the frames of one size, half of another: which are right cannot be told
+        _resize(root / "color" / f"{i}.jpg", (120, 90))
+    with pytest.raises(ScanError, match=r"color: the colour images disagree in size \(.*120x90 in 4 frame\(s\)"):
+        open_scene(root)
+    root = _copy(scene_dir, tmp_path / "u")
+    for p in (root / "instance-filt").iterdir():
+        _resize(p, (64, 64))
+    with pytest.raises(ScanError, match="another aspect ratio than the 128x96 colour images"):
+        open_scene(root)
+
+
+def test_skipped_frames_are_counted_per_reason_with_the_first_ids(tmp_path, scene_dir):
+    from o2recon_core.scan.calibration import skipped_summary
+
+    root = _copy(scene_dir, tmp_path / "s")
+    for i in (1, 2, 3, 5):
+        (root / "depth" / f"{i}.png").unlink()
+    write_matrix(root / "pose" / "6.txt", np.full((4, 4), -np.inf))
+    scene = open_scene(root)
+    assert skipped_summary(scene.skipped) == ("5 frame(s) skipped: 4 no depth image (frames 1, 2, 3, ...); "
+                                              "1 pose is not finite (tracking lost: -inf/nan) (frame 6)")
+    for i in (0, 4, 7):
+        (root / "depth" / f"{i}.png").unlink()
+    with pytest.raises(ScanError, match=r"no usable frames: 8 frame\(s\) skipped: 7 no depth image "
+                                        r"\(frames 0, 1, 2, \.\.\.\); 1 pose is not finite"):
+        open_scene(root)

@@ -138,7 +138,9 @@ def test_labels_missing_from_zip_or_no_zip(tmp_path):
         z.writestr("instance-filt/0.png", _png(np.zeros((48, 64), np.uint8)))
         z.writestr("instance-filt/1.png", b"corrupt")
     scene = open_scene(sens)
-    assert scene.frame_ids == [0, 1] and scene.skipped[2] == "no instance image"
+    # a corrupt image is found at open: its frame is skipped with the reason, not failed on later
+    assert scene.frame_ids == [0] and scene.skipped[2] == "no instance image"
+    assert scene.skipped[1].startswith("unreadable instance image (not a readable image")
     with pytest.raises(ScanError, match=r"s_2d-instance-filt\.zip/instance-filt/1\.png: not a readable image"):
         scene.instance(1)
 

@@ -54,3 +54,68 @@ def sort_poses(poses: dict[int, np.ndarray], skipped: dict[int, str]) -> tuple[l
         else:
             skipped[fid] = problem
     return list(good), good
+
+
+#: How far (a share of the image side) the principal point may lie from the image centre before
+#: the image size is taken to disagree with the intrinsics (ScanNet's lie within 1%).
+PRINCIPAL_POINT_TOLERANCE = 0.2
+#: How far a label image's aspect ratio may differ from the colour image's (labels are drawn on it).
+ASPECT_TOLERANCE = 0.05
+
+
+def size_problem(K: np.ndarray, size: tuple[int, int]) -> str | None:
+    """Why images of `size` (width, height) cannot be the ones intrinsic matrix `K` describes, or None.
+
+    The matrix holds no size; but its principal point lies near the image centre, so an image resized
+    or cropped without its intrinsics puts it far off centre (or outside the image)."""
+    w, h = size
+    cx, cy = float(K[0][2]), float(K[1][2])
+    if abs(cx + 0.5 - w / 2) > PRINCIPAL_POINT_TOLERANCE * w or abs(cy + 0.5 - h / 2) > PRINCIPAL_POINT_TOLERANCE * h:
+        return (f"the intrinsics put the principal point at ({cx:.1f}, {cy:.1f}), far from the centre of a "
+                f"{w}x{h} image: images resized or cropped without their intrinsics?")
+    return None
+
+
+def aspect_problem(size: tuple[int, int], color_size: tuple[int, int]) -> str | None:
+    """Why label images of `size` cannot be drawn on the colour camera of `color_size`, or None."""
+    ratio, expected = size[0] / size[1], color_size[0] / color_size[1]
+    if abs(ratio / expected - 1.0) > ASPECT_TOLERANCE:
+        return (f"{size[0]}x{size[1]} has another aspect ratio than the {color_size[0]}x{color_size[1]} "
+                "colour images they are drawn on")
+    return None
+
+
+def common_size(sizes: dict[int, tuple[int, int]], what: str, where: str | Path,
+                skipped: dict[int, str]) -> tuple[int, int]:
+    """The size most of the frames' `what` images have; frames of another size go to `skipped`.
+
+    Never the first frame's size blindly: one odd frame must not misregister all the others. When no
+    size holds a majority the scan is refused, since which frames are right cannot be told."""
+    counts: dict[tuple[int, int], int] = {}
+    for size in sizes.values():
+        counts[size] = counts.get(size, 0) + 1
+    size = max(counts, key=lambda s: (counts[s], s))
+    if 2 * counts[size] <= len(sizes):
+        listed = ", ".join(f"{w}x{h} in {n} frame(s)" for (w, h), n in sorted(counts.items(), key=lambda i: -i[1]))
+        raise ScanError(where, f"the {what} images disagree in size ({listed}): no size holds a majority")
+    for fid, other in sizes.items():
+        if other != size:
+            skipped[fid] = f"{what} image is {other[0]}x{other[1]}, expected {size[0]}x{size[1]} like the scan's other {what} images"
+    return size
+
+
+def skipped_summary(skipped: dict[int, str], examples: int = 3) -> str:
+    """The skipped frames counted per reason, most common first, with the first few frame ids of each."""
+    by_reason: dict[str, list[int]] = {}
+    for fid in sorted(skipped):
+        by_reason.setdefault(skipped[fid], []).append(fid)
+    parts = []
+    for reason, fids in sorted(by_reason.items(), key=lambda item: (-len(item[1]), item[1][0])):
+        shown = ", ".join(str(f) for f in fids[:examples]) + (", ..." if len(fids) > examples else "")
+        parts.append(f"{len(fids)} {reason} (frame{'s' if len(fids) > 1 else ''} {shown})")
+    return f"{len(skipped)} frame(s) skipped: " + "; ".join(parts)
+
+
+def no_usable_frames(where: str | Path, skipped: dict[int, str]) -> ScanError:
+    """The error for a scan none of whose frames can be used, with every reason counted."""
+    return ScanError(where, f"no usable frames: {skipped_summary(skipped)}")

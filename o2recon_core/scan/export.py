@@ -5,8 +5,9 @@
     instance-filt/N.png, label-filt/N.png                   (optional: extrinsic_*.txt, must be identity)
 
 Frames missing one of colour, depth, pose (or instance/label, when the scan has such images)
-are skipped with a reason. Image sizes are taken from the first usable frame; every later read
-checks against them, so a stray image of another size is reported rather than misregistered.
+are skipped with a reason. Every frame's image sizes are read from the file headers at open: the
+size most frames share (checked against the intrinsics) is the scan's, and a frame of another
+size is skipped with its reason, so a stray image is reported rather than misregistering the rest.
 """
 
 from __future__ import annotations
@@ -16,9 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from o2recon_core.errors import ScanError
-from o2recon_core.scan.calibration import intrinsics_from_matrix, require_identity_extrinsic, sort_poses
-from o2recon_core.scan.images import (decode_color, decode_depth, decode_index_image, image_size,
-                                      read_bytes)
+from o2recon_core.scan.calibration import (aspect_problem, common_size, intrinsics_from_matrix, no_usable_frames,
+                                           require_identity_extrinsic, size_problem, sort_poses)
+from o2recon_core.scan.images import decode_color, decode_depth, decode_index_image, image_file_size, read_bytes
 from o2recon_core.scan.labels import label_names_for
 from o2recon_core.scan.scene import Scene
 
@@ -91,6 +92,37 @@ class ExportSource:
         return decode_index_image(read_bytes(path), self.label_size, path, "label")
 
 
+KIND_NAMES = {"color": "colour", "depth": "depth", "instance": "instance", "label": "label"}
+
+
+def _checked_sizes(root: Path, files: dict[str, dict[int, Path]], frame_ids: list[int], skipped: dict[int, str],
+                   K_color: np.ndarray, K_depth: np.ndarray) -> dict[str, tuple[int, int]]:
+    """Every frame's image sizes, from the file headers: the size most frames share per kind, checked
+    against the intrinsics; frames that are unreadable or of another size go to `skipped`."""
+    kinds = [k for k in KIND_NAMES if files[k] and (k != "label" or files["instance"])]
+    found: dict[str, dict[int, tuple[int, int]]] = {k: {} for k in kinds}
+    for fid in frame_ids:
+        for kind in kinds:
+            try:
+                found[kind][fid] = image_file_size(files[kind][fid])
+            except ScanError as exc:
+                skipped[fid] = f"unreadable {KIND_NAMES[kind]} image ({exc.problem})"
+    good = [fid for fid in frame_ids if fid not in skipped]
+    if not good:
+        return {}
+    sizes = {k: common_size({fid: found[k][fid] for fid in good}, KIND_NAMES[k], root / k, skipped) for k in kinds}
+    for kind, K in (("color", K_color), ("depth", K_depth)):
+        problem = size_problem(K, sizes[kind])
+        if problem:
+            raise ScanError(root / "intrinsic" / f"intrinsic_{kind}.txt",
+                            f"does not fit the {KIND_NAMES[kind]} images ({sizes[kind][0]}x{sizes[kind][1]}): {problem}")
+    if "instance" in sizes:
+        problem = aspect_problem(sizes["instance"], sizes["color"])
+        if problem or sizes.get("label", sizes["instance"]) != sizes["instance"]:
+            raise ScanError(root / "instance-filt", f"instance and label images: {problem or 'of different sizes'}")
+    return sizes
+
+
 def open_export(root: str | Path) -> Scene:
     root = Path(root)
     if not root.is_dir():
@@ -130,13 +162,12 @@ def open_export(root: str | Path) -> Scene:
         except ScanError as exc:
             skipped[fid] = f"unreadable pose ({exc.problem})"
     frame_ids, poses = sort_poses(raw_poses, skipped)
+    sizes = _checked_sizes(root, files, frame_ids, skipped, K_color, K_depth)
+    frame_ids = [fid for fid in frame_ids if fid not in skipped]
+    poses = {fid: poses[fid] for fid in frame_ids}
     if not frame_ids:
-        first = min(skipped)
-        raise ScanError(root, f"no usable frames: all {len(skipped)} skipped (frame {first}: {skipped[first]})")
+        raise no_usable_frames(root, skipped)
 
-    first = frame_ids[0]
-    sizes = {kind: image_size(read_bytes(files[kind][first]), files[kind][first])
-             for kind in ("color", "depth", "instance") if first in files[kind]}
     source = ExportSource(root, files, sizes["color"], sizes["depth"], sizes.get("instance", sizes["color"]))
     return Scene(
         name=root.name, path=root, source=source,

@@ -34,6 +34,17 @@ def image_size(data: bytes, where: str | Path) -> tuple[int, int]:
         raise ScanError(where, f"not a readable image ({exc})") from None
 
 
+def image_file_size(path: Path) -> tuple[int, int]:
+    """(width, height) of an image file, reading only its header (every frame's is checked at open)."""
+    try:
+        with Image.open(path) as im:
+            return int(im.width), int(im.height)
+    except FileNotFoundError:
+        raise ScanError(path, "missing") from None
+    except (UnidentifiedImageError, OSError, ValueError) as exc:
+        raise ScanError(path, f"not a readable image ({exc})") from None
+
+
 def _decode(data: bytes, where: str | Path) -> np.ndarray:
     arr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     if arr is None:

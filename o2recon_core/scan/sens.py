@@ -28,7 +28,8 @@ import numpy as np
 from o2recon_core.camera import Intrinsics
 from o2recon_core.errors import ScanError
 from o2recon_core.fileio import atomic_path
-from o2recon_core.scan.calibration import intrinsics_from_matrix, require_identity_extrinsic, sort_poses
+from o2recon_core.scan.calibration import (aspect_problem, common_size, intrinsics_from_matrix, no_usable_frames,
+                                           require_identity_extrinsic, size_problem, sort_poses)
 from o2recon_core.scan.images import check_depth, decode_color, decode_index_image, image_size
 from o2recon_core.scan.labels import label_names_for
 from o2recon_core.scan.scene import Scene
@@ -41,6 +42,7 @@ _DEPTH_NAMES = {DEPTH_RAW: "raw_ushort", DEPTH_ZLIB: "zlib_ushort"}
 _FRAME_HEADER = struct.Struct("<16f4Q")
 _MATRICES = struct.Struct("<64f")
 _FORMATS = struct.Struct("<2i4IfQ")
+_IMAGE_HEADER_BYTES = 4096  # enough for a PNG's size (its IHDR chunk comes first)
 
 
 @dataclass(frozen=True)
@@ -146,6 +148,17 @@ class _LabelZip:
         stems = (n[len(prefix):-4] for n in self._open().namelist() if n.startswith(prefix) and n.endswith(".png"))
         return {int(s) for s in stems if s.isdigit()}
 
+    def image_size(self, frame_id: int) -> tuple[int, int]:
+        """(width, height) of a member image from its first bytes (no need to inflate all of it)."""
+        where = self.path / self.member(frame_id)
+        try:
+            with self._open().open(self.member(frame_id)) as fh:
+                return image_size(fh.read(_IMAGE_HEADER_BYTES), where)
+        except KeyError:
+            raise ScanError(where, "missing from the zip") from None
+        except (zipfile.BadZipFile, OSError, zlib.error) as exc:
+            raise ScanError(where, f"unreadable ({exc})") from None
+
     def read(self, frame_id: int) -> tuple[bytes, Path]:
         name = self.member(frame_id)
         where = self.path / name
@@ -219,6 +232,24 @@ class SensSource:
         return decode_index_image(data, self.label_size, where, "label")
 
 
+def _label_size(instances: _LabelZip, frame_ids: list[int], skipped: dict[int, str],
+                color_size: tuple[int, int]) -> tuple[int, int]:
+    """The size most instance images share; unreadable ones and those of another size go to `skipped`."""
+    sizes: dict[int, tuple[int, int]] = {}
+    for fid in frame_ids:
+        try:
+            sizes[fid] = instances.image_size(fid)
+        except ScanError as exc:
+            skipped[fid] = f"unreadable instance image ({exc.problem})"
+    if not sizes:
+        return color_size
+    size = common_size(sizes, "instance", instances.path, skipped)
+    problem = aspect_problem(size, color_size)
+    if problem:
+        raise ScanError(instances.path, f"instance images: {problem}")
+    return size
+
+
 def label_zip_paths(sens_path: Path) -> tuple[Path, Path]:
     stem = sens_path.stem
     return (sens_path.with_name(f"{stem}_2d-instance-filt.zip"), sens_path.with_name(f"{stem}_2d-label-filt.zip"))
@@ -253,13 +284,20 @@ def open_sens(path: str | Path) -> Scene:
             poses[fid] = e.pose
     frame_ids, poses = sort_poses(poses, skipped)
     if not frame_ids:
-        first = min(skipped)
-        raise ScanError(path, f"no usable frames: all {len(skipped)} skipped (frame {first}: {skipped[first]})")
+        raise no_usable_frames(path, skipped)
 
+    for which, K, size in (("colour", header.intrinsic_color, header.color_size),
+                           ("depth", header.intrinsic_depth, header.depth_size)):
+        problem = size_problem(K, size)
+        if problem:
+            raise ScanError(path, f"the header's {which} size {size[0]}x{size[1]} does not fit its intrinsics: {problem}")
     label_size = header.color_size
     if with_instances is not None:
-        data, where = instance_zip.read(frame_ids[0])
-        label_size = image_size(data, where)
+        label_size = _label_size(instance_zip, frame_ids, skipped, header.color_size)
+        frame_ids = [fid for fid in frame_ids if fid not in skipped]
+        poses = {fid: poses[fid] for fid in frame_ids}
+        if not frame_ids:
+            raise no_usable_frames(path, skipped)
     source = SensSource(path, header, entries, label_size, instance_zip, label_zip)
     return Scene(
         name=path.stem, path=path, source=source,

@@ -1,0 +1,46 @@
+"""Bad input that used to give wrong answers with exit 0, or a traceback: each now gets one named line
+and exit 2, or is skipped with its reason (issue 25). Small generated scenes, copied before changing."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from PIL import Image
+
+from o2recon_core.cli import main
+
+
+def _copy(scene: Path, dst: Path) -> Path:
+    return Path(shutil.copytree(scene, dst))
+
+
+def _objects_json(scene: Path, capsys) -> dict:
+    capsys.readouterr()
+    assert main(["--progress", "quiet", "objects", str(scene), "--json"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_an_odd_first_colour_image_leaves_the_other_frames_counts_right(small_scene, tmp_path, capsys):
+    odd = _copy(small_scene, tmp_path / "odd")
+    with Image.open(odd / "color" / "0.jpg") as im:
+        im.resize((im.width // 2, im.height // 2)).save(odd / "color" / "0.jpg")
+    without = _copy(small_scene, tmp_path / "without")
+    (without / "color" / "0.jpg").unlink()  # the same scan without frame 0: what the counts must be
+    assert _objects_json(odd, capsys) == _objects_json(without, capsys)
+    assert main(["--progress", "json", "objects", str(odd), "--json"]) == 0
+    logs = [e["message"] for e in map(json.loads, capsys.readouterr().out.splitlines()) if e["event"] == "log"]
+    assert any("1 colour image is" in line and "(frame 0)" in line for line in logs), logs
+
+
+def test_colour_images_resized_without_their_intrinsics_refuse_the_scan(small_scene, tmp_path, capsys):
+    odd = _copy(small_scene, tmp_path / "odd")
+    for p in (odd / "color").iterdir():
+        with Image.open(p) as im:
+            im.resize((im.width // 2, im.height // 2)).save(p)
+    capsys.readouterr()
+    assert main(["--progress", "quiet", "objects", str(odd)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "intrinsic_color.txt: does not fit the colour images" in err
