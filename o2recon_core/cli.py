@@ -337,7 +337,7 @@ def _run_inpaint(args: argparse.Namespace, reporter: Reporter) -> int:
     views, sketches, amodal = sketched_views(scene, args.object, settings.selection, args.sketch,
                                              config.sketch_views if args.simulate_sketch else None, config.seed,
                                              lambda s, t: reporter.progress("views", s, t), config.sketch_level,
-                                             given_up(config))
+                                             given_up(config), reporter)
     run_inpaint_stage(views, sketches, args.work, config, reporter, amodal)
     report = json.loads((args.work / "inpaint" / "report.json").read_text())
     line = f"wrote {args.work / 'inpaint'} (report.json, contact_sheet.png) and {args.work / 'views.npz'}"

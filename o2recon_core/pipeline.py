@@ -72,7 +72,7 @@ def prepare_views(scene_path: Path, object_id: int, work: Path, options: RunOpti
     config.validate()
     simulate = config.sketch_views if options.simulate_sketch else None
     views, sketches, amodal = sketched_views(scene, object_id, selection, options.sketch_dir, simulate, config.seed,
-                                             on_progress, config.sketch_level, given_up(config))
+                                             on_progress, config.sketch_level, given_up(config), reporter)
     _log_selection(views, reporter)
     return run_inpaint_stage(views, sketches, work, config, reporter, amodal), scene
 

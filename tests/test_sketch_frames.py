@@ -154,3 +154,33 @@ def test_sketched_views_says_how_sketches_must_be_given(tmp_path):
         sketched_views(scene, 1, None, None, 2, seed=0)
     with pytest.raises(O2ReconError, match="no sketch PNGs"):
         sketched_views(scene, 1, None, tmp_path / "s" / "pose", None, seed=0)
+
+
+def test_sketch_extensions_in_any_case_and_ignored_files_named(scene_dir, tmp_path):
+    import io
+
+    from o2recon_core.errors import O2ReconError
+    from o2recon_core.inpaint.sketch import sketched_views
+    from o2recon_core.progress import Reporter
+
+    scene = open_scene(scene_dir)
+    frame = load_object_views(scene, 1).frame_ids[0]
+    visible = clean_mask(scene.rgbd(frame).instance == 1)
+    folder = tmp_path / "sketches"
+    folder.mkdir()
+    Image.fromarray(visible.astype(np.uint8) * 255).save(folder / f"{frame}.PNG", format="PNG")
+    (folder / "notes.txt").write_text("the legs")
+    (folder / f".{frame}.png.x1.tmp.png").write_bytes(b"half a save")
+    (folder / "old").mkdir()
+    log = io.StringIO()
+    _, sketches, _ = sketched_views(scene, 1, None, folder, None, seed=0, reporter=Reporter("json", log))
+    assert list(sketches) == [frame] and sketches[frame].sum() == visible.sum()
+    message = json.loads(log.getvalue().splitlines()[-1])["message"]
+    assert message.startswith(f"{folder}: ignored 3 file(s) in the sketch folder: ")
+    assert "notes.txt (not a .png)" in message and "old (a folder)" in message
+    assert f".{frame}.png.x1.tmp.png (temporary file of an interrupted save)" in message
+    (folder / f"{frame}.png").write_bytes((folder / f"{frame}.PNG").read_bytes())
+    if len(list(folder.iterdir())) == 4:  # a case-insensitive file system holds one of the two
+        return
+    with pytest.raises(O2ReconError, match=f"a second sketch for frame {frame}"):
+        sketched_views(scene, 1, None, folder, None, seed=0)

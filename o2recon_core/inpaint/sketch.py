@@ -17,6 +17,7 @@ offset, thin parts missed, spilling well past the outline, wobbly (`rough_sketch
 from __future__ import annotations
 
 from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -27,6 +28,7 @@ from o2recon_core.errors import O2ReconError
 from o2recon_core.fileio import is_temporary
 from o2recon_core.inpaint.config import SketchLevel
 from o2recon_core.objects import ObjectSelection, ProgressFn, load_object_views, suggest_sketch_frames
+from o2recon_core.progress import QUIET, Reporter
 from o2recon_core.scan.groundtruth import amodal_dir, amodal_masks
 from o2recon_core.scan.scene import Scene
 from o2recon_core.views import ObjectViews
@@ -45,22 +47,46 @@ def _read_sketch_png(path: Path) -> np.ndarray:
     return painted
 
 
-def sketch_files(folder: str | Path) -> dict[int, Path]:
-    """`folder`'s sketch PNGs by frame id (an interrupted save's temporary files skipped); a PNG
-    not named by a frame id, or none at all, is an error naming the folder or file."""
+class SketchFiles(NamedTuple):
+    """A sketch folder's PNGs by frame id, and every other entry with the reason it is not read."""
+
+    files: dict[int, Path]
+    ignored: dict[str, str]
+
+    def ignored_line(self, folder: str | Path) -> str | None:
+        """One sentence for the user naming the ignored entries, or None when every file was read."""
+        if not self.ignored:
+            return None
+        return (f"{folder}: ignored {len(self.ignored)} file(s) in the sketch folder: "
+                + "; ".join(f"{name} ({why})" for name, why in sorted(self.ignored.items())))
+
+
+def sketch_files(folder: str | Path) -> SketchFiles:
+    """`folder`'s sketch PNGs by frame id (`.png` in any case: `1.PNG` too) and what was ignored
+    (an interrupted save's temporary files, other files, sub-folders); a PNG not named by a frame
+    id, two PNGs for one frame, or no PNG at all is an error naming the folder or file."""
     folder = Path(folder)
     if not folder.is_dir():
         raise O2ReconError(f"{folder}: sketch folder does not exist")
-    files = {}
-    for path in sorted(folder.glob("*.png")):
+    files: dict[int, Path] = {}
+    ignored: dict[str, str] = {}
+    for path in sorted(folder.iterdir()):
         if is_temporary(path):
-            continue
-        if not path.stem.isdigit():
+            ignored[path.name] = "temporary file of an interrupted save"
+        elif path.is_dir():
+            ignored[path.name] = "a folder"
+        elif path.suffix.lower() != ".png":
+            ignored[path.name] = "not a .png"
+        elif not path.stem.isdigit():
             raise O2ReconError(f"{path}: sketch files are named by frame id, e.g. 120.png")
-        files[int(path.stem)] = path
+        elif int(path.stem) in files:
+            raise O2ReconError(f"{path}: a second sketch for frame {int(path.stem)} (beside {files[int(path.stem)].name})")
+        else:
+            files[int(path.stem)] = path
     if not files:
-        raise O2ReconError(f"{folder}: no sketch PNGs (<frame id>.png) found")
-    return files
+        raise O2ReconError(f"{folder}: no sketch PNGs (<frame id>.png) found"
+                           + (f"; ignored: {', '.join(sorted(ignored))}" if ignored else ""))
+    return SketchFiles(files, ignored)
 
 
 def load_sketches(folder: str | Path, frame_ids: list[int], grid: Intrinsics,
@@ -74,7 +100,7 @@ def load_sketches(folder: str | Path, frame_ids: list[int], grid: Intrinsics,
     """
     wanted = {int(f) for f in frame_ids}
     sketches: dict[int, np.ndarray] = {}
-    for frame, path in sketch_files(folder).items():
+    for frame, path in sketch_files(folder).files.items():
         if frame not in wanted:
             raise O2ReconError(f"{path}: frame {frame} is not one of this object's views "
                                f"({', '.join(map(str, sorted(wanted)))})")
@@ -189,7 +215,7 @@ def simulate_sketches(views: ObjectViews, amodal: np.ndarray, frames: list[int],
 
 def sketched_views(scene: Scene, object_id: int, selection: ObjectSelection | None, sketch_dir: str | Path | None,
                    simulate_views: int | None, seed: int, on_progress: ProgressFn | None = None,
-                   level: SketchLevel = "tidy", up: np.ndarray | None = None
+                   level: SketchLevel = "tidy", up: np.ndarray | None = None, reporter: Reporter = QUIET
                    ) -> tuple[ObjectViews, dict[int, np.ndarray], np.ndarray | None]:
     """A run's object views with its sketched frames among them, the sketches, and the amodal
     masks of the views (None without ground truth). `up`: the scan's up if the user gave it
@@ -198,12 +224,16 @@ def sketched_views(scene: Scene, object_id: int, selection: ObjectSelection | No
     The sketches are read from `sketch_dir`, or simulated on the first `simulate_views`
     suggested frames (`suggest_sketch_frames`; needs amodal ground truth to paint them).
     Simulation gives no sketch (an empty dict) where no suggested frame hides enough to sketch;
-    the stage then keeps the visible masks and says so.
+    the stage then keeps the visible masks and says so. Files of the sketch folder that are not
+    read are named through `reporter`: a sketch silently left out would be worse.
     """
     if (sketch_dir is None) == (simulate_views is None):
         raise O2ReconError("give either a sketch folder or a number of views to simulate sketches for")
     if sketch_dir is not None:
-        frames = sorted(sketch_files(sketch_dir))
+        found = sketch_files(sketch_dir)
+        if found.ignored:
+            reporter.log(found.ignored_line(sketch_dir))
+        frames = sorted(found.files)
     elif amodal_dir(scene, object_id) is None:
         raise O2ReconError(f"{scene.path}: simulated sketches need amodal ground truth (a generated scene "
                            "with gt/amodal); sketch the hidden parts and pass --sketch DIR instead")
