@@ -155,7 +155,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 def _run_evaluate(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.evaluate import evaluate_paths, summary_line
 
-    metrics = evaluate_paths(args.pred, args.gt, threshold_cm=args.threshold_cm)
+    metrics = evaluate_paths(args.pred, args.gt, threshold_cm=args.threshold_cm, warn=reporter.log)
     if reporter.mode == "json":  # stdout carries only JSON lines then
         reporter.result(pred=str(args.pred), gt=str(args.gt), metrics=metrics)
     elif args.json:

@@ -21,8 +21,9 @@ files always give the same numbers.
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import trimesh
@@ -42,9 +43,18 @@ def _threshold_key(threshold_cm: float) -> str:
     return f"{threshold_cm:g}"
 
 
+def _warn(message: str) -> None:
+    warnings.warn(message, stacklevel=3)
+
+
 def load_points(path: str | Path, seed: int = 0, density: float = DENSITY,
-                min_points: int = MIN_POINTS, max_points: int = MAX_POINTS) -> np.ndarray:
-    """Points (N, 3) from a mesh (sampled on its surface) or a point cloud (PLY/OBJ/GLB...)."""
+                min_points: int = MIN_POINTS, max_points: int = MAX_POINTS,
+                warn: Callable[[str], None] = _warn) -> np.ndarray:
+    """Points (N, 3) from a mesh (sampled on its surface) or a point cloud (PLY/OBJ/GLB...).
+
+    A face on a NaN or infinite vertex is an error naming it (it has no area to sample, which
+    would read as a degenerate mesh); a cloud's non-finite points are dropped and counted through
+    `warn` (a warning by default), since the rest of the cloud is still a measurement."""
     path = Path(path)
     if not path.is_file():
         raise O2ReconError(f"{path}: no such mesh or point-cloud file")
@@ -59,14 +69,24 @@ def load_points(path: str | Path, seed: int = 0, density: float = DENSITY,
     rng = np.random.default_rng(seed)
     if meshes:
         mesh = trimesh.util.concatenate(meshes) if len(meshes) > 1 else meshes[0]
+        used = np.unique(np.asarray(mesh.faces))
+        bad = used[~np.all(np.isfinite(np.asarray(mesh.vertices)[used]), axis=1)]
+        if len(bad):
+            raise O2ReconError(f"{path}: {len(bad)} vertex(es) of its faces are NaN or infinite (first: vertex "
+                               f"{int(bad[0])}, {np.asarray(mesh.vertices)[bad[0]].tolist()}); fix or remove them")
         if not mesh.area > 0:
             raise O2ReconError(f"{path}: the mesh has no surface area (all faces degenerate)")
         count = int(np.clip(mesh.area * density, min_points, max_points))
         return sample_surface(mesh, count, rng)
     points = np.concatenate(clouds) if clouds else np.zeros((0, 3))
-    points = points[np.all(np.isfinite(points), axis=1)]
+    finite = np.all(np.isfinite(points), axis=1)
+    dropped = int(len(points) - finite.sum())
+    points = points[finite]
     if len(points) == 0:
-        raise O2ReconError(f"{path}: contains no faces and no points")
+        raise O2ReconError(f"{path}: contains no faces and no points"
+                           + (f" but {dropped} NaN or infinite one(s)" if dropped else ""))
+    if dropped:
+        warn(f"{path}: dropped {dropped} NaN or infinite point(s) of {len(points) + dropped}")
     if len(points) > max_points:
         points = points[rng.choice(len(points), max_points, replace=False)]
     return points
@@ -147,9 +167,9 @@ def score(pred_points: np.ndarray, gt_points: np.ndarray, threshold_cm: float = 
     }
 
 
-def evaluate_paths(pred: str | Path, gt: str | Path, threshold_cm: float = 5.0) -> dict:
+def evaluate_paths(pred: str | Path, gt: str | Path, threshold_cm: float = 5.0, warn: Callable[[str], None] = _warn) -> dict:
     """`score` between two files (meshes are sampled on their surfaces, clouds used as they are)."""
-    return score(load_points(pred, seed=0), load_points(gt, seed=1), threshold_cm)
+    return score(load_points(pred, seed=0, warn=warn), load_points(gt, seed=1, warn=warn), threshold_cm)
 
 
 def summary_line(metrics: dict) -> str:

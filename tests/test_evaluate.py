@@ -115,3 +115,25 @@ def test_cli_json_progress_mode_prints_one_result_line(spheres, capsys):
     assert len(lines) == 1
     event = json.loads(lines[0])
     assert event["event"] == "result" and event["metrics"]["fscore"] == 1.0
+
+
+def test_a_nan_vertex_is_named_and_nan_points_are_counted(tmp_path, capsys):
+    mesh = trimesh.creation.icosphere(subdivisions=2)
+    mesh.vertices[7] = np.nan
+    mesh.export(tmp_path / "nan.ply")
+    with pytest.raises(O2ReconError, match=r"nan\.ply: 1 vertex\(es\) of its faces are NaN or infinite \(first: vertex 7"):
+        load_points(tmp_path / "nan.ply")
+    pts = np.random.default_rng(1).random((500, 3))
+    pts[[3, 40, 41]] = np.nan
+    trimesh.PointCloud(pts).export(tmp_path / "cloud.ply")
+    notes: list[str] = []
+    assert len(load_points(tmp_path / "cloud.ply", warn=notes.append)) == 497
+    assert notes == [f"{tmp_path / 'cloud.ply'}: dropped 3 NaN or infinite point(s) of 500"]
+    with pytest.warns(UserWarning, match="dropped 3 NaN"):
+        load_points(tmp_path / "cloud.ply")
+    trimesh.PointCloud(np.full((4, 3), np.nan)).export(tmp_path / "all_nan.ply")
+    with pytest.raises(O2ReconError, match="no faces and no points but 4 NaN or infinite"):
+        load_points(tmp_path / "all_nan.ply")
+    capsys.readouterr()
+    assert main(["evaluate", str(tmp_path / "cloud.ply"), str(tmp_path / "nan.ply")]) == 2
+    assert "vertex 7" in capsys.readouterr().err
