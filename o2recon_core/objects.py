@@ -514,6 +514,26 @@ def _added_frames(scene: Scene, object_id: int, extra_frames: Iterable[int], cho
     return added
 
 
+def no_such_object(scene: Scene, object_id: int, present: Iterable[int]) -> ConfigError:
+    """The error for an object id no instance image shows, listing those that some image does."""
+    ids = ", ".join(str(i) for i in sorted(present)) or "none"
+    return ConfigError(f"{scene.path}: no object {object_id}: it does not exist in the instance images "
+                       f"(objects: {ids}; `o2recon objects` lists them)")
+
+
+def require_object(scene: Scene, object_id: int) -> None:
+    """Raise `no_such_object` unless some instance image shows `object_id`: checked before anything
+    else needs the object, so that a mistyped id is not blamed on something else (no ground truth, a
+    sketch folder). Stops at the first frame showing it; only a missing object costs a whole pass."""
+    present: set[int] = set()
+    for fid in scene.frame_ids:
+        ids = np.unique(scene.instance(fid))
+        if int(object_id) in ids:
+            return
+        present.update(int(i) for i in ids if i > 0)
+    raise no_such_object(scene, object_id, present)
+
+
 def load_object_views(scene: Scene, object_id: int, selection: ObjectSelection | None = None,
                       on_progress: ProgressFn | None = None, extra_frames: Iterable[int] = (),
                       up: np.ndarray | None = None) -> ObjectViews:
@@ -528,8 +548,7 @@ def load_object_views(scene: Scene, object_id: int, selection: ObjectSelection |
     object_id = int(object_id)
     survey = _survey(scene, selection, only=object_id, on_progress=on_progress)
     if object_id not in survey.present:
-        ids = ", ".join(str(i) for i in sorted(survey.present)) or "none"
-        raise ConfigError(f"{scene.path}: no object {object_id} in the instance images (objects: {ids})")
+        raise no_such_object(scene, object_id, survey.present)
     rule = frame_rule(scene, survey.frame_pixels.get(object_id, {}), selection)
     if rule.rule is None:
         relative = (f", nor >= {selection.relative_fraction:g} of its largest area in {selection.relative_min_frames} "

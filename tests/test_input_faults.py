@@ -44,3 +44,24 @@ def test_colour_images_resized_without_their_intrinsics_refuse_the_scan(small_sc
     assert main(["--progress", "quiet", "objects", str(odd)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "intrinsic_color.txt: does not fit the colour images" in err
+
+
+def _error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    return err
+
+
+@pytest.mark.parametrize("command", [
+    ["run", "--simulate-sketch"], ["inpaint", "--simulate-sketch"], ["inpaint", "--sketch", "SKETCHES"],
+    ["baseline-tsdf", "--out", "WORK/tsdf.ply"]])
+def test_an_unknown_object_id_is_said_not_to_exist_first(small_scene, tmp_path, capsys, command):
+    work = tmp_path / "work"
+    (tmp_path / "sketches").mkdir()  # empty: the id must be blamed, not the folder
+    argv = [str(tmp_path / "sketches") if a == "SKETCHES" else a.replace("WORK", str(work)) for a in command]
+    capsys.readouterr()
+    rest = [] if command[0] == "baseline-tsdf" else ["--work", str(work)]
+    assert main(["--progress", "quiet", argv[0], str(small_scene), "--object", "999", *rest, *argv[1:]]) == 2
+    err = _error_line(capsys)
+    assert "no object 999: it does not exist in the instance images (objects: 1, 2, 3" in err, err
+    assert "o2recon objects" in err and not work.exists()

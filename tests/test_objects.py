@@ -146,7 +146,7 @@ def test_object_views_save_and_load(gt_scene_dir, tmp_path):
 
 def test_load_object_views_errors(gt_scene_dir):
     scene = open_scene(gt_scene_dir)
-    with pytest.raises(ConfigError, match=r"no object 9 .*objects: 1, 2"):
+    with pytest.raises(ConfigError, match=r"no object 9: it does not exist .*objects: 1, 2"):
         load_object_views(scene, 9)
     strict = ObjectSelection(small_scan_fraction=1.0)  # all 24 frames asked for: the release's rule fails
     with pytest.raises(ConfigError, match="object 2 covers .* in only"):

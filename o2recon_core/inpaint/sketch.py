@@ -27,7 +27,8 @@ from o2recon_core.camera import Intrinsics, resample_to_camera
 from o2recon_core.errors import O2ReconError
 from o2recon_core.fileio import is_temporary
 from o2recon_core.inpaint.config import SketchLevel
-from o2recon_core.objects import ObjectSelection, ProgressFn, load_object_views, suggest_sketch_frames
+from o2recon_core.objects import (ObjectSelection, ProgressFn, load_object_views, require_object,
+                                  suggest_sketch_frames)
 from o2recon_core.progress import QUIET, Reporter
 from o2recon_core.scan.groundtruth import amodal_dir, amodal_masks
 from o2recon_core.scan.scene import Scene
@@ -229,6 +230,7 @@ def sketched_views(scene: Scene, object_id: int, selection: ObjectSelection | No
     """
     if (sketch_dir is None) == (simulate_views is None):
         raise O2ReconError("give either a sketch folder or a number of views to simulate sketches for")
+    require_object(scene, object_id)
     if sketch_dir is not None:
         found = sketch_files(sketch_dir)
         if found.ignored:
