@@ -66,10 +66,8 @@ def _add_objects(sub: argparse._SubParsersAction) -> None:
     p.add_argument("scene", type=Path, help="ScanNet export folder or .sens file")
     p.add_argument("--json", action="store_true",
                    help="print JSON: the scan's up and floor ('up') and the objects ('objects')")
-    _add_up(p)
     _add_selection_settings(p)
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="selection.KEY=VALUE",
-                   help="any frame-selection setting, e.g. --set selection.relative=false (repeatable)")
+    _add_selection_set(p)
     p.set_defaults(handler=_run_objects)
 
 
@@ -80,7 +78,10 @@ def _add_up(p: argparse.ArgumentParser) -> None:
 
 
 def _add_selection_settings(p: argparse.ArgumentParser) -> None:
-    """The frame-selection flags of `objects`, `inpaint` and `run` (see `_selection_flags`)."""
+    """The frame-selection flags of every command that lists or selects objects (`objects`,
+    `baseline-tsdf`, `inpaint`, `run`, `run-scene`; see `_selection_flags`), and `--up`: one
+    set, so that what one command selects another can select too."""
+    _add_up(p)
     p.add_argument("--min-pixels", type=int, default=None,
                    help="pixels an object must cover at 1296x968 (scaled to the frame size) for a frame to count "
                         "under the release's rule (default 40000)")
@@ -88,6 +89,24 @@ def _add_selection_settings(p: argparse.ArgumentParser) -> None:
                    help="frames the release's rule needs, or all frames of a shorter scan (default 20, and 20%% "
                         "of the frames of a small scan); below the rule an object falls back to the relative rule "
                         "(docs/scan.md)")
+
+
+def _add_selection_set(p: argparse.ArgumentParser) -> None:
+    """`--set` for the commands whose only settings are the frame selection's."""
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="selection.KEY=VALUE",
+                   help="any frame-selection setting, e.g. --set selection.relative=false (repeatable)")
+
+
+def _selection_config(args: argparse.Namespace, command: str):
+    """The `selection` settings of a command with `_add_selection_settings` and `_add_selection_set`."""
+    return _stage_config(args, _selection_flags(args), ("selection",), command).selection
+
+
+def _given_up(args: argparse.Namespace):
+    """`--up` as a unit vector, None to estimate it."""
+    from o2recon_core.scan.up import parse_up
+
+    return None if args.up is None else parse_up(args.up)
 
 
 def _selection_flags(args: argparse.Namespace) -> dict[str, Any]:
@@ -122,10 +141,10 @@ def _run_objects(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.objects import list_objects, objects_table
     from o2recon_core.scan import open_scene
     from o2recon_core.scan.calibration import skipped_summary
-    from o2recon_core.scan.up import estimate_up, parse_up
+    from o2recon_core.scan.up import estimate_up
 
-    selection = _stage_config(args, _selection_flags(args), ("selection",), "objects").selection
-    given = None if args.up is None else parse_up(args.up)
+    selection = _selection_config(args, "objects")
+    given = _given_up(args)
     scene = open_scene(args.scene)
     if scene.skipped:
         reporter.log(skipped_summary(scene.skipped))
@@ -168,9 +187,11 @@ def _run_evaluate(args: argparse.Namespace, reporter: Reporter) -> int:
 def _add_baseline_tsdf(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("baseline-tsdf", help="visible-only TSDF fusion of one object")
     p.add_argument("scene", type=Path)
-    p.add_argument("--object", type=int, required=True)
+    p.add_argument("--object", type=int, required=True, help="instance id (see `o2recon objects`)")
     p.add_argument("--out", type=Path, required=True, help="mesh to write (.ply, .obj or .glb), world coordinates")
     p.add_argument("--voxel-size", type=float, default=0.01, help="metres (default 0.01)")
+    _add_selection_settings(p)
+    _add_selection_set(p)
     p.set_defaults(handler=_run_baseline_tsdf)
 
 
@@ -182,9 +203,10 @@ def _run_baseline_tsdf(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.objects import load_object_views
     from o2recon_core.scan import open_scene
 
+    selection, up = _selection_config(args, "baseline-tsdf"), _given_up(args)
     start = time.monotonic()
-    views = load_object_views(open_scene(args.scene), args.object,
-                              on_progress=lambda step, total: reporter.progress("frames", step, total))
+    views = load_object_views(open_scene(args.scene), args.object, selection,
+                              lambda step, total: reporter.progress("frames", step, total), up=up)
     mesh = fuse_object(views, voxel_size=args.voxel_size)
     path = export_mesh(mesh, args.out)
     seconds = time.monotonic() - start
@@ -297,7 +319,6 @@ def _add_inpaint_settings(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="in-painting and sketch simulation seed (default 0)")
     p.add_argument("--sketch-consensus", action="store_true",
                    help="drop sketched pixels that the other sketched frames rule out (see docs/inpaint.md)")
-    _add_up(p)
 
 
 def _inpaint_flags(args: argparse.Namespace) -> dict[str, Any]:

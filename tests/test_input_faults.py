@@ -65,3 +65,24 @@ def test_an_unknown_object_id_is_said_not_to_exist_first(small_scene, tmp_path, 
     err = _error_line(capsys)
     assert "no object 999: it does not exist in the instance images (objects: 1, 2, 3" in err, err
     assert "o2recon objects" in err and not work.exists()
+
+
+def test_baseline_tsdf_selects_a_small_object_with_the_flags_run_takes(small_scene, tmp_path, capsys):
+    from o2recon_core.cli import build_parser
+
+    rows = _objects_json(small_scene, capsys)["objects"]
+    small = next(r for r in rows if r["rule"] is None and r["frames"] >= 1)  # no rule takes it by default
+    out = tmp_path / "tsdf.ply"
+    base = ["--progress", "quiet", "baseline-tsdf", str(small_scene), "--object", str(small["id"]), "--out", str(out)]
+    assert main(base) == 2 and not out.exists()
+    assert "covers" in _error_line(capsys)
+    flags = ["--min-frames", str(small["frames"]), "--up", "z", "--set", "selection.relative=false"]
+    assert main(base + flags) == 0 and out.is_file()
+    assert main(base + ["--set", f"selection.min_frames={small['frames']}", "--set",
+                        "selection.small_scan_fraction=1.0"]) == 0
+    run = build_parser().parse_args(["run", str(small_scene), "--object", str(small["id"]), "--work", str(tmp_path),
+                                     "--no-inpaint", "--min-pixels", "100", *flags])
+    assert (run.min_frames, run.min_pixels, run.up, run.overrides) == (small["frames"], 100, "z",
+                                                                       ["selection.relative=false"])
+    assert main(base + ["--set", "inpaint.seed=1"]) == 2  # only selection.* settings apply to a TSDF
+    assert "takes selection.KEY=VALUE only" in _error_line(capsys)
