@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from o2recon_core.errors import O2ReconError
+from o2recon_core.errors import O2ReconError, StorageError
 from o2recon_core.progress import Reporter
 
 #: `train.config.PRESETS`' names (not imported: the CLI starts without torch; a test compares them)
@@ -402,6 +402,7 @@ def _train_config(args: argparse.Namespace, flags: dict[str, Any] | None = None)
         overrides["field.sdf.cascade"] = False
     config = make_config(args.preset, overrides)
     apply_overrides(config, list(args.overrides))  # --set wins over the explicit flags
+    config.validate()  # before any command writes a file
     return config
 
 
@@ -607,6 +608,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.handler(args, reporter) or 0)
     except O2ReconError as exc:
         reporter.error(str(exc))
+        return 2
+    except OSError as exc:  # a read-only folder, a full disk, no permission: one line naming the file
+        reporter.error(str(StorageError.from_os_error(exc)))
         return 2
     except KeyboardInterrupt:
         reporter.error("interrupted")

@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shutil
 import struct
 import tempfile
@@ -32,9 +33,20 @@ def is_temporary(path: str | Path) -> bool:
     return name.startswith(".") and _TEMP_MARK in name
 
 
+def destination_of(path: str | Path) -> Path:
+    """The file an atomic write's temporary `path` was to become (`path` itself for any other):
+    what an error during the write should name."""
+    path = Path(path)
+    match = re.fullmatch(r"\.(.+)\.[^.]+" + re.escape(_TEMP_MARK) + r"(\.[^.]*)?", path.name)
+    return path.with_name(match.group(1)) if match else path
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
-    """Yield a temporary path beside `path`; rename it onto `path` only if the block succeeds."""
+    """Yield a temporary path beside `path`; rename it onto `path` only if the block succeeds.
+
+    An OSError without a file name (a full disk fails `write()` with none) gets `path`'s, so the
+    one-line error the CLI makes of it says which file could not be written."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=_TEMP_MARK + path.suffix, dir=path.parent)
@@ -43,6 +55,10 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     try:
         yield tmp_path
         os.replace(tmp_path, path)
+    except OSError as exc:
+        if exc.filename is None:
+            raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
+        raise
     finally:
         if tmp_path.exists():
             tmp_path.unlink()

@@ -11,6 +11,8 @@ so the field sees an object the same way however the scan's world is turned).
 from __future__ import annotations
 
 import json
+import zipfile
+import zlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -107,18 +109,45 @@ class ObjectViews:
         for p in (meta_path, npz_path):
             if not p.is_file():
                 raise O2ReconError(f"{p}: missing; run `o2recon inpaint` (or `o2recon run`) for this work folder first")
+        meta, arrays = _read_json(meta_path), _read_npz(npz_path)
+        for where, found, keys in ((meta_path, meta, META_KEYS), (npz_path, arrays, ARRAY_KEYS)):
+            missing = [k for k in keys if k not in found]
+            if missing:
+                raise O2ReconError(f"{where}: missing {', '.join(map(repr, missing))}; {REDO}")
         try:
-            meta = json.loads(meta_path.read_text())
-            with np.load(npz_path) as data:
-                arrays = {k: data[k] for k in data.files}
-        except (OSError, ValueError, json.JSONDecodeError) as exc:
-            raise O2ReconError(f"{folder}: unreadable object views ({exc})") from exc
-        return cls(object_id=int(meta["object_id"]), label=meta["label"], scene_path=meta["scene_path"],
-                   frame_ids=[int(f) for f in meta["frame_ids"]], intrinsics=Intrinsics(**meta["intrinsics"]),
-                   poses=arrays["poses"], colors=arrays["colors"], depths=arrays["depths"],
-                   visible_masks=arrays["visible_masks"].astype(bool),
-                   updated_masks=arrays["updated_masks"].astype(bool),
-                   center=np.asarray(meta["center"], dtype=np.float64), scale=float(meta["scale"]),
-                   info=meta.get("info", {}), inpainted_depths=arrays.get("inpainted_depths"),
-                   rotation=np.asarray(meta.get("rotation", np.eye(3)), dtype=np.float64),
-                   seen_through=SeenThrough.from_saved(meta["seen_through"], arrays) if "seen_through" in meta else None)
+            return cls(object_id=int(meta["object_id"]), label=meta["label"], scene_path=meta["scene_path"],
+                       frame_ids=[int(f) for f in meta["frame_ids"]], intrinsics=Intrinsics(**meta["intrinsics"]),
+                       poses=arrays["poses"], colors=arrays["colors"], depths=arrays["depths"],
+                       visible_masks=arrays["visible_masks"].astype(bool),
+                       updated_masks=arrays["updated_masks"].astype(bool),
+                       center=np.asarray(meta["center"], dtype=np.float64), scale=float(meta["scale"]),
+                       info=meta.get("info", {}), inpainted_depths=arrays.get("inpainted_depths"),
+                       rotation=np.asarray(meta.get("rotation", np.eye(3)), dtype=np.float64),
+                       seen_through=SeenThrough.from_saved(meta["seen_through"], arrays) if "seen_through" in meta else None)
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise O2ReconError(f"{folder}: malformed object views ({type(exc).__name__}: {exc}); {REDO}") from exc
+
+
+#: What every saved `views.json` and `views.npz` holds (`ObjectViews.save`).
+META_KEYS = ("object_id", "label", "scene_path", "frame_ids", "intrinsics", "center", "scale")
+ARRAY_KEYS = ("poses", "colors", "depths", "visible_masks", "updated_masks")
+REDO = "run `o2recon inpaint` (or `o2recon run` without --resume) for this work folder again"
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise O2ReconError(f"{path}: unreadable ({exc}); {REDO}") from exc
+    if not isinstance(meta, dict):
+        raise O2ReconError(f"{path}: not a JSON object; {REDO}")
+    return meta
+
+
+def _read_npz(path: Path) -> dict[str, np.ndarray]:
+    """Every array, read now: a truncated file fails here, naming itself, not in a later stage."""
+    try:
+        with np.load(path) as data:
+            return {k: data[k] for k in data.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+        raise O2ReconError(f"{path}: unreadable, truncated or corrupt ({type(exc).__name__}: {exc}); {REDO}") from exc

@@ -86,3 +86,99 @@ def test_baseline_tsdf_selects_a_small_object_with_the_flags_run_takes(small_sce
                                                                        ["selection.relative=false"])
     assert main(base + ["--set", "inpaint.seed=1"]) == 2  # only selection.* settings apply to a TSDF
     assert "takes selection.KEY=VALUE only" in _error_line(capsys)
+
+
+# --- one line, not a traceback: a work folder's files and the settings -----------------------
+
+TINY = ["rays.rays_per_iter=32", "renderer.n_samples=4", "renderer.n_depth_samples=4", "renderer.n_importance=0",
+        "schedule.stage1_iters=1", "extract_resolution=32", "fusion_voxel_m=0.05"]
+
+
+def _train(work: Path, *settings: str) -> int:
+    return main(["--progress", "quiet", "train", str(work), "--iters", "2",
+                 *sum((["--set", s] for s in (*TINY, *settings)), [])])
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> Path:
+    """A work folder with views, a 2-iteration checkpoint and its config.json."""
+    from recon_helpers import sphere_views
+
+    work = tmp_path_factory.mktemp("faults") / "work"
+    sphere_views().save(work)
+    assert _train(work) == 0
+    return work
+
+
+def _snapshot(work: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(work)): p.read_bytes() for p in sorted(work.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("setting, named", [("schedule.iters=inf", "schedule.iters='inf': expected a whole number"),
+                                            ("schedule.lr=nan", "schedule.lr='nan': expected a finite number"),
+                                            ("rays.rays_per_iter=0", "rays.rays_per_iter = 0 must be >= 1")])
+def test_bad_settings_are_named_before_anything_is_written(trained, capsys, setting, named):
+    before = _snapshot(trained)
+    capsys.readouterr()
+    assert _train(trained, setting) == 2
+    assert named in _error_line(capsys)
+    assert _snapshot(trained) == before  # train/config.json included
+
+
+def test_broken_views_files_are_named(trained, tmp_path, capsys):
+    work = _copy(trained, tmp_path / "work")
+    data = (work / "views.npz").read_bytes()
+    (work / "views.npz").write_bytes(data[: len(data) // 2])
+    capsys.readouterr()
+    assert _train(work) == 2
+    err = _error_line(capsys)
+    assert "views.npz: unreadable, truncated or corrupt (BadZipFile" in err and "o2recon inpaint" in err
+    work = _copy(trained, tmp_path / "work2")
+    meta = json.loads((work / "views.json").read_text())
+    del meta["frame_ids"]
+    (work / "views.json").write_text(json.dumps(meta))
+    assert _train(work) == 2
+    assert "views.json: missing 'frame_ids'" in _error_line(capsys)
+
+
+def _failing_writes(monkeypatch, code: int) -> None:
+    """Every atomic write fails as on a read-only file system (EROFS: the temporary file cannot be
+    created), without permission (EACCES), or on a full disk (ENOSPC: the temporary is /dev/full,
+    so the writes themselves fail, with no file name, as on a real full disk)."""
+    import errno
+    import os
+    import tempfile
+
+    real = tempfile.mkstemp
+
+    def mkstemp(prefix="", suffix="", dir=None):
+        fd, tmp = real(prefix=prefix, suffix=suffix, dir=dir)
+        os.close(fd)
+        os.unlink(tmp)
+        if code != errno.ENOSPC:
+            raise OSError(code, os.strerror(code), tmp)
+        os.symlink("/dev/full", tmp)
+        return os.open(tmp, os.O_WRONLY), tmp
+
+    monkeypatch.setattr(tempfile, "mkstemp", mkstemp)
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full to fill a disk")
+@pytest.mark.parametrize("code, says", [("EROFS", "the file system is read-only"), ("EACCES", "permission denied"),
+                                        ("ENOSPC", "no space left on the device")])
+def test_a_read_only_or_full_disk_gets_one_line_naming_the_file(trained, tmp_path, monkeypatch, capsys, code, says):
+    import errno
+
+    work = _copy(trained, tmp_path / "work")
+    before = _snapshot(work)
+    _failing_writes(monkeypatch, getattr(errno, code))
+    capsys.readouterr()
+    assert main(["--progress", "quiet", "train", str(work), "--resume", "--iters", "4",
+                 *sum((["--set", s] for s in TINY), [])]) == 2
+    err = _error_line(capsys)
+    assert err.startswith(f"error: {work / 'train'}") and says in err, err
+    assert ".tmp" not in err  # the destination is named, not the temporary file
+    assert _snapshot(work) == before  # every file written before is intact, and no temporary is left
+    assert main(["--progress", "quiet", "extract", str(work)]) == 2
+    assert f"{work / 'mesh.ply'}: {says}" in _error_line(capsys)
+    assert _snapshot(work) == before

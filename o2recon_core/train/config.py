@@ -15,6 +15,7 @@ or `--set selection.min_frames=10` reaches a whole `o2recon run`; training itsel
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass
 from dataclasses import field as _field
@@ -209,6 +210,81 @@ class TrainConfig:
     carve_margin_m: float = 0.02
     keep_unseen: bool = False  # keep faces no training camera sees
 
+    def validate(self) -> None:
+        """Raise ConfigError naming every setting that cannot work (a non-finite number anywhere in
+        the tree, a count or size out of range, the `selection` section's own ranges): called
+        before anything is written, so that a bad --set costs no file (`train/config.json`
+        included). The `inpaint` section is checked by its stage (`InpaintConfig.validate`)."""
+        problems = [f"{key} = {value!r} is not a finite number" for key, value in _numbers(self)
+                    if isinstance(value, float) and not math.isfinite(value)]
+        for key, rule, ok in _RULES:
+            value = _get(self, key)
+            if not (isinstance(value, float) and not math.isfinite(value)) and not ok(value):
+                problems.append(f"{key} = {value!r} must be {rule}")
+        if problems:
+            raise ConfigError("bad setting(s): " + "; ".join(problems))
+        self.selection.validate()
+
+
+def _numbers(cfg: Any, prefix: str = "") -> list[tuple[str, Any]]:
+    """Every (dotted key, value) of the tree's int and float settings."""
+    out = []
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value):
+            out += _numbers(value, f"{prefix}{f.name}.")
+        elif isinstance(value, (int, float)) and not isinstance(value, bool):
+            out.append((prefix + f.name, value))
+    return out
+
+
+def _get(cfg: Any, key: str) -> Any:
+    for part in key.split("."):
+        cfg = getattr(cfg, part)
+    return cfg
+
+
+def _at_least(n: float) -> tuple[str, Any]:
+    return f">= {n:g}", lambda v: v >= n
+
+
+_POSITIVE = ("> 0", lambda v: v > 0)
+_FRACTION = ("in [0, 1]", lambda v: 0 <= v <= 1)
+_OPEN_FRACTION = ("in (0, 1]", lambda v: 0 < v <= 1)
+
+#: The ranges the training settings need (the inpaint and selection sections check their own).
+_RULES: tuple[tuple[str, str, Any], ...] = tuple((key, *rule) for key, rule in (
+    ("field.sdf.coarse_freqs", _at_least(0)), ("field.sdf.fine_freqs", _at_least(0)),
+    ("field.sdf.grid_levels", _at_least(1)), ("field.sdf.grid_min_res", _at_least(2)),
+    ("field.sdf.grid_max_res", _at_least(2)), ("field.sdf.grid_features", _at_least(1)),
+    ("field.sdf.hidden", _at_least(1)), ("field.sdf.coarse_layers", _at_least(1)),
+    ("field.sdf.fine_layers", _at_least(1)), ("field.sdf.feature_dims", _at_least(1)),
+    ("field.sdf.init_radius", _POSITIVE), ("field.sdf.plain_freqs", _at_least(0)),
+    ("field.sdf.plain_hidden", _at_least(1)), ("field.sdf.plain_layers", _at_least(1)),
+    ("field.color_hidden", _at_least(1)), ("field.color_layers", _at_least(1)), ("field.view_freqs", _at_least(0)),
+    ("field.variance_init", _POSITIVE), ("field.fd_eps", _POSITIVE), ("field.grid_lr_scale", _POSITIVE),
+    ("renderer.n_samples", _at_least(1)), ("renderer.n_importance", _at_least(0)),
+    ("renderer.up_sample_steps", _at_least(0)), ("renderer.n_depth_samples", _at_least(0)),
+    ("renderer.depth_band", _POSITIVE), ("renderer.radius", _POSITIVE),
+    ("rays.rays_per_iter", _at_least(1)), ("rays.mask_fraction", _FRACTION),
+    *((f"loss.{name}", _at_least(0)) for name in ("color", "silhouette", "eikonal", "depth", "sdf", "free_space",
+                                                 "normal", "normal_warmup", "observed_sdf", "symmetry",
+                                                 "symmetry_color", "support")),
+    ("loss.truncation", _POSITIVE),
+    ("priors.symmetry_min_confidence", _FRACTION), ("priors.symmetry_min_support", _FRACTION),
+    ("priors.symmetry_tolerance_m", _POSITIVE), ("priors.symmetry_color_tolerance", _POSITIVE),
+    ("priors.symmetry_samples", _at_least(1)), ("priors.symmetry_noise", _at_least(0)),
+    ("priors.support_max_gap_m", _at_least(0)), ("priors.support_samples", _at_least(1)),
+    ("schedule.iters", _at_least(0)), ("schedule.stage1_iters", _at_least(0)), ("schedule.lr", _POSITIVE),
+    ("schedule.warmup_iters", _at_least(0)), ("schedule.step_every", _at_least(1)),
+    ("schedule.step_gamma", _OPEN_FRACTION), ("schedule.cosine_min", _FRACTION), ("schedule.anneal_end", _at_least(0)),
+    ("semantic.start", _at_least(0)), ("semantic.every", _at_least(1)), ("semantic.weight", _at_least(0)),
+    ("semantic.scale", _OPEN_FRACTION), ("semantic.size", _at_least(1)), ("semantic.n_samples", _at_least(1)),
+    ("checkpoint_every", _at_least(0)), ("log_every", _at_least(1)), ("extract_resolution", _at_least(2)),
+    ("extract_voxel_m", _POSITIVE), ("fusion_voxel_m", _POSITIVE), ("fusion_free_space_m", _at_least(0)),
+    ("fusion_full_weight", _POSITIVE), ("carve_margin_m", _at_least(0)),
+))
+
 
 PRESETS: dict[str, dict[str, Any]] = {
     # The paper's losses and schedule exactly (Sec. "Loss Functions" and the implementation
@@ -326,9 +402,15 @@ def _coerce(key: str, value: Any, hint: Any) -> Any:
                 return value.lower() in ("1", "true", "yes")
             return bool(value)
         if hint is int:
-            return int(float(value)) if isinstance(value, str) else int(value)
+            number = float(value) if isinstance(value, str) else value
+            if isinstance(number, float) and not number.is_integer():  # inf and nan too
+                raise ValueError("expected a whole number")
+            return int(number)
         if hint is float:
-            return float(value)
+            number = float(value)
+            if not math.isfinite(number):
+                raise ValueError("expected a finite number")
+            return number
         if hint is Path:
             return Path(value)
         return str(value)

@@ -125,6 +125,7 @@ def extract_mesh(work: Path, out: Path | None = None, resolution: int | None = N
     field, cfg, iteration = trained.field, trained.config, trained.iteration
     if overrides:
         apply_overrides(cfg, overrides)
+        cfg.validate()
     views = views if views is not None else ObjectViews.load(work)
     keep = cfg.keep_unseen if keep_unseen is None else keep_unseen
     observed = cfg.extract_observed if keep_observed is None else keep_observed

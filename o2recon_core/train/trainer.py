@@ -77,6 +77,7 @@ class Trainer:
 
     def __init__(self, views: ObjectViews, config: TrainConfig, work: Path, reporter: Reporter = QUIET,
                  normal_prior: object | None = None) -> None:
+        config.validate()  # before anything is built or written
         self.config, self.work, self.reporter = config, Path(work), reporter
         self.views = fit_bounding_sphere(views) if config.fit_bounds else views
         if config.fit_bounds:
