@@ -150,3 +150,25 @@ def test_write_sens_checks_its_input(tmp_path):
     with pytest.raises(ValueError, match="frame 0: depth must be"):
         write_sens(tmp_path / "x.sens", K, K, [(np.zeros((8, 8, 3), np.uint8), np.zeros((8, 8), np.float32), np.eye(4))])
     assert not (tmp_path / "x.sens").exists()
+
+
+def test_label_sizes_are_checked_for_every_frame_and_the_header_against_its_intrinsics(tmp_path):
+    sens = _write_scan(tmp_path / "s")
+    inst_zip, _ = label_zip_paths(sens)
+    with zipfile.ZipFile(inst_zip) as z:
+        members = {n: z.read(n) for n in z.namelist()}
+    members["instance-filt/0.png"] = _png(np.zeros((24, 32), np.uint8))  # the first frame's must not rule
+    with zipfile.ZipFile(inst_zip, "w") as z:
+        for name, data in members.items():
+            z.writestr(name, data)
+    scene = open_scene(sens)
+    assert scene.label_size == (64, 48) and scene.frame_ids == list(range(1, N))
+    assert scene.skipped == {0: "instance image is 32x24, expected 64x48 like the scan's other instance images"}
+    bad = tmp_path / "b"
+    bad.mkdir()
+    half = Intrinsics(COLOR_K.fx, COLOR_K.fy, COLOR_K.cx, COLOR_K.cy, COLOR_K.width // 2, COLOR_K.height // 2)
+    frames = [(np.zeros((half.height, half.width, 3), np.uint8), np.ones((DEPTH_K.height, DEPTH_K.width), np.uint16),
+               np.eye(4))]
+    write_sens(bad / "b.sens", half, DEPTH_K, frames)
+    with pytest.raises(ScanError, match="b.sens: the header's colour size 64x48 does not fit its intrinsics"):
+        open_scene(bad / "b.sens")
