@@ -37,7 +37,7 @@ def test_occluded_usable_objects_are_chosen_unless_named_or_sketched(tmp_path: P
     assert [s.id for s in choose_objects(scan, SceneOptions(), tmp_path)] == [1, 4]
     assert [s.id for s in choose_objects(scan, SceneOptions(min_occlusion=0.05), tmp_path)] == [1, 2, 4]
     assert [s.id for s in choose_objects(scan, SceneOptions(objects=[5, 2, 5]), tmp_path)] == [2, 5]
-    with pytest.raises(ConfigError, match="no object 9; usable objects: 1 \\(thing1\\)"):
+    with pytest.raises(ConfigError, match="no object 9: it does not exist in the instance images; usable objects: 1 \\(thing1\\)"):
         choose_objects(scan, SceneOptions(objects=[9]), tmp_path)
     with pytest.raises(ConfigError, match="3 \\(thing3, 2 frames\\)"):
         choose_objects(scan, SceneOptions(objects=[3]), tmp_path)

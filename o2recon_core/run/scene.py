@@ -112,7 +112,8 @@ def choose_objects(summaries: list[ObjectSummary], options: SceneOptions, scene_
     if options.objects is not None:
         unknown = [i for i in options.objects if i not in by_id]
         if unknown:
-            raise ConfigError(f"{scene_path}: no object {', '.join(map(str, unknown))}; usable objects: {listing}")
+            raise ConfigError(f"{scene_path}: no object {', '.join(map(str, unknown))}: it does not exist in the "
+                              f"instance images; usable objects: {listing} (`o2recon objects` lists them all)")
         unusable = [by_id[i] for i in options.objects if not by_id[i].usable]
         if unusable:
             raise ConfigError(f"{scene_path}: object(s) {', '.join(f'{s.id} ({s.label}, {s.frames} frames)' for s in unusable)} "
