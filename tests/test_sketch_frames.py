@@ -89,9 +89,8 @@ def test_rerunning_with_the_saved_sketches_never_loses_them(scene_dir, tmp_path,
 
     write_image = stage.write_image
     monkeypatch.setattr(stage, "write_image", failing_write)
-    with pytest.raises(OSError):
-        stage_args = ["inpaint", str(scene_dir), "--object", "1", "--work", str(work), "--sketch", str(saved)]
-        main(["--progress", "quiet", *stage_args])
+    stage_args = ["inpaint", str(scene_dir), "--object", "1", "--work", str(work), "--sketch", str(saved)]
+    assert main(["--progress", "quiet", *stage_args]) == 2  # one line, not a traceback
     assert {p.name: p.read_bytes() for p in saved.glob("[0-9]*.png")} == before  # the input survived
     monkeypatch.undo()
     assert _run(*stage_args) == 0  # and a re-run reads it (the leftover skipped) and keeps it
