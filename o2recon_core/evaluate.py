@@ -47,14 +47,34 @@ def _warn(message: str) -> None:
     warnings.warn(message, stacklevel=3)
 
 
+def require_finite_faces(mesh: trimesh.Trimesh, path: Path) -> None:
+    """Refuse a mesh with a face on a NaN or infinite vertex, naming it: such a face has no area to
+    sample, and the mesh would otherwise read as degenerate."""
+    used = np.unique(np.asarray(mesh.faces))
+    bad = used[~np.all(np.isfinite(np.asarray(mesh.vertices)[used]), axis=1)]
+    if len(bad):
+        raise O2ReconError(f"{path}: {len(bad)} vertex(es) of its faces are NaN or infinite (first: vertex "
+                           f"{int(bad[0])}, {np.asarray(mesh.vertices)[bad[0]].tolist()}); fix or remove them")
+
+
+def finite_points(points: np.ndarray, path: Path, warn: Callable[[str], None]) -> np.ndarray:
+    """A cloud's finite points; the others are dropped and counted through `warn` (the rest is still
+    a measurement), and a cloud with none is an error."""
+    finite = np.all(np.isfinite(points), axis=1)
+    dropped = int(len(points) - finite.sum())
+    if not finite.any():
+        raise O2ReconError(f"{path}: contains no faces and no points"
+                           + (f" but {dropped} NaN or infinite one(s)" if dropped else ""))
+    if dropped:
+        warn(f"{path}: dropped {dropped} NaN or infinite point(s) of {len(points)}")
+    return points[finite]
+
+
 def load_points(path: str | Path, seed: int = 0, density: float = DENSITY,
                 min_points: int = MIN_POINTS, max_points: int = MAX_POINTS,
                 warn: Callable[[str], None] = _warn) -> np.ndarray:
-    """Points (N, 3) from a mesh (sampled on its surface) or a point cloud (PLY/OBJ/GLB...).
-
-    A face on a NaN or infinite vertex is an error naming it (it has no area to sample, which
-    would read as a degenerate mesh); a cloud's non-finite points are dropped and counted through
-    `warn` (a warning by default), since the rest of the cloud is still a measurement."""
+    """Points (N, 3) from a mesh (sampled on its surface) or a point cloud (PLY/OBJ/GLB...); NaN
+    vertices and points: `require_finite_faces`, `finite_points` (`warn`: a warning by default)."""
     path = Path(path)
     if not path.is_file():
         raise O2ReconError(f"{path}: no such mesh or point-cloud file")
@@ -69,24 +89,12 @@ def load_points(path: str | Path, seed: int = 0, density: float = DENSITY,
     rng = np.random.default_rng(seed)
     if meshes:
         mesh = trimesh.util.concatenate(meshes) if len(meshes) > 1 else meshes[0]
-        used = np.unique(np.asarray(mesh.faces))
-        bad = used[~np.all(np.isfinite(np.asarray(mesh.vertices)[used]), axis=1)]
-        if len(bad):
-            raise O2ReconError(f"{path}: {len(bad)} vertex(es) of its faces are NaN or infinite (first: vertex "
-                               f"{int(bad[0])}, {np.asarray(mesh.vertices)[bad[0]].tolist()}); fix or remove them")
+        require_finite_faces(mesh, path)
         if not mesh.area > 0:
             raise O2ReconError(f"{path}: the mesh has no surface area (all faces degenerate)")
         count = int(np.clip(mesh.area * density, min_points, max_points))
         return sample_surface(mesh, count, rng)
-    points = np.concatenate(clouds) if clouds else np.zeros((0, 3))
-    finite = np.all(np.isfinite(points), axis=1)
-    dropped = int(len(points) - finite.sum())
-    points = points[finite]
-    if len(points) == 0:
-        raise O2ReconError(f"{path}: contains no faces and no points"
-                           + (f" but {dropped} NaN or infinite one(s)" if dropped else ""))
-    if dropped:
-        warn(f"{path}: dropped {dropped} NaN or infinite point(s) of {len(points) + dropped}")
+    points = finite_points(np.concatenate(clouds) if clouds else np.zeros((0, 3)), path, warn)
     if len(points) > max_points:
         points = points[rng.choice(len(points), max_points, replace=False)]
     return points
