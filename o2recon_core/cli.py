@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from o2recon_core.errors import O2ReconError
+from o2recon_core.errors import O2ReconError, StorageError
 from o2recon_core.progress import Reporter
 
 #: `train.config.PRESETS`' names (not imported: the CLI starts without torch; a test compares them)
@@ -66,10 +66,8 @@ def _add_objects(sub: argparse._SubParsersAction) -> None:
     p.add_argument("scene", type=Path, help="ScanNet export folder or .sens file")
     p.add_argument("--json", action="store_true",
                    help="print JSON: the scan's up and floor ('up') and the objects ('objects')")
-    _add_up(p)
     _add_selection_settings(p)
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="selection.KEY=VALUE",
-                   help="any frame-selection setting, e.g. --set selection.relative=false (repeatable)")
+    _add_selection_set(p)
     p.set_defaults(handler=_run_objects)
 
 
@@ -80,7 +78,10 @@ def _add_up(p: argparse.ArgumentParser) -> None:
 
 
 def _add_selection_settings(p: argparse.ArgumentParser) -> None:
-    """The frame-selection flags of `objects`, `inpaint` and `run` (see `_selection_flags`)."""
+    """The frame-selection flags of every command that lists or selects objects (`objects`,
+    `baseline-tsdf`, `inpaint`, `run`, `run-scene`; see `_selection_flags`), and `--up`: one
+    set, so that what one command selects another can select too."""
+    _add_up(p)
     p.add_argument("--min-pixels", type=int, default=None,
                    help="pixels an object must cover at 1296x968 (scaled to the frame size) for a frame to count "
                         "under the release's rule (default 40000)")
@@ -88,6 +89,24 @@ def _add_selection_settings(p: argparse.ArgumentParser) -> None:
                    help="frames the release's rule needs, or all frames of a shorter scan (default 20, and 20%% "
                         "of the frames of a small scan); below the rule an object falls back to the relative rule "
                         "(docs/scan.md)")
+
+
+def _add_selection_set(p: argparse.ArgumentParser) -> None:
+    """`--set` for the commands whose only settings are the frame selection's."""
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="selection.KEY=VALUE",
+                   help="any frame-selection setting, e.g. --set selection.relative=false (repeatable)")
+
+
+def _selection_config(args: argparse.Namespace, command: str):
+    """The `selection` settings of a command with `_add_selection_settings` and `_add_selection_set`."""
+    return _stage_config(args, _selection_flags(args), ("selection",), command).selection
+
+
+def _given_up(args: argparse.Namespace):
+    """`--up` as a unit vector, None to estimate it."""
+    from o2recon_core.scan.up import parse_up
+
+    return None if args.up is None else parse_up(args.up)
 
 
 def _selection_flags(args: argparse.Namespace) -> dict[str, Any]:
@@ -121,14 +140,14 @@ def _stage_config(args: argparse.Namespace, flags: dict[str, Any], sections: tup
 def _run_objects(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.objects import list_objects, objects_table
     from o2recon_core.scan import open_scene
-    from o2recon_core.scan.up import estimate_up, parse_up
+    from o2recon_core.scan.calibration import skipped_summary
+    from o2recon_core.scan.up import estimate_up
 
-    selection = _stage_config(args, _selection_flags(args), ("selection",), "objects").selection
-    given = None if args.up is None else parse_up(args.up)
+    selection = _selection_config(args, "objects")
+    given = _given_up(args)
     scene = open_scene(args.scene)
     if scene.skipped:
-        reporter.log(f"{len(scene.skipped)} frame(s) skipped, e.g. frame {min(scene.skipped)}: "
-                     f"{scene.skipped[min(scene.skipped)]}")
+        reporter.log(skipped_summary(scene.skipped))
     summaries = list_objects(scene, selection, lambda step, total: reporter.progress("objects", step, total))
     up = estimate_up(scene, given).to_json()
     if reporter.mode == "json":  # stdout carries only JSON lines then
@@ -158,7 +177,8 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 def _run_evaluate(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.evaluate import evaluate_paths, split_line, summary_line
 
-    metrics = evaluate_paths(args.pred, args.gt, threshold_cm=args.threshold_cm, visible=args.visible)
+    metrics = evaluate_paths(args.pred, args.gt, threshold_cm=args.threshold_cm, visible=args.visible,
+                             warn=reporter.log)
     if reporter.mode == "json":  # stdout carries only JSON lines then
         reporter.result(pred=str(args.pred), gt=str(args.gt), metrics=metrics)
     elif args.json:
@@ -173,9 +193,11 @@ def _run_evaluate(args: argparse.Namespace, reporter: Reporter) -> int:
 def _add_baseline_tsdf(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("baseline-tsdf", help="visible-only TSDF fusion of one object")
     p.add_argument("scene", type=Path)
-    p.add_argument("--object", type=int, required=True)
+    p.add_argument("--object", type=int, required=True, help="instance id (see `o2recon objects`)")
     p.add_argument("--out", type=Path, required=True, help="mesh to write (.ply, .obj or .glb), world coordinates")
     p.add_argument("--voxel-size", type=float, default=0.01, help="metres (default 0.01)")
+    _add_selection_settings(p)
+    _add_selection_set(p)
     p.set_defaults(handler=_run_baseline_tsdf)
 
 
@@ -187,9 +209,10 @@ def _run_baseline_tsdf(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.objects import load_object_views
     from o2recon_core.scan import open_scene
 
+    selection, up = _selection_config(args, "baseline-tsdf"), _given_up(args)
     start = time.monotonic()
-    views = load_object_views(open_scene(args.scene), args.object,
-                              on_progress=lambda step, total: reporter.progress("frames", step, total))
+    views = load_object_views(open_scene(args.scene), args.object, selection,
+                              lambda step, total: reporter.progress("frames", step, total), up=up)
     mesh = fuse_object(views, voxel_size=args.voxel_size)
     path = export_mesh(mesh, args.out)
     seconds = time.monotonic() - start
@@ -303,7 +326,6 @@ def _add_inpaint_settings(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="in-painting and sketch simulation seed (default 0)")
     p.add_argument("--sketch-consensus", action="store_true",
                    help="drop sketched pixels that the other sketched frames rule out (see docs/inpaint.md)")
-    _add_up(p)
 
 
 def _inpaint_flags(args: argparse.Namespace) -> dict[str, Any]:
@@ -343,7 +365,7 @@ def _run_inpaint(args: argparse.Namespace, reporter: Reporter) -> int:
     views, sketches, amodal = sketched_views(scene, args.object, settings.selection, args.sketch,
                                              config.sketch_views if args.simulate_sketch else None, config.seed,
                                              lambda s, t: reporter.progress("views", s, t), config.sketch_level,
-                                             given_up(config))
+                                             given_up(config), reporter)
     run_inpaint_stage(views, sketches, args.work, config, reporter, amodal)
     report = json.loads((args.work / "inpaint" / "report.json").read_text())
     line = f"wrote {args.work / 'inpaint'} (report.json, contact_sheet.png) and {args.work / 'views.npz'}"
@@ -387,6 +409,7 @@ def _train_config(args: argparse.Namespace, flags: dict[str, Any] | None = None)
         overrides["field.sdf.cascade"] = False
     config = make_config(args.preset, overrides)
     apply_overrides(config, list(args.overrides))  # --set wins over the explicit flags
+    config.validate()  # before any command writes a file
     return config
 
 
@@ -603,6 +626,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.handler(args, reporter) or 0)
     except O2ReconError as exc:
         reporter.error(str(exc))
+        return 2
+    except OSError as exc:  # a read-only folder, a full disk, no permission: one line naming the file
+        reporter.error(str(StorageError.from_os_error(exc)))
         return 2
     except KeyboardInterrupt:
         reporter.error("interrupted")

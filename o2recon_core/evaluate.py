@@ -37,9 +37,10 @@ files always give the same numbers.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 import trimesh
@@ -76,10 +77,39 @@ def _threshold_key(threshold_cm: float) -> str:
     return f"{threshold_cm:g}"
 
 
+def _warn(message: str) -> None:
+    warnings.warn(message, stacklevel=3)
+
+
+def require_finite_faces(mesh: trimesh.Trimesh, path: Path) -> None:
+    """Refuse a mesh with a face on a NaN or infinite vertex, naming it: such a face has no area to
+    sample, and the mesh would otherwise read as degenerate."""
+    used = np.unique(np.asarray(mesh.faces))
+    bad = used[~np.all(np.isfinite(np.asarray(mesh.vertices)[used]), axis=1)]
+    if len(bad):
+        raise O2ReconError(f"{path}: {len(bad)} vertex(es) of its faces are NaN or infinite (first: vertex "
+                           f"{int(bad[0])}, {np.asarray(mesh.vertices)[bad[0]].tolist()}); fix or remove them")
+
+
+def finite_points(points: np.ndarray, path: Path, warn: Callable[[str], None]) -> np.ndarray:
+    """A cloud's finite points; the others are dropped and counted through `warn` (the rest is still
+    a measurement), and a cloud with none is an error."""
+    finite = np.all(np.isfinite(points), axis=1)
+    dropped = int(len(points) - finite.sum())
+    if not finite.any():
+        raise O2ReconError(f"{path}: contains no faces and no points"
+                           + (f" but {dropped} NaN or infinite one(s)" if dropped else ""))
+    if dropped:
+        warn(f"{path}: dropped {dropped} NaN or infinite point(s) of {len(points)}")
+    return points[finite]
+
+
 def load_samples(path: str | Path, seed: int = 0, density: float = DENSITY,
-                 min_points: int = MIN_POINTS, max_points: int = MAX_POINTS) -> Samples:
+                 min_points: int = MIN_POINTS, max_points: int = MAX_POINTS,
+                 warn: Callable[[str], None] = _warn) -> Samples:
     """Points and normals from a mesh (sampled on its surface, face normals) or a point cloud
-    (PLY/OBJ/GLB...; normals estimated)."""
+    (PLY/OBJ/GLB...; normals estimated); NaN vertices and points: `require_finite_faces`,
+    `finite_points` (`warn`: a warning by default)."""
     path = Path(path)
     if not path.is_file():
         raise O2ReconError(f"{path}: no such mesh or point-cloud file")
@@ -94,14 +124,12 @@ def load_samples(path: str | Path, seed: int = 0, density: float = DENSITY,
     rng = np.random.default_rng(seed)
     if meshes:
         mesh = trimesh.util.concatenate(meshes) if len(meshes) > 1 else meshes[0]
+        require_finite_faces(mesh, path)
         if not mesh.area > 0:
             raise O2ReconError(f"{path}: the mesh has no surface area (all faces degenerate)")
         count = int(np.clip(mesh.area * density, min_points, max_points))
         return sample_mesh(mesh, count, rng)
-    points = np.concatenate(clouds) if clouds else np.zeros((0, 3))
-    points = points[np.all(np.isfinite(points), axis=1)]
-    if len(points) == 0:
-        raise O2ReconError(f"{path}: contains no faces and no points")
+    points = finite_points(np.concatenate(clouds) if clouds else np.zeros((0, 3)), path, warn)
     if len(points) > max_points:
         points = points[rng.choice(len(points), max_points, replace=False)]
     normals = estimate_normals(points)
@@ -109,9 +137,10 @@ def load_samples(path: str | Path, seed: int = 0, density: float = DENSITY,
 
 
 def load_points(path: str | Path, seed: int = 0, density: float = DENSITY,
-                min_points: int = MIN_POINTS, max_points: int = MAX_POINTS) -> np.ndarray:
+                min_points: int = MIN_POINTS, max_points: int = MAX_POINTS,
+                warn: Callable[[str], None] = _warn) -> np.ndarray:
     """Points (N, 3) of `load_samples`."""
-    return load_samples(path, seed, density, min_points, max_points).points
+    return load_samples(path, seed, density, min_points, max_points, warn).points
 
 
 def sample_mesh(mesh: trimesh.Trimesh, count: int, rng: np.random.Generator) -> Samples:
@@ -308,14 +337,14 @@ def score_split(pred: Samples | np.ndarray, complete: Samples | np.ndarray, visi
 
 
 def evaluate_paths(pred: str | Path, gt: str | Path, threshold_cm: float = 5.0,
-                   visible: str | Path | None = None) -> dict:
+                   visible: str | Path | None = None, warn: Callable[[str], None] = _warn) -> dict:
     """`score` between two files (meshes are sampled on their surfaces, clouds used as they are).
     With `visible` (the visible ground truth), also "visible" (the score against it) and
-    "split" (the seen/hidden split, `score_split`)."""
-    p, g = load_samples(pred, seed=0), load_samples(gt, seed=1)
+    "split" (the seen/hidden split, `score_split`). NaN points of a cloud are counted through `warn`."""
+    p, g = load_samples(pred, seed=0, warn=warn), load_samples(gt, seed=1, warn=warn)
     if visible is None:
         return score(p, g, threshold_cm)
-    both = score_split(p, g, load_samples(visible, seed=1), threshold_cm)
+    both = score_split(p, g, load_samples(visible, seed=1, warn=warn), threshold_cm)
     return {**both["complete"], "visible": both["visible"], "split": both["split"]}
 
 

@@ -46,19 +46,17 @@ def _peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def prepare_views(scene_path: Path, object_id: int, work: Path, options: RunOptions, config: InpaintConfig,
-                  selection: ObjectSelection, reporter: Reporter = QUIET) -> tuple[ObjectViews, Any]:
+def prepare_views(scene: Any, object_id: int, work: Path, options: RunOptions, config: InpaintConfig,
+                  selection: ObjectSelection, reporter: Reporter = QUIET) -> ObjectViews:
     """Object views after the in-painting stage (or as seen, with `inpaint=False`), saved in `work`;
     the sketched frames are among the views (`sketched_views`)."""
     from o2recon_core.inpaint import run_inpaint_stage
     from o2recon_core.inpaint.sketch import sketched_views
     from o2recon_core.objects import load_object_views
-    from o2recon_core.scan import open_scene
 
-    scene = open_scene(scene_path)
     if options.resume and ObjectViews.saved_in(work):
         reporter.log(f"resuming: reusing the object views in {work}")
-        return ObjectViews.load(work), scene
+        return ObjectViews.load(work)
 
     def on_progress(step: int, total: int) -> None:
         reporter.progress("views", step, total)
@@ -69,13 +67,13 @@ def prepare_views(scene_path: Path, object_id: int, work: Path, options: RunOpti
         reporter.log("in-painting off: training on the original (visible) masks")
         views.info = {**views.info, "stage": "objects", "inpaint": {"variant": "none"}}
         views.save(work)
-        return views, scene
+        return views
     config.validate()
     simulate = config.sketch_views if options.simulate_sketch else None
     views, sketches, amodal = sketched_views(scene, object_id, selection, options.sketch_dir, simulate, config.seed,
-                                             on_progress, config.sketch_level, given_up(config))
+                                             on_progress, config.sketch_level, given_up(config), reporter)
     _log_selection(views, reporter)
-    return run_inpaint_stage(views, sketches, work, config, reporter, amodal), scene
+    return run_inpaint_stage(views, sketches, work, config, reporter, amodal)
 
 
 def _log_selection(views: ObjectViews, reporter: Reporter) -> None:
@@ -115,13 +113,17 @@ def run_object(scene_path: str | Path, object_id: int, work: str | Path, config:
     `work/tsdf.ply` and `work/metrics.json`; claims `work` meanwhile (`workfolder`). A work folder
     with a checkpoint needs `options.resume` (continue it) or `options.force` (start over).
     """
+    from o2recon_core.objects import require_object
+    from o2recon_core.scan import open_scene
     from o2recon_core.workfolder import claim_work_folder
 
     options = options or RunOptions()
+    scene = open_scene(scene_path)
+    require_object(scene, object_id)  # a mistyped id creates no work folder
     with claim_work_folder(work):
         if not options.resume:
             start_over(Path(work), options.force)
-        return _run_object(scene_path, object_id, Path(work), config, options, reporter)
+        return _run_object(scene, object_id, Path(work), config, options, reporter)
 
 
 def start_over(work: Path, force: bool) -> None:
@@ -137,7 +139,7 @@ def start_over(work: Path, force: bool) -> None:
         stale.unlink(missing_ok=True)
 
 
-def _run_object(scene_path: Path, object_id: int, work: Path, config: TrainConfig, options: RunOptions,
+def _run_object(scene: Any, object_id: int, work: Path, config: TrainConfig, options: RunOptions,
                 reporter: Reporter) -> dict[str, Any]:
     from o2recon_core.fusion.tsdf import fuse_object
     from o2recon_core.mesh import export_mesh
@@ -147,8 +149,7 @@ def _run_object(scene_path: Path, object_id: int, work: Path, config: TrainConfi
     timings: dict[str, float] = {}
     t0 = time.monotonic()
     with timed(timings, "views_and_inpaint_s"):
-        views, scene = prepare_views(Path(scene_path), object_id, work, options, config.inpaint, config.selection,
-                                     reporter)
+        views = prepare_views(scene, object_id, work, options, config.inpaint, config.selection, reporter)
     with timed(timings, "train_s"):
         trainer = Trainer(views, config, work, reporter)
         result = trainer.train(resume=options.resume, force=options.force)

@@ -192,7 +192,9 @@ def test_a_full_disk_during_a_save_keeps_the_previous_checkpoint(straight, tmp_p
         out = subprocess.run([sys.executable, "-m", "o2recon_core", "--progress", "quiet", "train", str(work),
                               "--resume", "--iters", str(ITERS + 40), *sum([["--set", s] for s in SETTINGS], [])],
                              capture_output=True, text=True, env=ENV, timeout=300)
-        assert out.returncode != 0 and "No space left on device" in out.stderr, out.stderr[-2000:]
+        lines = out.stderr.strip().splitlines()
+        assert out.returncode == 2 and len(lines) == 1 and "Traceback" not in out.stderr, out.stderr[-2000:]
+        assert "checkpoint.pt: no space left on the device" in lines[0], lines[0]  # the file, not its .tmp
         assert load_checkpoint_state(checkpoint_path(work))["iteration"] == ITERS  # the previous one, whole
         assert not [p for p in work.rglob("*") if ".tmp" in p.name]  # the failed save took its file away
         assert _lock_is_free(work)

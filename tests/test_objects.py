@@ -146,7 +146,7 @@ def test_object_views_save_and_load(gt_scene_dir, tmp_path):
 
 def test_load_object_views_errors(gt_scene_dir):
     scene = open_scene(gt_scene_dir)
-    with pytest.raises(ConfigError, match=r"no object 9 .*objects: 1, 2"):
+    with pytest.raises(ConfigError, match=r"no object 9: it does not exist .*objects: 1, 2"):
         load_object_views(scene, 9)
     strict = ObjectSelection(small_scan_fraction=1.0)  # all 24 frames asked for: the release's rule fails
     with pytest.raises(ConfigError, match="object 2 covers .* in only"):
@@ -271,8 +271,8 @@ def test_generated_scene_agrees_with_its_metadata(small_scene):
 
 def test_a_bad_frame_stops_the_survey_with_its_name(tmp_path):
     root = write_export_scene(tmp_path / "s", n_frames=20)
-    (root / "instance-filt" / "3.png").write_bytes(b"broken")
     scene = open_scene(root)
+    (root / "instance-filt" / "3.png").write_bytes(b"broken")  # after open, which would skip it
     with pytest.raises(ScanError, match=r"instance-filt/3\.png: not a readable image"):
         list_objects(scene)
 

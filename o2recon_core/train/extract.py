@@ -138,6 +138,7 @@ def _extract_mesh(work: Path, out: Path, resolution: int | None, keep_unseen: bo
     field, cfg, iteration = trained.field, trained.config, trained.iteration
     if overrides:
         apply_overrides(cfg, overrides)
+        cfg.validate()
     keep = cfg.keep_unseen if keep_unseen is None else keep_unseen
     observed = cfg.extract_observed if keep_observed is None else keep_observed
     volume = fuse_views(views, cfg.fusion_voxel_m, free_space_m=cfg.fusion_free_space_m) if observed else None
