@@ -207,8 +207,8 @@ def _add_benchmark(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="results folder; re-running resumes it")
     p.add_argument("--methods", nargs="+", default=None,
                    help="any of: tsdf v1 v2 v3 v4 full o2recon, and NAME@rough for v2-full and o2recon on "
-                        "rough sketches (default: the suite's; small and ablation: all but o2recon, "
-                        "fidelity and full: tsdf o2recon o2recon@rough)")
+                        "rough sketches, o2recon@exact on exact ones (default: the suite's; small and ablation: "
+                        "all but o2recon, fidelity and full: tsdf o2recon o2recon@rough)")
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     p.add_argument("--preset", choices=PRESET_NAMES, default="fast")
     p.add_argument("--iterations", type=int, default=None,
@@ -283,10 +283,11 @@ def _add_inpaint(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_simulate_sketch(group: argparse._MutuallyExclusiveGroup) -> None:
-    """`--simulate-sketch [tidy|rough]` of `inpaint` and `run`; plain, it keeps inpaint.sketch_level."""
-    group.add_argument("--simulate-sketch", nargs="?", const=True, default=False, choices=("tidy", "rough"),
+    """`--simulate-sketch [exact|tidy|rough]` of `inpaint` and `run`; plain, it keeps inpaint.sketch_level."""
+    group.add_argument("--simulate-sketch", nargs="?", const=True, default=False, choices=("exact", "tidy", "rough"),
                        metavar="LEVEL", help="simulate a user's sketches from amodal ground truth (generated "
-                                             "scenes): tidy (default) or rough (docs/inpaint.md)")
+                                             "scenes): exact (the hidden part itself), tidy (default) or rough "
+                                             "(docs/inpaint.md)")
 
 
 def _add_inpaint_settings(p: argparse.ArgumentParser) -> None:

@@ -1,5 +1,6 @@
-"""Simulated sketches at both levels: tidy (near the hidden silhouette) and rough (offset, thin
-parts missed, spill of 5-10 % of the object's width), on drawn masks and on a generated scene."""
+"""Simulated sketches at every level: exact (the hidden part itself), tidy (near the hidden
+silhouette) and rough (offset, thin parts missed, spill of 5-10 % of the object's width), on drawn
+masks and on a generated scene."""
 
 import numpy as np
 import pytest
@@ -7,7 +8,7 @@ import pytest
 from o2recon_core.errors import ConfigError, O2ReconError
 from o2recon_core.inpaint.config import InpaintConfig
 from o2recon_core.inpaint.morphology import mask_iou
-from o2recon_core.inpaint.sketch import rough_sketch, simulate_sketches, tidy_sketch
+from o2recon_core.inpaint.sketch import exact_sketch, hidden_masks, rough_sketch, simulate_sketches, tidy_sketch
 from sketch_helpers import most_hidden_frames
 
 H, W = 120, 160
@@ -62,8 +63,30 @@ def test_rough_sketch_is_deterministic_from_the_seed_and_strokes_a_thin_only_hid
     assert not rough_sketch(amodal, amodal, np.random.default_rng(0)).any()  # nothing hidden, nothing drawn
 
 
+def test_exact_sketch_is_the_hidden_part(small_scene) -> None:
+    """What a careful user paints: the amodal mask less the visible one, legs and all, on drawn masks
+    and through `simulate_sketches` on a generated scene's frames."""
+    from o2recon_core.objects import list_objects, load_object_views
+    from o2recon_core.scan import open_scene
+    from o2recon_core.scan.groundtruth import amodal_masks
+
+    visible, amodal, legs = chair()
+    np.testing.assert_array_equal(exact_sketch(visible, amodal, np.random.default_rng(0)), amodal & ~visible)
+    scene = open_scene(small_scene)
+    obj = next(o for o in list_objects(scene) if o.usable and (o.occlusion or 0) >= 0.2)
+    views = load_object_views(scene, obj.id)
+    amodal = amodal_masks(scene, obj.id, views.frame_ids)
+    frames = most_hidden_frames(views, amodal)
+    sketches = simulate_sketches(views, amodal, frames, seed=3, level="exact")
+    assert list(sketches) == frames
+    for frame, sketch in sketches.items():
+        i = views.frame_ids.index(frame)
+        np.testing.assert_array_equal(sketch, hidden_masks(views.visible_masks[i], amodal[i]))
+
+
 def test_sketch_level_setting_is_checked() -> None:
     InpaintConfig(sketch_level="rough").validate()
+    InpaintConfig(sketch_level="exact").validate()
     with pytest.raises(ConfigError, match="sketch_level"):
         InpaintConfig(sketch_level="sloppy").validate()
 
@@ -99,8 +122,17 @@ def test_simulate_sketch_takes_a_level_on_the_command_line() -> None:
     parse = build_parser().parse_args
     common = ["run", "scene", "--object", "1", "--work", "w"]
     assert _inpaint_flags(parse(common + ["--simulate-sketch", "rough"]))["inpaint.sketch_level"] == "rough"
+    assert _inpaint_flags(parse(common + ["--simulate-sketch", "exact"]))["inpaint.sketch_level"] == "exact"
     plain = parse(common + ["--simulate-sketch"])
     assert plain.simulate_sketch is True and "inpaint.sketch_level" not in _inpaint_flags(plain)
     assert parse(common).simulate_sketch is False
     with pytest.raises(SystemExit):
         parse(common + ["--simulate-sketch", "sloppy"])
+
+
+def test_the_benchmark_runs_the_pipeline_on_exact_sketches() -> None:
+    from o2recon_core.benchmark.methods import METHODS, level_name, sketch_file
+
+    assert level_name("o2recon", "tidy") == "o2recon" and level_name("o2recon", "exact") == "o2recon@exact"
+    assert METHODS["o2recon@exact"].sketch_level == "exact" and METHODS["o2recon@rough"].sketch_level == "rough"
+    assert sketch_file("exact") == "sketches-exact.npz" and sketch_file("tidy") == "sketches.npz"

@@ -14,7 +14,9 @@ and the product itself:
     o2recon  the default `o2recon run --simulate-sketch` pipeline (`pipeline.run_object`), no CLIP
 
 Each method that reads sketches (v2 and up, o2recon) also runs as `NAME@rough` on the rough
-simulated sketches (`inpaint.sketch_level=rough`); the plain names use the tidy ones.
+simulated sketches (`inpaint.sketch_level=rough`); the plain names use the tidy ones. `o2recon@exact`
+runs the pipeline on exact sketches (the amodal ground truth's hidden part: a careful user), the
+case a sketch trim must not make worse (issue 23).
 
 Every method of a run gets the same `UnitInputs`: the same views, the same simulated sketches
 (drawn once per object with a fixed seed), the same settings. `o2recon` reads none of them: it
@@ -150,9 +152,14 @@ def _run_pipeline(inputs: UnitInputs) -> Path:
     return run_pipeline(inputs)
 
 
+def level_name(method: str, level: SketchLevel) -> str:
+    """The name of `method` run on `level` simulated sketches (tidy: the plain name)."""
+    return method if level == "tidy" else f"{method}@{level}"
+
+
 def rough_name(method: str) -> str:
     """The name of `method` run on the rough simulated sketches."""
-    return f"{method}@rough"
+    return level_name(method, "rough")
 
 
 METHODS: dict[str, Method] = {}
@@ -177,10 +184,10 @@ def _register_defaults() -> None:
                             summary + (" on rough sketches" if level == "rough" else ""), _learned(variant),
                             needs_clip=variant.semantic, details={**asdict(variant), "sketch_level": level},
                             sketch_level=level))
-    for level in ("tidy", "rough"):
-        register(Method("o2recon" if level == "tidy" else rough_name("o2recon"),
+    for level in ("tidy", "rough", "exact"):
+        register(Method(level_name("o2recon", level),
                         "the default `o2recon run --simulate-sketch` pipeline"
-                        + (" on rough sketches" if level == "rough" else ""), _run_pipeline,
+                        + (f" on {level} sketches" if level != "tidy" else ""), _run_pipeline,
                         details={"pipeline": "pipeline.run_object", "semantic": False, "sketch_level": level},
                         sketch_level=level))
 

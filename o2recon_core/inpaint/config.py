@@ -12,7 +12,7 @@ from o2recon_core.scan.up import parse_up
 Backend = Literal["classical", "diffusers"]
 SurfaceCheck = Literal["off", "floor", "all"]
 DepthFill = Literal["depth", "upright", "select"]
-SketchLevel = Literal["tidy", "rough"]
+SketchLevel = Literal["exact", "tidy", "rough"]
 
 
 @dataclass
@@ -36,8 +36,9 @@ class InpaintConfig:
     seed: int = 0
     device: str | None = None  # diffusers: 'cuda', 'cpu', ...; None picks CUDA when available
     sketch_views: int = 2  # K frames sketched by --simulate-sketch
-    # how carefully --simulate-sketch draws: 'tidy' close to the hidden silhouette, 'rough' offset,
-    # thin parts missed, spilling 5-10 % of the object's width (inpaint/sketch.py, docs/inpaint.md)
+    # how carefully --simulate-sketch draws: 'exact' the hidden part itself, 'tidy' close to the hidden
+    # silhouette, 'rough' offset, thin parts missed, spilling 5-10 % of the object's width
+    # (inpaint/sketch.py, docs/inpaint.md)
     sketch_level: SketchLevel = "tidy"
     # the scan's up ('z', '-y', 'x,y,z'), for the rare scan where the estimate (scan/up.py) is wrong;
     # None: estimated. Read where the object views are built, so it reaches every later stage
@@ -101,8 +102,8 @@ class InpaintConfig:
             raise ConfigError(f"depth_fill must be 'depth', 'upright' or 'select', not {self.depth_fill!r}")
         if self.depth_samples < 1:
             raise ConfigError(f"depth_samples must be at least 1, not {self.depth_samples}")
-        if self.sketch_level not in ("tidy", "rough"):
-            raise ConfigError(f"sketch_level must be 'tidy' or 'rough', not {self.sketch_level!r}")
+        if self.sketch_level not in ("exact", "tidy", "rough"):
+            raise ConfigError(f"sketch_level must be 'exact', 'tidy' or 'rough', not {self.sketch_level!r}")
         if not 0.0 <= self.sketch_trim < 0.5:
             raise ConfigError(f"sketch_trim is a fraction of the image width in [0, 0.5), not {self.sketch_trim}")
         if self.sketch_views < 1:

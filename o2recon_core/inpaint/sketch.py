@@ -9,7 +9,8 @@ skipped.
 
 Simulated sketches (for benchmarks and tests) model a person with a brush: they sketch the frames
 `objects.suggest_sketch_frames` proposes (no ground truth involved in the choice) and paint the
-hidden part at one of two levels of care (`inpaint.sketch_level`): `tidy` traces the hidden
+hidden part at one of three levels of care (`inpaint.sketch_level`): `exact` is the hidden part
+itself (a careful user who traces the outline; `exact_sketch`), `tidy` traces the hidden
 silhouette closely, a little grown (near an oracle; `tidy_sketch`), `rough` is a hurried stroke:
 offset, thin parts missed, spilling well past the outline, wobbly (`rough_sketch`).
 """
@@ -103,6 +104,12 @@ def _ellipse(mask: np.ndarray, center: tuple[int, int], axes: tuple[int, int], a
     cv2.ellipse(mask, center, axes, angle, 0, 360, value, thickness=-1)
 
 
+def exact_sketch(visible: np.ndarray, amodal: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A careful user's sketch: exactly the hidden part (amodal minus visible), no spill, nothing
+    missed. What a trim must leave alone (`rng` unused: the same signature as the others)."""
+    return hidden_masks(visible, amodal)
+
+
 def tidy_sketch(visible: np.ndarray, amodal: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """A careful person's sketch of the hidden part: close to the exact hidden silhouette.
 
@@ -163,7 +170,7 @@ def rough_sketch(visible: np.ndarray, amodal: np.ndarray, rng: np.random.Generat
     return outside <= spill + noise
 
 
-SKETCHERS = {"tidy": tidy_sketch, "rough": rough_sketch}
+SKETCHERS = {"exact": exact_sketch, "tidy": tidy_sketch, "rough": rough_sketch}
 
 
 def simulate_sketches(views: ObjectViews, amodal: np.ndarray, frames: list[int], seed: int,
