@@ -14,6 +14,7 @@ from PIL import Image
 from o2recon_core import camera
 from o2recon_core.camera import Intrinsics
 from o2recon_core.inpaint import InpaintConfig, load_sketches, run_inpaint_stage, simulate_sketches
+from o2recon_core.inpaint.trim import trim_sketches
 from o2recon_core.errors import ConfigError, O2ReconError
 from o2recon_core.scan.seen_through import gather_seen_through
 from o2recon_core.views import ObjectViews
@@ -182,10 +183,45 @@ def test_sketch_trim_takes_the_brush_spill_off_and_writes_the_sketch_as_painted(
         for f in sketches:  # the user's sketch is written back untouched, so a re-run reads the same
             written = np.asarray(Image.open(work / "inpaint" / "sketches" / f"{f}.png")) > 0
             assert (written == sketches[f]).all()
+        report = json.loads((work / "inpaint" / "report.json").read_text())
+        assert report["sketch_trim"]["rule"] == "spill" and report["sketch_trim"]["radius_px"] <= round(trim * K.width)
     assert spill[0.025] < spill[0.0], spill
     assert kept[0.025] > 0.8 * kept[0.0], kept  # the object itself stays
     with pytest.raises(ConfigError, match="sketch_trim"):
         InpaintConfig(sketch_trim=0.7).validate()
+    with pytest.raises(ConfigError, match="sketch_trim_rule"):
+        InpaintConfig(sketch_trim_rule="erode").validate()
+    InpaintConfig(sketch_trim_rule="fixed").validate()
+
+
+def test_spill_trim_keeps_an_exact_sketch_and_takes_a_tidy_ones_spill(scene):
+    """The default trim takes only what the frame shows is background behind the object, and as much
+    again off the outline: an exact sketch keeps every pixel (the fixed trim ate almost half of the
+    box's hidden part here), a tidy one loses most of its spill past the amodal outline."""
+    views, amodal = scene
+    frames = most_hidden_frames(views, amodal)
+    index = {f: views.frame_ids.index(f) for f in frames}
+    hidden = {f: amodal[i] & ~views.visible_masks[i] for f, i in index.items()}
+    exact = simulate_sketches(views, amodal, frames, 0, "exact")
+    spill_rule = trim_sketches(views, exact, "spill", 0.03, 0.05)
+    fixed = trim_sketches(views, exact, "fixed", 0.03, 0.05)
+    assert spill_rule.radius_px == 0 and spill_rule.background_px == {f: 0 for f in frames}
+    for f in frames:
+        assert (spill_rule.sketches[f] & hidden[f]).sum() >= 0.98 * hidden[f].sum()
+        assert (fixed.sketches[f] & hidden[f]).sum() < 0.7 * hidden[f].sum()
+    outside = {"painted": 0, "trimmed": 0}
+    kept = []
+    for seed in range(4):
+        tidy = simulate(views, amodal, seed)
+        trimmed = trim_sketches(views, tidy, "spill", 0.03, 0.05)
+        assert 0 < trimmed.radius_px <= round(0.03 * K.width) and sum(trimmed.background_px.values()) > 0
+        for f, i in index.items():
+            outside["painted"] += int((tidy[f] & ~amodal[i]).sum())
+            outside["trimmed"] += int((trimmed.sketches[f] & ~amodal[i]).sum())
+            kept.append((trimmed.sketches[f] & hidden[f]).sum() / hidden[f].sum())
+            assert not (trimmed.sketches[f] & ~tidy[f]).any()  # a trim only takes away
+    assert outside["trimmed"] < 0.3 * outside["painted"], outside
+    assert np.mean(kept) > 0.75, kept
 
 
 def _object_depth(pose: np.ndarray) -> np.ndarray:

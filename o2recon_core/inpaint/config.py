@@ -13,6 +13,7 @@ Backend = Literal["classical", "diffusers"]
 SurfaceCheck = Literal["off", "floor", "all"]
 DepthFill = Literal["depth", "upright", "select"]
 SketchLevel = Literal["exact", "tidy", "rough"]
+TrimRule = Literal["spill", "fixed"]
 
 
 @dataclass
@@ -69,13 +70,15 @@ class InpaintConfig:
     # px at kernel_reference_width: another sketched frame's (sketch OR visible) mask is dilated by
     # this before it judges a point (sketch consensus and depth_fill='select')
     consensus_tolerance: int = 5
-    # fraction of the image width taken off the sketch's outer outline before anything reads it:
-    # people paint over the edges (the simulated tidy sketch grows 0.5-2 % and adds dabs of 1-3 %,
-    # inpaint/sketch.py), and behind an occluder nothing else can take that spill back, so the
-    # hidden part came out wider than the object. Full suite, mean F@5cm at 0 / 0.02 / 0.03:
-    # 0.577 / 0.639 / 0.675 (docs/inpaint.md). Where the sketch meets the visible mask nothing
-    # is taken. 0: the sketch as painted, for a sketch that traces the hidden outline exactly
+    # the most, as a fraction of the image width, taken off the sketch's outer outline before
+    # anything reads it: people paint over the edges, and behind an occluder nothing else can take
+    # that spill back, so the hidden part came out wider than the object (docs/inpaint.md). Where
+    # the sketch meets the visible mask nothing is taken. 0: the sketch as painted
     sketch_trim: float = 0.03
+    # how much of that is taken (inpaint/trim.py): 'spill' drops the sketched pixels where the frame
+    # sees background behind the object, then trims the outline by as far as those ran past what
+    # could be hidden (nothing for a careful sketch); 'fixed' always takes the whole sketch_trim
+    sketch_trim_rule: TrimRule = "spill"
     depth_fill_dilations: tuple[int, ...] = (3, 3)
     majority_min_count: int = 5  # of 9 in a 3x3 window
     clean_dilations: tuple[int, ...] = (5, 5, 3)  # before subtracting the visible mask
@@ -104,6 +107,8 @@ class InpaintConfig:
             raise ConfigError(f"depth_samples must be at least 1, not {self.depth_samples}")
         if self.sketch_level not in ("exact", "tidy", "rough"):
             raise ConfigError(f"sketch_level must be 'exact', 'tidy' or 'rough', not {self.sketch_level!r}")
+        if self.sketch_trim_rule not in ("spill", "fixed"):
+            raise ConfigError(f"sketch_trim_rule must be 'spill' or 'fixed', not {self.sketch_trim_rule!r}")
         if not 0.0 <= self.sketch_trim < 0.5:
             raise ConfigError(f"sketch_trim is a fraction of the image width in [0, 0.5), not {self.sketch_trim}")
         if self.sketch_views < 1:

@@ -26,10 +26,11 @@ from o2recon_core.inpaint.contact_sheet import (AMODAL_COLOR, PROJECTED_COLOR, S
                                                 FrameTiles, outline, render_contact_sheet, tint)
 from o2recon_core.inpaint.depth import DepthInpainting, inpaint_depth, inpaint_upright_depth
 from o2recon_core.inpaint.floor import below_floor, estimate_floor
-from o2recon_core.inpaint.morphology import dilate, mask_iou, scaled_kernel, shrink_outline
+from o2recon_core.inpaint.morphology import dilate, mask_iou, scaled_kernel
 from o2recon_core.inpaint.projection import (NO_DEPTH, clean_projected, contradicted, smooth_projected_depth,
                                              source_points, splat_points, unsupported_by)
 from o2recon_core.inpaint.prompts import color_prompt, depth_prompt
+from o2recon_core.inpaint.trim import trim_sketches
 from o2recon_core.progress import QUIET, Reporter
 from o2recon_core.scan.seen_through import SeenThrough
 from o2recon_core.views import ObjectViews
@@ -109,17 +110,6 @@ def _surface_pixels(config: InpaintConfig, floor: float | None, up: np.ndarray, 
         near[pix[:, 0], pix[:, 1]] = np.abs(points @ up - floor) < config.floor_band_m
         other = near
     return other
-
-
-def _trim_sketches(views: ObjectViews, sketches: dict[int, np.ndarray],
-                   config: InpaintConfig) -> dict[int, np.ndarray]:
-    """Each sketch less `config.sketch_trim` of the image width along its outer outline (the
-    brush's spill past the object's edge), never where it meets the visible mask."""
-    radius = int(round(config.sketch_trim * views.intrinsics.width))
-    if radius <= 0:
-        return sketches
-    index = {f: i for i, f in enumerate(views.frame_ids)}
-    return {f: shrink_outline(s, s | views.visible_masks[index[f]], radius) for f, s in sketches.items()}
 
 
 def _sketch_supports(views: ObjectViews, sketches: dict[int, np.ndarray],
@@ -359,7 +349,8 @@ def run_inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work:
     work = Path(work)
     out = work / "inpaint"
     painted = _check_sketches(views, sketches)  # what is written back: the sketches as painted
-    sketches = _trim_sketches(views, painted, config)
+    trim = trim_sketches(views, painted, config.sketch_trim_rule, config.sketch_trim, config.free_space_margin_m)
+    sketches = trim.sketches
     if amodal is not None:
         amodal = np.asarray(amodal, dtype=bool)
         if amodal.shape != views.visible_masks.shape:
@@ -437,6 +428,8 @@ def run_inpaint_stage(views: ObjectViews, sketches: dict[int, np.ndarray], work:
         "added_for_sketches": views.info.get("added_for_sketches", []),
         "total_s": round(sum(timer.seconds.values()), 3),
         "depth_inpainting": {f: {k: v for k, v in d.items() if k != "depth"} for f, d in details["depth"].items()},
+        "sketch_trim": {"rule": trim.rule, "radius_px": trim.radius_px, "background_px": trim.background_px,
+                        "kept_px": {f: int(m.sum()) for f, m in sketches.items()}},
         "depth_fill": details["depth_fill"], "projection": details["projection"],
         "up": [float(c) for c in views.up], "up_estimate": views.info.get("up_estimate"), "floor": details["floor"],
         "pixels": {"visible": int(views.visible_masks.sum()), "updated": int(updated.sum())},
