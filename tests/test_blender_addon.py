@@ -775,9 +775,22 @@ def test_complete_all_places_the_sketched_objects_and_cancel_keeps_the_finished(
         state.simulate_sketch = True  # unless sketches are simulated (the core picks the occluded objects)
         request, problem = complete_all.scene_request(bpy.context, s)
         assert problem is None and request.sketch_root is None
-        assert "--simulate-sketch" in complete_all.scene_argv("python", request, s)
+        argv = complete_all.scene_argv("python", request, s)
+        assert "--simulate-sketch" in argv and _set_values(argv) == ["inpaint.sketch_trim_rule=spill"]
+        state.sketch_trim = "off"  # the panel's Sketch Trim reaches both core commands as a --set setting
+        assert _set_values(complete_all.scene_argv("python", complete_all.scene_request(bpy.context, s)[0], s)) \
+            == ["inpaint.sketch_trim=0"]
+        state.sketch_trim = "fixed"
+        [one] = addon.complete.requests_for(bpy.context, [_usable(scan)], s, overrides=("extract_resolution=32",))
+        assert _set_values(addon.complete.core_argv("python", one, Path("w"), s)) == [
+            "inpaint.sketch_trim_rule=fixed", "extract_resolution=32"]  # the caller's settings come last, and win
     finally:
-        state.scan_name, state.simulate_sketch = scan_name, False
+        state.scan_name, state.simulate_sketch, state.sketch_trim = scan_name, False, "spill"
+
+
+def _set_values(argv: list[str]) -> list[str]:
+    """The values of a core command line's `--set` flags, in order."""
+    return [argv[i + 1] for i, a in enumerate(argv) if a == "--set"]
 
 
 def test_panels_draw_with_existing_properties_and_operators(addon, scan):

@@ -52,6 +52,16 @@ def core_argv(python: str, request: Request, work: Path, s: Settings) -> list[st
     return argv + training_flags(request.iters, request.overrides, s)
 
 
+#: The panel's Sketch Trim choices as the core's in-painting settings (o2recon_core/inpaint/trim.py).
+SKETCH_TRIM_SETTINGS = {"spill": ("inpaint.sketch_trim_rule=spill",), "fixed": ("inpaint.sketch_trim_rule=fixed",),
+                        "off": ("inpaint.sketch_trim=0",)}
+
+
+def sketch_trim_overrides(state) -> tuple[str, ...]:
+    """The `--set` settings of the scene's Sketch Trim choice, for `run` and `run-scene` alike."""
+    return SKETCH_TRIM_SETTINGS[state.sketch_trim]
+
+
 def training_flags(iters: int, overrides: tuple[str, ...], s: Settings) -> list[str]:
     """The flags `run` and `run-scene` share: iterations, `--set` settings, the preferences' models."""
     argv = ["--iters", str(iters)] if iters > 0 else []
@@ -249,6 +259,7 @@ def requests_for(context: bpy.types.Context, object_ids: list[int], s: Settings,
     (`<root>/<object>/` when it exists, else `<root>` itself for a single object). With `resume`,
     an object with a stopped run continues it; without, it starts over (and the run is removed)."""
     state = context.scene.o2recon
+    overrides = (*sketch_trim_overrides(state), *overrides)  # the caller's settings win
     out = []
     for oid in object_ids:
         item = state.item(oid)

@@ -21,7 +21,8 @@ import bpy
 
 from ..io import scene_run
 from ..io.jobs import CoreJob, JobEvent
-from .complete import POLL_S, QUEUE, JobRunner, check_ready, requests_for, show_progress, training_flags
+from .complete import (POLL_S, QUEUE, JobRunner, check_ready, requests_for, show_progress, sketch_trim_overrides,
+                       training_flags)
 from .place import ResultError, place_result
 from .preferences import Settings, settings
 from .properties import tag_redraw
@@ -176,7 +177,7 @@ def scene_request(context: bpy.types.Context, s: Settings, sketch_root: Path | N
     if not state.simulate_sketch and sketch_root is None:
         sketch_root = scene_run.stage_sketches({r.object_id: r.sketch_dir for r in requests}, work)
     return SceneRequest(context.scene.name, state.scan_path, work, None if state.simulate_sketch else sketch_root,
-                        state.preset, state.iters, overrides, force,
+                        state.preset, state.iters, (*sketch_trim_overrides(state), *overrides), force,
                         () if state.simulate_sketch else tuple(r.object_id for r in requests)), None
 
 

@@ -63,6 +63,11 @@ class O2ReconSceneState(bpy.types.PropertyGroup):
     iters: IntProperty(name="Iterations", default=0, min=0, description="Override the preset's iterations (0: keep)")
     simulate_sketch: BoolProperty(name="Simulate Sketches",
                                   description="Draw sketches from ground truth (generated scenes only)")
+    sketch_trim: bpy.props.EnumProperty(name="Sketch Trim", default="spill", items=[
+        ("spill", "Trim Spill", "Drop what the scan shows is background behind the object, and trim the outline by "
+                                "as far as the strokes ran past it there (a careful sketch keeps every pixel)"),
+        ("fixed", "Fixed 3 %", "Take 3 % of the image width off every sketch's outline (eats thin hidden parts)"),
+        ("off", "As Painted", "Use the sketches exactly as painted")])
     job_running: BoolProperty(name="Running")
     job_object_id: IntProperty(name="Running Object", default=-1)
     job_stage: StringProperty(name="Stage")

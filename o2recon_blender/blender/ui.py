@@ -88,6 +88,7 @@ class O2RECON_PT_sketch(_ScanSubPanel, bpy.types.Panel):
         n = sketch_count(context, item.object_id)
         layout.label(text=f"{n} frame(s) sketched (1-3 is what the paper uses)",
                      icon="CHECKMARK" if 1 <= n <= 3 else "INFO")
+        layout.prop(state, "sketch_trim")
 
 
 class O2RECON_PT_complete(_ScanSubPanel, bpy.types.Panel):
