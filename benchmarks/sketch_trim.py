@@ -1,6 +1,7 @@
 """The sketch trim on exact, tidy and rough simulated sketches: mask IoU against the amodal masks.
 
     python benchmarks/sketch_trim.py SCENE:OBJECT [SCENE:OBJECT ...] --work DIR [--json PATH]
+        [--levels exact tidy rough] [--trims none fixed spill]
 
 For each object it simulates the three levels of sketch on the frames `--simulate-sketch` uses
 (the first 2 suggested, seed 0) and runs the in-painting stage (classical backend, defaults) with
@@ -31,19 +32,20 @@ from o2recon_core.scan.groundtruth import amodal_masks  # noqa: E402
 TRIMS = {"none": {"sketch_trim": 0.0}, "fixed": {"sketch_trim_rule": "fixed"}, "spill": {}}
 
 
-def measure(scene_path: Path, object_id: int, work: Path) -> dict:
+def measure(scene_path: Path, object_id: int, work: Path, levels: list[str], trims: list[str]) -> dict:
     """{level: {trim: figures}} for one object."""
     scene = open_scene(scene_path)
     frames = suggest_sketch_frames(scene, object_id, None, InpaintConfig().sketch_views)
     views = load_object_views(scene, object_id, extra_frames=frames)
     amodal = amodal_masks(scene, object_id, views.frame_ids)
     out: dict = {}
-    for level in SKETCHERS:
+    for level in levels:
         sketches = simulate_sketches(views, amodal, frames, InpaintConfig().seed, level)
         hidden = {f: hidden_masks(views.visible_masks[i], amodal[i]) for i, f in enumerate(views.frame_ids)
                   if f in sketches}
         out[level] = {}
-        for name, overrides in TRIMS.items():
+        for name in trims:
+            overrides = TRIMS[name]
             folder = work / f"{scene_path.name}-{object_id}" / f"{level}-{name}"
             run_inpaint_stage(views, sketches, folder, InpaintConfig(**overrides), amodal=amodal)
             report = json.loads((folder / "inpaint" / "report.json").read_text())
@@ -69,22 +71,24 @@ def main() -> int:
     p.add_argument("objects", nargs="+", help="SCENE:OBJECT_ID")
     p.add_argument("--work", type=Path, required=True)
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--levels", nargs="+", choices=list(SKETCHERS), default=list(SKETCHERS))
+    p.add_argument("--trims", nargs="+", choices=list(TRIMS), default=list(TRIMS))
     args = p.parse_args()
     results = {}
     for item in args.objects:
         scene, _, oid = item.rpartition(":")
         key = f"{Path(scene).name}/{oid}"
-        results[key] = measure(Path(scene), int(oid), args.work)
+        results[key] = measure(Path(scene), int(oid), args.work, args.levels, args.trims)
         for level, row in results[key].items():
             cells = [f"{t} IoU {r['iou']:.3f} hidden kept {r['hidden_kept']:.1%} r {r['radius_px']}px"
                      for t, r in row.items()]
             print(f"{key} {level}: " + ", ".join(cells), flush=True)
     print("\nmean IoU of the unsketched frames' masks with the amodal masks (hidden part kept by the sketch)")
-    print("| level | " + " | ".join(TRIMS) + " |")
-    print("|---|" + "---|" * len(TRIMS))
-    for level in SKETCHERS:
+    print("| level | " + " | ".join(args.trims) + " |")
+    print("|---|" + "---|" * len(args.trims))
+    for level in args.levels:
         cells = []
-        for t in TRIMS:
+        for t in args.trims:
             rows = [r[level][t] for r in results.values()]
             cells.append(f"{np.mean([r['iou'] for r in rows]):.3f} ({np.mean([r['hidden_kept'] for r in rows]):.1%})")
         print(f"| {level} | " + " | ".join(cells) + " |")

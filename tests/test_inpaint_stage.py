@@ -38,32 +38,32 @@ def _ray_box(o: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np
     return np.where((tf >= tn) & (tf > 0), np.maximum(tn, 0), np.inf)
 
 
-def render(pose: np.ndarray):
-    u, v = camera.pixel_grid(K.width, K.height)
-    o, d = camera.camera_rays(K, pose, u.ravel(), v.ravel())
+def render(pose: np.ndarray, k: Intrinsics = K):
+    u, v = camera.pixel_grid(k.width, k.height)
+    o, d = camera.camera_rays(k, pose, u.ravel(), v.ravel())
     t = np.stack([_ray_box(o, d, lo, hi) for lo, hi, _ in BOXES])
     nearest = np.argmin(t, axis=0)
     tmin = t[nearest, np.arange(t.shape[1])]
-    depth = np.where(np.isfinite(tmin), tmin * camera.ray_z_scale(d, pose), 0).reshape(K.height, K.width)
+    depth = np.where(np.isfinite(tmin), tmin * camera.ray_z_scale(d, pose), 0).reshape(k.height, k.width)
     hit = np.isfinite(tmin)  # rays that miss everything: black, no depth, like a real sensor
     color = np.where(hit[:, None], np.array([c for _, _, c in BOXES], np.uint8)[nearest], 0)
-    color = color.astype(np.uint8).reshape(K.height, K.width, 3)
-    visible = (hit & (nearest == 0)).reshape(K.height, K.width)
-    amodal = np.isfinite(t[0]).reshape(K.height, K.width)
+    color = color.astype(np.uint8).reshape(k.height, k.width, 3)
+    visible = (hit & (nearest == 0)).reshape(k.height, k.width)
+    amodal = np.isfinite(t[0]).reshape(k.height, k.width)
     return color, depth.astype(np.float32), visible, amodal
 
 
-def make_views(n: int = 14):
+def make_views(n: int = 14, k: Intrinsics = K):
     poses, colors, depths, visible, amodal = [], [], [], [], []
     for a in np.linspace(-75, 75, n):
         r = np.radians(a)
         eye = np.array([3.2 * np.sin(r), -3.2 * np.cos(r), 1.0])
         pose = camera.look_at(eye, [0.0, 0.0, 0.45])
-        c, d, vm, am = render(pose)
+        c, d, vm, am = render(pose, k)
         poses.append(pose), colors.append(c), depths.append(d), visible.append(vm), amodal.append(am)
     vis = np.array(visible)
     views = ObjectViews(object_id=1, label="armchair", scene_path="analytic", frame_ids=list(range(0, 10 * n, 10)),
-                        intrinsics=K, poses=np.array(poses), colors=np.array(colors), depths=np.array(depths),
+                        intrinsics=k, poses=np.array(poses), colors=np.array(colors), depths=np.array(depths),
                         visible_masks=vis, updated_masks=vis.copy(), center=np.array([0, 0, 0.4]), scale=0.6)
     return views, np.array(amodal)
 
@@ -174,9 +174,10 @@ def test_sketch_trim_takes_the_brush_spill_off_and_writes_the_sketch_as_painted(
     views, amodal = scene
     sketches = simulate(views, amodal, 1)
     spill, kept = {}, {}
-    for trim in (0.0, 0.025):
+    for trim in (0.0, 0.025):  # the fixed rule: on this 80 px scene all the spill lies within the edge allowance
         work = tmp_path / str(trim)
-        out = run_inpaint_stage(views, sketches, work, InpaintConfig(sketch_trim=trim), amodal=amodal)
+        out = run_inpaint_stage(views, sketches, work, InpaintConfig(sketch_trim=trim, sketch_trim_rule="fixed"),
+                                amodal=amodal)
         idx = [views.frame_ids.index(f) for f in sketches]
         spill[trim] = sum(int((out.updated_masks[i] & ~amodal[i]).sum()) for i in idx)
         kept[trim] = sum(int((out.updated_masks[i] & amodal[i]).sum()) for i in idx)
@@ -184,7 +185,7 @@ def test_sketch_trim_takes_the_brush_spill_off_and_writes_the_sketch_as_painted(
             written = np.asarray(Image.open(work / "inpaint" / "sketches" / f"{f}.png")) > 0
             assert (written == sketches[f]).all()
         report = json.loads((work / "inpaint" / "report.json").read_text())
-        assert report["sketch_trim"]["rule"] == "spill" and report["sketch_trim"]["radius_px"] <= round(trim * K.width)
+        assert report["sketch_trim"]["rule"] == "fixed" and report["sketch_trim"]["radius_px"] == round(trim * K.width)
     assert spill[0.025] < spill[0.0], spill
     assert kept[0.025] > 0.8 * kept[0.0], kept  # the object itself stays
     with pytest.raises(ConfigError, match="sketch_trim"):
@@ -194,11 +195,18 @@ def test_sketch_trim_takes_the_brush_spill_off_and_writes_the_sketch_as_painted(
     InpaintConfig(sketch_trim_rule="fixed").validate()
 
 
-def test_spill_trim_keeps_an_exact_sketch_and_takes_a_tidy_ones_spill(scene):
+@pytest.fixture(scope="module")
+def scene_320():
+    """The scene at 320x240: a tidy sketch's spill reaches past the silhouette's edge pixels."""
+    return make_views(k=Intrinsics(280.0, 280.0, 159.5, 119.5, 320, 240))
+
+
+def test_spill_trim_keeps_an_exact_sketch_and_takes_a_tidy_ones_spill(scene_320):
     """The default trim takes only what the frame shows is background behind the object, and as much
-    again off the outline: an exact sketch keeps every pixel (the fixed trim ate almost half of the
+    again off the outline: an exact sketch keeps every pixel (the fixed trim eats a good part of the
     box's hidden part here), a tidy one loses most of its spill past the amodal outline."""
-    views, amodal = scene
+    views, amodal = scene_320
+    width = views.intrinsics.width
     frames = most_hidden_frames(views, amodal)
     index = {f: views.frame_ids.index(f) for f in frames}
     hidden = {f: amodal[i] & ~views.visible_masks[i] for f, i in index.items()}
@@ -214,7 +222,7 @@ def test_spill_trim_keeps_an_exact_sketch_and_takes_a_tidy_ones_spill(scene):
     for seed in range(4):
         tidy = simulate(views, amodal, seed)
         trimmed = trim_sketches(views, tidy, "spill", 0.03, 0.05)
-        assert 0 < trimmed.radius_px <= round(0.03 * K.width) and sum(trimmed.background_px.values()) > 0
+        assert 0 < trimmed.radius_px <= round(0.03 * width) and sum(trimmed.background_px.values()) > 0
         for f, i in index.items():
             outside["painted"] += int((tidy[f] & ~amodal[i]).sum())
             outside["trimmed"] += int((trimmed.sketches[f] & ~amodal[i]).sum())

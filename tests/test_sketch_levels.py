@@ -63,9 +63,12 @@ def test_rough_sketch_is_deterministic_from_the_seed_and_strokes_a_thin_only_hid
     assert not rough_sketch(amodal, amodal, np.random.default_rng(0)).any()  # nothing hidden, nothing drawn
 
 
-def test_exact_sketch_is_the_hidden_part(small_scene) -> None:
+def test_exact_sketch_is_the_hidden_part_and_the_default_trim_leaves_it(small_scene) -> None:
     """What a careful user paints: the amodal mask less the visible one, legs and all, on drawn masks
-    and through `simulate_sketches` on a generated scene's frames."""
+    and through `simulate_sketches` on a generated scene's frames. The default trim takes nothing
+    off its outline there: the few pixels where the 160 px frame sees background are the
+    silhouette's own edge (the amodal mask is resampled from the label image), not a brush's reach."""
+    from o2recon_core.inpaint.trim import trim_sketches
     from o2recon_core.objects import list_objects, load_object_views
     from o2recon_core.scan import open_scene
     from o2recon_core.scan.groundtruth import amodal_masks
@@ -73,15 +76,19 @@ def test_exact_sketch_is_the_hidden_part(small_scene) -> None:
     visible, amodal, legs = chair()
     np.testing.assert_array_equal(exact_sketch(visible, amodal, np.random.default_rng(0)), amodal & ~visible)
     scene = open_scene(small_scene)
-    obj = next(o for o in list_objects(scene) if o.usable and (o.occlusion or 0) >= 0.2)
-    views = load_object_views(scene, obj.id)
-    amodal = amodal_masks(scene, obj.id, views.frame_ids)
-    frames = most_hidden_frames(views, amodal)
-    sketches = simulate_sketches(views, amodal, frames, seed=3, level="exact")
-    assert list(sketches) == frames
-    for frame, sketch in sketches.items():
-        i = views.frame_ids.index(frame)
-        np.testing.assert_array_equal(sketch, hidden_masks(views.visible_masks[i], amodal[i]))
+    for obj in [o for o in list_objects(scene) if o.usable and (o.occlusion or 0) >= 0.2][:3]:
+        views = load_object_views(scene, obj.id)
+        amodal = amodal_masks(scene, obj.id, views.frame_ids)
+        frames = most_hidden_frames(views, amodal)
+        sketches = simulate_sketches(views, amodal, frames, seed=3, level="exact")
+        assert list(sketches) == frames
+        for frame, sketch in sketches.items():
+            i = views.frame_ids.index(frame)
+            np.testing.assert_array_equal(sketch, hidden_masks(views.visible_masks[i], amodal[i]))
+        trim = trim_sketches(views, sketches, "spill", InpaintConfig().sketch_trim, 0.05)
+        assert trim.radius_px == 0, (obj.label, trim.background_px)
+        for frame, sketch in sketches.items():
+            assert trim.sketches[frame].sum() >= 0.95 * sketch.sum(), (obj.label, frame)
 
 
 def test_sketch_level_setting_is_checked() -> None:

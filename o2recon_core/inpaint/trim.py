@@ -28,6 +28,9 @@ from o2recon_core.views import ObjectViews
 REFERENCE_RADIUS = 0.05
 #: Background spill below this share of the sketched pixels is sensor noise, not a brush's reach.
 MIN_SPILL_SHARE = 0.002
+#: Spill within this many px of the rest of the sketch is the silhouette's own edge (pixels that
+#: mix object and background, a resampled amodal mask's aliasing), not a brush's reach.
+EDGE_PX = 2.0
 #: The brush's reach: this percentile of the spill's distance from what could be hidden.
 REACH_PERCENTILE = 95.0
 
@@ -73,17 +76,18 @@ def overpaint_px(sketches: dict[int, np.ndarray], spills: dict[int, np.ndarray],
                  visible: dict[int, np.ndarray]) -> float:
     """How far the strokes ran past what could be hidden: `REACH_PERCENTILE` of the background
     spill's distance (px) from the rest of (sketch OR visible), over all the object's sketches
-    (one person painted them); 0 when the spill is under `MIN_SPILL_SHARE` of the sketch."""
-    distances = []
+    (one person painted them) and beyond `EDGE_PX`; 0 when that spill is under `MIN_SPILL_SHARE`
+    of the sketch."""
+    distances = [np.zeros(0, np.float32)]
     for frame, spill in spills.items():
         if spill.any():
             rest = (sketches[frame] | visible[frame]) & ~spill
             distances.append(cv2.distanceTransform((~rest).astype(np.uint8), cv2.DIST_L2, 5)[spill])
-    painted = sum(int(s.sum()) for s in sketches.values())
-    spilled = sum(len(d) for d in distances)
-    if not distances or spilled < MIN_SPILL_SHARE * painted:
+    reach = np.concatenate(distances)
+    reach = reach[reach > EDGE_PX]
+    if len(reach) == 0 or len(reach) < MIN_SPILL_SHARE * sum(int(s.sum()) for s in sketches.values()):
         return 0.0
-    return float(np.percentile(np.concatenate(distances), REACH_PERCENTILE))
+    return float(np.percentile(reach, REACH_PERCENTILE))
 
 
 def trim_sketches(views: ObjectViews, sketches: dict[int, np.ndarray], rule: str, max_fraction: float,
