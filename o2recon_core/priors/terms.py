@@ -1,9 +1,10 @@
 """The priors as loss terms of the trainer: found once from the views, sampled every iteration.
 
-`ShapePriors.create` runs the detectors (`symmetry.py`, `support.py`) on the trainer's views
-(normalised to the bounding sphere), writes `WORK/priors/priors.json` (what was found, the
-plane and its confidence, why a prior is off) and `WORK/priors/symmetry.png`, and keeps in the
-field's frame only what the terms need. `terms` returns the unweighted terms of one iteration;
+`ShapePriors.create` runs the detectors (`symmetry.py`, `support.py`, `planes.py`) on the
+trainer's views (normalised to the bounding sphere), writes `WORK/priors/priors.json` (what was
+found, the planes and their confidences, why a prior is off) and `WORK/priors/symmetry.png`, and
+keeps in the field's frame only what the terms need (the planes' hidden-pixel targets go to the
+ray sampler, `hidden`). `terms` returns the unweighted terms of one iteration;
 its random draws use the trainer's torch generator, so resuming reproduces them.
 """
 
@@ -20,6 +21,7 @@ from o2recon_core.field.model import NeuSField
 from o2recon_core.field.sdf import sdf_and_gradient
 from o2recon_core.fileio import write_json
 from o2recon_core.priors.observations import visible_cloud
+from o2recon_core.priors.planes import HiddenTargets, PlaneSettings, canonical_cloud, detect_planes, hidden_targets
 from o2recon_core.priors.support import build_support
 from o2recon_core.priors.symmetry import detect_mirror_plane, plane_figure
 from o2recon_core.progress import Reporter
@@ -36,6 +38,33 @@ def _tensor(a: np.ndarray, device: torch.device) -> torch.Tensor:
     return torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)
 
 
+def _plane_targets(views: ObjectViews, config: TrainConfig, report: dict[str, Any],
+                   reporter: Reporter) -> HiddenTargets | None:
+    """Detect the planes, continue the confident ones into the hidden pixels; report either way."""
+    p = config.priors
+    settings = PlaneSettings(tolerance_m=p.plane_tolerance_m, angle_deg=p.plane_angle_deg,
+                             min_area_m2=p.plane_min_area_m2, min_confidence=p.plane_min_confidence,
+                             grow=p.plane_grow, seed=config.seed)
+    planes = detect_planes(canonical_cloud(views, seed=config.seed), settings)
+    confident = [q for q in planes if q.confident]
+    targets = hidden_targets(views, planes, settings) if confident else None
+    count = 0 if targets is None else targets.count
+    hidden = int((views.updated_masks & ~views.visible_masks).sum())
+    if not confident:
+        status = "off: no plane with enough support and flatness"
+    elif count == 0:
+        status = "off: no hidden pixel continues a confident plane"
+    else:
+        status = "on"
+    report["planes"] = {"status": status, "frame": "canonical (views.rotation), metres about views.center",
+                        "confident": len(confident), "hidden_pixels": hidden, "target_pixels": count,
+                        "visible_share_on_confident_planes": round(sum(q.support for q in confident), 4),
+                        "planes": [q.to_json() for q in planes]}
+    reporter.log(f"planes: {len(planes)} found, {len(confident)} confident; {count} of {hidden} hidden pixels "
+                 f"get a plane target: {status}")
+    return targets if status == "on" else None
+
+
 class ShapePriors:
     def __init__(self, device: torch.device) -> None:
         self.device = device
@@ -46,6 +75,7 @@ class ShapePriors:
         self.color = False
         self.contact: tuple[torch.Tensor, torch.Tensor] | None = None  # points, quadrant
         self.below: tuple[torch.Tensor, torch.Tensor] | None = None  # points, depth (normalised)
+        self.hidden: HiddenTargets | None = None  # the planes prior's targets, for the ray sampler
 
     @classmethod
     def create(cls, views: ObjectViews, config: TrainConfig, work: Path, device: torch.device,
@@ -86,6 +116,8 @@ class ShapePriors:
                                   torch.as_tensor(support.quadrant, device=device))
                 priors.below = (_tensor(views.to_normalized(support.below), device),
                                 _tensor(support.below_depth / views.scale, device))
+        if p.planes:
+            priors.hidden = _plane_targets(views, config, priors.report, reporter)
         if priors.report:
             write_json(folder / "priors.json", priors.report)
         return priors

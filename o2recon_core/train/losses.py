@@ -14,11 +14,13 @@ import torch.nn.functional as F
 
 
 def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean of `values` over `mask` (leading dims), 0 (still differentiable) when nothing is masked."""
+    """Mean of `values` over `mask` (leading dims), 0 (still differentiable) when nothing is masked.
+    A float `mask` weighs each value (a prior's confidence) and still divides by the count of
+    non-zero weights, so lower weights make a weaker term, not a renormalised one."""
     m = mask.to(values.dtype)
     while m.dim() < values.dim():
         m = m[..., None]
-    denom = m.expand_as(values).sum().clamp_min(1.0)
+    denom = (m.expand_as(values) > 0).sum().to(values.dtype).clamp_min(1.0)
     return (values * m).sum() / denom
 
 

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from o2recon_core.camera import camera_rays, ray_z_scale
+from o2recon_core.priors.planes import HiddenTargets
 from o2recon_core.train.config import RayConfig
 from o2recon_core.views import ObjectViews
 
@@ -31,6 +32,11 @@ class RayBatch:
     depth_valid: torch.Tensor  # (R,) bool: visible and depth observed
     normal: torch.Tensor  # (R, 3) prior normal, in the normalised frame
     normal_valid: torch.Tensor  # (R,) bool
+    # the planes prior's targets in hidden pixels (priors/planes.py): normalised z-depth, normal
+    # in the normalised frame, weight (0 = no target)
+    plane_depth: torch.Tensor | None = None  # (R,)
+    plane_normal: torch.Tensor | None = None  # (R, 3)
+    plane_weight: torch.Tensor | None = None  # (R,)
 
     @property
     def guide_t(self) -> torch.Tensor:
@@ -40,8 +46,9 @@ class RayBatch:
 
 class RaySampler:
     def __init__(self, views: ObjectViews, config: RayConfig, normals: np.ndarray | None = None,
-                 normal_valid: np.ndarray | None = None) -> None:
+                 normal_valid: np.ndarray | None = None, hidden: HiddenTargets | None = None) -> None:
         self.views = views
+        self.hidden = hidden
         self.config = config
         n, h, w = views.depths.shape
         self.normals = normals if normals is not None else np.zeros((n, h, w, 3), np.float32)
@@ -75,9 +82,14 @@ class RaySampler:
             "color": v.colors[i].reshape(-1, 3)[flat] / 255.0, "depth": depth,
             "normal": v.directions_to_normalized(self.normals[i].reshape(-1, 3)[flat]),
         }
+        if self.hidden is not None:
+            plane_depth, plane_normal, arrays["plane_weight"] = self.hidden.lookup(i, flat)
+            arrays["plane_depth"] = plane_depth / v.scale
+            arrays["plane_normal"] = v.directions_to_normalized(plane_normal)
         t = {k: torch.as_tensor(np.asarray(a, dtype=np.float32), device=device) for k, a in arrays.items()}
         b = lambda a: torch.as_tensor(np.asarray(a, dtype=bool), device=device)  # noqa: E731
         return RayBatch(i, t["origins"], t["dirs"], t["z_scale"], t["color"],
                         b(v.updated_masks[i].reshape(-1)[flat]), b(visible), t["depth"],
                         b(visible & (depth > 0)), t["normal"],
-                        b(self.normal_valid[i].reshape(-1)[flat]))
+                        b(self.normal_valid[i].reshape(-1)[flat]),
+                        t.get("plane_depth"), t.get("plane_normal"), t.get("plane_weight"))

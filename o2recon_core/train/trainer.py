@@ -94,11 +94,11 @@ class Trainer:
         self.iteration = 0
         normals, valid = self._normal_prior(normal_prior)
         self.normal_weight = config.loss.normal if normals is not None else 0.0
-        self.sampler = RaySampler(self.views, config.rays, normals, valid)
+        self.priors = ShapePriors.create(self.views, config, self.work, self.device, reporter)
+        self.sampler = RaySampler(self.views, config.rays, normals, valid, self.priors.hidden)
         self.observed = (ObservedSDF.fuse(self.views, config.fusion_voxel_m, self.device)
                          if config.loss.observed_sdf > 0 else None)
         self.semantic = _SemanticStep.create(self, reporter)
-        self.priors = ShapePriors.create(self.views, config, self.work, self.device, reporter)
         self._stop = False
 
     def _normal_prior(self, prior: object | None) -> tuple[np.ndarray | None, np.ndarray | None]:
@@ -122,8 +122,13 @@ class Trainer:
 
     def render_batch(self, batch: RayBatch) -> RenderResult:
         ratio = min(1.0, self.iteration / max(1, self.config.schedule.anneal_end))
+        guide_t, guide_valid = batch.guide_t, batch.depth_valid
+        if batch.plane_weight is not None:  # hidden pixels with a plane target: samples near the plane too
+            planar = batch.plane_weight > 0
+            guide_t = torch.where(planar, batch.plane_depth / batch.z_scale.clamp_min(1e-6), guide_t)
+            guide_valid = guide_valid | planar
         return self.renderer.render(self.field, batch.origins, batch.dirs, cos_anneal_ratio=ratio,
-                                    guide_t=batch.guide_t, guide_valid=batch.depth_valid,
+                                    guide_t=guide_t, guide_valid=guide_valid,
                                     z_scale=batch.z_scale, generator=self.generator)
 
     def compute_losses(self, batch: RayBatch, out: RenderResult) -> dict[str, torch.Tensor]:
@@ -147,6 +152,11 @@ class Trainer:
             pts = batch.origins[hit, None] + batch.dirs[hit, None] * out.t[..., None]
             target, valid = self.observed(pts.reshape(-1, 3))
             terms["observed_sdf"] = (w.observed_sdf, L.observed_sdf_loss(out.sdf.reshape(-1), target, valid))
+        if batch.plane_weight is not None:
+            # the planes prior: separate targets in hidden pixels, through the same depth and normal terms
+            weight = self.config.priors.planes_weight
+            terms["plane_depth"] = (weight, L.depth_loss(out.depth, batch.plane_depth, batch.plane_weight))
+            terms["plane_normal"] = (weight, L.normal_loss(out.normal, batch.plane_normal, batch.plane_weight))
         for name, value in self.priors.terms(self.field, self.config, self.generator).items():
             terms[name] = (getattr(w, name), value)
         return {k: weight * value for k, (weight, value) in terms.items() if weight > 0}
