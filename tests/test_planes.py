@@ -118,6 +118,7 @@ def test_priors_json_reports_planes_and_config_overrides(tmp_path) -> None:
     report = json.loads((tmp_path / "priors" / "priors.json").read_text())["planes"]
     assert report["status"] == "on" and priors.hidden is not None
     assert report["confident"] >= 1 and report["target_pixels"] == priors.hidden.count > 0
+    assert report["visible_share_on_confident_planes"] > 0.8  # a box is its faces
     best = report["planes"][0]
     assert {"normal", "offset_m", "support", "area_m2", "bend_m", "confidence", "confident"} <= set(best)
 

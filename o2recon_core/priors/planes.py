@@ -198,6 +198,17 @@ def detect_planes(points: np.ndarray, settings: PlaneSettings = PlaneSettings())
     return planes
 
 
+def planar_share(points: np.ndarray, planes: list[Plane], tolerance_m: float) -> float:
+    """Share of canonical `points` within `tolerance_m` of a confident plane's visible patch (a
+    plane's support counts only its largest patch; this counts every coplanar point)."""
+    on = np.zeros(len(points), bool)
+    for p in planes:
+        if p.confident:
+            uv = p.coords(points)
+            on |= (np.abs(points @ p.normal - p.offset) < tolerance_m) & np.all((uv >= p.lo) & (uv <= p.hi), axis=1)
+    return float(on.mean()) if len(points) else 0.0
+
+
 @dataclass
 class HiddenTargets:
     """Per view, the hidden pixels with a plane target: flat pixel indices (sorted), z-depth

@@ -21,7 +21,8 @@ from o2recon_core.field.model import NeuSField
 from o2recon_core.field.sdf import sdf_and_gradient
 from o2recon_core.fileio import write_json
 from o2recon_core.priors.observations import visible_cloud
-from o2recon_core.priors.planes import HiddenTargets, PlaneSettings, canonical_cloud, detect_planes, hidden_targets
+from o2recon_core.priors.planes import (HiddenTargets, PlaneSettings, canonical_cloud, detect_planes, hidden_targets,
+                                        planar_share)
 from o2recon_core.priors.support import build_support
 from o2recon_core.priors.symmetry import detect_mirror_plane, plane_figure
 from o2recon_core.progress import Reporter
@@ -45,7 +46,8 @@ def _plane_targets(views: ObjectViews, config: TrainConfig, report: dict[str, An
     settings = PlaneSettings(tolerance_m=p.plane_tolerance_m, angle_deg=p.plane_angle_deg,
                              min_area_m2=p.plane_min_area_m2, min_confidence=p.plane_min_confidence,
                              grow=p.plane_grow, seed=config.seed)
-    planes = detect_planes(canonical_cloud(views, seed=config.seed), settings)
+    cloud = canonical_cloud(views, seed=config.seed)
+    planes = detect_planes(cloud, settings)
     confident = [q for q in planes if q.confident]
     targets = hidden_targets(views, planes, settings) if confident else None
     count = 0 if targets is None else targets.count
@@ -58,7 +60,7 @@ def _plane_targets(views: ObjectViews, config: TrainConfig, report: dict[str, An
         status = "on"
     report["planes"] = {"status": status, "frame": "canonical (views.rotation), metres about views.center",
                         "confident": len(confident), "hidden_pixels": hidden, "target_pixels": count,
-                        "visible_share_on_confident_planes": round(sum(q.support for q in confident), 4),
+                        "visible_share_on_confident_planes": round(planar_share(cloud, planes, p.plane_tolerance_m), 4),
                         "planes": [q.to_json() for q in planes]}
     reporter.log(f"planes: {len(planes)} found, {len(confident)} confident; {count} of {hidden} hidden pixels "
                  f"get a plane target: {status}")
