@@ -15,7 +15,7 @@ from test_priors import box_views
 
 from o2recon_core.camera import camera_rays
 from o2recon_core.errors import ConfigError
-from o2recon_core.priors.planes import canonical_cloud, detect_planes, hidden_targets
+from o2recon_core.priors.planes import canonical_cloud, detect_planes, hidden_targets, target_points
 from o2recon_core.priors.terms import ShapePriors
 from o2recon_core.progress import QUIET
 from o2recon_core.train.config import make_config
@@ -111,7 +111,7 @@ def test_priors_json_reports_planes_and_config_overrides(tmp_path) -> None:
     views = _cabinet_views()
     cfg = make_config("fast", ["priors.planes=true", "priors.planes_weight=0.05", "priors.plane_grow=0.5"])
     assert cfg.priors.planes and cfg.priors.planes_weight == 0.05 and cfg.priors.plane_grow == 0.5
-    assert not make_config("fast").priors.planes
+    assert make_config("fast").priors.planes and not make_config("fast", ["priors.planes=false"]).priors.planes
     with pytest.raises(ConfigError):
         make_config("fast", ["priors.planes=maybe"])
     priors = ShapePriors.create(views, cfg, tmp_path, torch_device(), QUIET)
@@ -141,7 +141,8 @@ def test_trainer_fits_the_plane_targets(tmp_path) -> None:
     for _ in range(3):
         seen |= set(trainer.step())
     assert {"plane_depth", "plane_normal"} <= seen
-    off = Trainer(views, make_config("fast", ["schedule.iters=1", "fit_bounds=false"]), tmp_path / "off")
+    off = Trainer(views, make_config("fast", ["priors.planes=false", "schedule.iters=1", "fit_bounds=false"]),
+                  tmp_path / "off")
     assert "plane_depth" not in off.step()
 
 
@@ -149,3 +150,25 @@ def torch_device():
     import torch
 
     return torch.device("cpu")
+
+
+class _SeenEmptyBehindFront:
+    """Scan evidence that saw through everything behind the cabinet's front (as the side views
+    of a chair see through the space under its seat, behind its backrest continued down)."""
+
+    def empty(self, points, margin=0.02):
+        return np.asarray(points)[:, 1] > -0.24
+
+
+def test_a_plane_with_seen_empty_space_behind_it_is_not_continued() -> None:
+    views = _cabinet_views()
+    planes = detect_planes(canonical_cloud(views))
+    solid = hidden_targets(views, planes)
+    fronts = [p for p in planes if p.confident and abs(p.normal[1]) > 0.99]
+    assert fronts and all(p.continued and p.unbacked < 0.02 for p in fronts)
+    views.seen_through = _SeenEmptyBehindFront()
+    hollow = hidden_targets(views, detect_planes(canonical_cloud(views)))
+    assert hollow.count < solid.count
+    for i in range(len(views)):  # nothing is left on the front
+        world = target_points(views, hollow, i)
+        assert not np.any((np.abs(world[:, 1] + 0.25) < 0.01) & (np.abs(world[:, 0]) < 0.28))

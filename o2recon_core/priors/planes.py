@@ -26,6 +26,12 @@ mask) whose ray meets a confident plane where that plane continues its face:
   the view sees the face itself.
 The first such plane along the ray wins; its hit becomes a z-depth target, its normal (facing the
 camera) a normal target, weighted by the plane's confidence.
+
+A face of a solid has the object behind it. A plane is *continued* only if, behind its hits
+(`BACKING_DEPTHS_M` along the inward normal), at most `max_unbacked` of them are seen empty (by
+two of the scan's frames, or two of the views where the views carry no scan evidence): a
+chair's backrest, continued down, would stand in front of the open space under the seat that
+the side views see through; a cabinet's front has its drawers behind it.
 """
 
 from __future__ import annotations
@@ -48,6 +54,9 @@ NORMAL_NEIGHBOURS = 16
 TRIALS = 300
 #: Smallest grazing cosine between a ray and a plane for the ray's hit to count.
 MIN_RAY_COS = 0.15
+#: Depths behind a continued face that must not be seen empty (metres), and hits probed per plane.
+BACKING_DEPTHS_M = (0.05, 0.1, 0.2)
+BACKING_PROBES = 4000
 
 
 @dataclass
@@ -65,6 +74,8 @@ class Plane:
     bend_m: float
     confidence: float
     confident: bool = False
+    unbacked: float | None = None  # share of its hidden hits with seen-empty space behind them
+    continued: bool = False  # it gives hidden targets
 
     def coords(self, points: np.ndarray) -> np.ndarray:
         """In-plane coordinates (P, 2) of canonical points."""
@@ -75,7 +86,9 @@ class Plane:
         return {"normal": r(self.normal), "offset_m": round(self.offset, 4), "extent_lo_m": r(self.lo),
                 "extent_hi_m": r(self.hi), "support": round(self.support, 4), "area_m2": round(self.area_m2, 4),
                 "rms_m": round(self.rms_m, 4), "bend_m": round(self.bend_m, 4),
-                "confidence": round(self.confidence, 4), "confident": bool(self.confident)}
+                "confidence": round(self.confidence, 4), "confident": bool(self.confident),
+                "unbacked": None if self.unbacked is None else round(self.unbacked, 4),
+                "continued": bool(self.continued)}
 
 
 @dataclass
@@ -89,6 +102,7 @@ class PlaneSettings:
     min_confidence: float = 0.6
     max_planes: int = 12
     grow: float = 1.0  # how far a face continues past its visible extent, in its own sizes
+    max_unbacked: float = 0.05  # share of a plane's hits with seen-empty space behind it
     seed: int = 0
 
 
@@ -315,4 +329,42 @@ def hidden_targets(views: ObjectViews, planes: list[Plane], settings: PlaneSetti
             out.depth.append(np.zeros(0, np.float32))
             out.normal.append(np.zeros((0, 3), np.float32))
             out.weight.append(np.zeros(0, np.float32))
-    return out
+    return _keep_backed(views, confident, out, settings, margin_m)
+
+
+def target_points(views: ObjectViews, targets: HiddenTargets, i: int) -> np.ndarray:
+    """World points (T, 3) of view `i`'s targets."""
+    vv, uu = np.divmod(targets.flat[i], views.intrinsics.width)
+    origins, dirs = camera_rays(views.intrinsics, views.poses[i], uu, vv)
+    return origins + dirs * (targets.depth[i] / ray_z_scale(dirs, views.poses[i]))[:, None]
+
+
+def _keep_backed(views: ObjectViews, confident: list[Plane], targets: HiddenTargets, settings: PlaneSettings,
+                 margin_m: float) -> HiddenTargets:
+    """Drop the targets of planes whose hits have seen-empty space behind them (a face of a solid
+    has the object behind it); record each plane's share and whether it is continued."""
+    rng = np.random.default_rng(settings.seed)
+    points = [target_points(views, targets, i) for i in range(len(views))]
+    allp, alln, allj = (np.concatenate(a) if a else np.zeros(0) for a in
+                        (points, targets.normal, targets.plane))
+    for j, plane in enumerate(confident):
+        mine = np.nonzero(allj == j)[0]
+        if len(mine) == 0:
+            plane.unbacked, plane.continued = None, False
+            continue
+        probe = mine[rng.choice(len(mine), min(BACKING_PROBES, len(mine)), replace=False)]
+        empty = np.zeros(len(probe), bool)
+        for depth in BACKING_DEPTHS_M:
+            behind = allp[probe] - alln[probe] * depth  # the normals face the cameras: inward is -n
+            if views.seen_through is not None:
+                empty |= views.seen_through.empty(behind, margin_m)
+            else:
+                empty |= evidence(views, behind, margin_m).empty
+        plane.unbacked = float(empty.mean())
+        plane.continued = plane.unbacked <= settings.max_unbacked
+    keep_plane = np.array([p.continued for p in confident] + [False], bool)
+    for i in range(len(views)):
+        keep = keep_plane[targets.plane[i]] if len(targets.plane[i]) else np.zeros(0, bool)
+        for name in ("flat", "depth", "normal", "weight", "plane"):
+            getattr(targets, name)[i] = getattr(targets, name)[i][keep]
+    return targets

@@ -45,7 +45,7 @@ def _plane_targets(views: ObjectViews, config: TrainConfig, report: dict[str, An
     p = config.priors
     settings = PlaneSettings(tolerance_m=p.plane_tolerance_m, angle_deg=p.plane_angle_deg,
                              min_area_m2=p.plane_min_area_m2, min_confidence=p.plane_min_confidence,
-                             grow=p.plane_grow, seed=config.seed)
+                             grow=p.plane_grow, max_unbacked=p.plane_max_unbacked, seed=config.seed)
     cloud = canonical_cloud(views, seed=config.seed)
     planes = detect_planes(cloud, settings)
     confident = [q for q in planes if q.confident]
@@ -54,15 +54,19 @@ def _plane_targets(views: ObjectViews, config: TrainConfig, report: dict[str, An
     hidden = int((views.updated_masks & ~views.visible_masks).sum())
     if not confident:
         status = "off: no plane with enough support and flatness"
+    elif count == 0 and any(q.unbacked is not None for q in confident):
+        status = "off: space behind every continued plane is seen empty (no solid's face)"
     elif count == 0:
         status = "off: no hidden pixel continues a confident plane"
     else:
         status = "on"
     report["planes"] = {"status": status, "frame": "canonical (views.rotation), metres about views.center",
-                        "confident": len(confident), "hidden_pixels": hidden, "target_pixels": count,
+                        "confident": len(confident), "continued": sum(q.continued for q in confident),
+                        "hidden_pixels": hidden, "target_pixels": count,
                         "visible_share_on_confident_planes": round(planar_share(cloud, planes, p.plane_tolerance_m), 4),
                         "planes": [q.to_json() for q in planes]}
-    reporter.log(f"planes: {len(planes)} found, {len(confident)} confident; {count} of {hidden} hidden pixels "
+    reporter.log(f"planes: {len(planes)} found, {len(confident)} confident, "
+                 f"{sum(q.continued for q in confident)} continued; {count} of {hidden} hidden pixels "
                  f"get a plane target: {status}")
     return targets if status == "on" else None
 

@@ -147,14 +147,16 @@ class PriorConfig:
     support_samples: int = 1024  # candidate points per iteration, contact and below the floor each
     # planes (priors/planes.py): the visible faces continued into the hidden pixels as depth and
     # normal targets, weighted by each plane's confidence x `planes_weight`; off for an object
-    # with no confident plane
-    planes: bool = False
+    # with no confident plane, or none with the object behind it. On: +0.05 F@5cm on the demo
+    # cabinet, off by that evidence on a chair and a bookshelf (docs/reconstruction.md, "Planes")
+    planes: bool = True
     planes_weight: float = 0.1  # the low prior weight, on the depth and the normal term alike
     plane_tolerance_m: float = 0.015  # a visible point lies on a plane
     plane_angle_deg: float = 20.0  # and its normal agrees with the plane's
     plane_min_confidence: float = 0.6  # flatness x min(1, area / 0.09 m^2)
     plane_min_area_m2: float = 0.04
     plane_grow: float = 1.0  # how far a face continues past its visible extent, in its own sizes
+    plane_max_unbacked: float = 0.05  # share of a plane's hidden hits with seen-empty space behind
 
 
 @dataclass
