@@ -362,7 +362,7 @@ def _keep_backed(views: ObjectViews, confident: list[Plane], targets: HiddenTarg
                 empty |= evidence(views, behind, margin_m).empty
         plane.unbacked = float(empty.mean())
         plane.continued = plane.unbacked <= settings.max_unbacked
-    keep_plane = np.array([p.continued for p in confident] + [False], bool)
+    keep_plane = np.array([p.continued for p in confident], bool)
     for i in range(len(views)):
         keep = keep_plane[targets.plane[i]] if len(targets.plane[i]) else np.zeros(0, bool)
         for name in ("flat", "depth", "normal", "weight", "plane"):
