@@ -82,7 +82,7 @@ class FrameRenderer:
             depth = hits_d.depth
             if plan.noise:
                 rng = np.random.default_rng(plan.frame_seeds[i])
-                depth = self.depth_noise.apply(depth, hits_d.view_cosine, rng)
+                depth = self.depth_noise.apply(depth, hits_d.view_cosine, rng, fx=cfg.depth.fx)
                 color = self.color_noise.apply(color, rng)
             written_pose = np.full((4, 4), -np.inf) if i in plan.invalid else pose
             self.writer.frame(i, color, depth_to_millimetres(depth), written_pose, hits_c.instance, hits_c.label)
