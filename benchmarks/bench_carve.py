@@ -22,6 +22,7 @@ from o2recon_core.evaluate import evaluate_paths, summary_line  # noqa: E402
 from o2recon_core.fusion.blend import keep_observed  # noqa: E402
 from o2recon_core.fusion.carve import carve_seen_through  # noqa: E402
 from o2recon_core.fusion.tsdf import fuse_views  # noqa: E402
+from o2recon_core.objects import ObjectSelection, depth_reader  # noqa: E402
 from o2recon_core.scan import open_scene  # noqa: E402
 from o2recon_core.scan.seen_through import gather_seen_through  # noqa: E402
 from o2recon_core.train.checkpoint import load_field  # noqa: E402
@@ -39,7 +40,8 @@ def main() -> int:
     views = ObjectViews.load(args.work)
     scene = open_scene(views.scene_path)
     t0 = time.perf_counter()
-    seen = gather_seen_through(scene.frame_ids, scene.depth, scene.poses, scene.depth_intrinsics)
+    jump = views.info.get("selection", {}).get("edge_jump", ObjectSelection().edge_jump)
+    seen = gather_seen_through(scene.frame_ids, depth_reader(scene, jump), scene.poses, scene.depth_intrinsics)
     gather_s = time.perf_counter() - t0
     views = dataclasses.replace(views, seen_through=seen)
     trained = load_field(args.work)

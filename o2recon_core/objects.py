@@ -34,6 +34,7 @@ import numpy as np
 
 from o2recon_core.camera import backproject_depth
 from o2recon_core.errors import ConfigError, O2ReconError
+from o2recon_core.scan.depth_edges import drop_depth_edges
 from o2recon_core.scan.groundtruth import amodal_dir, amodal_mask, amodal_object_ids
 from o2recon_core.scan.scene import Scene
 from o2recon_core.scan.seen_through import gather_seen_through
@@ -69,8 +70,9 @@ class ObjectSelection:
     max_views: int = 40
     frames_per_cluster: int = 10
     kernel: int = 3
-    #: Depth of mask pixels this fraction of their depth behind a neighbour is set invalid (flying
-    #: pixels); fused points outside these per-axis percentiles (and 100 - it) are ignored too.
+    #: Depth this fraction of its depth behind a pixel within 2 px, or matching no neighbour, is set
+    #: invalid in every frame read (flying pixels: `scan/depth_edges.py`; 0 keeps all depth);
+    #: fused points outside these per-axis percentiles (and 100 - it) are ignored too.
     edge_jump: float = 0.04
     outlier_percentile: float = 1.0
     seed: int = 0
@@ -101,7 +103,7 @@ class ObjectSelection:
             ("frames_per_cluster >= 1", self.frames_per_cluster < 1),
             ("kernel odd and >= 1", self.kernel < 1 or self.kernel % 2 == 0),
             ("0 <= outlier_percentile < 50", not 0 <= self.outlier_percentile < 50),
-            ("edge_jump > 0", not self.edge_jump > 0),
+            ("edge_jump >= 0", not self.edge_jump >= 0),
             ("0 < relative_fraction <= 1", not 0 < self.relative_fraction <= 1),
             ("relative_min_frames >= 1", self.relative_min_frames < 1),
             ("relative_min_pixels_at_full_res >= 1", self.relative_min_pixels_at_full_res < 1),
@@ -455,17 +457,10 @@ def select_views(poses: np.ndarray, count: int, seed: int = 0) -> list[int]:
     return sorted(set(chosen))
 
 
-def behind_depth_edge(depth: np.ndarray, relative_jump: float) -> np.ndarray:
-    """Pixels lying more than `relative_jump` of their depth behind a 3x3 neighbour.
-
-    At depth jumps sensors return flying pixels (mixtures of the near and the far surface), and
-    a label image registered from the colour camera puts a pixel or two of background inside
-    the object mask; both would stretch the object's box far behind it. The near side of a jump
-    (the object's own silhouette) is kept. Holes (0) are ignored.
-    """
-    z = depth.astype(np.float32)
-    z_min = cv2.erode(np.where(z > 0, z, np.float32(np.inf)), np.ones((3, 3), np.uint8))
-    return (z - z_min) > relative_jump * z
+def depth_reader(scene: Scene, edge_jump: float) -> Callable[[int], np.ndarray]:
+    """Frame id -> its depth as the views and the seen-through evidence read it: flying pixels
+    at depth edges dropped (`scan/depth_edges.py`)."""
+    return lambda frame_id: drop_depth_edges(scene.depth(frame_id), edge_jump)
 
 
 def canonical_rotation(points: np.ndarray, up: np.ndarray, cameras: np.ndarray) -> np.ndarray:
@@ -547,14 +542,13 @@ def load_object_views(scene: Scene, object_id: int, selection: ObjectSelection |
     depths = np.zeros((len(frame_ids), K.height, K.width), np.float32)
     masks = np.zeros((len(frame_ids), K.height, K.width), bool)
     points = []
-    dropped = 0
+    dropped, jump = 0, selection.edge_jump
     for i, fid in enumerate(frame_ids):
         frame = scene.rgbd(fid)
         masks[i] = clean_mask(frame.instance == object_id, selection.kernel)
-        # inside the object, depth behind a jump is a flying pixel or the background: invalid
-        flying = masks[i] & (frame.depth > 0) & behind_depth_edge(frame.depth, selection.edge_jump)
-        dropped += int(flying.sum())
-        colors[i], depths[i] = frame.color, np.where(flying, np.float32(0), frame.depth)
+        # flying pixels at depth jumps (and background beside them) are no surface: invalid
+        colors[i], depths[i] = frame.color, drop_depth_edges(frame.depth, jump)
+        dropped += int((masks[i] & (frame.depth > 0) & (depths[i] == 0)).sum())
         points.append(backproject_depth(depths[i], K, frame.pose, masks[i])[0])
     cloud = np.concatenate(points)
     if len(cloud) < 8:
@@ -571,7 +565,7 @@ def load_object_views(scene: Scene, object_id: int, selection: ObjectSelection |
         scene_path=str(scene.path), frame_ids=frame_ids, intrinsics=K,
         poses=poses, colors=colors, depths=depths,
         visible_masks=masks, updated_masks=masks.copy(), center=center, scale=scale, rotation=rotation,
-        seen_through=gather_seen_through(scene.frame_ids, scene.depth, scene.poses, K),
+        seen_through=gather_seen_through(scene.frame_ids, depth_reader(scene, jump), scene.poses, K),
         info={"stage": "objects", "candidate_frames": len(rule.frames), "flying_depth_px": dropped,
               "selection": selection.to_json(), "selection_rule": rule.to_json(), "added_for_sketches": added,
               "up": gravity.to_json()["up"], "floor": gravity.floor, "up_estimate": gravity.to_json()})

@@ -10,7 +10,7 @@ import pytest
 
 from o2recon_core.cli import main
 from o2recon_core.errors import ConfigError, ScanError
-from o2recon_core.objects import (ObjectSelection, behind_depth_edge, clean_mask, diverse_frames, list_objects,
+from o2recon_core.objects import (ObjectSelection, clean_mask, diverse_frames, list_objects,
                                   load_object_views, normalisation, occluded_outline, select_views,
                                   suggest_sketch_frames)
 from o2recon_core.scan import open_scene
@@ -51,17 +51,6 @@ def test_select_views_is_deterministic_and_spread():
     gaps = np.diff(np.concatenate([angles, angles[:1] + 2 * np.pi]))
     assert gaps.max() < 2 * np.pi / 20 * 2.5  # no big hole in the ring
     assert select_views(poses[:5], 20) == [0, 1, 2, 3, 4]
-
-
-def test_behind_depth_edge_drops_the_far_side_and_flying_pixels():
-    depth = np.full((6, 8), 3.0, np.float32)
-    depth[:, :4] = 1.0  # a near object on the left
-    depth[2, 4] = 2.0  # a flying pixel between the two surfaces
-    depth[4, 1] = 0.0  # a hole
-    flagged = behind_depth_edge(depth, 0.04)
-    assert flagged[:, 4].all() and flagged[2, 5]  # background beside the object, flying pixel's neighbour
-    assert not flagged[:, :4].any()  # the near side (the object's silhouette) and the hole's neighbours stay
-    assert not flagged[:, 6:].any()
 
 
 def test_normalisation_ignores_flying_pixels():
@@ -277,7 +266,7 @@ def test_a_bad_frame_stops_the_survey_with_its_name(tmp_path):
         list_objects(scene)
 
 
-def test_flying_depth_inside_the_mask_becomes_invalid(tmp_path):
+def test_flying_depth_becomes_invalid_inside_the_mask_and_beside_it(tmp_path):
     from PIL import Image
     root = write_export_scene(tmp_path / "s", n_frames=6, spheres=SPHERES[:1])
     selection = ObjectSelection(min_views=6)
@@ -285,10 +274,15 @@ def test_flying_depth_inside_the_mask_becomes_invalid(tmp_path):
     depth = np.asarray(Image.open(root / "depth" / "0.png")).copy()
     v, u = DEPTH_K.height // 2, DEPTH_K.width // 2  # the sphere's centre pixel
     depth[v, u] = depth[v, u] + 900  # 0.9 m behind the surface around it
+    rim = int(np.flatnonzero(depth[v])[-1])  # the sphere's last pixel on that row; nothing beyond it
+    depth[v, rim + 1] = depth[v, rim] + 500  # a flying pixel outside the silhouette
     Image.fromarray(depth).save(root / "depth" / "0.png")
     views = load_object_views(open_scene(root), 1, selection)
     i = views.frame_ids.index(0)
     assert views.visible_masks[i, v, u] and before.depths[i, v, u] > 0 and views.depths[i, v, u] == 0
-    # only that pixel is new (its neighbours are in front of it); rims were already dropped
+    assert not views.visible_masks[i, v, rim + 1] and views.depths[i, v, rim + 1] == 0
+    # only that pixel is new inside the mask (its neighbours are in front of it); rims were already dropped
     assert views.info["flying_depth_px"] == before.info["flying_depth_px"] + 1
     np.testing.assert_allclose(views.center, before.center, atol=1e-3)
+    unfiltered = load_object_views(open_scene(root), 1, ObjectSelection(min_views=6, edge_jump=0.0))
+    assert unfiltered.depths[i, v, u] > 0 and unfiltered.depths[i, v, rim + 1] > 0
