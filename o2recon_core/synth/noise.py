@@ -13,10 +13,10 @@ Depth, in this order (all in `DepthNoise`):
    pattern and no depth.
 5. Holes: surfaces seen at grazing angles (|cos| below a ramp), beyond the maximum or under the
    minimum range, a few random blobs per frame, and sparse single-pixel dropouts.
-
-`SENSOR_MODEL` names this version; `scene_meta.json` records it with the parameters, so a
-number can say which sensor it was measured on.
 Colour: a per-frame exposure gain and Gaussian noise per channel, before JPEG compression.
+
+`SENSOR_MODEL` names this version of the depth model; `scene_meta.json` records it with the
+parameters, so a number can say which sensor it was measured on.
 """
 
 from __future__ import annotations
