@@ -176,7 +176,8 @@ def test_a_read_only_or_full_disk_gets_one_line_naming_the_file(trained, tmp_pat
     assert main(["--progress", "quiet", "train", str(work), "--resume", "--iters", "4",
                  *sum((["--set", s] for s in TINY), [])]) == 2
     err = _error_line(capsys)
-    assert err.startswith(f"error: {work / 'train'}") and says in err, err
+    # the first file training writes (the priors' report, then the checkpoint), named as such
+    assert err.startswith(f"error: {work}/") and says in err and err.split(":")[1].endswith(".json"), err
     assert ".tmp" not in err  # the destination is named, not the temporary file
     assert _snapshot(work) == before  # every file written before is intact, and no temporary is left
     assert main(["--progress", "quiet", "extract", str(work)]) == 2
