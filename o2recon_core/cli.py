@@ -434,9 +434,11 @@ def _add_resume_or_force(p: argparse.ArgumentParser, resume_help: str) -> None:
 def _run_train(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.train.trainer import Trainer
     from o2recon_core.views import ObjectViews
+    from o2recon_core.workfolder import claim_work_folder
 
-    result = Trainer(ObjectViews.load(args.work), _train_config(args), args.work, reporter).train(
-        resume=args.resume, force=args.force)
+    config, views = _train_config(args), ObjectViews.load(args.work)  # a mistyped WORK is not created
+    with claim_work_folder(args.work):  # before the trainer writes anything (its priors' report)
+        result = Trainer(views, config, args.work, reporter).train(resume=args.resume, force=args.force)
     _say(reporter, f"{'stopped' if result.interrupted else 'trained'} at iteration {result.iteration} "
                    f"({result.seconds:.0f} s); checkpoint {result.checkpoint}")
     reporter.result(iteration=result.iteration, checkpoint=str(result.checkpoint), losses=result.losses,
