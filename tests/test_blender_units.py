@@ -1,9 +1,10 @@
 """The add-on's `io` package, without Blender: PLY reading, the job runner, run folders, the
-occlusion estimate, and that nothing in it imports bpy."""
+occlusion estimate, the room folder, and that nothing in it imports bpy."""
 
 from __future__ import annotations
 
 import ast
+import json
 import os
 import signal
 import subprocess
@@ -15,10 +16,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from room_fixture import floor_grid, standing_box, write_mesh_ply, write_room
 
 from o2recon_blender.io import scene_run, staging
 from o2recon_blender.io.jobs import CoreJob, parse_line
 from o2recon_blender.io.ply import PlyError, read_ply
+from o2recon_blender.io.room import RoomError, read_room, room_argv
 from o2recon_blender.io.survey import outline_occlusion
 
 REPO = Path(__file__).resolve().parents[1]
@@ -65,6 +68,87 @@ def test_ply_reader_fans_polygons_and_names_bad_files(tmp_path: Path):
     (tmp_path / "bad.ply").write_bytes(b"not a mesh")
     with pytest.raises(PlyError, match="bad.ply"):
         read_ply(tmp_path / "bad.ply")
+
+
+@pytest.mark.parametrize("encoding", ["binary", "ascii"])
+def test_ply_reader_keeps_the_observed_and_confidence_vertex_values(tmp_path: Path, encoding: str):
+    box = standing_box((0.4, 0.4, 0.6), (0.0, 0.0))
+    observed = (box.vertices[:, 2] < 0.3).astype(np.uint8)
+    confidence = np.where(observed == 1, 1.0, box.vertices[:, 0] + 0.5).astype(np.float32)
+    write_mesh_ply(tmp_path / "m.ply", box, (10, 20, 30), observed, confidence)
+    if encoding == "ascii":  # the same properties, written as text
+        header = ("ply\nformat ascii 1.0\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\n"
+                  "property uchar red\nproperty uchar green\nproperty uchar blue\nproperty uchar observed\n"
+                  "property float confidence\nelement face {}\nproperty list uchar int vertex_indices\nend_header\n")
+        rows = [f"{x} {y} {z} 10 20 30 {o} {float(c)}" for (x, y, z), o, c in zip(box.vertices, observed, confidence)]
+        (tmp_path / "m.ply").write_text(header.format(len(box.vertices), len(box.faces)) + "\n".join(
+            rows + [f"3 {a} {b} {c}" for a, b, c in box.faces]) + "\n")
+    got = read_ply(tmp_path / "m.ply")
+    assert set(got.properties) == {"observed", "confidence"}
+    np.testing.assert_array_equal(got.properties["observed"], observed)
+    np.testing.assert_allclose(got.properties["confidence"], confidence, atol=1e-6)
+    np.testing.assert_allclose(got.colors[:, :3] * 255.0, np.tile([10, 20, 30], (len(box.vertices), 1)), atol=1e-3)
+
+
+def _room(tmp_path: Path) -> Path:
+    box = standing_box((0.6, 0.6, 0.8), (1.0, 1.0))
+    return write_room(tmp_path / "room", floor_grid(), [
+        {"id": 7, "label": "chair", "source": "completed", "mesh": box,
+         "observed": (box.vertices[:, 2] < 0.5).astype(np.uint8)},
+        {"id": 3, "label": "table", "source": "tsdf", "mesh": standing_box((1.0, 0.5, 0.7), (2.0, 0.0))}])
+
+
+def test_room_json_is_read_into_the_rooms_meshes(tmp_path: Path):
+    folder = _room(tmp_path)
+    room = read_room(folder / "room.json")  # the file or its folder
+    assert room == read_room(folder) and room.folder == folder
+    assert room.background.ply == folder / "background.ply" and room.background.faces == 2 * 40 * 40
+    chair, table = room.objects
+    assert (chair.object_id, chair.label, chair.source, table.source) == (7, "chair", "completed", "tsdf")
+    assert chair.ply == folder / "objects" / "7-chair.ply" and chair.center == pytest.approx((1.0, 1.0, 0.4))
+    assert 0.0 < chair.completed_share < 1.0 and table.completed_share == 0.0
+    assert room.up == (0.0, 0.0, 1.0) and room.floor_height() == 0.0
+
+
+def _broken(folder: Path, change) -> Path:
+    data = json.loads((folder / "room.json").read_text())
+    change(data)
+    (folder / "room.json").write_text(json.dumps(data))
+    return folder
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda d: d.update(version=2), "version 2"),
+    (lambda d: d.pop("floor"), "floor"),
+    (lambda d: d["meshes"][1].update(ply="objects/gone.ply"), "gone.ply does not exist"),
+    (lambda d: d["meshes"][1].pop("center"), "missing center"),
+    (lambda d: d["meshes"][2].update(center=[1, 2]), "'3-table': center: expected three numbers"),
+    (lambda d: d["meshes"][2].update(id=7), "instance 7 is listed twice"),
+    (lambda d: d["meshes"][1].update(source="guess"), "'7-chair': an object needs"),
+    (lambda d: d["meshes"].pop(0), "exactly one background"),
+    (lambda d: d["meshes"][0].update(kind="wall"), "kind 'wall'"),
+])
+def test_a_broken_room_json_names_the_file_and_what_is_wrong(tmp_path: Path, change, message: str):
+    folder = _broken(_room(tmp_path), change)
+    with pytest.raises(RoomError, match="room.json") as info:
+        read_room(folder)
+    assert message in str(info.value) and "\n" not in str(info.value)
+
+
+def test_a_missing_or_unreadable_room_says_how_to_make_one(tmp_path: Path):
+    with pytest.raises(RoomError, match="no room here .*o2recon room SCAN --out"):
+        read_room(tmp_path)
+    (tmp_path / "room.json").write_text("{not json")
+    with pytest.raises(RoomError, match="room.json: unreadable"):
+        read_room(tmp_path)
+
+
+def test_room_command_takes_the_completed_runs(tmp_path: Path):
+    base = ["py", "-m", "o2recon_core", "--progress", "json", "room", "SCAN", "--out", str(tmp_path / "room")]
+    assert room_argv("py", "SCAN", tmp_path / "room", run_scene=tmp_path / "all") == \
+        base + ["--run-scene", str(tmp_path / "all")]
+    assert room_argv("py", "SCAN", tmp_path / "room", completed=[tmp_path / "4" / "result"], faces=20000,
+                     glb=True) == base + ["--completed", str(tmp_path / "4" / "result"), "--faces", "20000", "--glb"]
 
 
 def test_parse_line_keeps_stray_output_as_log():

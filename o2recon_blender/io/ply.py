@@ -1,4 +1,4 @@
-"""A small PLY reader (numpy only): vertices, optional vertex colours, triangle faces.
+"""A small PLY reader (numpy only): vertices, optional vertex colours, other vertex values, triangle faces.
 
 Blender's process should not need trimesh or torch to place a result, and the core writes
 plain PLY (binary little-endian or ASCII). Faces with other than three corners are fanned
@@ -7,7 +7,7 @@ into triangles.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +28,8 @@ class PlyMesh:
     vertices: np.ndarray  # (N, 3) float64
     faces: np.ndarray  # (F, 3) int64
     colors: np.ndarray | None  # (N, 4) float32 in [0, 1], or None
+    #: every other scalar vertex property by name, e.g. the core's `observed` and `confidence`
+    properties: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 @dataclass
@@ -143,4 +145,6 @@ def read_ply(path: str | Path) -> PlyMesh:
     face = data.get("face", {})
     key = next((k for k in ("vertex_indices", "vertex_index") if k in face), None)
     faces = _triangles(face[key]) if key else np.zeros((0, 3), np.int64)
-    return PlyMesh(vertices, faces, colors)
+    known = {"x", "y", "z", "red", "green", "blue", "alpha"}
+    properties = {k: np.asarray(v) for k, v in vertex.items() if k not in known and not isinstance(v, list)}
+    return PlyMesh(vertices, faces, colors, properties)
