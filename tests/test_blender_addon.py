@@ -35,6 +35,7 @@ from o2recon_core.scan import open_scene  # noqa: E402
 from o2recon_blender.io import staging  # noqa: E402
 from o2recon_blender.io.ply import read_ply  # noqa: E402
 from o2recon_blender.io.survey import context_cloud, spread  # noqa: E402
+from room_fixture import floor_grid, standing_box, write_mesh_ply, write_room  # noqa: E402
 
 pytestmark = pytest.mark.blender
 
@@ -43,8 +44,8 @@ REPO_MODULE = "o2r_test"
 ADDON = f"bl_ext.{REPO_MODULE}.o2recon"
 
 FAKE_CORE = textwrap.dedent('''\
-    """Stands in for `python -m o2recon_core --progress json run ...` and `run-scene --sketch DIR`
-    (any other use, such as the import's `objects` listing: the real Python). Like the core's trainer, SIGTERM makes it save a checkpoint (after FAKE_CORE_STOP_S) and exit,
+    """Stands in for `python -m o2recon_core --progress json run ...`, `run-scene --sketch DIR` and
+    `room --run-scene WORK` (any other use, such as the import's `objects` listing: the real Python). Like the core's trainer, SIGTERM makes it save a checkpoint (after FAKE_CORE_STOP_S) and exit,
     and `--resume` continues from that checkpoint."""
     import json, os, signal, sys, time
 
@@ -91,6 +92,21 @@ FAKE_CORE = textwrap.dedent('''\
                 sys.exit(130)
             lines.append({"id": oid, "status": "ok"})
         emit(event="result", objects=lines)
+        sys.exit(0)
+    if "room" in sys.argv[1:]:  # the room of run-scene's meshes on a floor grid (tests/room_fixture.py)
+        args = sys.argv[sys.argv.index("room") + 1:]
+        opt = lambda name, default=None: args[args.index(name) + 1] if name in args else default
+        sys.path.insert(0, os.environ["FAKE_CORE_TESTS"])
+        import pathlib, trimesh
+        from room_fixture import floor_grid, write_room
+        work, objects = opt("--run-scene"), []
+        for name in sorted(os.listdir(work)):
+            if name.startswith("object-") and os.path.exists(os.path.join(work, name, "mesh.ply")):
+                mesh = trimesh.load(os.path.join(work, name, "mesh.ply"), process=False)
+                objects.append({"id": int(name[7:]), "label": "fake", "source": "completed", "mesh": mesh})
+        write_room(pathlib.Path(opt("--out")), floor_grid(), objects, scene=args[0])
+        emit(event="log", message=f"{len(objects)} object(s) and the background")
+        emit(event="result", room=opt("--out"))
         sys.exit(0)
     if "run" not in sys.argv[1:]:
         os.execv(sys.executable, [sys.executable] + sys.argv[1:])
@@ -161,6 +177,7 @@ def test_extension_registers_operators_preferences_and_menu(addon):
     for op in ("complete", "cancel", "sketch_open", "sketch_save", "list_frames", "toggle_points"):
         assert hasattr(bpy.ops.o2recon, op)
     assert bpy.ops.import_scene.o2recon_scan.get_rna_type().name == "Import ScanNet Scan"
+    assert bpy.ops.import_scene.o2recon_room.get_rna_type().name == "Import Room Meshes"
     prefs = bpy.context.preferences.addons[ADDON].preferences
     assert prefs.device == "cpu"
     assert addon.preferences.settings(bpy.context).work_dir == addon.work
@@ -818,7 +835,7 @@ def test_panels_draw_with_existing_properties_and_operators(addon, scan):
             return getattr(prefs, name)
 
     type(prefs).draw(DrawnPrefs(), bpy.context)
-    assert calls.count("operator") == 12 and "progress" in calls  # 10 in the panels; Set Up and Check in preferences
+    assert calls.count("operator") == 13 and "progress" in calls  # 11 in the panels; Set Up and Check in preferences
     state.job_running, state.last_error = False, ""
     staging.clean_runs(stopped.parent)
 
@@ -909,6 +926,169 @@ def test_a_y_up_scan_is_shown_upright(addon, small_scene, tmp_path: Path):
     bpy.context.view_layer.update()
     z = _result_world_vertices(placed)[:, 2]
     assert placed.parent == frame and z.min() == pytest.approx(0.0, abs=0.03) and z.max() == pytest.approx(0.5, abs=0.03)
+
+
+CHAIR, TABLE = 907, 903  # ids no test above places
+
+
+@pytest.fixture(scope="module")
+def room(addon, tmp_path_factory: pytest.TempPathFactory):
+    """A contract-shaped room (floor grid, a completed chair whose top was made up, a TSDF
+    table) imported into a fresh file, without its scan. (Runs after every test of the scan.)"""
+    room_mod = importlib.import_module(f"{ADDON}.o2recon_blender.blender.room")
+    chair = standing_box((0.6, 0.6, 0.8), (1.0, 1.0))
+    observed = (chair.vertices[:, 2] < 0.5).astype(np.uint8)
+    confidence = np.where(observed == 1, 1.0, 0.25)
+    folder = write_room(tmp_path_factory.mktemp("room") / "room", floor_grid(), [
+        {"id": CHAIR, "label": "chair", "source": "completed", "mesh": chair, "observed": observed,
+         "confidence": confidence},
+        {"id": TABLE, "label": "table", "source": "tsdf", "mesh": standing_box((1.0, 0.5, 0.7), (-0.2, 2.2))}])
+    bpy.ops.wm.read_homefile(use_empty=True)
+    coll = room_mod.import_room(bpy.context, folder)
+    return SimpleNamespace(folder=folder, coll=coll, module=room_mod, observed=observed, confidence=confidence,
+                           chair_box=chair)
+
+
+def _room_object(coll, source: str, object_id: int | None = None):
+    (obj,) = [o for o in coll.objects if o.get("o2r_source") == source and o.get("o2r_object_id") == object_id]
+    return obj
+
+
+def test_the_room_comes_in_as_a_background_and_one_movable_mesh_per_object(addon, room):
+    place = addon.place
+    assert room.coll.name == "Room" and room.coll.name in bpy.context.scene.collection.children
+    background = _room_object(room.coll, "background")
+    chair, table = place.instance_object(CHAIR), place.instance_object(TABLE)
+    assert (chair.name, table.name, background.name) == (f"{CHAIR}-chair", f"{TABLE}-table", "background")
+    assert place.placed_object(CHAIR) == chair and place.placed_object(TABLE) is None  # a TSDF mesh is no result
+    bpy.context.view_layer.update()
+    for obj, ply in ((chair, f"objects/{CHAIR}-chair.ply"), (background, "background.ply")):
+        mesh = read_ply(room.folder / ply)
+        np.testing.assert_allclose(obj.location, (mesh.vertices.min(0) + mesh.vertices.max(0)) / 2, atol=1e-6)
+        np.testing.assert_allclose(_result_world_vertices(obj), mesh.vertices, atol=1e-5)  # where the scan saw it
+        assert len(obj.data.polygons) == len(mesh.faces) and obj.users_collection == (room.coll,)
+        assert np.abs(_srgb_colors(obj.data) - mesh.colors).mean() < 0.01
+    assert chair.parent == background.parent == bpy.context.scene.o2recon.room_frame  # upright already: identity
+    assert bpy.context.scene.o2recon.room_path == str(room.folder)
+
+
+def test_made_up_vertices_are_attributes_and_the_tint_shows_them_at_a_switch(addon, room):
+    chair = addon.place.instance_object(CHAIR)
+    values = {}
+    for name in ("observed", "confidence"):
+        attribute = chair.data.attributes[name]
+        assert (attribute.domain, attribute.data_type) == ("POINT", "FLOAT")
+        values[name] = np.zeros(len(chair.data.vertices), np.float32)
+        attribute.data.foreach_get("value", values[name])
+    np.testing.assert_array_equal(values["observed"], room.observed)
+    np.testing.assert_allclose(values["confidence"], room.confidence, atol=1e-6)
+    table = np.zeros(len(addon.place.instance_object(TABLE).data.vertices), np.float32)
+    addon.place.instance_object(TABLE).data.attributes["observed"].data.foreach_get("value", table)
+    assert table.min() == 1.0  # a TSDF mesh is all seen
+    tree = chair.active_material.node_tree
+    switch = tree.nodes["O2R completed tint"]
+    bsdf = next(n for n in tree.nodes if n.type == "BSDF_PRINCIPLED")
+    mix = bsdf.inputs["Base Color"].links[0].from_node
+    assert mix.type == "MIX" and mix.inputs[6].links[0].from_node.type == "VERTEX_COLOR"
+    factor = mix.inputs["Factor"].links[0].from_node  # (1 - observed) * switch
+    assert factor.operation == "MULTIPLY" and factor.inputs[1].links[0].from_node == switch
+    made_up = factor.inputs[0].links[0].from_node
+    assert made_up.operation == "SUBTRACT" and made_up.inputs[1].links[0].from_node.attribute_name == "observed"
+    state = bpy.context.scene.o2recon
+    assert not state.tint_completed and switch.outputs[0].default_value == 0.0
+    state.tint_completed = True
+    assert switch.outputs[0].default_value == pytest.approx(0.7)
+    state.tint_completed = False
+    assert switch.outputs[0].default_value == 0.0
+
+
+def _pixel_rays(scene, cam) -> tuple[np.ndarray, np.ndarray]:
+    """The camera's centre and the unit directions through its pixel centres, (H, W, 3)."""
+    w, h = scene.render.resolution_x, scene.render.resolution_y
+    tr, br, bl, tl = (np.array(cam.matrix_world @ v) for v in cam.data.view_frame(scene=scene))
+    u = ((np.arange(w) + 0.5) / w)[None, :, None]
+    v = ((np.arange(h) + 0.5) / h)[:, None, None]
+    points = (tl + u * (tr - tl)) * (1 - v) + (bl + u * (br - bl)) * v
+    origin = np.array(cam.matrix_world.translation)
+    dirs = points - origin
+    return origin, dirs / np.linalg.norm(dirs, axis=2, keepdims=True)
+
+
+def _footprint_seen(scene, cam, lo: np.ndarray, hi: np.ndarray) -> dict[str, int]:
+    """What the pixels that look at the floor (z = 0) inside [lo, hi] (xy) see, by object name."""
+    origin, dirs = _pixel_rays(scene, cam)
+    t = -origin[2] / np.minimum(dirs[..., 2], -1e-9)
+    floor = origin + t[..., None] * dirs
+    footprint = np.all((floor[..., :2] > lo) & (floor[..., :2] < hi), axis=2)
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    seen: dict[str, int] = {}
+    for d in dirs[footprint]:
+        hit, _, _, _, obj, _ = scene.ray_cast(depsgraph, mathutils.Vector(origin), mathutils.Vector(d))
+        name = obj.name if hit else "world"
+        seen[name] = seen.get(name, 0) + 1
+    return seen
+
+
+def test_moving_an_object_leaves_the_floor_under_it_not_a_hole(addon, room):
+    """The done-when check of issue 24 on a fixture room: move the completed chair 1 m and look at
+    its old footprint from a camera placed as a scan camera looks (1.8 m up, 45 degrees down): at
+    least 90% of the footprint's pixels see the floor mesh, not the world. Coverage comes from
+    ray casts through the pixel centres (scene.ray_cast: exact and a fraction of a render's
+    cost); a background with a hole there fails it."""
+    scene = bpy.context.scene
+    scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = 64, 48, 100
+    cam = bpy.data.objects.new("scan camera", bpy.data.cameras.new("scan camera"))
+    scene.collection.objects.link(cam)
+    cam.location = (1.0, -0.8, 1.8)
+    cam.rotation_euler = (np.radians(45.0), 0.0, 0.0)  # looking along +y, 45 degrees down
+    chair, background = addon.place.instance_object(CHAIR), _room_object(room.coll, "background")
+    bpy.context.view_layer.update()
+    lo, hi = room.chair_box.vertices.min(0)[:2], room.chair_box.vertices.max(0)[:2]
+    before = _footprint_seen(scene, cam, lo, hi)
+    assert sum(before.values()) > 30 and before == {chair.name: sum(before.values())}  # the chair hid it all
+    chair.location.x += 1.0
+    bpy.context.view_layer.update()
+    after = _footprint_seen(scene, cam, lo, hi)
+    coverage = after.get(background.name, 0) / sum(after.values())
+    assert coverage >= 0.9, after
+    filled = background.data
+    holed = floor_grid(hole=(lo, hi))
+    origin = np.array(background["o2r_origin"])
+    background.data = addon.place.mesh_from_arrays("holed", holed.vertices - origin, holed.faces, None)
+    bpy.context.view_layer.update()
+    holed_seen = _footprint_seen(scene, cam, lo, hi)
+    assert holed_seen.get(background.name, 0) / sum(holed_seen.values()) < 0.1, holed_seen
+    background.data = filled
+    chair.location.x -= 1.0
+    bpy.data.objects.remove(cam)
+
+
+def test_complete_puts_its_result_into_the_rooms_object_and_a_new_import_keeps_it(addon, room, tmp_path: Path):
+    place = addon.place
+    table = place.instance_object(TABLE)
+    table.location.x += 0.5  # the artist moved it
+    bpy.context.view_layer.update()
+    old_mesh = table.data.name
+    completed = standing_box((1.0, 0.5, 0.75), (-0.2, 2.2))
+    write_mesh_ply(tmp_path / "result" / "mesh.ply", completed, (90, 60, 30),
+                   (completed.vertices[:, 2] < 0.6).astype(np.uint8))
+    obj = place.place_result(bpy.context.scene, TABLE, "table", tmp_path / "result")
+    assert obj == table and obj.name == f"{TABLE}-table" and obj.users_collection == (room.coll,)
+    assert place.placed_object(TABLE) == obj and old_mesh not in bpy.data.meshes
+    assert [o for o in bpy.data.objects if o.get("o2r_object_id") == TABLE] == [obj]
+    bpy.context.view_layer.update()
+    expected = completed.vertices + [0.5, 0.0, 0.0]  # the new mesh where the artist's move puts it
+    np.testing.assert_allclose(_result_world_vertices(obj), expected, atol=1e-5)
+    observed = np.zeros(len(obj.data.vertices), np.float32)
+    obj.data.attributes["observed"].data.foreach_get("value", observed)
+    assert 0 < observed.sum() < len(observed)
+    room.module.import_room(bpy.context, room.folder)  # the room still has the TSDF table: the result stays
+    assert place.placed_object(TABLE) == obj and len(obj.data.vertices) == len(completed.vertices)
+    assert len([o for o in room.coll.objects if o.get("o2r_source") == "background"]) == 1
+    with pytest.raises(ValueError, match="room.json: version"):
+        (tmp_path / "bad").mkdir()
+        (tmp_path / "bad" / "room.json").write_text('{"version": 9}')
+        room.module.import_room(bpy.context, tmp_path / "bad")
 
 
 def test_disable_unregisters_everything(addon):

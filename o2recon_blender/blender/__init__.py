@@ -5,9 +5,9 @@ from __future__ import annotations
 import bpy
 
 from ..io import core_path  # noqa: F401  (before anything imports o2recon_core)
-from . import complete, complete_all, import_scan, paint, place, preferences, properties, ui
+from . import complete, complete_all, import_scan, paint, place, preferences, properties, room, ui
 
-_MODULES = (preferences, properties, import_scan, paint, complete, complete_all, place, ui)
+_MODULES = (preferences, properties, import_scan, paint, complete, complete_all, place, room, ui)
 
 
 def register() -> None:

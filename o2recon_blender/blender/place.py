@@ -5,7 +5,8 @@ completed mesh (its bounding-box centre; `views.json`'s centre is only the visib
 the mesh is stored relative to it, so the object turns about its own middle while it starts
 exactly where the scan saw it. Placed objects hang from the scan's frame (`import_scan.scan_frame`),
 so a scan turned upright shows its results upright too; their own transform stays in the scan's
-coordinates.
+coordinates. An instance has one object: when the room (`room.py`) brought it in as its TSDF
+mesh, its completed mesh replaces that object's mesh.
 """
 
 from __future__ import annotations
@@ -17,12 +18,15 @@ import mathutils
 import numpy as np
 
 from .import_scan import hidden_instances, scan_frame, set_points_hidden
-from .materials import add_color_attribute, color_attribute_material
-from ..io.ply import read_ply
+from .materials import (CONFIDENCE_ATTR, OBSERVED_ATTR, add_color_attribute, add_vertex_values,
+                        color_attribute_material, set_completed_tint)
+from ..io.ply import PlyMesh, read_ply
 
 COLLECTION = "O2-Recon objects"
+ROOM_COLLECTION = "Room"  # the imported room's background and instances (blender/room.py)
 MATERIAL = "O2-Recon object colours"
 ID_PROP = "o2r_object_id"
+SOURCE_PROP = "o2r_source"  # completed (a result), tsdf (the room's fusion) or background
 ORIGIN_PROP = "o2r_origin"  # where the scan put the origin (world), to keep the artist's move on refresh
 
 
@@ -30,7 +34,10 @@ class ResultError(ValueError):
     """A result folder is incomplete or unreadable; the message names the file."""
 
 
-def mesh_from_arrays(name: str, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None) -> bpy.types.Mesh:
+def mesh_from_arrays(name: str, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None,
+                     values: dict[str, np.ndarray] | None = None) -> bpy.types.Mesh:
+    """A triangle mesh with its colours, its per-vertex `values` as float attributes, and the
+    results' material (which can tint the made-up part)."""
     mesh = bpy.data.meshes.new(name)
     mesh.vertices.add(len(vertices))
     mesh.vertices.foreach_set("co", vertices.astype(np.float32).ravel())
@@ -41,56 +48,93 @@ def mesh_from_arrays(name: str, vertices: np.ndarray, faces: np.ndarray, colors:
     mesh.polygons.foreach_set("loop_total", np.full(len(faces), 3, np.int32))
     if colors is not None:
         add_color_attribute(mesh, colors)
+    add_vertex_values(mesh, values or {})
     mesh.update(calc_edges=True)
-    mesh.materials.append(color_attribute_material(MATERIAL))
+    mesh.materials.append(color_attribute_material(MATERIAL, tint=True))
     return mesh
 
 
-def objects_collection(scene: bpy.types.Scene) -> bpy.types.Collection:
-    coll = bpy.data.collections.get(COLLECTION)
+def mesh_from_ply(name: str, ply: PlyMesh, origin: np.ndarray) -> bpy.types.Mesh:
+    """The PLY's mesh relative to `origin`, with its `observed` and `confidence` (1 where the
+    file has none: a mesh that says nothing is taken as seen, so it is never tinted)."""
+    ones = np.ones(len(ply.vertices), np.float32)
+    values = {k: ply.properties.get(k, ones) for k in (OBSERVED_ATTR, CONFIDENCE_ATTR)}
+    return mesh_from_arrays(name, ply.vertices - origin, ply.faces, ply.colors, values)
+
+
+def objects_collection(scene: bpy.types.Scene, name: str = COLLECTION) -> bpy.types.Collection:
+    coll = bpy.data.collections.get(name)
     if coll is None:
-        coll = bpy.data.collections.new(COLLECTION)
+        coll = bpy.data.collections.new(name)
     if coll.name not in scene.collection.children:
         scene.collection.children.link(coll)
     return coll
 
 
+def instance_object(object_id: int) -> bpy.types.Object | None:
+    """The one object that stands for an instance: a placed result, or the room's mesh of it."""
+    for name in (COLLECTION, ROOM_COLLECTION):
+        coll = bpy.data.collections.get(name)
+        obj = next((o for o in coll.objects if o.get(ID_PROP) == int(object_id)), None) if coll else None
+        if obj is not None:
+            return obj
+    return None
+
+
 def placed_object(object_id: int) -> bpy.types.Object | None:
-    coll = bpy.data.collections.get(COLLECTION)
-    if coll is None:
-        return None
-    return next((o for o in coll.objects if o.get(ID_PROP) == int(object_id)), None)
+    """The instance's completed object (None while it is missing or the room's TSDF mesh)."""
+    obj = instance_object(object_id)
+    return obj if obj is not None and obj.get(SOURCE_PROP, "completed") == "completed" else None
 
 
 def bounds_centre(vertices: np.ndarray) -> np.ndarray:
     return (vertices.min(axis=0) + vertices.max(axis=0)) / 2.0
 
 
+def frame_of(scene: bpy.types.Scene) -> bpy.types.Object | None:
+    """What the scene's scan objects hang from: the scan's frame, else a room's own (or None)."""
+    state = scene.o2recon
+    return scan_frame(state) or state.room_frame
+
+
+def set_instance_mesh(scene: bpy.types.Scene, object_id: int, name: str, mesh: bpy.types.Mesh,
+                      origin: np.ndarray, coll: bpy.types.Collection) -> bpy.types.Object:
+    """The instance's object with `mesh` (stored relative to `origin`, in the scan's coordinates):
+    a new one in `coll`, or the existing one given the new mesh keeping the artist's move, so
+    the new vertices land where the old transform would have put them."""
+    obj = instance_object(object_id)
+    if obj is None:
+        obj = bpy.data.objects.new(name, mesh)
+        obj[ID_PROP] = int(object_id)
+        obj.parent = frame_of(scene)
+        obj.location = origin.tolist()  # relative to the scan's frame: the scan's coordinates
+        coll.objects.link(obj)
+    else:
+        old_origin = np.asarray(obj.get(ORIGIN_PROP, origin), dtype=np.float64)
+        # on its own transform (`matrix_basis`, always current; `matrix_world` waits for a depsgraph update)
+        obj.matrix_basis = obj.matrix_basis @ mathutils.Matrix.Translation((origin - old_origin).tolist())
+        old = obj.data
+        obj.data = mesh
+        if old.users == 0:
+            bpy.data.meshes.remove(old)
+    obj[ORIGIN_PROP] = origin.tolist()
+    set_completed_tint(scene.o2recon.tint_completed)  # a material made just now follows the panel too
+    return obj
+
+
 def place_result(scene: bpy.types.Scene, object_id: int, label: str, result_dir: str | Path) -> bpy.types.Object:
-    """Create the object for a finished result, or refresh its mesh keeping the artist's move:
-    the new mesh's vertices land where the old transform would have put them."""
+    """Create the object for a finished result, or refresh its mesh keeping the artist's move;
+    an instance the room shows as its TSDF mesh gets the completed mesh in that object (same
+    name and collection)."""
     result_dir = Path(result_dir)
     ply = read_ply(result_dir / "mesh.ply")
     if len(ply.faces) == 0:
         raise ResultError(f"{result_dir / 'mesh.ply'}: the mesh has no faces")
     origin = bounds_centre(ply.vertices)
     name = f"{label} {int(object_id)}"
-    mesh = mesh_from_arrays(name, ply.vertices - origin, ply.faces, ply.colors)
-    obj = placed_object(object_id)
-    if obj is None:
-        obj = bpy.data.objects.new(name, mesh)
-        obj[ID_PROP] = int(object_id)
-        obj.parent = scan_frame(scene.o2recon)
-        obj.location = origin.tolist()  # relative to the scan's frame: the scan's coordinates
-        objects_collection(scene).objects.link(obj)
-    else:
-        old_origin = np.asarray(obj.get(ORIGIN_PROP, origin), dtype=np.float64)
-        obj.matrix_world = obj.matrix_world @ mathutils.Matrix.Translation((origin - old_origin).tolist())
-        old = obj.data
-        obj.data = mesh
-        if old.users == 0:
-            bpy.data.meshes.remove(old)
-    obj[ORIGIN_PROP] = origin.tolist()
+    obj = set_instance_mesh(scene, object_id, name, mesh_from_ply(name, ply, origin), origin,
+                            objects_collection(scene))
+    obj[SOURCE_PROP] = "completed"
     obj["o2r_result"] = str(result_dir)
     return obj
 

@@ -48,6 +48,10 @@ class Settings:
     def sketch_dir(self, scan_name: str, object_id: int) -> Path:
         return self.object_dir(scan_name, object_id) / "sketches"
 
+    def room_dir(self, scan_name: str) -> Path:
+        """`<work>/<scan>/room`: the room run.py --room builds (`o2recon room --out`), imported as meshes."""
+        return self.work_dir / scan_name / "room"
+
 
 def interpreter_status(python: str, refresh: bool = False) -> tuple[bool, str]:
     """The cached check, waiting for it (a Python that imports torch: seconds); for headless

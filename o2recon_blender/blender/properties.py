@@ -6,6 +6,8 @@ import bpy
 from bpy.props import (BoolProperty, CollectionProperty, FloatProperty, IntProperty, PointerProperty,
                        StringProperty)
 
+from .materials import set_completed_tint
+
 
 class O2ReconObjectItem(bpy.types.PropertyGroup):
     object_id: IntProperty(name="ID")
@@ -76,9 +78,21 @@ class O2ReconSceneState(bpy.types.PropertyGroup):
     job_eta: StringProperty(name="Time Left")
     job_message: StringProperty(name="Message")
     last_error: StringProperty(name="Last Error")
+    room_path: StringProperty(name="Room", subtype="DIR_PATH", description="The imported room folder (room.json)")
+    room_frame: PointerProperty(name="Room Frame", type=bpy.types.Object,
+                                description="The empty a room imported without its scan hangs from")
+    tint_completed: BoolProperty(name="Tint Made-Up Part", default=False,
+                                 update=lambda self, context: self.apply_tint(),
+                                 description="Tint what the completion invented (vertices the scan did not see) "
+                                             "on every completed mesh")
 
     def active_item(self) -> O2ReconObjectItem | None:
         return self.objects[self.active_object] if 0 <= self.active_object < len(self.objects) else None
+
+    def apply_tint(self) -> None:
+        """`tint_completed` onto the materials (its update: the annotation's lambda cannot see
+        this module's names, a method can)."""
+        set_completed_tint(self.tint_completed)
 
     def item(self, object_id: int) -> O2ReconObjectItem | None:
         return next((o for o in self.objects if o.object_id == object_id), None)

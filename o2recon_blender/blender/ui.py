@@ -9,6 +9,7 @@ from .complete import O2RECON_OT_cancel, O2RECON_OT_complete, O2RECON_OT_discard
 from .import_scan import IMPORT_SCENE_OT_o2recon_scan, O2RECON_OT_list_frames, hidden_instances
 from .paint import O2RECON_OT_sketch_clear, O2RECON_OT_sketch_open, O2RECON_OT_sketch_save, sketch_count
 from .place import O2RECON_OT_toggle_points, placed_object
+from .room import IMPORT_SCENE_OT_o2recon_room
 
 
 def _hidden_text(value: float, exact: bool = True) -> str:
@@ -59,7 +60,11 @@ class O2RECON_PT_scan(_Panel, bpy.types.Panel):
     def draw(self, context):
         layout = self.layout
         state = context.scene.o2recon
-        layout.operator(IMPORT_SCENE_OT_o2recon_scan.bl_idname, icon="IMPORT")
+        row = layout.row(align=True)  # the scan as points, or the room as meshes
+        row.operator(IMPORT_SCENE_OT_o2recon_scan.bl_idname, text="Import Scan (Points)", icon="IMPORT")
+        row.operator(IMPORT_SCENE_OT_o2recon_room.bl_idname, text="Import Room (Meshes)", icon="MESH_DATA")
+        if state.room_path or state.scan_path:
+            layout.prop(state, "tint_completed", icon="SHADING_TEXTURE")
         if not state.scan_path:
             layout.label(text="No scan imported")
             return
