@@ -2,16 +2,18 @@
 
     blender -b -P run.py -- SCENE --objects (ID [ID ...] | all) (--sketch-dir DIR | --simulate-sketch)
                             --out OUT.blend [--preset fast|extended|paper] [--iters N] [--render PREVIEW.png]
-                            [--pack-images] [--fresh]
+                            [--pack-images] [--fresh] [--room [--faces N] [--glb]]
     python run.py SCENE ...            (the same, where the bpy module is installed)
 
 It drives o2recon_blender the way the panel does: the core runs in a subprocess of `--python`
 (default: this interpreter), blocking, since timers never fire in background mode. `--objects all`
 is the panel's Complete All: one `o2recon run-scene` for every occluded object (with
 --simulate-sketch, those ground truth shows hidden; with --sketch-dir, those with DIR/<id>/). Ctrl-C
-stops the core the way Cancel does; the next run resumes from its checkpoint. Exit status
-0 when every object was completed and placed, 1 when some failed (the .blend is saved anyway,
-with what did complete), 2 for unusable arguments.
+stops the core the way Cancel does; the next run resumes from its checkpoint. `--room` then builds
+the room with `o2recon room` (the background and one mesh per instance, the completed ones from
+these runs) and imports it as meshes in place of the points: the rearrangeable room. Exit status
+0 when every object was completed and placed (and the room built), 1 when some failed (the .blend
+is saved anyway, with what did complete), 2 for unusable arguments.
 """
 
 from __future__ import annotations
@@ -55,7 +57,14 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                         "(with --objects all: finished objects too)")
     p.add_argument("--pack-images", action="store_true",
                    help="store the camera background frames in the .blend (default: link the scan's files)")
+    p.add_argument("--room", action="store_true",
+                   help="then build the room (`o2recon room`: background + one mesh per instance, in WORK/<scan>/room) "
+                        "and import it as meshes, the completed objects in place of their TSDF meshes")
+    p.add_argument("--faces", type=int, default=0, help="with --room: decimate each mesh to about N faces")
+    p.add_argument("--glb", action="store_true", help="with --room: also write textured GLBs next to the PLYs")
     args = p.parse_args(argv)
+    if (args.faces or args.glb) and not args.room:
+        p.error("--faces and --glb shape the room's meshes: add --room")
     if args.objects != ["all"]:
         try:
             args.objects = [int(v) for v in args.objects]
@@ -110,6 +119,7 @@ def main(argv: list[str]) -> int:
     if isinstance(ids, str):
         print(f"error: {ids}", file=sys.stderr)
         return 2
+    room_error = build_and_import_room(args, context, s, ids) if args.room else None
     placed = [o for o in (placed_object(i) for i in ids) if o is not None]
     if args.hide_points and state.points is not None:
         for obj in placed:
@@ -125,7 +135,39 @@ def main(argv: list[str]) -> int:
             print(f"object {item.object_id}: {item.status}", file=sys.stderr)
     if state.last_error:
         print(f"error: {state.last_error}", file=sys.stderr)
-    return 0 if ids and len(placed) == len(ids) else 1
+    if room_error:
+        print(f"error: {room_error}", file=sys.stderr)
+    return 0 if ids and len(placed) == len(ids) and not room_error else 1
+
+
+def build_and_import_room(args: argparse.Namespace, context: bpy.types.Context, s, ids: list[int]) -> str | None:
+    """`o2recon room` over what was completed (run-scene's work folder, or each listed object's
+    result), waited for, then imported as the collection "Room"; None, or why there is no room."""
+    from o2recon_blender.blender.complete_all import STAGING
+    from o2recon_blender.blender.room import import_room
+    from o2recon_blender.io.jobs import CoreJob
+    from o2recon_blender.io.room import room_argv
+
+    state = context.scene.o2recon
+    results = [s.object_dir(state.scan_name, i) / "result" for i in ids if args.objects != ["all"]]
+    room = s.room_dir(state.scan_name)
+    run_scene = s.work_dir / state.scan_name / STAGING if args.objects == ["all"] else None
+    argv = room_argv(s.python, state.scan_path, room, run_scene,
+                     [r for r in results if (r / "mesh.ply").is_file()], args.faces, args.glb)
+    job = CoreJob(argv).start()
+    try:
+        job.wait(on_event=lambda e: print(f"room: {e.data['message']}") if e.kind == "log" else None)
+    except KeyboardInterrupt:
+        job.cancel()
+        raise
+    if job.returncode != 0 or job.error:
+        return f"o2recon room: {job.error or f'exit status {job.returncode}'}"
+    try:
+        coll = import_room(context, room)
+    except ValueError as exc:  # RoomError, PlyError: one line naming the file
+        return str(exc)
+    print(f"imported the room {room}: {len(coll.objects)} object(s) in {coll.name}")
+    return None
 
 
 def _say_placed(obj: bpy.types.Object) -> None:

@@ -8,6 +8,7 @@ process must not have imported torch at the end (checked inside that process).
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import signal
@@ -46,22 +47,26 @@ REOPEN = textwrap.dedent("""\
     import numpy as np
     bpy.ops.wm.open_mainfile(filepath=sys.argv[1])
     out = []
-    for obj in bpy.data.collections["O2-Recon objects"].objects:
+    for obj in bpy.data.collections[sys.argv[2]].objects:
         co = np.zeros(len(obj.data.vertices) * 3, np.float32)
         obj.data.vertices.foreach_get("co", co)
         M = np.array(obj.matrix_world)
         world = co.reshape(-1, 3) @ M[:3, :3].T + M[:3, 3]
-        out.append({"name": obj.name, "id": obj["o2r_object_id"], "result": obj["o2r_result"],
+        out.append({"name": obj.name, "id": obj.get("o2r_object_id"), "result": obj.get("o2r_result"),
+                    "source": obj.get("o2r_source"), "observed": "observed" in obj.data.attributes,
                     "location": list(obj.location), "min": world.min(0).tolist(), "max": world.max(0).tolist(),
                     "faces": len(obj.data.polygons), "colors": "Col" in obj.data.color_attributes})
     images = {c.data.background_images[0].image for c in bpy.data.objects if c.type == "CAMERA" and "o2r_frame" in c}
+    points = [o for o in bpy.data.objects if o.type == "MESH" and "instance" in o.data.attributes]
     print("OBJECTS", json.dumps({"objects": out, "backgrounds": [
-        {"packed": i.packed_file is not None, "file": bpy.path.abspath(i.filepath)} for i in images]}))
+        {"packed": i.packed_file is not None, "file": bpy.path.abspath(i.filepath)} for i in images],
+        "points_hidden": [o.hide_render for o in points]}))
 """)
 
 
-def _reopen(blend: Path) -> dict:
-    proc = subprocess.run([sys.executable, "-c", REOPEN, str(blend)], capture_output=True, text=True, timeout=300)
+def _reopen(blend: Path, collection: str = "O2-Recon objects") -> dict:
+    proc = subprocess.run([sys.executable, "-c", REOPEN, str(blend), collection], capture_output=True, text=True,
+                          timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(proc.stdout.split("OBJECTS", 1)[1])
 
@@ -102,6 +107,45 @@ def test_run_py_with_a_fake_core_saves_every_object(small_scene: Path, tmp_path:
                           "--simulate-sketch", "--out", str(tmp_path / "bad.blend"), "--python", str(fake)],
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "no object(s) [12345]" in bad.stderr
+
+
+@pytest.mark.slow  # ~15 s on a loaded 2-core machine, as the fake-core run above: bpy, the scan, the listing
+def test_run_py_room_builds_the_room_and_imports_it_as_meshes(small_scene: Path, tmp_path: Path, monkeypatch):
+    """`--objects all --room`: run-scene, then `o2recon room --run-scene WORK` (a stand-in core writes
+    a contract-shaped room of run-scene's meshes), then the room imported in place of the points:
+    the background and each completed object in "Room", origin at its centre."""
+    monkeypatch.setenv("FAKE_CORE_TESTS", str(REPO / "tests"))
+    ids = [o.id for o in list_objects(open_scene(small_scene)) if o.usable][:2]
+    sketches = tmp_path / "sketches"
+    for oid in ids:
+        (sketches / str(oid)).mkdir(parents=True)
+        (sketches / str(oid) / "0.png").write_bytes(b"png")  # the fake core only lists the folders
+    out, work = tmp_path / "room.blend", tmp_path / "work"
+    proc = _run_py(str(small_scene), "--objects", "all", "--sketch-dir", str(sketches), "--out", str(out),
+                   "--work", str(work), "--python", str(_fake_core(tmp_path)), "--room")
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "TORCH_IN_BLENDER False" in proc.stdout
+    (room_json,) = work.glob("*/room/room.json")
+    assert f"imported the room {room_json.parent}" in proc.stdout
+    saved = _reopen(out, "Room")
+    by_source = {}
+    for obj in saved["objects"]:
+        by_source.setdefault(obj["source"], []).append(obj)
+    assert len(by_source["background"]) == 1 and sorted(o["id"] for o in by_source["completed"]) == ids
+    assert all(o["observed"] and o["faces"] > 0 for o in saved["objects"])
+    assert all(np.allclose(o["location"], [1.0, 2.0, 0.5]) for o in by_source["completed"])  # the fake mesh's centre
+    assert saved["points_hidden"] == [True]
+
+
+def test_run_py_room_options_need_room(capsys):
+    spec = importlib.util.spec_from_file_location("run_py", REPO / "run.py")
+    run_py = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(run_py)
+    assert run_py.parse_args(["S", "--objects", "all", "--simulate-sketch", "--out", "o.blend", "--room",
+                              "--faces", "100"]).faces == 100
+    with pytest.raises(SystemExit) as info:
+        run_py.parse_args(["S", "--objects", "all", "--simulate-sketch", "--out", "o.blend", "--faces", "100"])
+    assert info.value.code == 2 and "add --room" in capsys.readouterr().err
 
 
 def test_run_py_packs_images_when_asked(small_scene: Path, tmp_path: Path):
