@@ -1082,13 +1082,18 @@ def test_complete_puts_its_result_into_the_rooms_object_and_a_new_import_keeps_i
     observed = np.zeros(len(obj.data.vertices), np.float32)
     obj.data.attributes["observed"].data.foreach_get("value", observed)
     assert 0 < observed.sum() < len(observed)
-    room.module.import_room(bpy.context, room.folder)  # the room still has the TSDF table: the result stays
+    # the room still has the TSDF table: the result stays (the panel's operator, without the room's scan)
+    assert bpy.ops.import_scene.o2recon_room(filepath=str(room.folder / "room.json"), with_scan=False) == {"FINISHED"}
     assert place.placed_object(TABLE) == obj and len(obj.data.vertices) == len(completed.vertices)
     assert len([o for o in room.coll.objects if o.get("o2r_source") == "background"]) == 1
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "room.json").write_text('{"version": 9}')
     with pytest.raises(ValueError, match="room.json: version"):
-        (tmp_path / "bad").mkdir()
-        (tmp_path / "bad" / "room.json").write_text('{"version": 9}')
         room.module.import_room(bpy.context, tmp_path / "bad")
+    objects = len(bpy.data.objects)
+    with pytest.raises(RuntimeError, match="bad/room.json: version 9"):  # the operator's one-line error, headless
+        bpy.ops.import_scene.o2recon_room(filepath=str(tmp_path / "bad" / "room.json"))
+    assert len(bpy.data.objects) == objects
 
 
 def test_disable_unregisters_everything(addon):
