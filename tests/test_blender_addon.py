@@ -982,6 +982,20 @@ def test_made_up_vertices_are_attributes_and_the_tint_shows_them_at_a_switch(add
         attribute.data.foreach_get("value", values[name])
     np.testing.assert_array_equal(values["observed"], room.observed)
     np.testing.assert_allclose(values["confidence"], room.confidence, atol=1e-6)
+    assert chair.data["o2r_made_up"] == pytest.approx(1.0 - room.observed.mean())  # the panel's share
+    ui = importlib.import_module(f"{ADDON}.o2recon_blender.blender.ui")
+    state = bpy.context.scene.o2recon
+    item = state.objects.add()
+    item.object_id, item.label = CHAIR, "chair"
+    labels: list = []
+
+    class Layout(_CheckingLayout):
+        def label(self, text="", **kwargs):
+            labels.append(text)
+
+    ui.O2RECON_PT_place.draw(SimpleNamespace(layout=Layout([])), bpy.context)
+    assert f"Made up: {1.0 - room.observed.mean():.0%} of its vertices (tint shows where)" in labels
+    state.objects.clear()
     table = np.zeros(len(addon.place.instance_object(TABLE).data.vertices), np.float32)
     addon.place.instance_object(TABLE).data.attributes["observed"].data.foreach_get("value", table)
     assert table.min() == 1.0  # a TSDF mesh is all seen

@@ -27,6 +27,7 @@ ROOM_COLLECTION = "Room"  # the imported room's background and instances (blende
 MATERIAL = "O2-Recon object colours"
 ID_PROP = "o2r_object_id"
 SOURCE_PROP = "o2r_source"  # completed (a result), tsdf (the room's fusion) or background
+MADE_UP_PROP = "o2r_made_up"  # on the mesh: the share of its vertices the completion made up
 ORIGIN_PROP = "o2r_origin"  # where the scan put the origin (world), to keep the artist's move on refresh
 
 
@@ -59,7 +60,10 @@ def mesh_from_ply(name: str, ply: PlyMesh, origin: np.ndarray) -> bpy.types.Mesh
     file has none: a mesh that says nothing is taken as seen, so it is never tinted)."""
     ones = np.ones(len(ply.vertices), np.float32)
     values = {k: ply.properties.get(k, ones) for k in (OBSERVED_ATTR, CONFIDENCE_ATTR)}
-    return mesh_from_arrays(name, ply.vertices - origin, ply.faces, ply.colors, values)
+    mesh = mesh_from_arrays(name, ply.vertices - origin, ply.faces, ply.colors, values)
+    if OBSERVED_ATTR in ply.properties and len(ply.vertices):  # the panel's "made up" share
+        mesh[MADE_UP_PROP] = float(np.mean(ply.properties[OBSERVED_ATTR] <= 0))
+    return mesh
 
 
 def objects_collection(scene: bpy.types.Scene, name: str = COLLECTION) -> bpy.types.Collection:

@@ -8,7 +8,7 @@ from .complete_all import O2RECON_OT_complete_all
 from .complete import O2RECON_OT_cancel, O2RECON_OT_complete, O2RECON_OT_discard_run, QUEUE, stopped_run
 from .import_scan import IMPORT_SCENE_OT_o2recon_scan, O2RECON_OT_list_frames, hidden_instances
 from .paint import O2RECON_OT_sketch_clear, O2RECON_OT_sketch_open, O2RECON_OT_sketch_save, sketch_count
-from .place import O2RECON_OT_toggle_points, placed_object
+from .place import MADE_UP_PROP, O2RECON_OT_toggle_points, placed_object
 from .room import IMPORT_SCENE_OT_o2recon_room
 
 
@@ -146,6 +146,8 @@ class O2RECON_PT_place(_ScanSubPanel, bpy.types.Panel):
         obj = placed_object(item.object_id)
         layout.label(text=f"Completed: {obj.name}" if obj else "Not completed yet",
                      icon="OBJECT_DATA" if obj else "DOT")
+        if obj is not None and MADE_UP_PROP in obj.data:
+            layout.label(text=f"Made up: {obj.data[MADE_UP_PROP]:.0%} of its vertices (tint shows where)")
         if state.points is not None:
             hidden = item.object_id in hidden_instances(state.points)
             layout.operator(O2RECON_OT_toggle_points.bl_idname,
