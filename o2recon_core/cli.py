@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from o2recon_core.contract import SCENE_JSON
 from o2recon_core.errors import O2ReconError, StorageError
 from o2recon_core.progress import Reporter
 
@@ -575,7 +576,7 @@ def _run_run_scene(args: argparse.Namespace, reporter: Reporter) -> int:
         _say(reporter, f"  object {line['id']:3d} {line['label']:12s} {line['status']:11s}"
                        + (f" F@5cm {m['fscore']:.3f}, CD {m['chamfer_cm']:.2f} cm" if m else ""))
     failed = [line["id"] for line in summary["objects"] if line["status"] != "ok"]
-    reporter.result(scene=str(args.work / "scene.json"), overview=summary["overview"] and str(args.work / summary["overview"]),
+    reporter.result(scene=str(args.work / SCENE_JSON), overview=summary["overview"] and str(args.work / summary["overview"]),
                     objects=summary["objects"], run=summary["runs"][-1])
     return 1 if failed else 0
 

@@ -45,10 +45,10 @@ def run_demo(out: Path, seed: int, small: bool, config: TrainConfig, reporter: R
 
 
 def _run_demo(out: Path, seed: int, small: bool, config: TrainConfig, reporter: Reporter) -> dict[str, Any]:
+    from o2recon_core.contract import checkpoint_path, object_work
     from o2recon_core.pipeline import RunOptions, run_object
     from o2recon_core.scan import open_scene
     from o2recon_core.synth import generate_scene
-    from o2recon_core.train.checkpoint import checkpoint_path
 
     scene_dir = out / SCENE_DIR
     if not (scene_dir / "scene_meta.json").is_file():
@@ -57,7 +57,7 @@ def _run_demo(out: Path, seed: int, small: bool, config: TrainConfig, reporter: 
     scene = open_scene(scene_dir)
     obj = pick_object(scene)
     reporter.log(f"completing object {obj.id} ({obj.label}, {obj.occlusion:.0%} of its silhouette hidden)")
-    work = out / f"object-{obj.id}"
+    work = object_work(out, obj.id)
     resume = checkpoint_path(work).is_file()  # an interrupted demo continues where it stopped
     summary = run_object(scene_dir, obj.id, work, config, RunOptions(simulate_sketch=True, resume=resume), reporter)
     if summary.get("interrupted"):

@@ -15,16 +15,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from o2recon_core.contract import MESH_PLY, METRICS_JSON, TSDF_PLY
 from o2recon_core.fileio import write_json
 from o2recon_core.inpaint.config import InpaintConfig
 from o2recon_core.objects import RELATIVE, ObjectSelection
 from o2recon_core.progress import QUIET, Reporter, timed
 from o2recon_core.train.config import TrainConfig
 from o2recon_core.views import ObjectViews
-
-METRICS_JSON = "metrics.json"
-MESH_PLY = "mesh.ply"
-TSDF_PLY = "tsdf.ply"
 
 
 @dataclass
@@ -130,8 +127,8 @@ def start_over(work: Path, force: bool) -> None:
     """Before a run that does not resume: refused where `work` has a checkpoint, unless `force`;
     then the earlier run's outputs are removed first, so that nothing a kill leaves can pass for
     this run's (the old checkpoint resumed, the old views.json beside new views, a stale mesh)."""
-    from o2recon_core.train.checkpoint import checkpoint_path, refuse_to_start_over
-    from o2recon_core.views import VIEWS_JSON
+    from o2recon_core.contract import VIEWS_JSON, checkpoint_path
+    from o2recon_core.train.checkpoint import refuse_to_start_over
 
     if not force:
         refuse_to_start_over(work)

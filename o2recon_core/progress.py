@@ -7,6 +7,8 @@ JSON mode is one complete JSON object with an `event` key:
 - ``{"event": "log", "message"}``: a sentence for the user (which backend ran, what was skipped)
 - ``{"event": "result", ...}``: the stage's summary (paths written, metrics)
 - ``{"event": "error", "message"}``: a readable error; the process then exits non-zero
+- other events with their own fields and a `message` (`event`): `run-scene`'s
+  ``{"event": "object", ...}`` (`contract.ObjectEvent`)
 """
 
 from __future__ import annotations
@@ -88,6 +90,14 @@ class Reporter:
             else:
                 self.stream.write(message + "\n")
                 self.stream.flush()
+
+    def event(self, payload: dict[str, Any], message: str) -> None:
+        """A structured event (`payload` has its own `event` key) for programs to follow, which a
+        person reads as `message`: JSON mode sends both, bar mode prints the message as `log` does."""
+        if self.mode == "json":
+            self._emit({**payload, "message": message})
+        else:
+            self.log(message)
 
     def result(self, **payload: Any) -> None:
         if self.mode == "json":

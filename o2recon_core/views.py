@@ -19,12 +19,10 @@ from pathlib import Path
 import numpy as np
 
 from o2recon_core.camera import Z_UP, Intrinsics
+from o2recon_core.contract import VIEWS_JSON, VIEWS_NPZ
 from o2recon_core.errors import O2ReconError
 from o2recon_core.fileio import save_npz, write_json
 from o2recon_core.scan.seen_through import SeenThrough
-
-VIEWS_NPZ = "views.npz"
-VIEWS_JSON = "views.json"
 
 
 @dataclass

@@ -30,10 +30,9 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Iterator
 
+from o2recon_core.contract import LOCK_FILE
 from o2recon_core.errors import WorkFolderError
 from o2recon_core.fileio import is_temporary
-
-LOCK_FILE = ".o2recon.lock"
 
 #: Folders this process has claimed (resolved path -> open lock file and nesting depth).
 _claims: dict[Path, list] = {}

@@ -28,6 +28,7 @@ import mathutils  # noqa: E402  (after bpy)
 from bpy_extras.object_utils import world_to_camera_view  # noqa: E402
 
 from o2recon_core.camera import project, unproject  # noqa: E402
+from o2recon_core.contract import checkpoint_path  # noqa: E402
 from o2recon_core.errors import O2ReconError  # noqa: E402
 from o2recon_core.inpaint.sketch import load_sketches  # noqa: E402
 from o2recon_core.objects import list_objects, load_object_views, suggest_sketch_frames  # noqa: E402
@@ -47,6 +48,7 @@ FAKE_CORE = textwrap.dedent('''\
     (any other use, such as the import's `objects` listing: the real Python). Like the core's trainer, SIGTERM makes it save a checkpoint (after FAKE_CORE_STOP_S) and exit,
     and `--resume` continues from that checkpoint."""
     import json, os, signal, sys, time
+    from o2recon_core.contract import FINISHED, STARTED, ObjectEvent
 
     def write_mesh(work):
         os.makedirs(work, exist_ok=True)
@@ -75,7 +77,7 @@ FAKE_CORE = textwrap.dedent('''\
             owork = os.path.join(work, f"object-{oid}")
             result = os.path.join(owork, "result.json")
             if not (os.path.exists(result) and json.load(open(result))["status"] == "ok"):
-                emit(event="log", message=f"object {oid} (fake, 50% hidden): starting")
+                emit(**ObjectEvent(STARTED, oid, "fake", 0.5).to_json(), message=f"object {oid}: starting")
                 for step in range(1, steps + 1):
                     if stop:
                         break
@@ -85,6 +87,7 @@ FAKE_CORE = textwrap.dedent('''\
                 done = {"status": "interrupted"} if stop else {"status": "ok", "summary": {"mesh": write_mesh(owork)}}
                 with open(result, "w") as fh:
                     json.dump(done, fh)
+                emit(**ObjectEvent(FINISHED, oid, "fake", 0.5, done["status"]).to_json(), message=f"object {oid} ended")
                 emit(event="progress", stage="scene", step=i + 1, total=len(ids))
             if stop:
                 emit(event="error", message="interrupted")
@@ -801,8 +804,8 @@ def test_panels_draw_with_existing_properties_and_operators(addon, scan):
     state.job_running, state.job_stage, state.job_percent, state.job_eta = True, "train", 40.0, "12 s"
     state.last_error = "x" * 100
     stopped = addon.preferences.settings(bpy.context).object_dir(state.scan_name, _usable(scan)) / ".run-9"
-    (stopped / "train").mkdir(parents=True)
-    (stopped / staging.CHECKPOINT).write_text("1")  # a stopped run: the panel offers to discard it
+    checkpoint_path(stopped).parent.mkdir(parents=True)
+    checkpoint_path(stopped).write_text("1")  # a stopped run: the panel offers to discard it
     calls: list = []
     for panel in (ui.O2RECON_PT_scan, ui.O2RECON_PT_sketch, ui.O2RECON_PT_complete, ui.O2RECON_PT_place):
         panel.draw(SimpleNamespace(layout=_CheckingLayout(calls)), bpy.context)

@@ -20,6 +20,7 @@ from o2recon_blender.io import scene_run, staging
 from o2recon_blender.io.jobs import CoreJob, parse_line
 from o2recon_blender.io.ply import PlyError, read_ply
 from o2recon_blender.io.survey import outline_occlusion
+from o2recon_core.contract import checkpoint_path
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -150,14 +151,11 @@ def test_pipes_are_utf8_under_the_c_locale(tmp_path: Path):
 
 
 def test_run_folders_resume_the_newest_checkpoint(tmp_path: Path):
-    from o2recon_core.train.checkpoint import checkpoint_path
-
-    assert checkpoint_path(tmp_path) == tmp_path / staging.CHECKPOINT  # the core's layout, pinned
     older, newer, bare = (tmp_path / f"{staging.PREFIX}{n}" for n in (3, 1, 2))
     for run, mtime in ((older, 1000), (newer, 2000)):
-        (run / staging.CHECKPOINT).parent.mkdir(parents=True)
-        (run / staging.CHECKPOINT).write_bytes(b"")
-        os.utime(run / staging.CHECKPOINT, (mtime, mtime))
+        checkpoint_path(run).parent.mkdir(parents=True)
+        checkpoint_path(run).write_bytes(b"")
+        os.utime(checkpoint_path(run), (mtime, mtime))
     bare.mkdir()
     assert staging.resumable_run(tmp_path) == newer
     assert not staging.keep_if_resumable(bare) and not bare.exists() and staging.keep_if_resumable(older)
@@ -165,7 +163,7 @@ def test_run_folders_resume_the_newest_checkpoint(tmp_path: Path):
     assert staging.runs(tmp_path) == [newer]
     result = tmp_path / "result"
     staging.promote(newer, result)
-    assert staging.runs(tmp_path) == [] and (result / staging.CHECKPOINT).is_file()
+    assert staging.runs(tmp_path) == [] and checkpoint_path(result).is_file()
     assert staging.resumable_run(tmp_path / "missing") is None
 
 
@@ -181,7 +179,7 @@ def test_outline_occlusion_sees_a_nearer_occluder():
 
 def test_complete_all_stages_sketches_per_object_and_reads_results(tmp_path: Path):
     """Complete All's files: sketches staged as sketches/<id>/<frame>.png (a second staging replaces
-    the first, dropping objects no longer sketched), results read per object, start lines parsed."""
+    the first, dropping objects no longer sketched), results read per object."""
     for oid, frames in ((3, (10, 20)), (7, (5,))):
         for f in frames:
             (tmp_path / "panel" / str(oid) / "sketches").mkdir(parents=True, exist_ok=True)
@@ -199,6 +197,3 @@ def test_complete_all_stages_sketches_per_object_and_reads_results(tmp_path: Pat
     (tmp_path / "all" / "object-3").mkdir()
     (tmp_path / "all" / "object-3" / "result.json").write_text('{"stat')  # being written: not yet
     assert scene_run.object_results(tmp_path / "all", [3, 7, 9]) == {7: {"status": "ok"}}
-    assert scene_run.started_object("object 12 (chair, 40% hidden): starting") == 12
-    assert scene_run.started_object("object 4 (table): resuming from its checkpoint") == 4
-    assert scene_run.started_object("object 4 (table) done in 3 s") is None

@@ -28,10 +28,10 @@ from pathlib import Path
 import pytest
 
 import o2recon_core
+from o2recon_core.contract import LOCK_FILE, checkpoint_path
 from o2recon_core.fileio import is_temporary
-from o2recon_core.train.checkpoint import checkpoint_path, load_checkpoint_state
+from o2recon_core.train.checkpoint import load_checkpoint_state
 from o2recon_core.views import ObjectViews
-from o2recon_core.workfolder import LOCK_FILE
 
 pytestmark = pytest.mark.slow
 

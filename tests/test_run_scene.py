@@ -15,11 +15,12 @@ import pytest
 from PIL import Image
 
 from o2recon_core.cli import main
+from o2recon_core.contract import RESULT_JSON, object_work
 from o2recon_core.errors import ConfigError, O2ReconError
 from o2recon_core.fileio import write_json
 from o2recon_core.objects import ObjectSummary, is_occluded, list_objects
 from o2recon_core.run.overview import PALETTE
-from o2recon_core.run.scene import RESULT_JSON, SceneOptions, _entry_json, _Entry, choose_objects, object_work
+from o2recon_core.run.scene import SceneOptions, _entry_json, _Entry, choose_objects
 from o2recon_core.scan import open_scene
 
 TINY = ["rays.rays_per_iter=32", "renderer.n_samples=4", "renderer.n_depth_samples=4", "renderer.n_importance=0",

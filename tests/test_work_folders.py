@@ -16,10 +16,11 @@ import torch
 from recon_helpers import sphere_views
 
 from o2recon_core.cli import main
-from o2recon_core.train.checkpoint import checkpoint_path, load_checkpoint_state
+from o2recon_core.contract import LOCK_FILE, checkpoint_path
+from o2recon_core.train.checkpoint import load_checkpoint_state
 from o2recon_core.train.config import make_config
 from o2recon_core.train.trainer import Trainer
-from o2recon_core.workfolder import LOCK_FILE, claim_work_folder
+from o2recon_core.workfolder import claim_work_folder
 
 TINY = ["rays.rays_per_iter=16", "renderer.n_samples=4", "renderer.n_depth_samples=4", "renderer.n_importance=0",
         "schedule.stage1_iters=1", "checkpoint_every=0", "loss.observed_sdf=0"]

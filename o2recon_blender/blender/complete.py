@@ -19,6 +19,8 @@ from typing import Callable
 
 import bpy
 
+from o2recon_core.contract import MESH_PLY, OBJECT_EVENT
+
 from ..io import staging
 from ..io.jobs import CoreJob, JobEvent
 from .place import place_result, ResultError
@@ -83,7 +85,7 @@ def show_progress(state, event: JobEvent) -> None:
         state.job_loss = f"{losses['total']:.4g}" if "total" in losses else \
             ", ".join(f"{k} {v:.3g}" for k, v in list(losses.items())[:2])
         state.job_eta = _eta_text(event.data.get("eta_s"))
-    elif event.kind == "log":
+    elif event.kind in ("log", OBJECT_EVENT):
         state.job_message = str(event.data.get("message", ""))[:200]
 
 
@@ -195,7 +197,7 @@ class CompletionQueue(JobRunner):
         request, job, run = self.current, self.job, self.run_dir
         state = self._state(request)
         item = state.item(request.object_id) if state is not None else None
-        ok = job.returncode == 0 and not job.cancelled and job.result is not None and (run / "mesh.ply").is_file()
+        ok = job.returncode == 0 and not job.cancelled and job.result is not None and (run / MESH_PLY).is_file()
         status, error = "done", ""
         if ok:
             result_dir = request.object_dir / "result"

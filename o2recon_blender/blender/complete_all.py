@@ -4,8 +4,8 @@ One core process (`python -m o2recon_core --progress json run-scene ...`, throug
 `CoreJob` as Complete) works in `<work>/<scan>/all/`. Which objects: with Simulate Sketches, the
 ones the core finds occluded (its ground-truth rule); otherwise the objects the artist sketched,
 whose sketches are staged as `all/sketches/<id>/<frame>.png`. The panel follows its JSON lines:
-an object's start from its log line, its end from the `result.json` run-scene writes, and places
-every finished mesh at once, so Cancel (SIGTERM: the running object saves its checkpoint) keeps
+an object's start and end from its object events (`scene_run.object_event`), its status from the
+`result.json` run-scene writes, and places every finished mesh at once, so Cancel (SIGTERM: the running object saves its checkpoint) keeps
 what finished. Re-running Complete All resumes: run-scene skips the objects already done with
 the same settings and continues the stopped one from its checkpoint. Timers drive it in the UI;
 `run_blocking` in background mode.
@@ -18,6 +18,8 @@ from pathlib import Path
 from typing import Callable
 
 import bpy
+
+from o2recon_core.contract import FINISHED
 
 from ..io import scene_run
 from ..io.jobs import CoreJob, JobEvent
@@ -87,16 +89,19 @@ class SceneRun(JobRunner):
         if state is None:
             return
         if event.kind == "progress" and event.data.get("stage") == "scene":
-            self._collect(state)  # an object ended
             state.job_message = f"Complete All: {event.data.get('step')} of {event.data.get('total')} object(s) ended"
             return
         show_progress(state, event)
-        oid = scene_run.started_object(str(event.data.get("message", ""))) if event.kind == "log" else None
-        if oid is not None:
-            state.job_object_id, state.job_percent = oid, 0.0
-            item = state.item(oid)
-            if item is not None:
-                item.status = "running"
+        change = scene_run.object_event(event)
+        if change is None:
+            return
+        if change.phase == FINISHED:  # its result file is written: place it, show its status
+            self._collect(state)
+            return
+        state.job_object_id, state.job_percent = change.object_id, 0.0
+        item = state.item(change.object_id)
+        if item is not None:
+            item.status = "running"
 
     def _collect(self, state) -> None:
         """Statuses from the result files; every newly finished mesh placed."""

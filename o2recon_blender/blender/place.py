@@ -16,6 +16,8 @@ import bpy
 import mathutils
 import numpy as np
 
+from o2recon_core.contract import MESH_PLY
+
 from .import_scan import hidden_instances, scan_frame, set_points_hidden
 from .materials import add_color_attribute, color_attribute_material
 from ..io.ply import read_ply
@@ -70,9 +72,9 @@ def place_result(scene: bpy.types.Scene, object_id: int, label: str, result_dir:
     """Create the object for a finished result, or refresh its mesh keeping the artist's move:
     the new mesh's vertices land where the old transform would have put them."""
     result_dir = Path(result_dir)
-    ply = read_ply(result_dir / "mesh.ply")
+    ply = read_ply(result_dir / MESH_PLY)
     if len(ply.faces) == 0:
-        raise ResultError(f"{result_dir / 'mesh.ply'}: the mesh has no faces")
+        raise ResultError(f"{result_dir / MESH_PLY}: the mesh has no faces")
     origin = bounds_centre(ply.vertices)
     name = f"{label} {int(object_id)}"
     mesh = mesh_from_arrays(name, ply.vertices - origin, ply.faces, ply.colors)

@@ -2,28 +2,27 @@
 
 `run-scene --sketch DIR` wants one folder per object (`DIR/<id>/<frame>.png`) while the panel keeps
 each object's sketches in `<object>/sketches/`; `stage_sketches` copies them into that layout.
-`run-scene` writes `WORK/object-<id>/result.json` as each object ends (ok, interrupted or
-failed); `object_results` reads them, so the panel can place a finished object at once and a
-cancel keeps it. Re-running the same `run-scene` skips the objects already ok. No bpy here.
+`run-scene` says when each object starts and ends (`object_event` reads its `ObjectEvent` lines) and
+writes `WORK/object-<id>/result.json` as each object ends (ok, interrupted or failed);
+`object_results` reads them, so the panel can place a finished object at once and a cancel keeps
+it. Re-running the same `run-scene` skips the objects already ok. The names and events are the
+core's run contract (`o2recon_core.contract`, torch-free). No bpy here.
 """
 
 from __future__ import annotations
 
 import json
-import re
 import shutil
 import time
 from pathlib import Path
 
+from . import core_path  # noqa: F401  (before anything imports o2recon_core)
+from .jobs import JobEvent
 from .staging import promote
 
+from o2recon_core.contract import OBJECT_EVENT, RESULT_JSON, ObjectEvent, object_work
+
 SKETCHES = "sketches"
-#: `o2recon_core.run.scene.object_work` and `RESULT_JSON` (not importable here: the core's
-#: scene module pulls in torch).
-OBJECT_WORK = "object-{}"
-RESULT_JSON = "result.json"
-#: run-scene's log line when an object's process starts ("object 7 (chair, 40% hidden): starting").
-_STARTED = re.compile(r"^object (\d+) \(.*\): (starting|resuming)")
 
 
 def stage_sketches(sources: dict[int, Path], staging: Path) -> Path:
@@ -45,7 +44,7 @@ def object_results(work: Path, object_ids: list[int]) -> dict[int, dict]:
     """The result files run-scene has written so far, by object id (objects without one left out)."""
     out: dict[int, dict] = {}
     for oid in object_ids:
-        path = work / OBJECT_WORK.format(int(oid)) / RESULT_JSON
+        path = object_work(work, oid) / RESULT_JSON
         try:
             out[int(oid)] = json.loads(path.read_text(encoding="utf-8"))
         except (OSError, ValueError):
@@ -53,12 +52,12 @@ def object_results(work: Path, object_ids: list[int]) -> dict[int, dict]:
     return out
 
 
-def object_dir(work: Path, object_id: int) -> Path:
-    """An object's folder in run-scene's work folder (mesh.ply, views.json: what placing reads)."""
-    return work / OBJECT_WORK.format(int(object_id))
-
-
-def started_object(message: str) -> int | None:
-    """The object a run-scene log line says just started, or None."""
-    match = _STARTED.match(message)
-    return int(match.group(1)) if match else None
+def object_event(event: JobEvent) -> ObjectEvent | None:
+    """The object a run-scene event says started, resumed or finished; None for any other event
+    (and for a malformed one, which the panel then only shows as text)."""
+    if event.kind != OBJECT_EVENT:
+        return None
+    try:
+        return ObjectEvent.from_json(event.data)
+    except ValueError:
+        return None

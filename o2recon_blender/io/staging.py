@@ -12,10 +12,11 @@ import shutil
 import time
 from pathlib import Path
 
+from . import core_path  # noqa: F401  (before anything imports o2recon_core)
+
+from o2recon_core.contract import checkpoint_path
+
 PREFIX = ".run-"
-#: The core's checkpoint inside a work folder (`o2recon_core.train.checkpoint.checkpoint_path`,
-#: which cannot be imported here: it needs torch).
-CHECKPOINT = Path("train") / "checkpoint.pt"
 
 
 def new_run(object_dir: Path) -> Path:
@@ -23,7 +24,7 @@ def new_run(object_dir: Path) -> Path:
 
 
 def has_checkpoint(run: Path) -> bool:
-    return (run / CHECKPOINT).is_file()
+    return checkpoint_path(run).is_file()
 
 
 def runs(object_dir: Path) -> list[Path]:
@@ -33,7 +34,7 @@ def runs(object_dir: Path) -> list[Path]:
 def resumable_run(object_dir: Path) -> Path | None:
     """The stopped run with the newest checkpoint, or None."""
     stopped = [r for r in runs(object_dir) if has_checkpoint(r)]
-    return max(stopped, key=lambda r: (r / CHECKPOINT).stat().st_mtime) if stopped else None
+    return max(stopped, key=lambda r: checkpoint_path(r).stat().st_mtime) if stopped else None
 
 
 def clean_runs(object_dir: Path, keep: Path | None = None) -> None:

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from o2recon_core.benchmark.methods import RunSettings, UnitInputs, Variant
+from o2recon_core.contract import MESH_PLY
 from o2recon_core.inpaint.config import SketchLevel
 from o2recon_core.progress import timed
 from o2recon_core.train.config import TrainConfig, make_config, schedule_for
@@ -63,7 +64,7 @@ def reconstruct(inputs: UnitInputs, variant: Variant) -> Path:
         result = Trainer(views, train_config(variant, settings), inputs.work, inputs.reporter).train(force=True)
     inputs.reporter.log(f"trained {result.iteration} iterations in {result.seconds:.0f} s")
     with timed(inputs.stage_times, "extract_s"):
-        mesh = extract_mesh(inputs.work, inputs.work / "mesh.ply", device=settings.device,
+        mesh = extract_mesh(inputs.work, inputs.work / MESH_PLY, device=settings.device,
                             reporter=inputs.reporter, views=views)
     return mesh
 

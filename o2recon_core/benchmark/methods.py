@@ -34,6 +34,7 @@ from typing import Callable
 
 import numpy as np
 
+from o2recon_core.contract import MESH_PLY
 from o2recon_core.errors import ConfigError
 from o2recon_core.inpaint.config import SketchLevel
 from o2recon_core.progress import Reporter
@@ -133,7 +134,7 @@ def _run_tsdf(inputs: UnitInputs) -> Path:
     from o2recon_core.fusion.tsdf import fuse_object
     from o2recon_core.mesh import export_mesh
 
-    path = inputs.work / "mesh.ply"
+    path = inputs.work / MESH_PLY
     export_mesh(fuse_object(inputs.views), path)
     return path
 

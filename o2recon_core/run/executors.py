@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Literal, Protocol, Sequence
 
+from o2recon_core.contract import FAILED
 from o2recon_core.errors import ConfigError, O2ReconError
 from o2recon_core.progress import QUIET, Reporter
 
@@ -150,7 +151,7 @@ def _outcome(task: Task, code: int, usage: Any, process_s: float) -> Outcome:
     try:
         result = json.loads(task.result.read_text())
     except (OSError, ValueError):
-        result = {"status": "failed", "error": f"unit process exited with status {code} and left no result"}
+        result = {"status": FAILED, "error": f"unit process exited with status {code} and left no result"}
     return Outcome(task, result, code, process_s, usage.ru_maxrss / 1024.0)
 
 
@@ -253,7 +254,7 @@ class RayExecutor:
             return self.ray.get(ref)
         except self.ray.exceptions.RayError as exc:  # the worker or its node died: no result came back
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            return Outcome(task, {"status": "failed", "error": f"Ray task failed: {first}"}, -1, 0.0, None, "?")
+            return Outcome(task, {"status": FAILED, "error": f"Ray task failed: {first}"}, -1, 0.0, None, "?")
 
     def describe(self) -> dict[str, Any]:
         nodes = [n for n in self.ray.nodes() if n.get("Alive")]
@@ -334,7 +335,7 @@ def unit_main(argv: Sequence[str], work: Callable[[dict[str, Any], Reporter], di
     try:
         result = work(spec, reporter)
     except BaseException as exc:
-        write_json(result_path, {"status": "failed", "error": f"{type(exc).__name__}: {exc}"})
+        write_json(result_path, {"status": FAILED, "error": f"{type(exc).__name__}: {exc}"})
         raise
     finally:
         reporter.close()

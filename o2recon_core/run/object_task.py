@@ -15,6 +15,7 @@ import sys
 import traceback
 from pathlib import Path
 
+from o2recon_core.contract import FAILED, INTERRUPTED, OK
 from o2recon_core.fileio import write_json
 from o2recon_core.pipeline import RunOptions, run_object
 from o2recon_core.progress import Reporter
@@ -37,7 +38,7 @@ def main(argv: list[str]) -> int:
         summary = run_object(spec["scene"], int(spec["object_id"]), Path(spec["work"]),
                              config_from_dict(spec["config"]), options_from_json(spec["options"]), reporter)
     except BaseException as exc:
-        write_json(result_path, {"status": "failed", "error": f"{type(exc).__name__}: {exc}",
+        write_json(result_path, {"status": FAILED, "error": f"{type(exc).__name__}: {exc}",
                                  "traceback": traceback.format_exc(limit=8)})
         raise
     finally:
@@ -46,7 +47,7 @@ def main(argv: list[str]) -> int:
     # kill the process before it says so, or the next run-scene would not know to resume
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, signal.SIG_IGN)
-    write_json(result_path, {"status": "interrupted" if summary.get("interrupted") else "ok", "summary": summary})
+    write_json(result_path, {"status": INTERRUPTED if summary.get("interrupted") else OK, "summary": summary})
     return 0
 
 

@@ -32,6 +32,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterator
 
+from o2recon_core.contract import (FAILED, FINISHED, INTERRUPTED, OBJECTS_JSON, OK, RESULT_JSON, RESUMED, SCENE_JSON,
+                                   SCENE_PNG, STARTED, TASK_JSON, ObjectEvent, checkpoint_path, object_work)
 from o2recon_core.errors import ConfigError, O2ReconError
 from o2recon_core.fileio import write_json
 from o2recon_core.objects import MIN_OCCLUSION, ObjectSummary, is_occluded
@@ -39,13 +41,6 @@ from o2recon_core.pipeline import RunOptions
 from o2recon_core.progress import Reporter
 from o2recon_core.run.executors import Execution, Outcome, Task, open_executor, unit_progress, unit_task
 from o2recon_core.train.config import TrainConfig, config_to_dict
-
-OBJECTS_JSON = "objects.json"
-SCENE_JSON = "scene.json"
-SCENE_PNG = "scene.png"
-TASK_JSON = "task.json"
-RESULT_JSON = "result.json"
-
 
 @dataclass
 class SceneOptions:
@@ -65,10 +60,6 @@ class SceneOptions:
         # not resuming, run-scene has decided to start the object over (`run_scene`)
         return RunOptions(sketch_dir=sketch, simulate_sketch=self.simulate_sketch, inpaint=self.inpaint,
                           baseline=self.baseline, metrics=self.metrics, resume=resume, force=not resume)
-
-
-def object_work(work: Path, object_id: int) -> Path:
-    return Path(work) / f"object-{int(object_id)}"
 
 
 def _read_json(path: Path) -> dict | None:
@@ -162,13 +153,13 @@ def _entry_json(work: Path, entry: _Entry) -> dict[str, Any]:
     summary = result.get("summary", {})
     line: dict[str, Any] = {"id": s.id, "label": s.label, "occlusion": s.occlusion, "status": result["status"],
                             "runs": entry.runs, "work": owork.name}
-    if result["status"] == "ok":
+    if result["status"] == OK:
         line.update(time_s=summary.get("timings", {}).get("total_s"), iterations=summary.get("iterations"),
                     peak_rss_mb=result.get("peak_rss_mb"), node=result.get("node"),
                     mesh=str(Path(summary["mesh"]).resolve().relative_to(work)))
         if "metrics" in summary:
             line["metrics"] = summary["metrics"]
-    elif result["status"] == "interrupted":
+    elif result["status"] == INTERRUPTED:
         line["iterations"] = summary.get("iterations")
     elif "error" in result:
         line["error"] = result["error"]
@@ -176,7 +167,7 @@ def _entry_json(work: Path, entry: _Entry) -> dict[str, Any]:
 
 
 def _is_done(result: dict | None, settings: dict) -> bool:
-    return result is not None and result.get("status") == "ok" and result.get("settings") == settings
+    return result is not None and result.get("status") == OK and result.get("settings") == settings
 
 
 def run_scene(scene_path: str | Path, work: str | Path, config: TrainConfig, options: SceneOptions,
@@ -194,7 +185,6 @@ def _run_scene(scene_path: Path, work: Path, config: TrainConfig, options: Scene
                reporter: Reporter) -> dict[str, Any]:
     from o2recon_core.benchmark.provenance import git_commit, load_average
     from o2recon_core.scan import open_scene
-    from o2recon_core.train.checkpoint import checkpoint_path
 
     start, load_start = time.monotonic(), load_average()
     scene = open_scene(scene_path)
@@ -226,14 +216,15 @@ def _run_scene(scene_path: Path, work: Path, config: TrainConfig, options: Scene
     total, finished = len(entries), len(entries) - len(todo)
     reporter.log(f"{total} object(s) to complete: {len(todo)} to run, {finished} finished earlier"
                  + (f" ({', '.join(str(e.summary.id) for e in entries if e.task is None)})" if finished else ""))
-    counts = {"ran": 0, "failed": 0, "interrupted": 0}
+    counts = {"ran": 0, FAILED: 0, INTERRUPTED: 0}
 
     def started(task: Task) -> None:
         entry = by_key[task.key]
         entry.runs += 1
         s = entry.summary
         hidden = "" if s.occlusion is None else f", {s.occlusion:.0%} hidden"
-        reporter.log(f"object {s.id} ({s.label}{hidden}): {'resuming from its checkpoint' if entry.resume else 'starting'}")
+        reporter.event(ObjectEvent(RESUMED if entry.resume else STARTED, s.id, s.label, s.occlusion).to_json(),
+                       f"object {s.id} ({s.label}{hidden}): {'resuming from its checkpoint' if entry.resume else 'starting'}")
 
     def done(outcome: Outcome) -> None:
         nonlocal finished
@@ -244,15 +235,15 @@ def _run_scene(scene_path: Path, work: Path, config: TrainConfig, options: Scene
         counts["ran"] += 1
         finished += 1
         s = entry.summary
-        if result["status"] == "ok":
+        if result["status"] == OK:
             line = f"object {s.id} ({s.label}) done in {outcome.process_s:.0f} s"
             m = result["summary"].get("metrics", {}).get("o2recon", {}).get("complete")
             if m:
                 line += f"; gt/complete F@5cm {m['fscore']:.3f}, CD {m['chamfer_cm']:.2f} cm"
-            reporter.log(line)
         else:
-            counts["failed" if result["status"] == "failed" else "interrupted"] += 1
-            reporter.log(f"object {s.id} ({s.label}) {result['status']}: {result.get('error', 'checkpoint kept')}")
+            counts[FAILED if result["status"] == FAILED else INTERRUPTED] += 1
+            line = f"object {s.id} ({s.label}) {result['status']}: {result.get('error', 'checkpoint kept')}"
+        reporter.event(ObjectEvent(FINISHED, s.id, s.label, s.occlusion, result["status"]).to_json(), line)
         reporter.progress("scene", finished, total, message=f"object {s.id}")
 
     described: dict[str, Any] = {}
@@ -288,7 +279,7 @@ def _run_scene(scene_path: Path, work: Path, config: TrainConfig, options: Scene
         if not interrupted:
             summary["overview"] = _draw(scene, work, lines, reporter)
         write_json(work / SCENE_JSON, summary)
-    done_count = sum(1 for line in lines if line["status"] == "ok")
+    done_count = sum(1 for line in lines if line["status"] == OK)
     reporter.log(f"{done_count} of {total} object(s) completed; {work / SCENE_JSON}"
                  + (f", {work / SCENE_PNG}" if summary["overview"] else ""))
     return summary
@@ -316,7 +307,7 @@ def _draw(scene: Any, work: Path, lines: list[dict[str, Any]], reporter: Reporte
     """scene.png with every completed object, or None when none is."""
     from o2recon_core.run.overview import draw_overview
 
-    completed = [(line["id"], line["label"], work / line["mesh"]) for line in lines if line["status"] == "ok"]
+    completed = [(line["id"], line["label"], work / line["mesh"]) for line in lines if line["status"] == OK]
     if not completed:
         return None
     reporter.log("drawing the scene with its completed objects")

@@ -25,19 +25,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from o2recon_core.contract import checkpoint_path
 from o2recon_core.errors import CheckpointError, ConfigError, O2ReconError
 from o2recon_core.field.model import NeuSField
 from o2recon_core.fileio import write_bytes
 from o2recon_core.train.config import TrainConfig, config_from_dict, config_to_dict
 from o2recon_core.views import ObjectViews
-
-TRAIN_DIR = "train"
-CHECKPOINT = "checkpoint.pt"
-
-
-def checkpoint_path(work: Path) -> Path:
-    return Path(work) / TRAIN_DIR / CHECKPOINT
-
 
 def refuse_to_start_over(work: Path) -> None:
     """Training from scratch where a checkpoint is would throw its training away (and leave the

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from o2recon_core import mesh as meshlib
+from o2recon_core.contract import MESH_PLY
 from o2recon_core.field.model import NeuSField
 from o2recon_core.field.sdf import sdf_and_gradient
 from o2recon_core.fusion.blend import keep_observed as keep_observed_sdf
@@ -124,7 +125,7 @@ def extract_mesh(work: Path, out: Path | None = None, resolution: int | None = N
     `overrides` ("KEY=VALUE", as `--set`) change the trained config's settings for this extraction.
     A mesh written into the work folder claims it (`workfolder.claim_work_folder`)."""
     work = Path(work)
-    out = Path(out) if out is not None else work / "mesh.ply"
+    out = Path(out) if out is not None else work / MESH_PLY
     inside = out.parent.resolve().is_relative_to(work.resolve())  # not the file: it may be a link
     with claim_work_folder(work) if inside else contextlib.nullcontext():
         return _extract_mesh(work, out, resolution, keep_unseen, device, reporter, views, keep_observed, overrides)

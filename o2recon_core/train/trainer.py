@@ -21,6 +21,7 @@ from typing import Iterator
 import numpy as np
 import torch
 
+from o2recon_core.contract import TRAIN_DIR, checkpoint_path
 from o2recon_core.errors import ConfigError
 from o2recon_core.field.grid import param_groups
 from o2recon_core.field.model import NeuSField
@@ -30,8 +31,8 @@ from o2recon_core.progress import QUIET, Reporter
 from o2recon_core.render import RenderResult
 from o2recon_core.train import losses as L
 from o2recon_core.train.bounds import fit_bounding_sphere
-from o2recon_core.train.checkpoint import (TRAIN_DIR, TrainingParts, checkpoint_path, refuse_to_start_over,
-                                           resume_checkpoint, save_checkpoint)
+from o2recon_core.train.checkpoint import (TrainingParts, refuse_to_start_over, resume_checkpoint,
+                                           save_checkpoint)
 from o2recon_core.train.config import TrainConfig, config_to_dict
 from o2recon_core.train.observed import ObservedSDF
 from o2recon_core.train.rays import RayBatch, RaySampler
