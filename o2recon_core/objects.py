@@ -15,8 +15,8 @@ added to the chosen ones (`load_object_views(extra_frames=...)`), and `suggest_s
 proposes where to sketch from the data alone: frames from different directions where a nearer
 surface meets the object's outline.
 
-Only numpy and OpenCV are imported: the Blender add-on cleans masks with `clean_mask` in its own
-process (listing and frame selection run in the core's `objects` subprocess).
+Only numpy and OpenCV are imported (listing and frame selection run in the core's `objects`
+subprocess; the add-on's own process uses `masks`, the mask rules both share).
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ import numpy as np
 
 from o2recon_core.camera import backproject_depth
 from o2recon_core.errors import ConfigError, O2ReconError
+from o2recon_core.masks import OCCLUDER_MARGIN_M, clean_mask, occluded_outline
 from o2recon_core.scan.depth_edges import drop_depth_edges
 from o2recon_core.scan.groundtruth import amodal_dir, amodal_mask, amodal_object_ids
 from o2recon_core.scan.scene import Scene
@@ -88,7 +89,7 @@ class ObjectSelection:
     suggestions: int = 3
     suggest_min_fraction: float = 0.25
     suggest_min_angle_deg: float = 20.0
-    occluder_margin_m: float = 0.03
+    occluder_margin_m: float = OCCLUDER_MARGIN_M
 
     def __post_init__(self) -> None:
         self.validate()
@@ -159,30 +160,6 @@ class ObjectSummary:
 def is_occluded(summary: "ObjectSummary", min_occlusion: float = MIN_OCCLUSION) -> bool:
     """Usable and known (amodal ground truth) to be at least `min_occlusion` hidden."""
     return summary.usable and summary.occlusion is not None and summary.occlusion >= min_occlusion
-
-
-def clean_mask(mask: np.ndarray, kernel: int = 3) -> np.ndarray:
-    """Erode then dilate: removes the thin slivers instance masks leave at depth edges."""
-    k = np.ones((kernel, kernel), np.uint8)
-    return cv2.dilate(cv2.erode(mask.astype(np.uint8), k), k).astype(bool)
-
-
-def occluded_outline(mask: np.ndarray, depth: np.ndarray, margin_m: float) -> float:
-    """Share of the mask's outline pixels beside a surface, not the object's, at least
-    `margin_m` nearer than the object there: where something in front cuts the object's
-    silhouette. Needs no ground truth. The image border is no outline (nothing can be sketched
-    beyond it). The object's depth there is its nearest in the 3x3 window: a mask edge pixel
-    often carries the background's depth (flying pixels, labels a pixel off the depth edge)."""
-    k = np.ones((3, 3), np.uint8)
-    z = depth.astype(np.float32)
-    far = np.float32(np.inf)
-    object_near = cv2.erode(np.where(mask & (z > 0), z, far), k)
-    outline = mask & ~cv2.erode(mask.astype(np.uint8), k).astype(bool) & np.isfinite(object_near)
-    n = int(outline.sum())
-    if not n:
-        return 0.0
-    other_near = cv2.erode(np.where(~mask & (z > 0), z, far), k)
-    return float((outline & (other_near < object_near - margin_m)).sum() / n)
 
 
 @dataclass

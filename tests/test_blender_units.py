@@ -19,8 +19,11 @@ import trimesh
 from o2recon_blender.io import scene_run, staging
 from o2recon_blender.io.jobs import CoreJob, parse_line
 from o2recon_blender.io.ply import PlyError, read_ply
-from o2recon_blender.io.survey import outline_occlusion
+from o2recon_blender.io.survey import object_frames
 from o2recon_core.contract import checkpoint_path
+from o2recon_core.masks import clean_mask, occluded_outline
+from o2recon_core.scan import open_scene
+from scan_fixture import write_export_scene
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -167,14 +170,17 @@ def test_run_folders_resume_the_newest_checkpoint(tmp_path: Path):
     assert staging.resumable_run(tmp_path / "missing") is None
 
 
-def test_outline_occlusion_sees_a_nearer_occluder():
-    depth = np.full((40, 40), 2.0, np.float32)
-    mask = np.zeros((40, 40), bool)
-    mask[10:30, 10:30] = True
-    assert outline_occlusion(mask, depth) == 0.0
-    depth[10:30, 20:40] = np.where(mask[10:30, 20:40], 2.0, 1.0)  # something nearer to the right
-    depth[:, 30:] = 1.0
-    assert 0.15 < outline_occlusion(mask, depth) < 0.35
+def test_the_panels_hidden_estimate_is_the_cores_occlusion_rule(tmp_path: Path):
+    """Without amodal ground truth the panel estimates how hidden each frame is with the rule the
+    core suggests sketch frames by (`masks.occluded_outline`: a nearer surface on the outline
+    counts, the image border not; test_objects pins the rule itself)."""
+    scene = open_scene(write_export_scene(tmp_path / "ring"))  # object 2 passes in front of object 1
+    infos = object_frames(scene, 1, scene.frame_ids)
+    for info in infos:
+        frame = scene.rgbd(info.frame_id)
+        assert not info.exact
+        assert info.hidden == occluded_outline(clean_mask(frame.instance == 1), frame.depth)
+    assert infos[0].hidden > 0.05 and infos[-1].hidden == 0.0  # most hidden first
 
 
 def test_complete_all_stages_sketches_per_object_and_reads_results(tmp_path: Path):

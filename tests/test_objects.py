@@ -10,9 +10,9 @@ import pytest
 
 from o2recon_core.cli import main
 from o2recon_core.errors import ConfigError, ScanError
-from o2recon_core.objects import (ObjectSelection, clean_mask, diverse_frames, list_objects,
-                                  load_object_views, normalisation, occluded_outline, select_views,
-                                  suggest_sketch_frames)
+from o2recon_core.masks import clean_mask, occluded_outline
+from o2recon_core.objects import (ObjectSelection, diverse_frames, list_objects, load_object_views, normalisation,
+                                  select_views, suggest_sketch_frames)
 from o2recon_core.scan import open_scene
 from o2recon_core.scan.groundtruth import amodal_masks, complete_mesh_path, visible_mesh_path
 from o2recon_core.views import ObjectViews

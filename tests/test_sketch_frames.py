@@ -17,7 +17,8 @@ from PIL import Image
 
 from o2recon_core.cli import main
 from o2recon_core.fileio import replace_folder
-from o2recon_core.objects import clean_mask, list_objects, load_object_views
+from o2recon_core.masks import clean_mask
+from o2recon_core.objects import list_objects, load_object_views
 from o2recon_core.scan import open_scene
 from o2recon_core.scan.groundtruth import amodal_masks
 from scan_fixture import SPHERES, Sphere, write_export_scene

@@ -17,7 +17,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from o2recon_core.objects import clean_mask
+from o2recon_core.masks import clean_mask
 
 from .import_scan import cached_scene, image_from_rgb
 from .preferences import settings

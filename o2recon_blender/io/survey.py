@@ -3,7 +3,8 @@
 - `object_frames`: an object's frames offered for sketching, most hidden first, so the artist sketches where
   the paper's in-painting helps most. With amodal ground truth (generated scenes) the hidden
   fraction is exact; on real scans it is estimated from the mask outline: the share of outline
-  pixels where something nearer borders the object, or where the image border cuts it.
+  pixels where something nearer borders the object (`masks.occluded_outline`, the core's rule for
+  suggesting sketch frames; the image border hides nothing there, as in the ground truth).
 - `context_cloud`: a subsampled, coloured point cloud of a few frames, with instance ids.
 """
 
@@ -11,16 +12,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from o2recon_core.camera import backproject_depth
-from o2recon_core.objects import clean_mask
+from o2recon_core.masks import clean_mask, occluded_outline
 from o2recon_core.scan.groundtruth import amodal_dir, amodal_mask
 from o2recon_core.scan.scene import Scene
-
-#: Something this much nearer than the object next to its outline is taken to hide it (metres).
-OCCLUDER_MARGIN_M = 0.03
 
 
 @dataclass(frozen=True)
@@ -29,20 +26,6 @@ class FrameInfo:
     visible_px: int
     hidden: float  # fraction of the object hidden in this frame (exact or estimated)
     exact: bool  # True when computed from amodal ground truth
-
-
-def outline_occlusion(mask: np.ndarray, depth: np.ndarray) -> float:
-    """Share of the mask's outline where a nearer surface or the image border meets it."""
-    kernel = np.ones((3, 3), np.uint8)
-    m = mask.astype(np.uint8)
-    ring = (cv2.dilate(m, kernel) > 0) & ~mask
-    border = np.zeros_like(mask)
-    border[[0, -1], :] = mask[[0, -1], :]
-    border[:, [0, -1]] |= mask[:, [0, -1]]
-    object_depth = cv2.dilate(np.where(mask, depth, 0).astype(np.float32), kernel)
-    nearer = ring & (depth > 0) & (object_depth > 0) & (depth < object_depth - OCCLUDER_MARGIN_M)
-    total = int(ring.sum() + border.sum())
-    return float((nearer.sum() + border.sum()) / total) if total else 0.0
 
 
 def object_frames(scene: Scene, object_id: int, frame_ids: list[int]) -> list[FrameInfo]:
@@ -58,7 +41,7 @@ def object_frames(scene: Scene, object_id: int, frame_ids: list[int]) -> list[Fr
             amodal = amodal_mask(scene, object_id, fid, folder) | mask
             out.append(FrameInfo(fid, px, 1.0 - px / max(1, int(amodal.sum())), True))
         else:
-            out.append(FrameInfo(fid, px, outline_occlusion(mask, frame.depth), False))
+            out.append(FrameInfo(fid, px, occluded_outline(mask, frame.depth), False))
     out.sort(key=lambda f: (-f.hidden, f.frame_id))
     return out
 
