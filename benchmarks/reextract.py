@@ -30,7 +30,7 @@ import numpy as np  # noqa: E402
 
 from o2recon_core.benchmark.acceptance import check_lines, compare  # noqa: E402
 from o2recon_core.benchmark.suites import get_suite  # noqa: E402
-from o2recon_core.benchmark.provenance import git_commit  # noqa: E402
+from o2recon_core.provenance import git_commit  # noqa: E402
 from o2recon_core.evaluate import evaluate_paths  # noqa: E402
 from o2recon_core.fileio import write_json  # noqa: E402
 from o2recon_core.train.extract import extract_mesh  # noqa: E402

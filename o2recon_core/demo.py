@@ -72,9 +72,8 @@ def draw_comparison(scene: Any, object_id: int, summary: dict[str, Any], path: P
     """Input points, TSDF, O2-Recon and complete ground truth from one viewpoint, in one PNG."""
     import trimesh
 
-    from o2recon_core.benchmark.figures import (CELL, COLUMN_COLOURS, object_camera, point_shade, splat,
-                                                surface_points)
     from o2recon_core.camera import backproject_depth
+    from o2recon_core.figures import CELL, COLUMN_COLOURS, object_camera, point_shade, splat, surface_points
     from o2recon_core.scan.groundtruth import complete_mesh_path
     from o2recon_core.views import ObjectViews
 

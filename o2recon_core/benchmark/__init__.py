@@ -31,9 +31,9 @@ def run_benchmark(suite_name: str, out: Path, methods: list[str] | None, setting
     through `execution` (default: one local unit at a time) and write the reports; returns
     results.json's content."""
     from o2recon_core.benchmark.figures import write_figure
-    from o2recon_core.benchmark.provenance import load_average
     from o2recon_core.benchmark.report import collect, write_reports
     from o2recon_core.benchmark.runner import run_suite
+    from o2recon_core.provenance import load_average
     from o2recon_core.workfolder import claim_work_folder
 
     start, load_start = time.monotonic(), load_average()

@@ -21,10 +21,10 @@ import numpy as np
 
 from o2recon_core.benchmark.acceptance import FIGURES, check_lines, compare, format_figure, spread_text, tabulate
 from o2recon_core.benchmark.methods import METHODS, RunSettings, rough_name
-from o2recon_core.benchmark.provenance import machine_info, versions
 from o2recon_core.benchmark.runner import ObjectRecord, is_finished, read_unit
 from o2recon_core.benchmark.suites import Suite
 from o2recon_core.fileio import write_json, write_text
+from o2recon_core.provenance import machine_info, versions
 
 GROUND_TRUTHS = ("complete", "visible")
 METRICS = ("fscore", "accuracy_cm", "completion_cm", "chamfer_cm")

@@ -44,13 +44,13 @@ import numpy as np
 
 from o2recon_core.benchmark.methods import (Method, RunSettings, UnitInputs, get_methods, not_run_reason,
                                             sketch_file)
-from o2recon_core.benchmark.provenance import git_commit
 from o2recon_core.benchmark.suites import SceneSpec, Suite, pick_objects
 from o2recon_core.camera import backproject_depth
 from o2recon_core.errors import O2ReconError
 from o2recon_core.fileio import save_npz, write_json
 from o2recon_core.inpaint.config import SketchLevel
 from o2recon_core.progress import Reporter
+from o2recon_core.provenance import git_commit
 from o2recon_core.run.executors import (Execution, Outcome, Task, open_executor, runs_alone, unit_progress,
                                         unit_task)
 from o2recon_core.views import ObjectViews

@@ -1,6 +1,6 @@
 """scene.png: the scan from one overview camera with every completed object in place, in colour.
 
-No GPU and no OpenGL, as `benchmark/figures.py`: the room is the scan's own depth, back-projected
+No GPU and no OpenGL, as `o2recon_core/figures.py`: the room is the scan's own depth, back-projected
 from a spread of frames with its colours (faded, so the completions stand out), minus the
 completed objects' pixels; each completed mesh is sampled into points in its own colour,
 Lambert-shaded, and everything is splatted with a z-buffer. The camera looks down at 55 degrees
@@ -16,8 +16,8 @@ from typing import Any, Sequence
 import numpy as np
 from PIL import Image, ImageDraw
 
-from o2recon_core.benchmark.figures import label_font, splat, surface_points
 from o2recon_core.camera import Intrinsics, backproject_depth, look_at, project
+from o2recon_core.figures import label_font, splat, surface_points
 from o2recon_core.fileio import atomic_path
 
 SIZE = (1024, 768)

@@ -183,7 +183,7 @@ def run_scene(scene_path: str | Path, work: str | Path, config: TrainConfig, opt
 
 def _run_scene(scene_path: Path, work: Path, config: TrainConfig, options: SceneOptions, execution: Execution,
                reporter: Reporter) -> dict[str, Any]:
-    from o2recon_core.benchmark.provenance import git_commit, load_average
+    from o2recon_core.provenance import git_commit, load_average
     from o2recon_core.scan import open_scene
 
     start, load_start = time.monotonic(), load_average()
