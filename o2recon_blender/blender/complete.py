@@ -26,8 +26,8 @@ from ..io.jobs import CoreJob, JobEvent
 from .place import place_result, ResultError
 from .preferences import Settings, interpreter_status, settings
 from .properties import tag_redraw
+from .runner import POLL_S, RUNNERS, JobRunner, busy_runners
 
-POLL_S = 0.25
 
 
 @dataclass
@@ -101,45 +101,11 @@ def _eta_text(eta: float | None) -> str:
     return f"{eta // 60} min {eta % 60:02d} s" if eta >= 60 else f"{eta} s"
 
 
-class JobRunner:
-    """What Complete's queue and Complete All share: a `job` whose events go to `handle`,
-    drained by a timer in the UI or waited for in background mode."""
-
-    job: CoreJob | None = None
-
-    @property
-    def busy(self) -> bool:
-        return self.job is not None
-
-    def handle(self, event: JobEvent) -> None:
-        raise NotImplementedError
-
-    def cancel(self) -> None:
-        raise NotImplementedError
-
-    def drain(self) -> bool:
-        """Handle what arrived; True while there is more to do (the timer's path)."""
-        if self.job is not None:
-            for event in self.job.events():
-                self.handle(event)
-        return self.busy
-
-    def run_blocking(self) -> None:
-        """Run to the end synchronously (background mode, headless scripts). Ctrl-C stops the
-        core the way Cancel does, so its checkpoint is kept for the next run."""
-        try:
-            while self.job is not None:
-                self.job.wait(on_event=self.handle)  # its exit event finishes it (and starts the next)
-        except KeyboardInterrupt:
-            self.cancel()
-            self.run_blocking()
-            raise
-
-
 class CompletionQueue(JobRunner):
     """Runs requests one after another; the state on the bpy scene mirrors the running one."""
 
     def __init__(self) -> None:
+        super().__init__()
         self.pending: list[Request] = []
         self.current: Request | None = None
         self.job: CoreJob | None = None
@@ -329,9 +295,7 @@ class O2RECON_OT_complete(bpy.types.Operator):
         self.layout.prop(self, "resume")
 
     def execute(self, context: bpy.types.Context) -> set[str]:
-        from .complete_all import SCENE_RUN  # it imports this module
-
-        if SCENE_RUN.busy:
+        if any(r is not QUEUE for r in busy_runners()):
             self.report({"ERROR"}, "Complete All is running: cancel it first, or wait")
             return {"CANCELLED"}
         state = context.scene.o2recon
@@ -364,15 +328,11 @@ class O2RECON_OT_cancel(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context: bpy.types.Context) -> bool:
-        from .complete_all import SCENE_RUN  # it imports this module
-
-        return QUEUE.busy or SCENE_RUN.busy
+        return bool(busy_runners())
 
     def execute(self, context: bpy.types.Context) -> set[str]:
-        from .complete_all import SCENE_RUN
-
-        QUEUE.cancel()
-        SCENE_RUN.cancel()
+        for runner in RUNNERS:
+            runner.cancel()
         self.report({"INFO"}, "Stopping the completion")
         return {"FINISHED"}
 

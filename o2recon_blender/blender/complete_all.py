@@ -23,11 +23,11 @@ from o2recon_core.contract import FINISHED
 
 from ..io import scene_run
 from ..io.jobs import CoreJob, JobEvent
-from .complete import (POLL_S, QUEUE, JobRunner, check_ready, requests_for, show_progress, sketch_trim_overrides,
-                       training_flags)
+from .complete import check_ready, requests_for, show_progress, sketch_trim_overrides, training_flags
 from .place import ResultError, place_result
 from .preferences import Settings, settings
 from .properties import tag_redraw
+from .runner import POLL_S, JobRunner, busy_runners
 
 STAGING = "all"
 
@@ -57,6 +57,7 @@ class SceneRun(JobRunner):
     """The one run-scene process; its objects' statuses and meshes go onto the bpy scene."""
 
     def __init__(self) -> None:
+        super().__init__()
         self.request: SceneRequest | None = None
         self.job: CoreJob | None = None
         self.placed: set[int] = set()  # objects placed by this run
@@ -195,7 +196,7 @@ class O2RECON_OT_complete_all(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context: bpy.types.Context) -> bool:
-        return not (QUEUE.busy or SCENE_RUN.busy)
+        return not busy_runners()
 
     def execute(self, context: bpy.types.Context) -> set[str]:
         s = settings(context)
