@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from o2recon_core.contract import SCENE_JSON
+from o2recon_core.contract import SCENE_JSON, VIEWS_NPZ
 from o2recon_core.errors import O2ReconError, StorageError
 from o2recon_core.progress import Reporter
 
@@ -370,7 +370,7 @@ def _run_inpaint(args: argparse.Namespace, reporter: Reporter) -> int:
                                              given_up(config), reporter)
     run_inpaint_stage(views, sketches, args.work, config, reporter, amodal)
     report = json.loads((args.work / "inpaint" / "report.json").read_text())
-    line = f"wrote {args.work / 'inpaint'} (report.json, contact_sheet.png) and {args.work / 'views.npz'}"
+    line = f"wrote {args.work / 'inpaint'} (report.json, contact_sheet.png) and {args.work / VIEWS_NPZ}"
     mean = report["iou"]["mean_unsketched"]
     if mean:
         line += f"; mean IoU vs amodal, non-sketched frames: visible {mean['visible']:.3f} -> {mean['updated']:.3f}"
