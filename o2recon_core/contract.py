@@ -62,7 +62,7 @@ def object_work(work: str | Path, object_id: int) -> Path:
 
 # --- run-scene's events ---------------------------------------------------------------------------
 
-#: The `event` key of an `ObjectEvent` line (besides progress, log, result and error: `progress`).
+#: The `event` key of an `ObjectEvent` line, beside `progress`, `log`, `result` and `error` (`progress.Reporter`).
 OBJECT_EVENT = "object"
 #: `ObjectEvent.phase`: its process started afresh, continued a checkpoint, or ended.
 STARTED, RESUMED, FINISHED = "started", "resumed", "finished"
