@@ -22,7 +22,11 @@ from o2recon_blender.io import scene_run, staging
 from o2recon_blender.io.jobs import CoreJob, parse_line
 from o2recon_blender.io.ply import PlyError, read_ply
 from o2recon_blender.io.room import RoomError, read_room, room_argv
-from o2recon_blender.io.survey import outline_occlusion
+from o2recon_blender.io.survey import object_frames
+from o2recon_core.contract import checkpoint_path
+from o2recon_core.masks import clean_mask, occluded_outline
+from o2recon_core.scan import open_scene
+from scan_fixture import write_export_scene
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -234,14 +238,11 @@ def test_pipes_are_utf8_under_the_c_locale(tmp_path: Path):
 
 
 def test_run_folders_resume_the_newest_checkpoint(tmp_path: Path):
-    from o2recon_core.train.checkpoint import checkpoint_path
-
-    assert checkpoint_path(tmp_path) == tmp_path / staging.CHECKPOINT  # the core's layout, pinned
     older, newer, bare = (tmp_path / f"{staging.PREFIX}{n}" for n in (3, 1, 2))
     for run, mtime in ((older, 1000), (newer, 2000)):
-        (run / staging.CHECKPOINT).parent.mkdir(parents=True)
-        (run / staging.CHECKPOINT).write_bytes(b"")
-        os.utime(run / staging.CHECKPOINT, (mtime, mtime))
+        checkpoint_path(run).parent.mkdir(parents=True)
+        checkpoint_path(run).write_bytes(b"")
+        os.utime(checkpoint_path(run), (mtime, mtime))
     bare.mkdir()
     assert staging.resumable_run(tmp_path) == newer
     assert not staging.keep_if_resumable(bare) and not bare.exists() and staging.keep_if_resumable(older)
@@ -249,23 +250,26 @@ def test_run_folders_resume_the_newest_checkpoint(tmp_path: Path):
     assert staging.runs(tmp_path) == [newer]
     result = tmp_path / "result"
     staging.promote(newer, result)
-    assert staging.runs(tmp_path) == [] and (result / staging.CHECKPOINT).is_file()
+    assert staging.runs(tmp_path) == [] and checkpoint_path(result).is_file()
     assert staging.resumable_run(tmp_path / "missing") is None
 
 
-def test_outline_occlusion_sees_a_nearer_occluder():
-    depth = np.full((40, 40), 2.0, np.float32)
-    mask = np.zeros((40, 40), bool)
-    mask[10:30, 10:30] = True
-    assert outline_occlusion(mask, depth) == 0.0
-    depth[10:30, 20:40] = np.where(mask[10:30, 20:40], 2.0, 1.0)  # something nearer to the right
-    depth[:, 30:] = 1.0
-    assert 0.15 < outline_occlusion(mask, depth) < 0.35
+def test_the_panels_hidden_estimate_is_the_cores_occlusion_rule(tmp_path: Path):
+    """Without amodal ground truth the panel estimates how hidden each frame is with the rule the
+    core suggests sketch frames by (`masks.occluded_outline`: a nearer surface on the outline
+    counts, the image border not; test_objects pins the rule itself)."""
+    scene = open_scene(write_export_scene(tmp_path / "ring"))  # object 2 passes in front of object 1
+    infos = object_frames(scene, 1, scene.frame_ids)
+    for info in infos:
+        frame = scene.rgbd(info.frame_id)
+        assert not info.exact
+        assert info.hidden == occluded_outline(clean_mask(frame.instance == 1), frame.depth)
+    assert infos[0].hidden > 0.05 and infos[-1].hidden == 0.0  # most hidden first
 
 
 def test_complete_all_stages_sketches_per_object_and_reads_results(tmp_path: Path):
     """Complete All's files: sketches staged as sketches/<id>/<frame>.png (a second staging replaces
-    the first, dropping objects no longer sketched), results read per object, start lines parsed."""
+    the first, dropping objects no longer sketched), results read per object."""
     for oid, frames in ((3, (10, 20)), (7, (5,))):
         for f in frames:
             (tmp_path / "panel" / str(oid) / "sketches").mkdir(parents=True, exist_ok=True)
@@ -283,6 +287,3 @@ def test_complete_all_stages_sketches_per_object_and_reads_results(tmp_path: Pat
     (tmp_path / "all" / "object-3").mkdir()
     (tmp_path / "all" / "object-3" / "result.json").write_text('{"stat')  # being written: not yet
     assert scene_run.object_results(tmp_path / "all", [3, 7, 9]) == {7: {"status": "ok"}}
-    assert scene_run.started_object("object 12 (chair, 40% hidden): starting") == 12
-    assert scene_run.started_object("object 4 (table): resuming from its checkpoint") == 4
-    assert scene_run.started_object("object 4 (table) done in 3 s") is None

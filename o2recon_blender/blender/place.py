@@ -17,6 +17,8 @@ import bpy
 import mathutils
 import numpy as np
 
+from o2recon_core.contract import MESH_PLY
+
 from .import_scan import hidden_instances, scan_frame, set_points_hidden
 from .materials import (CONFIDENCE_ATTR, OBSERVED_ATTR, add_color_attribute, add_vertex_values,
                         color_attribute_material, set_completed_tint)
@@ -131,9 +133,9 @@ def place_result(scene: bpy.types.Scene, object_id: int, label: str, result_dir:
     an instance the room shows as its TSDF mesh gets the completed mesh in that object (same
     name and collection)."""
     result_dir = Path(result_dir)
-    ply = read_ply(result_dir / "mesh.ply")
+    ply = read_ply(result_dir / MESH_PLY)
     if len(ply.faces) == 0:
-        raise ResultError(f"{result_dir / 'mesh.ply'}: the mesh has no faces")
+        raise ResultError(f"{result_dir / MESH_PLY}: the mesh has no faces")
     origin = bounds_centre(ply.vertices)
     name = f"{label} {int(object_id)}"
     obj = set_instance_mesh(scene, object_id, name, mesh_from_ply(name, ply, origin), origin,
