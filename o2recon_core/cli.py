@@ -580,6 +580,39 @@ def _run_run_scene(args: argparse.Namespace, reporter: Reporter) -> int:
     return 1 if failed else 0
 
 
+def _add_room(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("room", help="the scan as meshes: the background with its floor and walls filled behind the "
+                                    "objects, and one mesh per instance (ROOM/room.json, docs/room.md)")
+    p.add_argument("scene", type=Path, help="ScanNet export folder or .sens file")
+    p.add_argument("--out", type=Path, required=True, help="the room folder to write (replaced when complete)")
+    p.add_argument("--completed", type=Path, action="append", default=[], metavar="WORK",
+                   help="an `o2recon run` work folder: its mesh.ply replaces that object's TSDF fusion (repeatable)")
+    p.add_argument("--run-scene", type=Path, default=None, metavar="WORK",
+                   help="an `o2recon run-scene` work folder: every object it completed")
+    p.add_argument("--faces", type=int, default=None, metavar="N", help="decimate every mesh to at most N faces")
+    p.add_argument("--glb", action="store_true", help="a .glb next to every .ply")
+    p.add_argument("--max-frames", type=int, default=None, metavar="N",
+                   help="frames read, spread over the scan (default 100)")
+    p.set_defaults(handler=_run_room)
+
+
+def _run_room(args: argparse.Namespace, reporter: Reporter) -> int:
+    from o2recon_core.room import RoomSettings, build_room, completed_from_scene_work, completed_from_work
+
+    completed = [completed_from_work(w) for w in args.completed]
+    if args.run_scene is not None:
+        completed += completed_from_scene_work(args.run_scene)
+    settings = RoomSettings(faces=args.faces, glb=args.glb,
+                            **({} if args.max_frames is None else {"max_frames": args.max_frames}))
+    summary = build_room(args.scene, args.out, completed, settings, reporter)
+    for m in summary["meshes"]:
+        share = "" if m.get("observed_share") is None else f", {m['observed_share']:.0%} observed"
+        _say(reporter, f"  {m['name']:24s} {m.get('source', 'fused + planes'):14s} {m['faces']:8d} faces{share}")
+    _say(reporter, f"wrote {args.out / 'room.json'} in {summary['timings']['total_s']:.0f} s")
+    reporter.result(room=str(args.out / "room.json"), meshes=len(summary["meshes"]), timings=summary["timings"])
+    return 0
+
+
 def _add_demo(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="generate a scene, complete its most hidden object, score it (quick start)")
     p.add_argument("out", type=Path, help="folder for the scene, the work folder and comparison.png")
@@ -609,6 +642,7 @@ COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_benchmark,
     _add_inpaint,
     _add_train, _add_extract, _add_run, _add_run_scene,
+    _add_room,
 ]
 
 
