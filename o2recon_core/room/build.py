@@ -40,7 +40,7 @@ from o2recon_core.fileio import replace_folder, write_json
 from o2recon_core.fusion.tsdf import MAX_VOXELS, fuse_object
 from o2recon_core.mesh import export_mesh, keep_largest_components
 from o2recon_core.progress import QUIET, Reporter
-from o2recon_core.room.fill import WALL_POINTS, background_points, fill_plane, find_planes
+from o2recon_core.room.fill import WALL_POINTS, fill_plane, find_planes, sample_points
 from o2recon_core.room.frames import RoomFrames, read_room_frames, spread_frames
 from o2recon_core.views import VIEWS_JSON, ObjectViews
 
@@ -224,9 +224,10 @@ def _build_background(frames: RoomFrames, scene: Any, gravity: Any, settings: Ro
     reporter.progress("room background", 1, 2, message="fused")
 
     t = time.monotonic()
-    points = background_points(frames, WALL_POINTS)
-    planes = find_planes(points, gravity.up, gravity.floor, frames.poses[:, :3, 3])
-    fills = [fill_plane(frames, plane, settings.cell_m) for plane in planes]
+    points = sample_points(frames, masks, WALL_POINTS)
+    objects = sample_points(frames, frames.instances > 0, WALL_POINTS)
+    planes = find_planes(points, objects, gravity.up, gravity.floor, frames.poses[:, :3, 3])
+    fills = [fill_plane(frames, masks, np.asarray(fused.vertices), plane, settings.cell_m) for plane in planes]
     parts = [fused] + [f.mesh for f in fills if f.mesh is not None]
     background = trimesh.util.concatenate(parts) if len(parts) > 1 else fused
     record.steps["planes_s"] = time.monotonic() - t

@@ -9,14 +9,16 @@ hole shows. The room's floor and walls are planes, so those holes are filled wit
   (`find_walls`: `priors/planes.py` works on an object's normals and, on a far wall's noisy depth,
   splits it into several tilted slices), each facing the cameras;
 - *cells*: each plane is rasterised over a grid of `cell_m` cells covering its extent (the
-  bounding box of the background points on it; a wall reaches down to the floor). Every frame
-  looks at each cell's centre: where the pixel there is background at the cell's depth, the
-  background saw the cell (and its colour is gathered); where an instance's depth lies in front
-  of it, an object hid it;
-- *fill*: cells an object hid and the background did not see (in `SEEN_FRAMES` frames), grown by one cell so that the fill
-  meets the fused surface, become two triangles each, `BEHIND_M` behind the plane (where both
-  exist the fused surface is in front), coloured by the plane's seen colours near them (a
-  normalised Gaussian average over `COLOUR_RADIUS_M`, the plane's median colour where none is near).
+  bounding box of the background points on it and of the objects standing on it or in front
+  of it; a wall reaches down to the floor). Every frame looks at each cell's centre: where the
+  pixel there is background at the cell's depth, the background saw the cell (and its colour is
+  gathered); where an instance's depth lies in front of it, an object hid it;
+- *fill*: cells an object hid in some frame and the fused surface does not cover (no vertex of
+  it in the cell; a wall seen at a grazing angle is seen but fused with holes), grown by
+  `FILL_GROW_CELLS` so that the fill meets the fused surface, become two triangles each,
+  `BEHIND_M` behind the plane (where both exist the fused surface is in front), coloured by the
+  plane's seen colours near them (a normalised Gaussian average over `COLOUR_RADIUS_M`, the
+  plane's median colour where none is near).
 
 Cells no frame looked at stay empty: nothing is invented where the scan has no evidence of the
 room at all.
@@ -43,9 +45,13 @@ ON_SURFACE_M = 0.03
 #: of the plane's median colour in it (a cell amid seen cells has weight about 1).
 COLOUR_RADIUS_M = 0.25
 COLOUR_PRIOR = 0.05
-#: Frames that must see a cell as background before it counts as seen: a cell one noisy frame
-#: saw may still be a hole in the fused surface, and a fill behind a seen surface is harmless.
-SEEN_FRAMES = 3
+#: Cells the fill grows by into the seen part: marching cubes leaves the fused surface's edge up
+#: to a voxel short of what was seen.
+FILL_GROW_CELLS = 2
+#: Objects within this of a wall hide it (their points widen its extent); a wall this short of
+#: another still meets it (and the floor reaches the walls' ends).
+WALL_REACH_M = 0.6
+CORNER_REACH_M = 0.5
 #: A wall holds points over at least this much of its (length x height) in 5 cm cells.
 MIN_WALL_AREA_M2 = 0.3
 #: Background points the wall search samples, its lines' tolerance and tries per wall, the points
@@ -96,13 +102,13 @@ class PlaneFill:
                 "filled": self.filled}
 
 
-def background_points(frames: RoomFrames, count: int, seed: int = 0) -> np.ndarray:
-    """About `count` world points of the background's depth, spread over the frames."""
+def sample_points(frames: RoomFrames, masks: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
+    """About `count` world points of the depth inside `masks` (N, H, W), spread over the frames."""
     rng = np.random.default_rng(seed)
     per_frame = max(1, count // len(frames))
     clouds = []
-    for depth, pose, inst in zip(frames.depths, frames.poses, frames.instances):
-        pts = backproject_depth(depth, frames.intrinsics, pose, inst == 0)[0]
+    for depth, pose, mask in zip(frames.depths, frames.poses, masks):
+        pts = backproject_depth(depth, frames.intrinsics, pose, mask)[0]
         clouds.append(pts[rng.choice(len(pts), per_frame, replace=False)] if len(pts) > per_frame else pts)
     return np.concatenate(clouds) if clouds else np.zeros((0, 3))
 
@@ -116,9 +122,11 @@ def up_frame(up: np.ndarray) -> np.ndarray:
     return np.stack([x, np.cross(up, x), up])
 
 
-def find_planes(points: np.ndarray, up: np.ndarray, floor: float | None, cameras: np.ndarray,
+def find_planes(points: np.ndarray, objects: np.ndarray, up: np.ndarray, floor: float | None, cameras: np.ndarray,
                 seed: int = 0) -> list[RoomPlane]:
-    """The floor (at height `floor` along `up`, when there is one) and the walls among `points`."""
+    """The floor (at height `floor` along `up`, when there is one) and the walls among the
+    background's `points`; each plane's extent covers the objects' points (`objects`) standing on
+    it or against it too, since what they hide of it the background's points cannot show."""
     up = np.asarray(up, np.float64) / np.linalg.norm(up)
     R = up_frame(up)
     walls = [(R[:2].T @ n2, d) for n2, d in find_walls(points @ R.T, floor, cameras @ R.T, seed)]
@@ -126,11 +134,36 @@ def find_planes(points: np.ndarray, up: np.ndarray, floor: float | None, cameras
     if floor is not None:
         first = walls[0][0] if walls else R[0]
         along = np.cross(up, first)  # the floor's grid follows the first wall
-        planes.append(_extent("floor", up, float(floor), np.stack([along, np.cross(up, along)]), points, None))
+        planes.append(_extent("floor", up, float(floor), np.stack([along, np.cross(up, along)]), points, objects,
+                              None))
     for n, d in walls:
         across = np.cross(up, n)
-        planes.append(_extent("wall", n, d, np.stack([across, up]), points, floor))
-    return [p for p in planes if p is not None]
+        planes.append(_extent("wall", n, d, np.stack([across, up]), points, objects, floor))
+    planes = [p for p in planes if p is not None]
+    _reach_corners(planes)
+    return planes
+
+
+def _reach_corners(planes: list[RoomPlane]) -> None:
+    """Stretch each wall along its length to where it meets another wall, and the floor to the
+    walls' ends, where that is within `CORNER_REACH_M` of their extents: an armchair in a corner
+    hides the corner, so no background point marks where the wall ends."""
+    walls = [p for p in planes if p.kind == "wall"]
+    for w in walls:
+        for other in walls:
+            along = other.normal @ w.axes[0]
+            if other is w or abs(along) < 0.5:  # parallel walls never meet
+                continue
+            # x = a axes[0] + b axes[1] - offset normal on w, with other.normal . x + other.offset = 0
+            a = (w.offset * (other.normal @ w.normal) - other.offset) / along
+            if w.lo[0] - CORNER_REACH_M <= a <= w.hi[0] + CORNER_REACH_M:
+                w.lo[0], w.hi[0] = min(w.lo[0], a), max(w.hi[0], a)
+    for floor in (p for p in planes if p.kind == "floor"):
+        for w in walls:
+            for a in (w.lo[0], w.hi[0]):
+                uv = (a * w.axes[0] - w.offset * w.normal) @ floor.axes.T
+                if np.all(uv >= floor.lo - CORNER_REACH_M) and np.all(uv <= floor.hi + CORNER_REACH_M):
+                    floor.lo, floor.hi = np.minimum(floor.lo, uv), np.maximum(floor.hi, uv)
 
 
 def find_walls(local: np.ndarray, floor: float | None, cameras: np.ndarray, seed: int = 0) -> list[tuple[np.ndarray, float]]:
@@ -176,20 +209,29 @@ def find_walls(local: np.ndarray, floor: float | None, cameras: np.ndarray, seed
 
 
 def _extent(kind: str, normal: np.ndarray, height: float, axes: np.ndarray, points: np.ndarray,
-            floor: float | None) -> RoomPlane | None:
-    """The plane ``normal . x = height`` over the box of the points on it (a wall from the floor up)."""
+            objects: np.ndarray, floor: float | None) -> RoomPlane | None:
+    """The plane ``normal . x = height`` over the box of the background points on it and of the
+    object points in front of it (on a floor: all; on a wall: within `WALL_REACH_M`), a wall from
+    the floor up."""
     on = points[np.abs(points @ normal - height) < ON_SURFACE_M]
     if len(on) < 10:
         return None
     uv = on @ axes.T
     lo, hi = np.percentile(uv, 0.5, axis=0), np.percentile(uv, 99.5, axis=0)
+    above = objects @ normal - height
+    near = objects[(above > -ON_SURFACE_M) & ((above < WALL_REACH_M) | (kind == "floor"))]
+    if len(near):
+        lo, hi = np.minimum(lo, (near @ axes.T).min(axis=0)), np.maximum(hi, (near @ axes.T).max(axis=0))
     if floor is not None:
         lo[1] = min(lo[1], floor)
     return RoomPlane(kind, np.asarray(normal, np.float64), -float(height), axes, lo, hi)
 
 
-def fill_plane(frames: RoomFrames, plane: RoomPlane, cell_m: float) -> PlaneFill:
-    """The faces that close the plane's holes behind the objects (see the module docstring)."""
+def fill_plane(frames: RoomFrames, background: np.ndarray, fused: np.ndarray, plane: RoomPlane,
+               cell_m: float) -> PlaneFill:
+    """The faces that close the plane's holes behind the objects (see the module docstring);
+    `background` (N, H, W) are the pixels the background was fused from (the rest hide it),
+    `fused` (V, 3) the fused background's vertices."""
     size = np.maximum(np.ceil((plane.hi - plane.lo) / cell_m).astype(int), 1)
     ii, jj = np.meshgrid(np.arange(size[0]), np.arange(size[1]), indexing="ij")
     uv = plane.lo + (np.stack([ii, jj], axis=-1).reshape(-1, 2) + 0.5) * cell_m
@@ -197,25 +239,35 @@ def fill_plane(frames: RoomFrames, plane: RoomPlane, cell_m: float) -> PlaneFill
     seen = np.zeros(len(centres), np.int32)
     hidden = np.zeros(len(centres), np.int32)
     colour_sum = np.zeros((len(centres), 3), np.float64)
-    for depth, pose, inst, color in zip(frames.depths, frames.poses, frames.instances, frames.colors):
+    for depth, pose, mask, color in zip(frames.depths, frames.poses, background, frames.colors):
         idx, pu, pv, z = project_to_pixels(centres, frames.intrinsics, pose)
         d = depth[pv, pu]
         tol = sensor_tolerance(d, ON_SURFACE_M)
-        background = inst[pv, pu] == 0
-        on = (d > 0) & background & (np.abs(d - z) < tol)
+        kept = mask[pv, pu]
+        on = (d > 0) & kept & (np.abs(d - z) < tol)
         seen[idx[on]] += 1
         colour_sum[idx[on]] += color[pv[on], pu[on]]
-        hidden[idx[(d > 0) & ~background & (d < z - tol)]] += 1
+        hidden[idx[(d > 0) & ~kept & (d < z - tol)]] += 1
     shape = tuple(size)
-    seen_grid, hidden_grid = seen.reshape(shape) >= SEEN_FRAMES, hidden.reshape(shape) > 0
-    holes = hidden_grid & ~seen_grid
-    fill = ndimage.binary_dilation(holes) if holes.any() else holes
+    seen_grid, hidden_grid = seen.reshape(shape) > 0, hidden.reshape(shape) > 0
+    holes = hidden_grid & ~_covered(plane, fused, size, cell_m)
+    fill = ndimage.binary_dilation(holes, iterations=FILL_GROW_CELLS) if holes.any() else holes
     stats = dict(cells=int(seen_grid.size), seen=int(seen_grid.sum()), hidden=int(hidden_grid.sum()),
                  filled=int(fill.sum()))
     if not fill.any():
         return PlaneFill(plane, None, **stats)
     colours = _spread_colours(colour_sum.reshape(shape + (3,)), seen.reshape(shape), cell_m)
     return PlaneFill(plane, _cells_mesh(plane, fill, colours, cell_m), **stats)
+
+
+def _covered(plane: RoomPlane, fused: np.ndarray, size: np.ndarray, cell_m: float) -> np.ndarray:
+    """(U, V) bool: cells holding a vertex of the fused surface within `ON_SURFACE_M` of the plane."""
+    near = fused[np.abs(fused @ plane.normal + plane.offset) < ON_SURFACE_M]
+    ij = np.floor((near @ plane.axes.T - plane.lo) / cell_m).astype(int)
+    ij = ij[np.all((ij >= 0) & (ij < size), axis=1)]
+    covered = np.zeros(tuple(size), bool)
+    covered[ij[:, 0], ij[:, 1]] = True
+    return covered
 
 
 def _spread_colours(colour_sum: np.ndarray, count: np.ndarray, cell_m: float) -> np.ndarray:
