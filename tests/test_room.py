@@ -187,3 +187,17 @@ def test_a_work_folder_without_its_files_is_named(small_scene: Path, tmp_path: P
     assert main(["room", str(small_scene), "--out", str(tmp_path / "room"), "--completed", str(empty)]) == 2
     assert f"{empty / 'mesh.ply'}: missing" in capsys.readouterr().err
     assert not (tmp_path / "room").exists()
+
+
+@pytest.mark.slow
+def test_the_room_picture_shows_the_meshes_and_a_moved_object(room: dict, tmp_path: Path) -> None:
+    from PIL import Image
+
+    from o2recon_core.room.picture import BACKDROP, draw_room
+
+    still = np.asarray(Image.open(draw_room(room["out"], tmp_path / "room.png", size=(320, 240))).convert("RGB"))
+    moved = np.asarray(Image.open(draw_room(room["out"], tmp_path / "moved.png", size=(320, 240),
+                                            moved={"2-sofa": np.array([0.0, -1.0, 0.0])})).convert("RGB"))
+    assert still.shape == (240, 320, 3)
+    assert (np.abs(still.astype(int) - BACKDROP).sum(axis=2) > 30).mean() > 0.4  # the room fills the picture
+    assert (np.abs(still.astype(int) - moved).sum(axis=2) > 30).mean() > 0.02  # the sofa is elsewhere

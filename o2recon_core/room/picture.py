@@ -20,7 +20,7 @@ from o2recon_core.camera import project
 from o2recon_core.fileio import atomic_path
 from o2recon_core.mesh import _rasterize_first_hits
 from o2recon_core.room.build import ROOM_JSON
-from o2recon_core.run.overview import cutaway, fit_intrinsics, overview_pose
+from o2recon_core.run.overview import SIZE, cutaway, fit_intrinsics, overview_pose
 
 BACKDROP = (250, 250, 250)
 
@@ -38,7 +38,7 @@ def load_room_meshes(room: Path, moved: dict[str, np.ndarray] | None = None) -> 
 
 
 def draw_room(room: str | Path, path: str | Path, moved: dict[str, np.ndarray] | None = None,
-              facing: np.ndarray | None = None, title: str | None = None) -> Path:
+              facing: np.ndarray | None = None, title: str | None = None, size: tuple[int, int] = SIZE) -> Path:
     """The PNG of ROOM from above one side (opposite the horizontal direction `facing`, by default
     the room's longer axis seen from its front), labelled with the objects' names."""
     room, path = Path(room), Path(path)
@@ -58,7 +58,7 @@ def draw_room(room: str | Path, path: str | Path, moved: dict[str, np.ndarray] |
         colours.append(rgb[faces[keep]].mean(axis=1))
         offset += len(mesh.vertices)
     V, F, C = np.concatenate(allv), np.concatenate(allf), np.concatenate(colours)
-    K = fit_intrinsics(V[F].reshape(-1, 3), pose)
+    K = fit_intrinsics(V[F].reshape(-1, 3), pose, size)
     _, face = _rasterize_first_hits(V, F, K, pose, stride=1)
     normals = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
@@ -85,5 +85,5 @@ def draw_room(room: str | Path, path: str | Path, moved: dict[str, np.ndarray] |
     if title:
         draw.text((8, 6), title, fill=(0, 0, 0), font=label_font(15))
     with atomic_path(path) as tmp:
-        picture.save(tmp, format="PNG", optimize=True)
+        picture.quantize(colors=192).save(tmp, format="PNG", optimize=True)  # a palette PNG, as scene.png
     return path
