@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import time
 from pathlib import Path
 
@@ -58,7 +59,8 @@ def main() -> None:
         print(f"  {key:22s} {t[key]:6.1f} s")
     for name, seconds in t["objects"].items():
         print(f"  object {name:15s} {seconds:6.1f} s")
-    print(f"  total                  {t['total_s']:6.1f} s (wall {wall:.1f} s)")
+    peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"  total                  {t['total_s']:6.1f} s (wall {wall:.1f} s), peak memory {peak_mib:.0f} MiB")
     for p in summary["planes"]:
         print(f"  {p['kind']:5s} {p['normal']} {p['offset']:+.3f}: {p['cells']} cells, {p['seen']} seen, "
               f"{p['hidden_by_objects']} hidden by objects, {p['filled']} filled")

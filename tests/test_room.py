@@ -201,3 +201,40 @@ def test_the_room_picture_shows_the_meshes_and_a_moved_object(room: dict, tmp_pa
     assert still.shape == (240, 320, 3)
     assert (np.abs(still.astype(int) - BACKDROP).sum(axis=2) > 30).mean() > 0.4  # the room fills the picture
     assert (np.abs(still.astype(int) - moved).sum(axis=2) > 30).mean() > 0.02  # the sofa is elsewhere
+
+
+def test_a_run_scene_folder_gives_its_completed_objects(tmp_path: Path) -> None:
+    from o2recon_core.errors import O2ReconError
+    from o2recon_core.room import completed_from_scene_work
+
+    (tmp_path / "object-4").mkdir()
+    (tmp_path / "object-4" / "mesh.ply").write_bytes(trimesh.creation.box().export(file_type="ply"))
+    lines = [{"id": 4, "status": "ok", "mesh": "object-4/mesh.ply"}, {"id": 2, "status": "failed", "error": "x"}]
+    (tmp_path / "scene.json").write_text(json.dumps({"objects": lines}))
+    [done] = completed_from_scene_work(tmp_path)
+    assert (done.object_id, done.mesh) == (4, tmp_path / "object-4" / "mesh.ply")
+    lines[1] = {"id": 2, "status": "ok", "mesh": "object-2/mesh.ply"}
+    (tmp_path / "scene.json").write_text(json.dumps({"objects": lines}))
+    with pytest.raises(O2ReconError, match="object-2/mesh.ply: missing, though .*scene.json says object 2"):
+        completed_from_scene_work(tmp_path)
+
+
+@pytest.mark.acceptance
+def test_full_size_object_boxes_are_within_5cm_of_their_visible_ground_truth(tmp_path: Path) -> None:
+    """Issue 24's check on the full-size seed-0 scene (a minute to generate, about one to build)."""
+    from o2recon_core.room import build_room
+    from o2recon_core.synth import generate_scene
+
+    scene_path = generate_scene(tmp_path / "scene", seed=0, small=False, noise=True)
+    summary = build_room(scene_path, tmp_path / "room")
+    scene = open_scene(scene_path)
+    usable = {s.id for s in list_objects(scene) if s.usable}
+    checked = 0
+    for o in summary["meshes"][1:]:
+        if o["id"] in usable:
+            gt = trimesh.load(visible_mesh_path(scene, o["id"]), process=False)
+            error = max(np.abs(np.asarray(o["bbox_min"]) - gt.bounds[0]).max(),
+                        np.abs(np.asarray(o["bbox_max"]) - gt.bounds[1]).max())
+            assert error < 0.05, (o["name"], error)
+            checked += 1
+    assert checked >= 6

@@ -41,7 +41,7 @@ from o2recon_core.fusion.tsdf import MAX_VOXELS, fuse_object
 from o2recon_core.mesh import export_mesh, keep_largest_components
 from o2recon_core.progress import QUIET, Reporter
 from o2recon_core.room.fill import WALL_POINTS, fill_plane, find_planes, sample_points
-from o2recon_core.room.frames import RoomFrames, read_room_frames, spread_frames
+from o2recon_core.room.frames import RoomFrames, read_room_frames
 from o2recon_core.views import VIEWS_JSON, ObjectViews
 
 ROOM_JSON = "room.json"
@@ -219,7 +219,7 @@ def _build_background(frames: RoomFrames, scene: Any, gravity: Any, settings: Ro
     kernel = np.ones((size, size), np.uint8)
     masks = np.stack([cv2.dilate((inst > 0).astype(np.uint8), kernel) == 0 for inst in frames.instances])
     views = _views(frames, scene, 0, BACKGROUND, np.arange(len(frames)), masks)
-    fused = fuse_object(views, voxel_size=_background_voxel(frames, masks, settings.background_voxel_m))
+    fused = fuse_object(views, voxel_size=_background_voxel(frames, masks, settings.background_voxel_m, scene.path))
     record.steps["background_fusion_s"] = time.monotonic() - t
     reporter.progress("room background", 1, 2, message="fused")
 
@@ -237,16 +237,16 @@ def _build_background(frames: RoomFrames, scene: Any, gravity: Any, settings: Ro
     return _export_entry(background, BACKGROUND, BACKGROUND, staging, settings, {"kind": BACKGROUND})
 
 
-def _background_voxel(frames: RoomFrames, masks: np.ndarray, voxel: float) -> float:
-    """`voxel`, or the smallest larger one whose grid over the background's box stays under
-    `fusion.tsdf.MAX_VOXELS` (a large hall at 2 cm would not)."""
+def _background_voxel(frames: RoomFrames, masks: np.ndarray, voxel: float, where: Path) -> float:
+    """`voxel`, or the smallest larger one whose grid over the background's box (as `fuse_views`
+    will make it, with a margin) stays under `fusion.tsdf.MAX_VOXELS`: a large hall at 2 cm would not."""
     lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
-    for i in spread_frames(list(range(len(frames))), 20):
-        pts = backproject_depth(frames.depths[i], frames.intrinsics, frames.poses[i], masks[i])[0]
+    for depth, pose, mask in zip(frames.depths, frames.poses, masks):
+        pts = backproject_depth(depth, frames.intrinsics, pose, mask)[0]
         if len(pts):
             lo, hi = np.minimum(lo, pts.min(axis=0)), np.maximum(hi, pts.max(axis=0))
     if not np.all(np.isfinite(lo)):
-        raise O2ReconError("the scan has no background depth (every valid pixel belongs to an instance)")
+        raise O2ReconError(f"{where}: no background depth in the frames read (every valid pixel belongs to an instance)")
     extent = hi - lo + 0.2
     return max(voxel, float(np.cbrt(np.prod(extent) / (0.8 * MAX_VOXELS))))
 
