@@ -200,7 +200,7 @@ def keep_largest_components(mesh: trimesh.Trimesh, min_fraction: float = 0.05,
     return _keep_faces(mesh, keep)
 
 
-def _rasterize_first_hits(vertices: np.ndarray, faces: np.ndarray, K: Intrinsics, pose: np.ndarray,
+def rasterize_first_hits(vertices: np.ndarray, faces: np.ndarray, K: Intrinsics, pose: np.ndarray,
                           stride: int, max_pairs: int = 2_000_000) -> tuple[np.ndarray, np.ndarray]:
     """Depth and face id of the first hit along camera rays through every `stride`-th pixel.
 
@@ -303,7 +303,7 @@ def remove_unseen_faces(mesh: trimesh.Trimesh, poses: np.ndarray, intrinsics: In
     centres = vertices[faces].mean(axis=1)
     seen = np.zeros(len(faces), dtype=bool)
     for pose, K in zip(poses, Ks):
-        zbuf, fbuf = _rasterize_first_hits(vertices, faces, K, pose, stride)
+        zbuf, fbuf = rasterize_first_hits(vertices, faces, K, pose, stride)
         seen[fbuf[fbuf >= 0]] = True
         uv, z = project(centres, K, pose)
         with np.errstate(invalid="ignore"):

@@ -36,7 +36,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("o2recon_core.train",),  # rays, losses, trainer, checkpoints, extraction
     ("o2recon_core.config",),  # the settings root, above the stages whose sections it holds (#26)
     ("o2recon_core.pipeline",),  # one object's stages in order
-    ("o2recon_core.run",),  # run-scene: tasks, executors, overview
+    ("o2recon_core.run", "o2recon_core.room"),  # run-scene: tasks, executors, overview; the room as meshes
     ("o2recon_core.demo",),  # one object of a generated scene, drawn: never the benchmark
     ("o2recon_core.benchmark",),  # suites, methods, runner, reports
     ("o2recon_core.cli", "o2recon_core.__main__"),

@@ -14,7 +14,7 @@ import trimesh
 
 from o2recon_blender.io.ply import read_ply
 from o2recon_core.cli import main
-from o2recon_core.mesh import _rasterize_first_hits, color_vertices
+from o2recon_core.mesh import rasterize_first_hits, color_vertices
 from o2recon_core.objects import list_objects
 from o2recon_core.room.build import _export_products
 from o2recon_core.room.fill import BEHIND_M
@@ -123,7 +123,7 @@ def _footprint_shares(room: dict, background: trimesh.Trimesh) -> dict[str, floa
         fid = max(frames, key=lambda f: int(((frames[f].instance == o["id"]) & (frames[f].depth > 0)).sum()))
         frame = frames[fid]
         footprint = (frame.instance == o["id"]) & (frame.depth > 0)
-        _, face = _rasterize_first_hits(np.asarray(background.vertices), np.asarray(background.faces),
+        _, face = rasterize_first_hits(np.asarray(background.vertices), np.asarray(background.faces),
                                         frame.intrinsics, frame.pose, stride=1)
         shares[o["name"]] = float((face[footprint] >= 0).mean())
     return shares

@@ -42,7 +42,8 @@ from o2recon_core.mesh import export_mesh, keep_largest_components
 from o2recon_core.progress import QUIET, Reporter
 from o2recon_core.room.fill import WALL_POINTS, fill_plane, find_planes, sample_points
 from o2recon_core.room.frames import RoomFrames, read_room_frames
-from o2recon_core.views import VIEWS_JSON, ObjectViews
+from o2recon_core.contract import MESH_PLY, SCENE_JSON, VIEWS_JSON
+from o2recon_core.views import ObjectViews
 
 ROOM_JSON = "room.json"
 BACKGROUND = "background"
@@ -105,7 +106,7 @@ class _Record:
 def completed_from_work(work: str | Path) -> CompletedMesh:
     """The completed mesh of an `o2recon run` work folder (its views.json names the object)."""
     work = Path(work)
-    meta_path, mesh = work / VIEWS_JSON, work / "mesh.ply"
+    meta_path, mesh = work / VIEWS_JSON, work / MESH_PLY
     try:
         object_id = int(json.loads(meta_path.read_text())["object_id"])
     except FileNotFoundError:
@@ -121,7 +122,7 @@ def completed_from_work(work: str | Path) -> CompletedMesh:
 def completed_from_scene_work(work: str | Path) -> list[CompletedMesh]:
     """Every completed object of a `run-scene` work folder (scene.json, status ok)."""
     work = Path(work)
-    path = work / "scene.json"
+    path = work / SCENE_JSON
     try:
         lines = json.loads(path.read_text())["objects"]
         done = [(int(o["id"]), work / o["mesh"]) for o in lines if o.get("status") == "ok"]

@@ -1,6 +1,6 @@
 """A picture of a built room: its meshes from `run/overview.py`'s camera, in their own colours.
 
-Triangles are rasterised exactly (`mesh._rasterize_first_hits`, the z-buffer extraction uses to
+Triangles are rasterised exactly (`mesh.rasterize_first_hits`, the z-buffer extraction uses to
 find what the cameras see), each face in its vertices' mean colour, Lambert-shaded for a light
 at the camera; the walls nearest the camera and anything above the tallest object are cut away,
 as in `scene.png`. `moved` shifts named meshes first, which shows what rearranging reveals.
@@ -15,10 +15,10 @@ import numpy as np
 import trimesh
 from PIL import Image, ImageDraw
 
-from o2recon_core.benchmark.figures import label_font
+from o2recon_core.figures import label_font
 from o2recon_core.camera import project
 from o2recon_core.fileio import atomic_path
-from o2recon_core.mesh import _rasterize_first_hits
+from o2recon_core.mesh import rasterize_first_hits
 from o2recon_core.room.build import ROOM_JSON
 from o2recon_core.run.overview import SIZE, cutaway, fit_intrinsics, overview_pose
 
@@ -59,7 +59,7 @@ def draw_room(room: str | Path, path: str | Path, moved: dict[str, np.ndarray] |
         offset += len(mesh.vertices)
     V, F, C = np.concatenate(allv), np.concatenate(allf), np.concatenate(colours)
     K = fit_intrinsics(V[F].reshape(-1, 3), pose, size)
-    _, face = _rasterize_first_hits(V, F, K, pose, stride=1)
+    _, face = rasterize_first_hits(V, F, K, pose, stride=1)
     normals = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
     to_cam = pose[:3, 3] - V[F].mean(axis=1)
