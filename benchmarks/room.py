@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from o2recon_core.mesh import _rasterize_first_hits
+from o2recon_core.mesh import rasterize_first_hits
 from o2recon_core.progress import Reporter
 from o2recon_core.room import build_room
 from o2recon_core.room.picture import draw_room
@@ -37,7 +37,7 @@ def footprint_share(scene, background: trimesh.Trimesh, object_id: int) -> float
             best, best_px = fid, px
     frame = scene.rgbd(best)
     footprint = (frame.instance == object_id) & (frame.depth > 0)
-    _, face = _rasterize_first_hits(np.asarray(background.vertices), np.asarray(background.faces),
+    _, face = rasterize_first_hits(np.asarray(background.vertices), np.asarray(background.faces),
                                     frame.intrinsics, frame.pose, stride=1)
     return float((face[footprint] >= 0).mean())
 
