@@ -41,7 +41,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--preset", choices=["fast", "extended", "paper"], default="fast")
     p.add_argument("--iters", type=int, default=0, help="override the preset's iterations")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="a core training setting, e.g. --set extract_resolution=64 (repeatable)")
+                   help="a core training setting, e.g. --set extract.resolution=64 (repeatable)")
     p.add_argument("--render", type=Path,
                    help="also render preview PNGs (Cycles, CPU): PATH from a scan camera, and PATH-lifted.png "
                         "with the completed objects lifted out of what hides them")

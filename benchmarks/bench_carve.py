@@ -46,12 +46,12 @@ def main() -> int:
     views = dataclasses.replace(views, seen_through=seen)
     trained = load_field(args.work)
     cfg = trained.config
-    volume = fuse_views(views, cfg.fusion_voxel_m, free_space_m=cfg.fusion_free_space_m)
+    volume = fuse_views(views, cfg.fusion.voxel_m, free_space_m=cfg.fusion.free_space_m)
     grid = object_grid(trained, cfg, volume, args.resolution)
     sdf = field_volume(trained, grid)
-    sdf, _ = keep_observed(sdf, grid, volume, cfg.fusion_full_weight)
+    sdf, _ = keep_observed(sdf, grid, volume, cfg.fusion.full_weight)
     t0 = time.perf_counter()
-    _, share = carve_seen_through(sdf, grid, seen, cfg.carve_margin_m)
+    _, share = carve_seen_through(sdf, grid, seen, cfg.extract.carve_margin_m)
     carve_s = time.perf_counter() - t0
     print(f"evidence: {len(seen.frame_ids)} frames at {seen.intrinsics.width}x{seen.intrinsics.height}, "
           f"{seen.depths.nbytes / 2 / 2**20:.1f} MiB in views.npz; gathered in {gather_s:.1f} s")

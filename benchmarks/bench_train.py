@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from recon_helpers import sphere_views  # noqa: E402
 
-from o2recon_core.train.config import make_config  # noqa: E402
+from o2recon_core.config import make_config  # noqa: E402
 from o2recon_core.train.trainer import Trainer  # noqa: E402
 from o2recon_core.views import ObjectViews  # noqa: E402
 

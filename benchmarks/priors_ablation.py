@@ -20,7 +20,7 @@ import os
 import sys
 from pathlib import Path
 
-from o2recon_core.benchmark.methods import RunSettings
+from o2recon_core.benchmark.inputs import RunSettings
 from o2recon_core.benchmark.runner import ObjectRecord, run_units
 from o2recon_core.progress import Reporter
 

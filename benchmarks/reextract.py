@@ -1,10 +1,10 @@
 """An extraction ablation over a benchmark folder's trained fields, without training again.
 
-    python benchmarks/reextract.py OUT --set fusion_full_weight=1 [--set KEY=VALUE ...] [--methods o2recon]
+    python benchmarks/reextract.py OUT --set fusion.full_weight=1 [--set KEY=VALUE ...] [--methods o2recon]
 
 Every finished unit of `--methods` (default: o2recon) in the benchmark folder OUT keeps its
 trained checkpoint in OUT/work/<scene>/<id>/<method>/; this extracts each again with the `--set`
-settings (`o2recon extract --set`, e.g. extract_carve=false, fusion_full_weight=3) to
+settings (`o2recon extract --set`, e.g. extract.carve=false, fusion.full_weight=3) to
 OUT/reextract/<tag>/, scores it with `o2recon evaluate`'s sampling against both ground truths,
 and prints, per object and as means, the unit's own figures beside the new ones: gt/visible
 recall@2cm and completion (the fidelity rules), gt/complete F@5cm and Chamfer.

@@ -18,21 +18,18 @@ from pathlib import Path
 
 import numpy as np
 
+from o2recon_core.config import Config, make_config, schedule_for
 from o2recon_core.demo import pick_object
 from o2recon_core.fileio import write_json
-from o2recon_core.inpaint.config import InpaintConfig
-from o2recon_core.objects import ObjectSelection
-from o2recon_core.pipeline import RunOptions, prepare_views, run_object
+from o2recon_core.run.object import RunOptions, prepare_views, run_object
 from o2recon_core.scan import open_scene
 from o2recon_core.synth import generate_scene
 from o2recon_core.synth.rotate import rotate_scene, y_up_with_yaw
-from o2recon_core.train.config import make_config, schedule_for
 
 
 def _views_unit(scene_dir: Path, object_id: int, work: Path, true_up: np.ndarray) -> dict:
     """Object views and in-painting (cheap): the up's error and the in-painting's IoU."""
-    views, _ = prepare_views(scene_dir, object_id, work, RunOptions(simulate_sketch=True), InpaintConfig(),
-                             ObjectSelection())
+    views = prepare_views(open_scene(scene_dir), object_id, work, RunOptions(simulate_sketch=True), Config())
     report = json.loads((work / "inpaint" / "report.json").read_text())
     up = views.up
     return {"up": up.tolist(), "up_method": views.info["up_estimate"]["method"], "floor": report["floor"],

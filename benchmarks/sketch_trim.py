@@ -23,9 +23,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from o2recon_core.inpaint import InpaintConfig, run_inpaint_stage  # noqa: E402
+from o2recon_core.inpaint import InpaintConfig  # noqa: E402
 from o2recon_core.inpaint.sketch import SKETCHERS, hidden_masks, simulate_sketches  # noqa: E402
-from o2recon_core.objects import load_object_views, suggest_sketch_frames  # noqa: E402
+from o2recon_core.objects import suggest_sketch_frames  # noqa: E402
+from o2recon_core.run.object import inpaint_views, load_views  # noqa: E402
 from o2recon_core.scan import open_scene  # noqa: E402
 from o2recon_core.scan.groundtruth import amodal_masks  # noqa: E402
 
@@ -36,7 +37,7 @@ def measure(scene_path: Path, object_id: int, work: Path, levels: list[str], tri
     """{level: {trim: figures}} for one object."""
     scene = open_scene(scene_path)
     frames = suggest_sketch_frames(scene, object_id, None, InpaintConfig().sketch_views)
-    views = load_object_views(scene, object_id, extra_frames=frames)
+    views = load_views(scene, object_id, extra_frames=frames)
     amodal = amodal_masks(scene, object_id, views.frame_ids)
     out: dict = {}
     for level in levels:
@@ -47,7 +48,7 @@ def measure(scene_path: Path, object_id: int, work: Path, levels: list[str], tri
         for name in trims:
             overrides = TRIMS[name]
             folder = work / f"{scene_path.name}-{object_id}" / f"{level}-{name}"
-            run_inpaint_stage(views, sketches, folder, InpaintConfig(**overrides), amodal=amodal)
+            inpaint_views(views, sketches, folder, InpaintConfig(**overrides), amodal=amodal)
             report = json.loads((folder / "inpaint" / "report.json").read_text())
             mean = report["iou"]["mean_unsketched"]
             kept = sum(int(np.asarray(_kept_mask(folder, f) & h).sum()) for f, h in hidden.items())

@@ -16,7 +16,7 @@ from typing import Any, Callable, Sequence
 from o2recon_core.errors import O2ReconError, StorageError
 from o2recon_core.progress import Reporter
 
-#: `train.config.PRESETS`' names (not imported: the CLI starts without torch; a test compares them)
+#: `config.PRESETS`' names (not imported: the CLI starts without torch; a test compares them)
 PRESET_NAMES = ("fast", "extended", "paper")
 
 Handler = Callable[[argparse.Namespace, Reporter], int]
@@ -123,13 +123,13 @@ def _stage_config(args: argparse.Namespace, flags: dict[str, Any], sections: tup
     """The settings tree for a command that takes only some sections: defaults, the flags, then
     --set (which must name one of `sections`); the sections are validated."""
     from o2recon_core.errors import ConfigError
-    from o2recon_core.train.config import TrainConfig, apply_overrides
+    from o2recon_core.config import Config, apply_overrides
 
     for item in args.overrides:
         if not item.startswith(tuple(f"{s}." for s in sections)):
             keys = " or ".join(f"{s}.KEY=VALUE" for s in sections)
             raise ConfigError(f"--set {item!r}: `o2recon {command}` takes {keys} only")
-    config = TrainConfig()
+    config = Config()
     apply_overrides(config, flags)
     apply_overrides(config, list(args.overrides))
     for section in sections:
@@ -257,7 +257,7 @@ def _add_benchmark(sub: argparse._SubParsersAction) -> None:
 def _run_benchmark(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.benchmark import run_benchmark
     from o2recon_core.benchmark.acceptance import summary_lines
-    from o2recon_core.benchmark.methods import RunSettings
+    from o2recon_core.benchmark.inputs import RunSettings
 
     settings = RunSettings(preset=args.preset, iterations=args.iterations, device=args.device,
                            clip_path=args.clip)
@@ -354,20 +354,11 @@ def _inpaint_config(args: argparse.Namespace):
 
 
 def _run_inpaint(args: argparse.Namespace, reporter: Reporter) -> int:
-    from o2recon_core.inpaint import run_inpaint_stage
-    from o2recon_core.inpaint.sketch import sketched_views
+    from o2recon_core.run.object import RunOptions, prepare_views
     from o2recon_core.scan import open_scene
 
-    from o2recon_core.pipeline import given_up
-
-    settings = _inpaint_config(args)
-    config = settings.inpaint
-    scene = open_scene(args.scene)
-    views, sketches, amodal = sketched_views(scene, args.object, settings.selection, args.sketch,
-                                             config.sketch_views if args.simulate_sketch else None, config.seed,
-                                             lambda s, t: reporter.progress("views", s, t), config.sketch_level,
-                                             given_up(config), reporter)
-    run_inpaint_stage(views, sketches, args.work, config, reporter, amodal)
+    options = RunOptions(sketch_dir=args.sketch, simulate_sketch=bool(args.simulate_sketch))
+    prepare_views(open_scene(args.scene), args.object, args.work, options, _inpaint_config(args), reporter)
     report = json.loads((args.work / "inpaint" / "report.json").read_text())
     line = f"wrote {args.work / 'inpaint'} (report.json, contact_sheet.png) and {args.work / 'views.npz'}"
     mean = report["iou"]["mean_unsketched"]
@@ -397,7 +388,7 @@ def _add_train_settings(p: argparse.ArgumentParser) -> None:
 
 def _train_config(args: argparse.Namespace, flags: dict[str, Any] | None = None):
     """The preset, then the flags (and `flags`, more of them as settings), then every --set."""
-    from o2recon_core.train.config import apply_overrides, make_config, schedule_for
+    from o2recon_core.config import apply_overrides, make_config, schedule_for
 
     overrides: dict = {"device": args.device, **(flags or {})}
     if args.iters is not None:  # the preset's schedule, stretched or shrunk to N iterations
@@ -452,14 +443,14 @@ def _add_extract(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=None, help="mesh to write (default WORK/mesh.ply)")
     p.add_argument("--resolution", type=int, default=None,
                    help="samples along the bounding cube's side (default: the object's fused voxels, "
-                        "extract_voxel_m = 1 cm, so that the seen surface is the fusion's own)")
+                        "extract.voxel_m = 1 cm, so that the seen surface is the fusion's own)")
     p.add_argument("--keep-unseen", action="store_true", help="keep faces no training camera sees")
     p.add_argument("--field-only", action="store_true",
                    help="the field's own surface, without keeping the fused depth where it was seen (ablation)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="change a trained setting for this extraction, e.g. extract_carve=false, "
-                        "fusion_full_weight=3 (docs/reconstruction.md)")
+                   help="change a trained setting for this extraction, e.g. extract.carve=false, "
+                        "fusion.full_weight=3 (docs/reconstruction.md)")
     p.set_defaults(handler=_run_extract)
 
 
@@ -501,7 +492,7 @@ def _add_object_run_flags(p: argparse.ArgumentParser, sketch_help: str) -> None:
 
 def _run_run(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.errors import ConfigError
-    from o2recon_core.pipeline import RunOptions, run_object
+    from o2recon_core.run.object import RunOptions, run_object
 
     if not (args.sketch or args.simulate_sketch or args.no_inpaint or args.resume):
         raise ConfigError("say how the hidden parts are marked: --sketch DIR, --simulate-sketch or --no-inpaint")

@@ -14,10 +14,10 @@ from typing import Any
 import numpy as np
 from PIL import Image, ImageDraw
 
+from o2recon_core.config import Config
 from o2recon_core.errors import O2ReconError
 from o2recon_core.fileio import atomic_path
 from o2recon_core.progress import Reporter
-from o2recon_core.train.config import TrainConfig
 
 SCENE_DIR = "scene"
 COMPARISON_PNG = "comparison.png"
@@ -35,7 +35,7 @@ def pick_object(scene: Any) -> Any:
     return max(candidates, key=lambda o: (o.occlusion, -o.id))
 
 
-def run_demo(out: Path, seed: int, small: bool, config: TrainConfig, reporter: Reporter) -> dict[str, Any]:
+def run_demo(out: Path, seed: int, small: bool, config: Config, reporter: Reporter) -> dict[str, Any]:
     """Generate (or reuse) the scene under `out`, complete its most hidden object, draw the result
     (`out` claimed meanwhile: `workfolder.claim_work_folder`)."""
     from o2recon_core.workfolder import claim_work_folder
@@ -44,8 +44,8 @@ def run_demo(out: Path, seed: int, small: bool, config: TrainConfig, reporter: R
         return _run_demo(Path(out), seed, small, config, reporter)
 
 
-def _run_demo(out: Path, seed: int, small: bool, config: TrainConfig, reporter: Reporter) -> dict[str, Any]:
-    from o2recon_core.pipeline import RunOptions, run_object
+def _run_demo(out: Path, seed: int, small: bool, config: Config, reporter: Reporter) -> dict[str, Any]:
+    from o2recon_core.run.object import RunOptions, run_object
     from o2recon_core.scan import open_scene
     from o2recon_core.synth import generate_scene
     from o2recon_core.train.checkpoint import checkpoint_path

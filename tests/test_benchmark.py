@@ -22,7 +22,8 @@ from o2recon_core.benchmark import methods as registry
 from o2recon_core.benchmark import run_benchmark
 from o2recon_core.benchmark.acceptance import Rules, check_lines, compare, summary_lines
 from o2recon_core.benchmark.figures import write_figure
-from o2recon_core.benchmark.methods import Method, RunSettings, UnitInputs
+from o2recon_core.benchmark.inputs import RunSettings, UnitInputs
+from o2recon_core.benchmark.methods import Method
 from o2recon_core.benchmark.report import collect, markdown
 from o2recon_core.benchmark.runner import ObjectRecord, run_units, unit_path
 from o2recon_core.benchmark.suites import HELDOUT_SEEDS, MIN_OCCLUSION, SUITES, SceneSpec, get_suite, pick_objects
@@ -231,10 +232,10 @@ def test_sketch_reading_methods_run_on_both_sketch_levels(tmp_path: Path, fake_m
 
 def test_learned_variants_share_the_budget_and_differ_only_in_their_switches() -> None:
     from o2recon_core.benchmark.learned import train_config
-    from o2recon_core.train.config import make_config
+    from o2recon_core.config import make_config
 
     base = make_config("fast")
-    settings = RunSettings(iterations=100, train_overrides={"extract_resolution": 64}, clip_path=Path("/clip"))
+    settings = RunSettings(iterations=100, train_overrides={"extract.resolution": 64}, clip_path=Path("/clip"))
     configs = {name: train_config(registry.Variant(*flags), settings) for name, flags in
                {"v3": (True, True, False, False), "v4": (True, True, True, False),
                 "full": (True, True, True, True)}.items()}
@@ -242,7 +243,7 @@ def test_learned_variants_share_the_budget_and_differ_only_in_their_switches() -
     assert [c.semantic.clip_path for c in configs.values()] == [None, None, "/clip"]
     assert {c.schedule.iters for c in configs.values()} == {100}
     assert {c.schedule.stage1_iters for c in configs.values()} == {round(base.schedule.stage1_iters * 100 / base.schedule.iters)}
-    assert {c.extract_resolution for c in configs.values()} == {64}
+    assert {c.extract.resolution for c in configs.values()} == {64}
     suite = get_suite("ablation")  # the ladder suites' single MLP has the cascade's size, and resumes
     plain = train_config(registry.Variant(True, True, False, False),
                          RunSettings.from_json(json.loads(json.dumps(RunSettings(train_overrides=suite.train_overrides).to_json()))))
@@ -354,7 +355,7 @@ def test_full_suite_picks_four_curved_objects_on_small_versions_of_its_curved_ro
 
 def test_o2recon_method_trains_what_o2recon_run_trains(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """The method and `o2recon run --simulate-sketch` reach `run_object` with equal settings."""
-    import o2recon_core.pipeline as pipeline
+    import o2recon_core.run.object as pipeline
     from o2recon_core.cli import main
 
     calls: list[tuple] = []
@@ -480,7 +481,7 @@ def test_fidelity_suite_end_to_end_on_a_small_scene(tmp_path: Path, monkeypatch:
                    min_objects=1, iterations=3, eval_max_points=20_000,
                    train_overrides={"rays.rays_per_iter": "32", "renderer.n_samples": "4",
                                     "renderer.n_depth_samples": "4", "renderer.n_importance": "0",
-                                    "checkpoint_every": "0", "extract_resolution": "32"})
+                                    "checkpoint_every": "0", "extract.resolution": "32"})
     monkeypatch.setitem(suites.SUITES, "tiny", tiny)
     results = run_benchmark("tiny", tmp_path, None, RunSettings(), QUIET)
     assert (results["run"]["ran"], results["run"]["failed"]) == (3, 0) and results["run"]["jobs"] == 1

@@ -648,7 +648,7 @@ def test_the_real_core_stopped_in_training_resumes_from_its_checkpoint(addon, sc
     s = addon.preferences.Settings(python=sys.executable, work_dir=addon.work / "real-resume")
     oid = next(o.object_id for o in state.objects if o.usable and place.placed_object(o.object_id) is None)
     state.simulate_sketch, state.iters = True, 40
-    overrides = ("extract_resolution=32",)
+    overrides = ("extract.resolution=32",)
     complete.QUEUE.submit(complete.requests_for(bpy.context, [oid], s, overrides=overrides), s)
     job = complete.QUEUE.job
     _first_progress(job, step=10)
@@ -781,9 +781,9 @@ def test_complete_all_places_the_sketched_objects_and_cancel_keeps_the_finished(
         assert _set_values(complete_all.scene_argv("python", complete_all.scene_request(bpy.context, s)[0], s)) \
             == ["inpaint.sketch_trim=0"]
         state.sketch_trim = "fixed"
-        [one] = addon.complete.requests_for(bpy.context, [_usable(scan)], s, overrides=("extract_resolution=32",))
+        [one] = addon.complete.requests_for(bpy.context, [_usable(scan)], s, overrides=("extract.resolution=32",))
         assert _set_values(addon.complete.core_argv("python", one, Path("w"), s)) == [
-            "inpaint.sketch_trim_rule=fixed", "extract_resolution=32"]  # the caller's settings come last, and win
+            "inpaint.sketch_trim_rule=fixed", "extract.resolution=32"]  # the caller's settings come last, and win
     finally:
         state.scan_name, state.simulate_sketch, state.sketch_trim = scan_name, False, "spill"
 

@@ -149,7 +149,7 @@ def test_run_py_completes_places_and_saves(small_scene: Path, tmp_path: Path):
     out, preview = tmp_path / "scene.blend", tmp_path / "preview.png"
     proc = subprocess.run(
         [sys.executable, "-c", RUN_AND_CHECK_TORCH, str(REPO / "run.py"), str(small_scene), "--objects",
-         str(target.id), "--simulate-sketch", "--out", str(out), "--iters", "30", "--set", "extract_resolution=64",
+         str(target.id), "--simulate-sketch", "--out", str(out), "--iters", "30", "--set", "extract.resolution=64",
          "--render", str(preview)], capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "TORCH_IN_BLENDER False" in proc.stdout
@@ -176,7 +176,7 @@ def test_run_py_objects_all_places_every_occluded_object(small_scene: Path, tmp_
     (run-scene skips the finished objects) and places the same objects again."""
     out, work = tmp_path / "all.blend", tmp_path / "work"
     argv = [str(small_scene), "--objects", "all", "--simulate-sketch", "--out", str(out), "--work", str(work),
-            "--iters", "3", "--set", "rays.rays_per_iter=32", "--set", "extract_resolution=32"]
+            "--iters", "3", "--set", "rays.rays_per_iter=32", "--set", "extract.resolution=32"]
     proc = _run_py(*argv)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "TORCH_IN_BLENDER False" in proc.stdout

@@ -9,7 +9,7 @@ from o2recon_core.cli import main
 def test_demo_completes_the_most_hidden_object_and_draws_it(small_scene, tmp_path, capsys):
     shutil.copytree(small_scene, tmp_path / "scene")  # the demo reuses a generated scene it finds
     meta = json.loads((tmp_path / "scene" / "scene_meta.json").read_text())
-    rc = main(["--progress", "quiet", "demo", str(tmp_path), "--iters", "4", "--set", "extract_resolution=32"])
+    rc = main(["--progress", "quiet", "demo", str(tmp_path), "--iters", "4", "--set", "extract.resolution=32"])
     assert rc == 0
     work = [p for p in tmp_path.iterdir() if p.name.startswith("object-")]
     assert len(work) == 1

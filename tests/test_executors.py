@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from o2recon_core.benchmark.methods import RunSettings
+from o2recon_core.benchmark.inputs import RunSettings
 from o2recon_core.benchmark.runner import run_units, unit_path
 from o2recon_core.errors import ConfigError
 from o2recon_core.fileio import write_json

@@ -37,7 +37,7 @@ pytestmark = pytest.mark.slow
 
 ITERS = 200
 SETTINGS = ["rays.rays_per_iter=64", "renderer.n_samples=8", "renderer.n_importance=0", "renderer.n_depth_samples=4",
-            "checkpoint_every=20", "fusion_voxel_m=0.03", "extract_voxel_m=0.03", "extract_resolution=32",
+            "checkpoint_every=20", "fusion.voxel_m=0.03", "extract.voxel_m=0.03", "extract.resolution=32",
             "inpaint.depth_samples=2"]
 KILLS = 20  # in all
 CHAIN_KILLS = 5  # at most, per work folder

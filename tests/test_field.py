@@ -6,12 +6,12 @@ import math
 import pytest
 import torch
 
+from o2recon_core.config import config_from_dict, config_to_dict, make_config
 from o2recon_core.errors import ConfigError
 from o2recon_core.field.color import ColorNetwork
 from o2recon_core.field.encoding import PositionalEncoding
 from o2recon_core.field.grid import FeatureGrid, level_resolutions, param_groups
 from o2recon_core.field.sdf import CascadedSDF, PlainSDF, sdf_and_gradient
-from o2recon_core.train.config import config_from_dict, config_to_dict, make_config
 
 
 def test_encoding_dims_and_values():

@@ -9,14 +9,14 @@ from scipy.spatial import cKDTree
 from recon_helpers import CENTER, RADIUS, hide_positive_x, sphere_views
 
 from o2recon_core.camera import look_at
+from o2recon_core.config import Config
 from o2recon_core.fusion.blend import keep_observed, vertex_observation
 from o2recon_core.fusion.tsdf import fuse_views
 from o2recon_core.mesh import marching_cubes_volume
 from o2recon_core.train.extract import extraction_grid
-from o2recon_core.train.config import TrainConfig
 from o2recon_core.train.observed import ObservedSDF
 
-FULL = TrainConfig().fusion_full_weight
+FULL = Config().fusion.full_weight
 
 
 @pytest.fixture(scope="module")

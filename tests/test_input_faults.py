@@ -91,7 +91,7 @@ def test_baseline_tsdf_selects_a_small_object_with_the_flags_run_takes(small_sce
 # --- one line, not a traceback: a work folder's files and the settings -----------------------
 
 TINY = ["rays.rays_per_iter=32", "renderer.n_samples=4", "renderer.n_depth_samples=4", "renderer.n_importance=0",
-        "schedule.stage1_iters=1", "extract_resolution=32", "fusion_voxel_m=0.05"]
+        "schedule.stage1_iters=1", "extract.resolution=32", "fusion.voxel_m=0.05"]
 
 
 def _train(work: Path, *settings: str) -> int:

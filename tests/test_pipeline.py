@@ -7,13 +7,13 @@ import torch
 import trimesh
 
 from o2recon_core.cli import main
+from o2recon_core.config import make_config
+from o2recon_core.run.object import RunOptions, run_object
 from o2recon_core.synth import generate_scene
-from o2recon_core.pipeline import RunOptions, run_object
-from o2recon_core.train.config import make_config
 from o2recon_core.views import ObjectViews
 
 TINY = ["rays.rays_per_iter=32", "renderer.n_samples=4", "renderer.n_depth_samples=4", "renderer.n_importance=0",
-        "schedule.stage1_iters=2", "checkpoint_every=0", "extract_resolution=32"]
+        "schedule.stage1_iters=2", "checkpoint_every=0", "extract.resolution=32"]
 OCCLUDED = 4  # the generator's seed-0 chair, about half hidden
 
 
@@ -63,7 +63,7 @@ def test_train_and_extract_commands(small_scene, tmp_path, capsys):
     capsys.readouterr()
     uncarved = tmp_path / "uncarved.obj"  # a trained setting changed for one extraction
     assert main(["--progress", "json", "extract", str(work), "--out", str(uncarved), "--resolution", "24",
-                 "--keep-unseen", "--set", "extract_carve=false"]) == 0
+                 "--keep-unseen", "--set", "extract.carve=false"]) == 0
     said = [e.get("message", "") for e in map(json.loads, capsys.readouterr().out.splitlines())]
     assert not any(m.startswith("carved") for m in said), said
     assert main(["--progress", "quiet", "extract", str(work), "--out", str(uncarved), "--set", "nope=1"]) == 2

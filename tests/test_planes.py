@@ -14,11 +14,11 @@ import pytest
 from test_priors import box_views
 
 from o2recon_core.camera import camera_rays
+from o2recon_core.config import make_config
 from o2recon_core.errors import ConfigError
 from o2recon_core.priors.planes import canonical_cloud, detect_planes, hidden_targets, target_points
-from o2recon_core.priors.terms import ShapePriors
 from o2recon_core.progress import QUIET
-from o2recon_core.train.config import make_config
+from o2recon_core.train.prior_terms import ShapePriors
 from o2recon_core.train.trainer import Trainer
 
 #: A cabinet 0.6 x 0.5 x 0.9 m on the floor, and a low box in front of it hiding its lower front.

@@ -14,13 +14,13 @@ import pytest
 import torch
 
 from o2recon_core.camera import Intrinsics, camera_rays, look_at, ray_z_scale
+from o2recon_core.config import make_config
 from o2recon_core.priors.observations import evidence
 from o2recon_core.priors.support import build_support
 from o2recon_core.priors.symmetry import MirrorPlane, detect_mirror_plane, plane_figure
-from o2recon_core.priors.terms import ShapePriors
 from o2recon_core.progress import QUIET
 from o2recon_core.train import losses as L
-from o2recon_core.train.config import make_config
+from o2recon_core.train.prior_terms import ShapePriors
 from o2recon_core.views import ObjectViews
 
 Box = tuple[tuple[float, float, float], tuple[float, float, float]]  # (lo, hi) corners

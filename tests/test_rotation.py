@@ -10,11 +10,11 @@ import json
 import numpy as np
 import pytest
 
+from o2recon_core.config import make_config, schedule_for
 from o2recon_core.demo import pick_object
-from o2recon_core.pipeline import RunOptions, run_object
+from o2recon_core.run.object import RunOptions, run_object
 from o2recon_core.scan import open_scene
 from o2recon_core.synth.rotate import rotate_scene, y_up_with_yaw
-from o2recon_core.train.config import make_config, schedule_for
 
 pytestmark = pytest.mark.acceptance  # two runs of a small scene: ~3.5 min alone, too long for CI
 

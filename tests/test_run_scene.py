@@ -23,7 +23,7 @@ from o2recon_core.run.scene import RESULT_JSON, SceneOptions, _entry_json, _Entr
 from o2recon_core.scan import open_scene
 
 TINY = ["rays.rays_per_iter=32", "renderer.n_samples=4", "renderer.n_depth_samples=4", "renderer.n_importance=0",
-        "schedule.stage1_iters=2", "checkpoint_every=0", "extract_resolution=32"]
+        "schedule.stage1_iters=2", "checkpoint_every=0", "extract.resolution=32"]
 SETS = sum([["--set", s] for s in TINY], [])
 
 
@@ -109,7 +109,7 @@ def test_run_scene_completes_every_occluded_object_and_keeps_finished_ones(small
         assert (work / o["mesh"]).is_file() and (object_work(work, o["id"]) / "views.npz").is_file()
     assert summary["overview"] == "scene.png" and _overview_colours(work / "scene.png") == min(3, len(occluded))
     # other settings: nothing is reused
-    assert main([*common, "--set", "extract_resolution=24", "--objects", str(first)]) == 0
+    assert main([*common, "--set", "extract.resolution=24", "--objects", str(first)]) == 0
     assert mesh.stat().st_mtime_ns != stamp
 
 

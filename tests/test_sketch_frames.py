@@ -24,7 +24,7 @@ from scan_fixture import SPHERES, Sphere, write_export_scene
 
 SMALL = Sphere((0.0, 3.0, 0.0), 0.28, 3, 5, (40, 40, 200))
 TINY = ["rays.rays_per_iter=32", "renderer.n_samples=4", "renderer.n_depth_samples=4", "renderer.n_importance=0",
-        "schedule.stage1_iters=2", "checkpoint_every=0", "extract_resolution=32"]
+        "schedule.stage1_iters=2", "checkpoint_every=0", "extract.resolution=32"]
 
 
 @pytest.fixture(scope="module")

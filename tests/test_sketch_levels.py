@@ -138,7 +138,8 @@ def test_simulate_sketch_takes_a_level_on_the_command_line() -> None:
 
 
 def test_the_benchmark_runs_the_pipeline_on_exact_sketches() -> None:
-    from o2recon_core.benchmark.methods import METHODS, level_name, sketch_file
+    from o2recon_core.benchmark.inputs import sketch_file
+    from o2recon_core.benchmark.methods import METHODS, level_name
 
     assert level_name("o2recon", "tidy") == "o2recon" and level_name("o2recon", "exact") == "o2recon@exact"
     assert METHODS["o2recon@exact"].sketch_level == "exact" and METHODS["o2recon@rough"].sketch_level == "rough"

@@ -14,13 +14,15 @@ import trimesh
 from recon_helpers import CENTER, RADIUS, sphere_views
 
 from o2recon_core.camera import look_at
+from o2recon_core.config import config_from_dict, config_to_dict, make_config, schedule_for
 from o2recon_core.errors import ConfigError, O2ReconError
 from o2recon_core.train.bounds import fit_bounding_sphere
+from o2recon_core.train.callbacks import learning_rate, stage_at
 from o2recon_core.train.checkpoint import load_checkpoint_state
-from o2recon_core.train.config import RayConfig, config_from_dict, config_to_dict, make_config, schedule_for
-from o2recon_core.train.rays import RaySampler
+from o2recon_core.train.config import RayConfig
 from o2recon_core.train.extract import extract_mesh
-from o2recon_core.train.trainer import Trainer, learning_rate, stage_at
+from o2recon_core.train.rays import RaySampler
+from o2recon_core.train.trainer import Trainer
 
 TINY = {
     "rays.rays_per_iter": 16, "renderer.n_samples": 4, "renderer.n_depth_samples": 4,
@@ -49,11 +51,11 @@ def test_learning_rate_schedules():
 
 def test_paper_preset_is_the_papers_losses_and_schedule(tmp_path):
     from o2recon_core.cli import PRESET_NAMES
-    from o2recon_core.train.config import PRESETS, TrainConfig
+    from o2recon_core.config import Config, PRESETS
 
     assert set(PRESET_NAMES) == set(PRESETS)
     paper, extended = make_config("paper"), make_config("extended")
-    assert dataclasses.replace(extended, preset="x") == dataclasses.replace(TrainConfig(), preset="x")
+    assert dataclasses.replace(extended, preset="x") == dataclasses.replace(Config(), preset="x")
     w = paper.loss  # the paper's weights: colour, normal, depth 1, eikonal 0.1, silhouette 5, no depth SDF terms
     assert (w.color, w.normal, w.depth, w.eikonal, w.silhouette, w.sdf, w.free_space, w.observed_sdf) == (
         1.0, 1.0, 1.0, 0.1, 5.0, 0.0, 0.0, 0.0)

@@ -190,7 +190,7 @@ def test_rotate_scene_turns_poses_and_gt_meshes_together(small_scene, turned_sce
 def test_up_override_reaches_the_settings_tree_and_is_checked():
     from o2recon_core.cli import _inpaint_config, build_parser
     from o2recon_core.inpaint.config import InpaintConfig
-    from o2recon_core.pipeline import given_up
+    from o2recon_core.run.object import given_up
 
     args = build_parser().parse_args(["inpaint", "S", "--object", "1", "--work", "W", "--simulate-sketch", "--up=-y"])  # a leading minus needs the = form
     config = _inpaint_config(args).inpaint

@@ -16,8 +16,8 @@ import torch
 from recon_helpers import sphere_views
 
 from o2recon_core.cli import main
+from o2recon_core.config import make_config
 from o2recon_core.train.checkpoint import checkpoint_path, load_checkpoint_state
-from o2recon_core.train.config import make_config
 from o2recon_core.train.trainer import Trainer
 from o2recon_core.workfolder import LOCK_FILE, claim_work_folder
 

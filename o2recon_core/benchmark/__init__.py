@@ -11,7 +11,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from o2recon_core.benchmark.methods import RunSettings
+from o2recon_core.benchmark.inputs import RunSettings
 from o2recon_core.benchmark.suites import get_suite
 from o2recon_core.progress import Reporter
 from o2recon_core.run.executors import Execution

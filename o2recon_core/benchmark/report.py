@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from o2recon_core.benchmark.acceptance import FIGURES, check_lines, compare, format_figure, spread_text, tabulate
-from o2recon_core.benchmark.methods import METHODS, RunSettings, rough_name
+from o2recon_core.benchmark.inputs import RunSettings
+from o2recon_core.benchmark.methods import METHODS, rough_name
 from o2recon_core.benchmark.provenance import machine_info, versions
 from o2recon_core.benchmark.runner import ObjectRecord, is_finished, read_unit
 from o2recon_core.benchmark.suites import Suite

@@ -42,8 +42,8 @@ from pathlib import Path
 
 import numpy as np
 
-from o2recon_core.benchmark.methods import (Method, RunSettings, UnitInputs, get_methods, not_run_reason,
-                                            sketch_file)
+from o2recon_core.benchmark.inputs import RunSettings, UnitInputs, sketch_file
+from o2recon_core.benchmark.methods import Method, get_methods, not_run_reason
 from o2recon_core.benchmark.provenance import git_commit
 from o2recon_core.benchmark.suites import SceneSpec, Suite, pick_objects
 from o2recon_core.camera import backproject_depth
@@ -177,7 +177,8 @@ def _ensure_sketches(suite: Suite, folder: Path, views: ObjectViews | None = Non
 def _prepare_object(suite: Suite, spec: SceneSpec, scene, object_id: int, out: Path,
                     reporter: Reporter) -> ObjectRecord:
     """Views, ground-truth paths, the shared sketches and the visible points of one object."""
-    from o2recon_core.objects import load_object_views, suggest_sketch_frames
+    from o2recon_core.objects import suggest_sketch_frames
+    from o2recon_core.run.object import load_views
     from o2recon_core.scan.groundtruth import amodal_masks, complete_mesh_path, visible_mesh_path
 
     folder = out / "objects" / spec.name / str(object_id)
@@ -188,7 +189,7 @@ def _prepare_object(suite: Suite, spec: SceneSpec, scene, object_id: int, out: P
     reporter.log(f"preparing {spec.name} object {object_id}")
     # the frames `o2recon run --simulate-sketch` sketches for itself: the suggested ones, added to the views
     frames = suggest_sketch_frames(scene, object_id, None, suite.sketch_views)
-    views = load_object_views(scene, object_id, extra_frames=frames)
+    views = load_views(scene, object_id, extra_frames=frames)
     amodal = amodal_masks(scene, object_id, views.frame_ids)
     views.save(folder / "views")
     save_npz(folder / "amodal.npz", amodal=amodal)  # picked objects have amodal gt (their occlusion)

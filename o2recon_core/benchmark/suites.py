@@ -67,7 +67,7 @@ class Suite:
     min_occlusion: float
     #: Training iterations per object for the learned methods (fast preset); None keeps the preset's.
     iterations: int | None
-    #: Further dotted TrainConfig settings of the fast preset's budget (e.g. rays per iteration).
+    #: Further dotted Config settings of the fast preset's budget (e.g. rays per iteration).
     train_overrides: dict[str, Any]
     #: Surface samples per mesh when scoring (None: the evaluator's own cap). Fewer samples keep
     #: the nearest-neighbour queries of a poor reconstruction (far from every GT point) short.

@@ -10,7 +10,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from o2recon_core.benchmark.methods import RunSettings, get_methods
+from o2recon_core.benchmark.inputs import RunSettings
+from o2recon_core.benchmark.methods import get_methods
 from o2recon_core.benchmark.runner import ObjectRecord, execute_unit
 from o2recon_core.progress import Reporter
 from o2recon_core.run.executors import unit_main

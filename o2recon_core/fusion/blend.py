@@ -19,7 +19,7 @@ the field's units and ``f`` the field:
 - space that at least two frames saw through (their depth, at any pixel, lies more than a
   truncation behind it) is carved: the result is at least ``free * truncation`` there, so a
   field that bulges where nothing was in the way loses the bulge, however far from the object's
-  own surface (up to `fusion_free_space_m`). In front of the observed surface the lift is at
+  own surface (up to `fusion.free_space_m`). In front of the observed surface the lift is at
   most the fused distance itself: grazing rays see through voxels a centimetre from the
   surface, and lifting those to a whole truncation pulled the crossing inwards;
 - the confidence ``c`` mixes that with the field: ``c * observed + (1 - c) * f``. It counts the

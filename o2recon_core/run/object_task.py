@@ -1,7 +1,7 @@
 """One object of `o2recon run-scene` in its own process: `python -m o2recon_core.run.object_task SPEC`.
 
 `run_scene` writes SPEC (WORK/object-<id>/task.json: the scene, the object, its work folder, the
-settings, whether to resume) and runs this on an executor; it calls `pipeline.run_object`, the
+settings, whether to resume) and runs this on an executor; it calls `run.object.run_object`, the
 same code as `o2recon run`, and writes the result file the SPEC names: `ok` with the run's
 summary, `interrupted` (Ctrl-C or SIGTERM during training: the checkpoint is saved and the next
 run-scene resumes it) or `failed` with the error.
@@ -15,10 +15,10 @@ import sys
 import traceback
 from pathlib import Path
 
+from o2recon_core.config import config_from_dict
 from o2recon_core.fileio import write_json
-from o2recon_core.pipeline import RunOptions, run_object
 from o2recon_core.progress import Reporter
-from o2recon_core.train.config import config_from_dict
+from o2recon_core.run.object import RunOptions, run_object
 
 
 def options_from_json(data: dict) -> RunOptions:

@@ -32,13 +32,13 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterator
 
+from o2recon_core.config import Config, config_to_dict
 from o2recon_core.errors import ConfigError, O2ReconError
 from o2recon_core.fileio import write_json
 from o2recon_core.objects import MIN_OCCLUSION, ObjectSummary, is_occluded
-from o2recon_core.pipeline import RunOptions
 from o2recon_core.progress import Reporter
 from o2recon_core.run.executors import Execution, Outcome, Task, open_executor, unit_progress, unit_task
-from o2recon_core.train.config import TrainConfig, config_to_dict
+from o2recon_core.run.object import RunOptions
 
 OBJECTS_JSON = "objects.json"
 SCENE_JSON = "scene.json"
@@ -49,7 +49,7 @@ RESULT_JSON = "result.json"
 
 @dataclass
 class SceneOptions:
-    """What `o2recon run-scene` lets a user choose besides the settings (`TrainConfig`)."""
+    """What `o2recon run-scene` lets a user choose besides the settings (`Config`)."""
 
     objects: list[int] | None = None  # exactly these; None: the occluded (or sketched) ones
     min_occlusion: float = MIN_OCCLUSION
@@ -82,7 +82,7 @@ def _options_json(options: RunOptions) -> dict[str, Any]:
     return {**asdict(options), "sketch_dir": None if options.sketch_dir is None else str(options.sketch_dir)}
 
 
-def object_settings(config: TrainConfig, options: RunOptions) -> dict[str, Any]:
+def object_settings(config: Config, options: RunOptions) -> dict[str, Any]:
     """What decides an object's result: every setting and option but whether it resumed (or
     started over); as JSON values (tuples as lists), to compare with what a result file says."""
     chosen = {k: v for k, v in _options_json(options).items() if k != "force"}
@@ -179,7 +179,7 @@ def _is_done(result: dict | None, settings: dict) -> bool:
     return result is not None and result.get("status") == "ok" and result.get("settings") == settings
 
 
-def run_scene(scene_path: str | Path, work: str | Path, config: TrainConfig, options: SceneOptions,
+def run_scene(scene_path: str | Path, work: str | Path, config: Config, options: SceneOptions,
               execution: Execution | None = None, reporter: Reporter | None = None) -> dict[str, Any]:
     """Complete the chosen objects of the scan (those not finished yet) through `execution`'s
     executor; writes and returns scene.json's content, and draws scene.png."""
@@ -190,7 +190,7 @@ def run_scene(scene_path: str | Path, work: str | Path, config: TrainConfig, opt
                           execution or Execution(), reporter or Reporter("quiet"))
 
 
-def _run_scene(scene_path: Path, work: Path, config: TrainConfig, options: SceneOptions, execution: Execution,
+def _run_scene(scene_path: Path, work: Path, config: Config, options: SceneOptions, execution: Execution,
                reporter: Reporter) -> dict[str, Any]:
     from o2recon_core.benchmark.provenance import git_commit, load_average
     from o2recon_core.scan import open_scene

@@ -25,10 +25,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from o2recon_core.config import Config, config_from_dict, config_to_dict
 from o2recon_core.errors import CheckpointError, ConfigError, O2ReconError
 from o2recon_core.field.model import NeuSField
 from o2recon_core.fileio import write_bytes
-from o2recon_core.train.config import TrainConfig, config_from_dict, config_to_dict
 from o2recon_core.views import ObjectViews
 
 TRAIN_DIR = "train"
@@ -73,7 +73,7 @@ def views_fingerprint(views: ObjectViews) -> dict[str, Any]:
     return {"frame_ids": [int(f) for f in views.frame_ids], "digest": h.hexdigest()}
 
 
-def save_checkpoint(path: Path, parts: TrainingParts, iteration: int, config: TrainConfig, views: ObjectViews,
+def save_checkpoint(path: Path, parts: TrainingParts, iteration: int, config: Config, views: ObjectViews,
                     losses: dict[str, float] | None = None) -> Path:
     """Write the checkpoint atomically (an interrupted write leaves the previous one)."""
     state = {
@@ -95,12 +95,12 @@ def save_checkpoint(path: Path, parts: TrainingParts, iteration: int, config: Tr
     return Path(path)
 
 
-def resume_checkpoint(path: Path, parts: TrainingParts, config: TrainConfig, views: ObjectViews,
+def resume_checkpoint(path: Path, parts: TrainingParts, config: Config, views: ObjectViews,
                       device: torch.device | str = "cpu") -> int:
     """Restore `parts` from the checkpoint and return its iteration, after checking that it was
     trained with this run's network settings, on these views, in this normalisation."""
     state = load_checkpoint_state(path, device)
-    problem = _resume_mismatch(state, config, views)
+    problem = _resume_mismatch(path, state, config, views)
     if problem:
         raise ConfigError(f"{path}: cannot resume: {problem}; train in a fresh work folder or without --resume")
     parts.field.load_state_dict(state["field"])
@@ -110,10 +110,10 @@ def resume_checkpoint(path: Path, parts: TrainingParts, config: TrainConfig, vie
     return int(state["iteration"])
 
 
-def _resume_mismatch(state: dict, config: TrainConfig, views: ObjectViews) -> str | None:
+def _resume_mismatch(path: Path, state: dict, config: Config, views: ObjectViews) -> str | None:
     """What differs between the checkpoint and this run (None: nothing that matters). Only the
     network settings count among the config: the schedule, losses and in-painting may change."""
-    if config_from_dict(state["config"]).field != config.field:
+    if _saved_config(path, state).field != config.field:
         return "the network settings differ from this run's (e.g. --no-cascade or field.* changed)"
     problem = views_mismatch(state, views)
     if problem:
@@ -141,6 +141,16 @@ def views_mismatch(state: dict, views: ObjectViews) -> str | None:
         return ("the views' masks, depth, colours or poses differ from the ones it was trained on "
                 "(e.g. in-painting was re-run)")
     return None
+
+
+def _saved_config(path: Path, state: dict) -> Config:
+    """The settings the checkpoint was trained with; those of an earlier version's settings tree
+    (flat `extract_*`, `fusion_*` names) are a stale work folder, refused naming the way on."""
+    try:
+        return config_from_dict(state["config"])
+    except ConfigError as exc:
+        raise CheckpointError(f"{path}: stale: written by an earlier o2recon whose settings had other names "
+                              f"({exc}); start this work folder over with --force (or remove it)") from exc
 
 
 def _rotation(state: dict) -> np.ndarray:
@@ -179,7 +189,7 @@ def load_checkpoint_state(path: Path, device: torch.device | str = "cpu") -> dic
 @dataclass
 class TrainedField:
     field: NeuSField
-    config: TrainConfig
+    config: Config
     iteration: int
     center: np.ndarray  # the normalisation the field was trained in: x_world = R^T x * scale + center
     scale: float
@@ -195,7 +205,7 @@ def load_field(work: Path, device: torch.device | str = "cpu", views: ObjectView
     if problem:
         raise ConfigError(f"{path}: not trained on these views: {problem}; extract in the work folder it was "
                           "trained in, or train on these views first (`o2recon train WORK --force`)")
-    cfg = config_from_dict(state["config"])
+    cfg = _saved_config(path, state)
     fld = cfg.field.build().to(device)
     fld.load_state_dict(state["field"])
     fld.eval()

@@ -1,25 +1,15 @@
-"""Typed settings of the reconstruction stage; the presets `paper`, `extended` and `fast` are data.
+"""Typed settings of the reconstruction stage: the field, renderer, rays, losses, priors,
+schedule, semantic step and mesh extraction, each config next to the component it builds
+(`FieldConfig.build()` -> `NeuSField`, ...).
 
-The defaults are the `extended` preset: the paper's networks, rays and 50k-iteration budget
-(the authors' release where the paper is silent) with the depth-supervised terms this project
-trains with (see PRESETS for each difference from the paper). A preset is a table of dotted
-overrides on top of them, and so is every `--set key=value` from the command line, so
-`o2recon train WORK --preset fast --set renderer.n_samples=24` means what it says.
-Each config builds its component (`FieldConfig.build()` -> `NeuSField`, ...).
-
-The tree also holds the in-painting stage's settings (`inpaint`, an `InpaintConfig`) and the
-frame selection's (`selection`, an `objects.ObjectSelection`), so one `--set inpaint.depth_samples=4`
-or `--set selection.min_frames=10` reaches a whole `o2recon run`; training itself ignores them.
+The whole run's tree, its presets and `--set key=value` are `o2recon_core/config.py`'s; the
+ranges these sections need are `TRAIN_RULES`, which the tree's `validate` checks.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import math
-import typing
 from dataclasses import dataclass
 from dataclasses import field as _field
-from pathlib import Path
 from typing import Any, Literal
 
 from o2recon_core.errors import ConfigError
@@ -28,8 +18,6 @@ from o2recon_core.field.encoding import PositionalEncoding
 from o2recon_core.field.grid import FeatureGrid
 from o2recon_core.field.model import NeuSField, SingleVariance
 from o2recon_core.field.sdf import CascadedSDF, PlainSDF
-from o2recon_core.inpaint.config import InpaintConfig
-from o2recon_core.objects import ObjectSelection
 from o2recon_core.render import NeuSRenderer
 
 
@@ -185,75 +173,21 @@ class SemanticConfig:
 
 
 @dataclass
-class TrainConfig:
-    preset: str = "extended"
-    field: FieldConfig = _field(default_factory=FieldConfig)
-    renderer: RendererConfig = _field(default_factory=RendererConfig)
-    rays: RayConfig = _field(default_factory=RayConfig)
-    loss: LossConfig = _field(default_factory=LossConfig)
-    schedule: ScheduleConfig = _field(default_factory=ScheduleConfig)
-    semantic: SemanticConfig = _field(default_factory=SemanticConfig)
-    priors: PriorConfig = _field(default_factory=PriorConfig)
-    inpaint: InpaintConfig = _field(default_factory=InpaintConfig)  # `o2recon run`'s in-painting stage
-    selection: ObjectSelection = _field(default_factory=ObjectSelection)  # which frames an object's views use
-    normal_model: str | None = None  # None: normals from the sensor depth
-    fit_bounds: bool = True  # re-normalise to the updated masks' bounding sphere (train/bounds.py)
-    seed: int = 0
-    device: str = "cpu"
-    checkpoint_every: int = 1000
-    log_every: int = 10
-    extract_resolution: int = 512  # marching-cubes samples along the bounding cube's side, about
+class ExtractConfig:
+    """Mesh extraction (`train/extract.py`); the fused depth it keeps is the `fusion` section's."""
+
+    resolution: int = 512  # marching-cubes samples along the bounding cube's side, about
     # at least (on the fusion's lattice: the nearest whole fraction of its voxel), and enough that
     # a voxel is at most this in the world: at 128 samples a 2.4 m bookshelf's cube had 1.85 cm
     # voxels, and its shelves' visible faces fell out of 2 cm (train/extract.py)
-    extract_voxel_m: float = 0.01
+    voxel_m: float = 0.01
     # the mesh keeps the fused depth where the object's own depth saw the surface (fusion/blend.py)
-    extract_observed: bool = True
-    fusion_voxel_m: float = 0.01  # the object's TSDF (observed SDF targets, extraction); truncation 4 voxels
-    fusion_free_space_m: float = 0.15  # how far in front of the seen surface extraction knows space is empty
-    # frames that must have seen a voxel for extraction to take the fused distance outright
-    # (fewer share it with the field in proportion; fusion/blend.py). One look of the sensor is
-    # closer than the field: at 3, the visible legs of a chair seen by 1-2 frames went to the
-    # field and recall@2cm fell below TSDF's (docs/reconstruction.md)
-    fusion_full_weight: float = 1.0
+    observed: bool = True
     # no surface where two of the scan's frames saw through (fusion/carve.py), beyond this margin
     # plus the sensor's noise; False keeps the field's level set there
-    extract_carve: bool = True
+    carve: bool = True
     carve_margin_m: float = 0.02
     keep_unseen: bool = False  # keep faces no training camera sees
-
-    def validate(self) -> None:
-        """Raise ConfigError naming every setting that cannot work (a non-finite number anywhere in
-        the tree, a count or size out of range, the `selection` section's own ranges): called
-        before anything is written, so that a bad --set costs no file (`train/config.json`
-        included). The `inpaint` section is checked by its stage (`InpaintConfig.validate`)."""
-        problems = [f"{key} = {value!r} is not a finite number" for key, value in _numbers(self)
-                    if isinstance(value, float) and not math.isfinite(value)]
-        for key, rule, ok in _RULES:
-            value = _get(self, key)
-            if not (isinstance(value, float) and not math.isfinite(value)) and not ok(value):
-                problems.append(f"{key} = {value!r} must be {rule}")
-        if problems:
-            raise ConfigError("bad setting(s): " + "; ".join(problems))
-        self.selection.validate()
-
-
-def _numbers(cfg: Any, prefix: str = "") -> list[tuple[str, Any]]:
-    """Every (dotted key, value) of the tree's int and float settings."""
-    out = []
-    for f in dataclasses.fields(cfg):
-        value = getattr(cfg, f.name)
-        if dataclasses.is_dataclass(value):
-            out += _numbers(value, f"{prefix}{f.name}.")
-        elif isinstance(value, (int, float)) and not isinstance(value, bool):
-            out.append((prefix + f.name, value))
-    return out
-
-
-def _get(cfg: Any, key: str) -> Any:
-    for part in key.split("."):
-        cfg = getattr(cfg, part)
-    return cfg
 
 
 def _at_least(n: float) -> tuple[str, Any]:
@@ -264,8 +198,9 @@ _POSITIVE = ("> 0", lambda v: v > 0)
 _FRACTION = ("in [0, 1]", lambda v: 0 <= v <= 1)
 _OPEN_FRACTION = ("in (0, 1]", lambda v: 0 < v <= 1)
 
-#: The ranges the training settings need (the inpaint and selection sections check their own).
-_RULES: tuple[tuple[str, str, Any], ...] = tuple((key, *rule) for key, rule in (
+#: The ranges the training, extraction and fusion settings need, by their keys in the settings tree
+#: (`o2recon_core/config.py`; the inpaint and selection sections check their own).
+TRAIN_RULES: tuple[tuple[str, str, Any], ...] = tuple((key, *rule) for key, rule in (
     ("field.sdf.coarse_freqs", _at_least(0)), ("field.sdf.fine_freqs", _at_least(0)),
     ("field.sdf.grid_levels", _at_least(1)), ("field.sdf.grid_min_res", _at_least(2)),
     ("field.sdf.grid_max_res", _at_least(2)), ("field.sdf.grid_features", _at_least(1)),
@@ -292,162 +227,8 @@ _RULES: tuple[tuple[str, str, Any], ...] = tuple((key, *rule) for key, rule in (
     ("schedule.step_gamma", _OPEN_FRACTION), ("schedule.cosine_min", _FRACTION), ("schedule.anneal_end", _at_least(0)),
     ("semantic.start", _at_least(0)), ("semantic.every", _at_least(1)), ("semantic.weight", _at_least(0)),
     ("semantic.scale", _OPEN_FRACTION), ("semantic.size", _at_least(1)), ("semantic.n_samples", _at_least(1)),
-    ("checkpoint_every", _at_least(0)), ("log_every", _at_least(1)), ("extract_resolution", _at_least(2)),
-    ("extract_voxel_m", _POSITIVE), ("fusion_voxel_m", _POSITIVE), ("fusion_free_space_m", _at_least(0)),
-    ("fusion_full_weight", _POSITIVE), ("carve_margin_m", _at_least(0)),
+    ("checkpoint_every", _at_least(0)), ("log_every", _at_least(1)), ("extract.resolution", _at_least(2)),
+    ("extract.voxel_m", _POSITIVE), ("fusion.voxel_m", _POSITIVE), ("fusion.free_space_m", _at_least(0)),
+    ("fusion.full_weight", _POSITIVE), ("extract.carve_margin_m", _at_least(0)),
 ))
 
-
-PRESETS: dict[str, dict[str, Any]] = {
-    # The paper's losses and schedule exactly (Sec. "Loss Functions" and the implementation
-    # details): colour L1, normal, depth L1, eikonal, silhouette BCE (+ the semantic loss with a
-    # CLIP model) at 1, 1, 1, 0.1, 5 (1); Adam at 2e-4 halved every 20k, no warm-up; the coarse
-    # block alone to 20k of 50k; semantic from 10k, every 5th. The normal term's targets are a
-    # learned estimator's (--normal-model; the paper uses SNU on the in-painted colour): without
-    # one it is off. Kept from the release where the paper is silent: 64 + 64 importance samples
-    # per ray (the paper says 64 points), NeuS's cos-annealing to 25k. Not the paper's either,
-    # and kept because they are not losses or schedule: the z-depth depth loss (the release
-    # compares ray distance with z-depth), the depth test of the mask projection, re-fitting the
-    # bounding sphere to the updated masks, the mesh keeping the fused depth where it was seen
-    # and losing what the scan's frames saw through (`fit_bounds`, `extract_observed`,
-    # `extract_carve`; docs/reconstruction.md).
-    "paper": {
-        "loss.sdf": 0.0, "loss.free_space": 0.0, "loss.normal_warmup": 0, "loss.depth_normals": False,
-        "schedule.warmup_iters": 0,
-    },
-    # The defaults: the paper's budget with what this project adds to its losses and schedule,
-    # all of it the release's or depth-based: an SDF band term and a free-space term from the
-    # sensor depth (truncation 0.16, weight 1 each; free space in front of every observed depth,
-    # the occluder's too), the release's 5k-iteration learning-rate warm-up and 20k-iteration
-    # ramp of the normal weight, and normals from the sensor depth when no normal model is given.
-    "extended": {},
-    # `extended` at ~1/400 of the paper's field evaluations: fewer rays, samples concentrated at the observed
-    # depth, a short schedule with a larger learning rate. Autograd gradients: on CPU the
-    # tetrahedral finite differences measured 2x slower for these small MLPs (bench_train.py).
-    "fast": {
-        "rays.rays_per_iter": 192,
-        "renderer.n_samples": 8, "renderer.n_depth_samples": 12, "renderer.n_importance": 8,
-        "renderer.up_sample_steps": 1,
-        "schedule.iters": 2000, "schedule.stage1_iters": 1000, "schedule.lr": 1e-3,
-        "schedule.warmup_iters": 100, "schedule.step_every": 800, "schedule.anneal_end": 500,
-        "loss.normal_warmup": 400,
-        "semantic.start": 400, "semantic.every": 5,
-        "checkpoint_every": 250, "extract_resolution": 128,
-    },
-}
-
-
-def make_config(preset: str = "extended", overrides: dict[str, Any] | list[str] | None = None) -> TrainConfig:
-    """The preset's config with `overrides` ({"a.b": value} or ["a.b=value", ...]) applied."""
-    if preset not in PRESETS:
-        raise ConfigError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
-    cfg = TrainConfig(preset=preset)
-    apply_overrides(cfg, PRESETS[preset])
-    apply_overrides(cfg, overrides or {})
-    return cfg
-
-
-#: Settings counted in iterations: `schedule_for` scales them with the iteration budget.
-ITERATION_KEYS = ("schedule.stage1_iters", "schedule.warmup_iters", "schedule.step_every", "schedule.anneal_end",
-                  "loss.normal_warmup", "semantic.start", "checkpoint_every")
-
-
-def schedule_for(preset: str, iterations: int) -> dict[str, int]:
-    """Overrides giving `preset` a budget of `iterations` with the same shape: every
-    iteration-counted setting scales by iterations / the preset's (the fine block still trains
-    the second half of the run, the semantic step still starts after a fifth of it...)."""
-    base = make_config(preset)
-    ratio = iterations / base.schedule.iters
-    out = {"schedule.iters": int(iterations)}
-    for key in ITERATION_KEYS:
-        section, name = key.split(".") if "." in key else (None, key)
-        value = getattr(getattr(base, section) if section else base, name)
-        if value > 0:
-            out[key] = max(1, round(value * ratio))
-    return out
-
-
-def apply_overrides(cfg: Any, overrides: dict[str, Any] | list[str]) -> None:
-    if isinstance(overrides, list):
-        pairs = {}
-        for item in overrides:
-            if "=" not in item:
-                raise ConfigError(f"--set {item!r}: expected key=value")
-            k, v = item.split("=", 1)
-            pairs[k.strip()] = v.strip()
-        overrides = pairs
-    for key, value in overrides.items():
-        *path, name = key.split(".")
-        target = cfg
-        for part in path:
-            if not dataclasses.is_dataclass(target) or not hasattr(target, part):
-                raise ConfigError(f"unknown setting {key!r}")
-            target = getattr(target, part)
-        fields = {f.name: f for f in dataclasses.fields(target)} if dataclasses.is_dataclass(target) else {}
-        if name not in fields or dataclasses.is_dataclass(getattr(target, name)):
-            raise ConfigError(f"unknown setting {key!r}")
-        hint = typing.get_type_hints(type(target))[name]
-        setattr(target, name, _coerce(key, value, hint))
-
-
-def _coerce(key: str, value: Any, hint: Any) -> Any:
-    """Turn a command-line string (or a Python value) into the field's declared type."""
-    args = typing.get_args(hint)
-    origin = typing.get_origin(hint)
-    if type(None) in args:  # Optional[...]
-        if value is None or (isinstance(value, str) and value.lower() in ("none", "")):
-            return None
-        hint = next(a for a in args if a is not type(None))
-        args, origin = typing.get_args(hint), typing.get_origin(hint)
-    try:
-        if origin is Literal:
-            if value not in args:
-                raise ValueError(f"expected one of {args}")
-            return value
-        if origin is tuple:
-            items = value.split(",") if isinstance(value, str) else list(value)
-            return tuple(int(i) for i in items if str(i).strip() != "")
-        if hint is bool:
-            if isinstance(value, str):
-                if value.lower() not in ("1", "0", "true", "false", "yes", "no"):
-                    raise ValueError("expected true or false")
-                return value.lower() in ("1", "true", "yes")
-            return bool(value)
-        if hint is int:
-            number = float(value) if isinstance(value, str) else value
-            if isinstance(number, float) and not number.is_integer():  # inf and nan too
-                raise ValueError("expected a whole number")
-            return int(number)
-        if hint is float:
-            number = float(value)
-            if not math.isfinite(number):
-                raise ValueError("expected a finite number")
-            return number
-        if hint is Path:
-            return Path(value)
-        return str(value)
-    except ValueError as exc:
-        raise ConfigError(f"setting {key}={value!r}: {exc}") from exc
-
-
-def config_to_dict(cfg: TrainConfig) -> dict[str, Any]:
-    """Plain JSON values (paths as strings)."""
-    return dataclasses.asdict(cfg, dict_factory=lambda items: {k: str(v) if isinstance(v, Path) else v
-                                                               for k, v in items})
-
-
-def config_from_dict(data: dict[str, Any]) -> TrainConfig:
-    """Inverse of `config_to_dict` (JSON turns tuples into lists; they come back as tuples)."""
-    flat: dict[str, Any] = {}
-
-    def walk(prefix: str, d: dict[str, Any]) -> None:
-        for k, v in d.items():
-            if isinstance(v, dict):
-                walk(f"{prefix}{k}.", v)
-            else:
-                flat[prefix + k] = v
-
-    walk("", data)
-    cfg = TrainConfig()
-    apply_overrides(cfg, flat)
-    return cfg

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from o2recon_core import mesh as meshlib
+from o2recon_core.config import Config, apply_overrides
 from o2recon_core.field.model import NeuSField
 from o2recon_core.field.sdf import sdf_and_gradient
 from o2recon_core.fusion.blend import keep_observed as keep_observed_sdf
@@ -32,12 +33,11 @@ from o2recon_core.fusion.blend import vertex_observation
 from o2recon_core.fusion.tsdf import TSDFVolume, fuse_views
 from o2recon_core.progress import QUIET, Reporter
 from o2recon_core.train.checkpoint import TrainedField, load_field
-from o2recon_core.train.config import TrainConfig, apply_overrides
 from o2recon_core.views import ObjectViews
 from o2recon_core.workfolder import claim_work_folder
 
 
-#: Samples along the cube's side at most from `extract_voxel_m` (384^3 = 57M samples, ~0.2 GB per array).
+#: Samples along the cube's side at most from `extract.voxel_m` (384^3 = 57M samples, ~0.2 GB per array).
 MAX_RESOLUTION = 384
 
 
@@ -67,7 +67,7 @@ def extraction_grid(center: np.ndarray, half_m: float, voxel_m: float, lattice: 
     return meshlib.Grid(lo, float(voxel_m), shape)  # type: ignore[arg-type]
 
 
-def object_grid(trained: TrainedField, cfg: TrainConfig, volume: TSDFVolume | None,
+def object_grid(trained: TrainedField, cfg: Config, volume: TSDFVolume | None,
                 resolution: int | None = None) -> meshlib.Grid:
     """A trained object's extraction grid (world): `resolution` samples along the bounding
     sphere's cube where given, else `cfg`'s voxel and minimum on the fusion's lattice (`volume`)."""
@@ -75,7 +75,7 @@ def object_grid(trained: TrainedField, cfg: TrainConfig, volume: TSDFVolume | No
     if resolution:
         voxel = 2.0 * half / (resolution - 1)
     else:
-        voxel = extraction_voxel(2.0 * half, cfg.extract_resolution, cfg.extract_voxel_m,
+        voxel = extraction_voxel(2.0 * half, cfg.extract.resolution, cfg.extract.voxel_m,
                                  volume.grid.voxel_size if volume is not None else None)
     return extraction_grid(trained.center, half, voxel, volume.grid if volume is not None else None)
 
@@ -139,18 +139,18 @@ def _extract_mesh(work: Path, out: Path, resolution: int | None, keep_unseen: bo
     if overrides:
         apply_overrides(cfg, overrides)
         cfg.validate()
-    keep = cfg.keep_unseen if keep_unseen is None else keep_unseen
-    observed = cfg.extract_observed if keep_observed is None else keep_observed
-    volume = fuse_views(views, cfg.fusion_voxel_m, free_space_m=cfg.fusion_free_space_m) if observed else None
+    keep = cfg.extract.keep_unseen if keep_unseen is None else keep_unseen
+    observed = cfg.extract.observed if keep_observed is None else keep_observed
+    volume = fuse_views(views, cfg.fusion.voxel_m, free_space_m=cfg.fusion.free_space_m) if observed else None
     grid = object_grid(trained, cfg, volume, resolution)
     reporter.progress("extract", 0, 3, message=f"marching cubes at {'x'.join(map(str, grid.shape))}, "
                                                f"{grid.voxel_size * 100:.2f} cm voxels (iteration {iteration})")
     sdf = field_volume(trained, grid, device)
     if volume is not None:
-        sdf, share = keep_observed_sdf(sdf, grid, volume, cfg.fusion_full_weight)
+        sdf, share = keep_observed_sdf(sdf, grid, volume, cfg.fusion.full_weight)
         reporter.log(f"kept the fused depth in {share:.1%} of the grid (observed space)")
-    if cfg.extract_carve and views.seen_through is not None:
-        sdf, carved = carve_seen_through(sdf, grid, views.seen_through, cfg.carve_margin_m)
+    if cfg.extract.carve and views.seen_through is not None:
+        sdf, carved = carve_seen_through(sdf, grid, views.seen_through, cfg.extract.carve_margin_m)
         reporter.log(f"carved {carved:.1%} of the grid: space {len(views.seen_through.frame_ids)} frames of "
                      "the scan saw through")
     mesh = meshlib.marching_cubes_volume(sdf, grid.origin, grid.voxel_size)
@@ -159,7 +159,7 @@ def _extract_mesh(work: Path, out: Path, resolution: int | None, keep_unseen: bo
     reporter.progress("extract", 1, 3, message="cleaning")
     seen = None
     if volume is not None:
-        colors, seen = vertex_observation(colors, mesh.vertices, volume, cfg.fusion_full_weight)
+        colors, seen = vertex_observation(colors, mesh.vertices, volume, cfg.fusion.full_weight)
     mesh = meshlib.keep_largest_components(meshlib.color_vertices(mesh, colors), protected=seen)
     if not keep:
         mesh = meshlib.remove_unseen_faces(mesh, views.poses, views.intrinsics)

@@ -1,39 +1,38 @@
-"""The reconstruction loop: losses, the two-stage schedule, checkpoints, resume, progress.
+"""The reconstruction loop: losses, checkpoints, resume, progress.
 
 One iteration = one ray batch from one image (plus, every `semantic.every` iterations after
-`semantic.start` and only with a CLIP model, a CLIP-supervised novel view). All state that
-decides the next iteration (field, Adam, the numpy and torch generators, the iteration) lives in
-the checkpoint (`checkpoint.py`), so stopping and resuming gives the same result as training
-straight through. Ctrl-C and SIGTERM finish the current iteration, save a checkpoint and then stop.
+`semantic.start` and only with a CLIP model, a CLIP-supervised novel view). What changes over
+the schedule is the callbacks' (`callbacks.py`): the cascade's stage switch, the learning rate,
+the semantic step, and signal handling, under which Ctrl-C and SIGTERM finish the current
+iteration, save a checkpoint and then stop. All state that decides the next iteration (field,
+Adam, the numpy and torch generators, the iteration) lives in the checkpoint (`checkpoint.py`),
+so stopping and resuming gives the same result as training straight through.
 """
 
 from __future__ import annotations
 
-import math
-import signal
-import threading
 import time
-from contextlib import contextmanager
-from dataclasses import dataclass, field, replace
+from contextlib import ExitStack
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 import torch
 
+from o2recon_core.config import Config, config_to_dict
 from o2recon_core.errors import ConfigError
 from o2recon_core.field.grid import param_groups
 from o2recon_core.field.model import NeuSField
 from o2recon_core.fileio import write_json
-from o2recon_core.priors.terms import ShapePriors
 from o2recon_core.progress import QUIET, Reporter
 from o2recon_core.render import RenderResult
 from o2recon_core.train import losses as L
 from o2recon_core.train.bounds import fit_bounding_sphere
+from o2recon_core.train.callbacks import LearningRateSchedule, SemanticStep, StageSwitch, StopOnSignals, TrainingCallback
 from o2recon_core.train.checkpoint import (TRAIN_DIR, TrainingParts, checkpoint_path, refuse_to_start_over,
                                            resume_checkpoint, save_checkpoint)
-from o2recon_core.train.config import TrainConfig, config_to_dict
 from o2recon_core.train.observed import ObservedSDF
+from o2recon_core.train.prior_terms import ShapePriors
 from o2recon_core.train.rays import RayBatch, RaySampler
 from o2recon_core.views import ObjectViews
 from o2recon_core.workfolder import claim_work_folder
@@ -49,21 +48,6 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def learning_rate(cfg: TrainConfig, iteration: int) -> float:
-    """Linear warm-up, then x`step_gamma` every `step_every` (the paper) or cosine (the release)."""
-    s = cfg.schedule
-    if s.warmup_iters > 0 and iteration < s.warmup_iters:
-        return s.lr * (iteration + 1) / s.warmup_iters
-    if s.decay == "step":
-        return s.lr * s.step_gamma ** (iteration // max(1, s.step_every))
-    progress = (iteration - s.warmup_iters) / max(1, s.iters - s.warmup_iters)
-    return s.lr * ((math.cos(math.pi * min(1.0, progress)) + 1.0) * 0.5 * (1 - s.cosine_min) + s.cosine_min)
-
-
-def stage_at(cfg: TrainConfig, iteration: int) -> int:
-    return 2 if cfg.field.sdf.cascade and iteration >= cfg.schedule.stage1_iters else 1
-
-
 @dataclass
 class TrainResult:
     iteration: int
@@ -76,7 +60,7 @@ class TrainResult:
 class Trainer:
     """Trains one object's field from its `ObjectViews`; writes `work/train/`."""
 
-    def __init__(self, views: ObjectViews, config: TrainConfig, work: Path, reporter: Reporter = QUIET,
+    def __init__(self, views: ObjectViews, config: Config, work: Path, reporter: Reporter = QUIET,
                  normal_prior: object | None = None) -> None:
         config.validate()  # before anything is built or written
         self.config, self.work, self.reporter = config, Path(work), reporter
@@ -90,7 +74,6 @@ class Trainer:
         self.renderer = config.renderer.build(perturb=True)
         groups = param_groups(self.field, config.field.grid_lr_scale)
         self.optimizer = torch.optim.Adam([group for group, _ in groups], lr=config.schedule.lr)
-        self.lr_scales = [scale for _, scale in groups]  # per optimiser group, on top of the schedule
         self.rng = np.random.default_rng(config.seed)
         self.generator = torch.Generator(self.device).manual_seed(config.seed)
         self.iteration = 0
@@ -98,10 +81,14 @@ class Trainer:
         self.normal_weight = config.loss.normal if normals is not None else 0.0
         self.priors = ShapePriors.create(self.views, config, self.work, self.device, reporter)
         self.sampler = RaySampler(self.views, config.rays, normals, valid, self.priors.hidden)
-        self.observed = (ObservedSDF.fuse(self.views, config.fusion_voxel_m, self.device)
+        self.observed = (ObservedSDF.fuse(self.views, config.fusion.voxel_m, self.device)
                          if config.loss.observed_sdf > 0 else None)
-        self.semantic = _SemanticStep.create(self, reporter)
-        self._stop = False
+        self.semantic = SemanticStep.create(self, reporter)
+        # in the order they are called at each point; the learning rate's scales are per optimiser group
+        self.callbacks: list[TrainingCallback] = [
+            StageSwitch(), LearningRateSchedule([scale for _, scale in groups]),
+            *([self.semantic] if self.semantic is not None else []), StopOnSignals()]
+        self.stop_requested = False  # set by `StopOnSignals`
 
     def _normal_prior(self, prior: object | None) -> tuple[np.ndarray | None, np.ndarray | None]:
         if self.config.loss.normal <= 0:
@@ -165,15 +152,12 @@ class Trainer:
 
     def step(self) -> dict[str, float]:
         """One optimisation step; returns the weighted loss terms and their total."""
-        cfg = self.config
-        self.field.sdf.set_stage(stage_at(cfg, self.iteration))
-        lr = learning_rate(cfg, self.iteration)
-        for group, scale in zip(self.optimizer.param_groups, self.lr_scales):
-            group["lr"] = lr * scale
+        for callback in self.callbacks:
+            callback.before_step(self)
         batch = self.sampler.sample(self.rng, self.device)
         terms = self.compute_losses(batch, self.render_batch(batch))
-        if self.semantic is not None and self.semantic.due(self.iteration):
-            terms["semantic"] = cfg.semantic.weight * self.semantic.loss()
+        for callback in self.callbacks:
+            terms.update(callback.losses(self))
         total = torch.stack(list(terms.values())).sum()
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
@@ -209,13 +193,15 @@ class Trainer:
         total = cfg.schedule.iters
         start, logged, interrupted = time.monotonic(), {}, False
         self.reporter.progress("train", self.iteration, total)  # starts the ETA clock
-        with self._stop_on_signals():
+        with ExitStack() as during:
+            for callback in self.callbacks:
+                during.enter_context(callback.during(self))
             while self.iteration < total:
                 logged = self.step()
                 it = self.iteration
                 if it % cfg.log_every == 0 or it == total:
                     self.reporter.progress("train", it, total, logged)
-                if self._stop:
+                if self.stop_requested:
                     interrupted = True
                     break
                 if cfg.checkpoint_every > 0 and it % cfg.checkpoint_every == 0 and it < total:
@@ -226,24 +212,6 @@ class Trainer:
             self.reporter.log(f"stopped at iteration {self.iteration}; checkpoint saved to {ckpt} "
                               "(continue with --resume)")
         return TrainResult(self.iteration, time.monotonic() - start, ckpt, logged, interrupted)
-
-    @contextmanager
-    def _stop_on_signals(self) -> Iterator[None]:
-        """While training, SIGINT/SIGTERM only raise a flag: the loop saves and stops cleanly."""
-        self._stop = False
-        if threading.current_thread() is not threading.main_thread():
-            yield
-            return
-
-        def handler(signum: int, frame: object) -> None:
-            self._stop = True
-
-        previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-        try:
-            yield
-        finally:
-            for s, h in previous.items():
-                signal.signal(s, h)
 
     # --- checkpoints ----------------------------------------------------------------------------
 
@@ -256,57 +224,3 @@ class Trainer:
 
     def load_checkpoint(self, path: Path) -> None:
         self.iteration = resume_checkpoint(path, self._parts(), self.config, self.views, self.device)
-
-
-class _SemanticStep:
-    """The CLIP step: a novel view's colour and normal images against the reference view and the
-    label's text (paper eq. L_se, `semantic.SemanticTargets`). Exists only with a CLIP model."""
-
-    def __init__(self, trainer: Trainer) -> None:
-        from o2recon_core.train import semantic
-
-        self.trainer = trainer
-        cfg = trainer.config.semantic
-        views = trainer.views
-        self.clip = semantic.ClipBackend.from_pretrained(Path(cfg.clip_path), trainer.device)
-        self.targets = semantic.SemanticTargets.build(self.clip, views, trainer.sampler.normals,
-                                                      trainer.sampler.normal_valid)
-        self.poses_norm = views.poses_normalized()
-        self.up_norm = views.directions_to_normalized(views.up)  # +z in the canonical object frame
-        r = trainer.config.renderer
-        # the views are normalised to the updated masks' bounding sphere: its cube is the object's box
-        self.corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * r.radius
-        self.radius = r.radius
-        # a novel view has no observed depth to guide samples: stratified ones only, no up-sampling
-        self.renderer = replace(trainer.renderer, n_samples=cfg.n_samples, n_importance=0, up_sample_steps=0,
-                                n_depth_samples=0)
-
-    @classmethod
-    def create(cls, trainer: Trainer, reporter: Reporter) -> "_SemanticStep | None":
-        cfg = trainer.config.semantic
-        if not cfg.clip_path or cfg.weight <= 0:
-            reporter.log("semantic loss off (no CLIP model given; use --clip PATH)")
-            return None
-        step = cls(trainer)
-        reporter.log(f"semantic loss on from iteration {cfg.start}, every {cfg.every}; prompt "
-                     f"{step.targets.prompt!r}, reference view: frame "
-                     f"{trainer.views.frame_ids[step.targets.reference_index]}")
-        return step
-
-    def due(self, iteration: int) -> bool:
-        cfg = self.trainer.config.semantic
-        return iteration >= cfg.start and (iteration - cfg.start) % max(1, cfg.every) == 0
-
-    def loss(self) -> torch.Tensor:
-        from o2recon_core.train.novel_views import render_novel_view, sample_novel_pose
-
-        t = self.trainer
-        cfg = t.config.semantic
-        pose = sample_novel_pose(t.rng, self.poses_norm, self.radius, up=self.up_norm)
-
-        def render_rays(origins: torch.Tensor, dirs: torch.Tensor) -> RenderResult:
-            return self.renderer.render(t.field, origins, dirs, generator=t.generator)
-
-        color, normal = render_novel_view(render_rays, pose, t.views.intrinsics, self.corners, cfg.scale,
-                                          cfg.size, t.device)
-        return self.targets.loss(self.clip, color, normal)

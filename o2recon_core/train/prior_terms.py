@@ -1,11 +1,12 @@
 """The priors as loss terms of the trainer: found once from the views, sampled every iteration.
 
-`ShapePriors.create` runs the detectors (`symmetry.py`, `support.py`, `planes.py`) on the
+`ShapePriors.create` runs the detectors (`priors/symmetry.py`, `support.py`, `planes.py`) on the
 trainer's views (normalised to the bounding sphere), writes `WORK/priors/priors.json` (what was
 found, the planes and their confidences, why a prior is off) and `WORK/priors/symmetry.png`, and
 keeps in the field's frame only what the terms need (the planes' hidden-pixel targets go to the
 ray sampler, `hidden`). `terms` returns the unweighted terms of one iteration;
-its random draws use the trainer's torch generator, so resuming reproduces them.
+its random draws use the trainer's torch generator, so resuming reproduces them. The detectors
+know nothing of training; this module, part of `train/`, turns what they find into loss terms.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from o2recon_core.config import Config
 from o2recon_core.field.model import NeuSField
 from o2recon_core.field.sdf import sdf_and_gradient
 from o2recon_core.fileio import write_json
@@ -27,7 +29,6 @@ from o2recon_core.priors.support import build_support
 from o2recon_core.priors.symmetry import detect_mirror_plane, plane_figure
 from o2recon_core.progress import Reporter
 from o2recon_core.train import losses as L
-from o2recon_core.train.config import TrainConfig
 from o2recon_core.views import ObjectViews
 
 PRIORS_DIR = "priors"
@@ -39,7 +40,7 @@ def _tensor(a: np.ndarray, device: torch.device) -> torch.Tensor:
     return torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)
 
 
-def _plane_targets(views: ObjectViews, config: TrainConfig, report: dict[str, Any],
+def _plane_targets(views: ObjectViews, config: Config, report: dict[str, Any],
                    reporter: Reporter) -> HiddenTargets | None:
     """Detect the planes, continue the confident ones into the hidden pixels; report either way."""
     p = config.priors
@@ -84,7 +85,7 @@ class ShapePriors:
         self.hidden: HiddenTargets | None = None  # the planes prior's targets, for the ray sampler
 
     @classmethod
-    def create(cls, views: ObjectViews, config: TrainConfig, work: Path, device: torch.device,
+    def create(cls, views: ObjectViews, config: Config, work: Path, device: torch.device,
                reporter: Reporter) -> "ShapePriors":
         priors = cls(device)
         w, p = config.loss, config.priors
@@ -138,7 +139,7 @@ class ShapePriors:
             return torch.zeros(0, dtype=torch.long, device=self.device)
         return torch.randint(0, n, (min(n, k),), device=self.device, generator=generator)
 
-    def terms(self, field: NeuSField, config: TrainConfig, generator: torch.Generator) -> dict[str, torch.Tensor]:
+    def terms(self, field: NeuSField, config: Config, generator: torch.Generator) -> dict[str, torch.Tensor]:
         """This iteration's unweighted prior terms (only those that are on)."""
         out: dict[str, torch.Tensor] = {}
         p = config.priors
