@@ -33,10 +33,10 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("o2recon_core.field",),  # encodings, grids, SDFs
     ("o2recon_core.render",),  # NeuS sampling and compositing
     ("o2recon_core.fusion",),  # TSDF, blending, carving
-    ("o2recon_core.train",),  # rays, losses, trainer, checkpoints, extraction
-    ("o2recon_core.config",),  # the settings root, above the stages whose sections it holds (#26)
-    ("o2recon_core.pipeline",),  # one object's stages in order
-    ("o2recon_core.run", "o2recon_core.room"),  # run-scene: tasks, executors, overview; the room as meshes
+    ("o2recon_core.train.config",),  # training's own sections (field, renderer, rays, losses, schedule, extract)
+    ("o2recon_core.config",),  # the settings root: assembles every stage's section, presets, --set (#26)
+    ("o2recon_core.train",),  # rays, losses, trainer, callbacks, checkpoints (they store the whole tree), extraction
+    ("o2recon_core.run", "o2recon_core.room"),  # run/object.py (the one chain of stages), run-scene, executors; the room
     ("o2recon_core.demo",),  # one object of a generated scene, drawn: never the benchmark
     ("o2recon_core.benchmark",),  # suites, methods, runner, reports
     ("o2recon_core.cli", "o2recon_core.__main__"),
@@ -44,25 +44,6 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("o2recon_blender.io",),
     ("o2recon_blender.blender", "o2recon_blender"),
 )
-
-#: Circles that issue 26's other half (c26-orchestrator: the settings root, run/object.py as the
-#: one chain of stages, trainer callbacks, benchmark/methods <-> learned) removes. Each entry is one
-#: strongly connected component. The lead empties this set after merging both halves.
-KNOWN_FOR_C26_ORCHESTRATOR: set[frozenset[str]] = {
-    # benchmark/methods.py registers learned.py's methods, learned.py builds on methods' types
-    frozenset({"o2recon_core.benchmark.methods", "o2recon_core.benchmark.learned"}),
-}
-
-#: Arrows up the layers that the other half removes, as (importer, imported): emptied with the set above.
-KNOWN_UPWARD_FOR_C26_ORCHESTRATOR: set[tuple[str, str]] = {
-    # priors/terms.py turns the priors into the trainer's loss terms: training code that reads the
-    # settings root (train.config), train.losses and the field (train/trainer -> priors/terms -> train)
-    ("o2recon_core.priors.terms", "o2recon_core.train.config"),
-    ("o2recon_core.priors.terms", "o2recon_core.train.losses"),
-    ("o2recon_core.priors.terms", "o2recon_core.field.model"),
-    ("o2recon_core.priors.terms", "o2recon_core.field.sdf"),
-}
-
 
 def module_name(root: Path, path: Path) -> str:
     parts = list(path.relative_to(root).with_suffix("").parts)
@@ -82,10 +63,17 @@ def _resolve(name: str, modules: set[str]) -> str | None:
 
 def _imported(tree: ast.AST, module: str, is_package: bool, modules: set[str]) -> set[str]:
     """The modules among `modules` that the imports anywhere in `tree` load, parents aside: `import
-    a.b.c` is `a.b.c`; `from a import b` is `a.b` where that is a module, else `a`."""
+    a.b.c` is `a.b.c`; `from a import b` is `a.b` where that is a module, else `a`. Imports under
+    `if TYPE_CHECKING:` are left out: they name a type for the reader and never run (the trainer's
+    callbacks are typed with the trainer that calls them)."""
     package = module if is_package else module.rpartition(".")[0]
     names: list[str] = []
+    type_only = {id(n) for block in ast.walk(tree) if isinstance(block, ast.If)
+                 and isinstance(block.test, ast.Name) and block.test.id == "TYPE_CHECKING"
+                 for stmt in block.body for n in ast.walk(stmt)}
     for node in ast.walk(tree):
+        if id(node) in type_only:
+            continue
         if isinstance(node, ast.Import):
             names.extend(alias.name for alias in node.names)
         elif isinstance(node, ast.ImportFrom):
@@ -164,19 +152,12 @@ def graph() -> dict[str, set[str]]:
 
 def test_no_circles_between_modules(graph: dict[str, set[str]]) -> None:
     found = set(circles(graph))
-    assert found - KNOWN_FOR_C26_ORCHESTRATOR == set(), "import circles: " + "; ".join(
-        " <-> ".join(sorted(c)) for c in found - KNOWN_FOR_C26_ORCHESTRATOR)
+    assert found == set(), "import circles: " + "; ".join(" <-> ".join(sorted(c)) for c in found)
 
 
 def test_no_import_reaches_up_a_layer(graph: dict[str, set[str]]) -> None:
-    up = [e for e in upward_imports(graph) if e not in KNOWN_UPWARD_FOR_C26_ORCHESTRATOR]
+    up = upward_imports(graph)
     assert up == [], "imports from a lower layer to a higher one: " + "; ".join(f"{a} -> {b}" for a, b in up)
-
-
-def test_the_known_exceptions_are_still_real(graph: dict[str, set[str]]) -> None:
-    """An exception that no longer happens is taken off the lists (so they only ever shrink)."""
-    assert KNOWN_FOR_C26_ORCHESTRATOR <= set(circles(graph))
-    assert KNOWN_UPWARD_FOR_C26_ORCHESTRATOR <= set(upward_imports(graph))
 
 
 def test_the_core_never_imports_the_addon_nor_the_addons_io_its_blender_side(graph: dict[str, set[str]]) -> None:

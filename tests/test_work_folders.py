@@ -17,8 +17,8 @@ from recon_helpers import sphere_views
 
 from o2recon_core.cli import main
 from o2recon_core.contract import LOCK_FILE, checkpoint_path
+from o2recon_core.config import make_config
 from o2recon_core.train.checkpoint import load_checkpoint_state
-from o2recon_core.train.config import make_config
 from o2recon_core.train.trainer import Trainer
 from o2recon_core.workfolder import claim_work_folder
 
