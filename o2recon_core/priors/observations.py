@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from o2recon_core.camera import backproject_depth, project_to_pixels
 from o2recon_core.views import ObjectViews
@@ -96,3 +97,19 @@ def evidence(views: ObjectViews, points: np.ndarray, margin: float = FREE_MARGIN
         inside[idx[m]] += 1
         hidden_out[idx[valid & ~m & (behind < -margin)]] += 1
     return Evidence(not_object, inside, hidden_out)
+
+
+def unseen(views: ObjectViews, points: np.ndarray, visible: cKDTree, margin: float = FREE_MARGIN_M) -> np.ndarray:
+    """(P,) bool: world `points` no view accounts for: farther than `margin` from every visible
+    point (`visible`, a tree of them), not seen empty by the views nor by the scan's frames
+    (`views.seen_through`), and not outside the in-painted masks. Only there may a prior put a
+    target without contradicting what was seen."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(points) == 0:
+        return np.zeros(0, bool)
+    far = visible.query(points, distance_upper_bound=margin)[0] > margin
+    ev = evidence(views, points, margin)
+    out = far & ~ev.empty & ~ev.outside_masks
+    if views.seen_through is not None:
+        out &= ~views.seen_through.empty(points, margin)
+    return out

@@ -1,6 +1,7 @@
 """The priors as loss terms of the trainer: found once from the views, sampled every iteration.
 
-`ShapePriors.create` runs the detectors (`symmetry.py`, `support.py`, `planes.py`) on the
+`ShapePriors.create` runs the detectors (`symmetry.py`, `support.py`, `planes.py`, `axes.py`,
+`mirrored.py`) on the
 trainer's views (normalised to the bounding sphere), writes `WORK/priors/priors.json` (what was
 found, the planes and their confidences, why a prior is off) and `WORK/priors/symmetry.png`, and
 keeps in the field's frame only what the terms need (the planes' hidden-pixel targets go to the
@@ -16,15 +17,18 @@ from typing import Any
 import numpy as np
 import torch
 import torch.nn.functional as F
+from scipy.spatial import cKDTree
 
 from o2recon_core.field.model import NeuSField
 from o2recon_core.field.sdf import sdf_and_gradient
 from o2recon_core.fileio import write_json
-from o2recon_core.priors.observations import visible_cloud
+from o2recon_core.priors.axes import axis_loss, fit_axis_frame, fused_normals
+from o2recon_core.priors.mirrored import mirrored_loss, mirrored_targets
+from o2recon_core.priors.observations import unseen, visible_cloud
 from o2recon_core.priors.planes import (HiddenTargets, PlaneSettings, canonical_cloud, detect_planes, hidden_targets,
                                         planar_share)
 from o2recon_core.priors.support import build_support
-from o2recon_core.priors.symmetry import detect_mirror_plane, plane_figure
+from o2recon_core.priors.symmetry import MirrorPlane, detect_mirror_plane, plane_figure
 from o2recon_core.progress import Reporter
 from o2recon_core.train import losses as L
 from o2recon_core.train.config import TrainConfig
@@ -39,13 +43,19 @@ def _tensor(a: np.ndarray, device: torch.device) -> torch.Tensor:
     return torch.as_tensor(np.asarray(a), dtype=torch.float32, device=device)
 
 
+def plane_settings(config: TrainConfig) -> PlaneSettings:
+    """The planes detector's settings from `priors.*` (training's targets and extraction's flattening)."""
+    p = config.priors
+    return PlaneSettings(tolerance_m=p.plane_tolerance_m, angle_deg=p.plane_angle_deg,
+                         min_area_m2=p.plane_min_area_m2, min_confidence=p.plane_min_confidence,
+                         grow=p.plane_grow, max_unbacked=p.plane_max_unbacked, seed=config.seed)
+
+
 def _plane_targets(views: ObjectViews, config: TrainConfig, report: dict[str, Any],
                    reporter: Reporter) -> HiddenTargets | None:
     """Detect the planes, continue the confident ones into the hidden pixels; report either way."""
     p = config.priors
-    settings = PlaneSettings(tolerance_m=p.plane_tolerance_m, angle_deg=p.plane_angle_deg,
-                             min_area_m2=p.plane_min_area_m2, min_confidence=p.plane_min_confidence,
-                             grow=p.plane_grow, max_unbacked=p.plane_max_unbacked, seed=config.seed)
+    settings = plane_settings(config)
     cloud = canonical_cloud(views, seed=config.seed)
     planes = detect_planes(cloud, settings)
     confident = [q for q in planes if q.confident]
@@ -71,6 +81,76 @@ def _plane_targets(views: ObjectViews, config: TrainConfig, report: dict[str, An
     return targets if status == "on" else None
 
 
+
+def _mirror_plane(views: ObjectViews, config: TrainConfig, folder: Path, report: dict[str, Any],
+                  reporter: Reporter) -> MirrorPlane | None:
+    """The best vertical mirror plane, reported (and drawn) under `symmetry`; None unless confident."""
+    p, w = config.priors, config.loss
+    plane = detect_mirror_plane(views, p.symmetry_tolerance_m, min_confidence=p.symmetry_min_confidence,
+                                min_support=p.symmetry_min_support, color_tolerance=p.symmetry_color_tolerance,
+                                seed=config.seed)
+    if plane is None:
+        report["symmetry"] = {"status": "off: no visible depth"}
+        return None
+    floor = views.info.get("floor")
+    plane_figure(views, plane, folder / "symmetry.png", None if floor is None else float(floor))
+    status = "on" if plane.confident else "off: no confident plane"
+    report["symmetry"] = {"status": status, **plane.to_json(), "figure": str(folder / "symmetry.png")}
+    reporter.log(f"symmetry: plane normal {np.round(plane.normal, 3).tolist()}, confidence "
+                 f"{plane.confidence:.2f}, support {plane.support:.2f}: {status}"
+                 + (" (colour too)" if plane.color_holds and w.symmetry_color > 0 else ""))
+    return plane if plane.confident else None
+
+
+def _mirrored(views: ObjectViews, config: TrainConfig, plane: MirrorPlane | None, report: dict[str, Any],
+              reporter: Reporter, device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, float] | None:
+    """The confident plane's mirrored targets in the field's frame (surface, free, free margin,
+    confidence); reported under `mirrored`."""
+    if plane is None:
+        report["mirrored"] = {"status": "off: no confident mirror plane"}
+        reporter.log("mirrored targets: off (no confident mirror plane)")
+        return None
+    targets = mirrored_targets(views, plane, config.priors.symmetry_tolerance_m, config.seed)
+    status = "on" if targets.count else "off: every reflection lands on seen or seen-through space"
+    report["mirrored"] = {"status": status, "confidence": round(plane.confidence, 4), **targets.to_json()}
+    reporter.log(f"mirrored targets: {len(targets.surface)} surface, {len(targets.free)} free space "
+                 f"(of {targets.sources} visible points reflected): {status}")
+    if not targets.count:
+        return None
+    return (_tensor(views.to_normalized(targets.surface), device), _tensor(views.to_normalized(targets.free), device),
+            _tensor(targets.free_margin / views.scale, device), plane.confidence)
+
+
+def _axis_frame(views: ObjectViews, config: TrainConfig, report: dict[str, Any], reporter: Reporter,
+                device: torch.device) -> tuple[torch.Tensor, torch.Tensor, float, float] | None:
+    """Whether the seen normals are axis-aligned (reported under `axis_normals`) and, if so, the
+    candidate points in unseen space (field's frame), the axes, the confidence and the grid cell."""
+    p = config.priors
+    normals = fused_normals(views, config.fusion_voxel_m, config.seed)
+    if len(normals) == 0:
+        report["axis_normals"] = {"status": "off: no visible depth"}
+        return None
+    frame = fit_axis_frame(normals, p.axis_angle_deg, p.axis_min_share)
+    if not frame.confident:
+        report["axis_normals"] = {"status": "off: the seen normals are not axis-aligned", **frame.to_json()}
+        reporter.log(f"axis normals: share {frame.share:.2f}, sides {frame.side_share:.2f}: off")
+        return None
+    r = config.renderer.radius
+    ticks = (np.arange(p.axis_cells) + 0.5) / p.axis_cells * 2 * r - r
+    grid = np.stack(np.meshgrid(ticks, ticks, ticks, indexing="ij"), axis=-1).reshape(-1, 3)
+    grid = grid[np.linalg.norm(grid, axis=1) < r]
+    world = views.to_world(grid)
+    seen, _ = visible_cloud(views, ANCHOR_POINTS, config.seed)
+    keep = unseen(views, world, cKDTree(seen))
+    report["axis_normals"] = {"status": "on" if keep.any() else "off: no unseen space", **frame.to_json(),
+                              "candidates": int(keep.sum())}
+    reporter.log(f"axis normals: share {frame.share:.2f}, sides {frame.side_share:.2f}, yaw {frame.yaw_deg:+.0f} "
+                 f"deg; {int(keep.sum())} unseen candidate points: {'on' if keep.any() else 'off'}")
+    if not keep.any():
+        return None
+    return _tensor(grid[keep], device), _tensor(frame.axes, device), frame.confidence, 2 * r / p.axis_cells
+
+
 class ShapePriors:
     def __init__(self, device: torch.device) -> None:
         self.device = device
@@ -82,6 +162,8 @@ class ShapePriors:
         self.contact: tuple[torch.Tensor, torch.Tensor] | None = None  # points, quadrant
         self.below: tuple[torch.Tensor, torch.Tensor] | None = None  # points, depth (normalised)
         self.hidden: HiddenTargets | None = None  # the planes prior's targets, for the ray sampler
+        self.mirrored: tuple[torch.Tensor, torch.Tensor, torch.Tensor, float] | None = None  # surface, free, margin, conf
+        self.axis: tuple[torch.Tensor, torch.Tensor, float, float] | None = None  # candidates, axes, conf, cell
 
     @classmethod
     def create(cls, views: ObjectViews, config: TrainConfig, work: Path, device: torch.device,
@@ -89,28 +171,19 @@ class ShapePriors:
         priors = cls(device)
         w, p = config.loss, config.priors
         folder = Path(work) / PRIORS_DIR
-        if w.symmetry > 0 or w.symmetry_color > 0:
-            plane = detect_mirror_plane(views, p.symmetry_tolerance_m, min_confidence=p.symmetry_min_confidence,
-                                        min_support=p.symmetry_min_support,
-                                        color_tolerance=p.symmetry_color_tolerance, seed=config.seed)
-            if plane is None:
-                priors.report["symmetry"] = {"status": "off: no visible depth"}
-            else:
-                floor = views.info.get("floor")
-                plane_figure(views, plane, folder / "symmetry.png", None if floor is None else float(floor))
-                status = "on" if plane.confident else "off: no confident plane"
-                priors.report["symmetry"] = {"status": status, **plane.to_json(),
-                                             "figure": str(folder / "symmetry.png")}
-                reporter.log(f"symmetry: plane normal {np.round(plane.normal, 3).tolist()}, confidence "
-                             f"{plane.confidence:.2f}, support {plane.support:.2f}: {status}"
-                             + (" (colour too)" if plane.color_holds and w.symmetry_color > 0 else ""))
-                if plane.confident:
-                    normal, offset = plane.normalized(views.center, views.scale, views.rotation)
-                    priors.plane = (_tensor(normal, device), offset)
-                    pts, cols = visible_cloud(views, ANCHOR_POINTS, config.seed)
-                    priors.anchors = _tensor(views.to_normalized(pts), device)
-                    priors.anchor_colors = _tensor(cols, device)
-                    priors.color = plane.color_holds and w.symmetry_color > 0
+        if w.symmetry > 0 or w.symmetry_color > 0 or w.mirrored > 0:
+            plane = _mirror_plane(views, config, folder, priors.report, reporter)
+            if plane is not None and (w.symmetry > 0 or w.symmetry_color > 0):
+                normal, offset = plane.normalized(views.center, views.scale, views.rotation)
+                priors.plane = (_tensor(normal, device), offset)
+                pts, cols = visible_cloud(views, ANCHOR_POINTS, config.seed)
+                priors.anchors = _tensor(views.to_normalized(pts), device)
+                priors.anchor_colors = _tensor(cols, device)
+                priors.color = plane.color_holds and w.symmetry_color > 0
+            if w.mirrored > 0:
+                priors.mirrored = _mirrored(views, config, plane, priors.report, reporter, device)
+        if w.axis_normals > 0:
+            priors.axis = _axis_frame(views, config, priors.report, reporter, device)
         if w.support > 0:
             support, why = build_support(views, config.renderer.radius, p.support_max_gap_m, seed=config.seed)
             priors.report["support"] = {"status": why, **({} if support is None else support.to_json())}
@@ -172,4 +245,17 @@ class ShapePriors:
             s = field.sdf_only(torch.cat([points[idx], below[jdx]]))
             out["support"] = (L.contact_loss(s[:len(idx)], quadrant[idx], 4)
                               + L.below_floor_loss(s[len(idx):], depth[jdx]))
+        if self.mirrored is not None and config.loss.mirrored > 0:
+            surface, free, margin, confidence = self.mirrored
+            i = self._pick(len(surface), p.mirrored_samples, generator)
+            j = self._pick(len(free), p.mirrored_samples, generator)
+            s = field.sdf_only(torch.cat([surface[i], free[j]]))
+            out["mirrored"] = confidence * mirrored_loss(s[:len(i)], s[len(i):], margin[j])
+        if self.axis is not None and config.loss.axis_normals > 0:
+            candidates, axes, confidence, cell = self.axis
+            idx = self._pick(len(candidates), p.axis_samples, generator)
+            x = candidates[idx] + cell * (torch.rand((len(idx), 3), device=self.device, generator=generator) - 0.5)
+            s, _, grad = sdf_and_gradient(field.sdf, x, field.gradient_method, True, field.fd_eps)
+            near = s.detach().abs() < p.axis_band
+            out["axis_normals"] = confidence * axis_loss(grad[near], axes, p.axis_snap_deg)
         return out

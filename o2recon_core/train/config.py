@@ -132,6 +132,11 @@ class LossConfig:
     symmetry: float = 0.0
     symmetry_color: float = 0.0
     support: float = 0.0
+    # axis-aligned normals in unseen space where the seen part is axis-aligned (priors/axes.py),
+    # and the seen surface and free space mirrored across a confident plane as SDF targets in
+    # unseen space (priors/mirrored.py); each x its evidence's confidence (0 = off)
+    axis_normals: float = 0.0
+    mirrored: float = 0.0
 
 
 @dataclass
@@ -158,6 +163,18 @@ class PriorConfig:
     plane_min_area_m2: float = 0.04
     plane_grow: float = 1.0  # how far a face continues past its visible extent, in its own sizes
     plane_max_unbacked: float = 0.05  # share of a plane's hidden hits with seen-empty space behind
+    # axis-aligned normals (priors/axes.py): on where both the visible normals' share within
+    # `axis_angle_deg` of an axis and that share among the side normals reach `axis_min_share`
+    axis_angle_deg: float = 15.0
+    axis_min_share: float = 0.5  # seed-0 cabinet 0.62, seed-24 pouf 0.16 (its sides)
+    axis_snap_deg: float = 25.0  # a hidden gradient is pulled only when within this of an axis
+    axis_band: float = 0.05  # |SDF| (normalised) of the unseen points the term looks at
+    axis_samples: int = 512  # candidate points per iteration
+    axis_cells: int = 32  # candidate grid per side of the bounding cube
+    mirrored_samples: int = 512  # mirrored surface and free-space targets per iteration, each
+    # extraction: fused surface vertices projected onto the confident visible planes within
+    # `plane_tolerance_m` (priors/flatten.py)
+    flatten_seen: bool = False
 
 
 @dataclass
@@ -281,12 +298,15 @@ _RULES: tuple[tuple[str, str, Any], ...] = tuple((key, *rule) for key, rule in (
     ("rays.rays_per_iter", _at_least(1)), ("rays.mask_fraction", _FRACTION),
     *((f"loss.{name}", _at_least(0)) for name in ("color", "silhouette", "eikonal", "depth", "sdf", "free_space",
                                                  "normal", "normal_warmup", "observed_sdf", "symmetry",
-                                                 "symmetry_color", "support")),
+                                                 "symmetry_color", "support", "axis_normals", "mirrored")),
     ("loss.truncation", _POSITIVE),
     ("priors.symmetry_min_confidence", _FRACTION), ("priors.symmetry_min_support", _FRACTION),
     ("priors.symmetry_tolerance_m", _POSITIVE), ("priors.symmetry_color_tolerance", _POSITIVE),
     ("priors.symmetry_samples", _at_least(1)), ("priors.symmetry_noise", _at_least(0)),
     ("priors.support_max_gap_m", _at_least(0)), ("priors.support_samples", _at_least(1)),
+    ("priors.axis_angle_deg", _POSITIVE), ("priors.axis_min_share", _FRACTION), ("priors.axis_snap_deg", _POSITIVE),
+    ("priors.axis_band", _POSITIVE), ("priors.axis_samples", _at_least(1)), ("priors.axis_cells", _at_least(2)),
+    ("priors.mirrored_samples", _at_least(1)),
     ("schedule.iters", _at_least(0)), ("schedule.stage1_iters", _at_least(0)), ("schedule.lr", _POSITIVE),
     ("schedule.warmup_iters", _at_least(0)), ("schedule.step_every", _at_least(1)),
     ("schedule.step_gamma", _OPEN_FRACTION), ("schedule.cosine_min", _FRACTION), ("schedule.anneal_end", _at_least(0)),

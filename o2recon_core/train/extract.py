@@ -18,10 +18,12 @@ occluder, so completed surfaces behind other objects stay).
 from __future__ import annotations
 
 import contextlib
+import json
 from pathlib import Path
 
 import numpy as np
 import torch
+import trimesh
 
 from o2recon_core import mesh as meshlib
 from o2recon_core.field.model import NeuSField
@@ -30,6 +32,7 @@ from o2recon_core.fusion.blend import keep_observed as keep_observed_sdf
 from o2recon_core.fusion.carve import carve_seen_through
 from o2recon_core.fusion.blend import vertex_observation
 from o2recon_core.fusion.tsdf import TSDFVolume, fuse_views
+from o2recon_core.fileio import write_json
 from o2recon_core.progress import QUIET, Reporter
 from o2recon_core.train.checkpoint import TrainedField, load_field
 from o2recon_core.train.config import TrainConfig, apply_overrides
@@ -114,6 +117,30 @@ def vertex_colors(field: NeuSField, vertices: np.ndarray, device: torch.device |
     return np.concatenate(out) if out else np.zeros((0, 3), np.float32)
 
 
+def _flatten_seen(mesh: trimesh.Trimesh, seen: np.ndarray, views: ObjectViews, cfg: TrainConfig,
+                  work: Path, reporter: Reporter) -> trimesh.Trimesh:
+    """The mesh with its fused-surface vertices on the confident visible planes (`priors/flatten.py`),
+    reported under `flatten` in `WORK/priors/priors.json`."""
+    from o2recon_core.priors.flatten import flatten_on_planes
+    from o2recon_core.priors.planes import canonical_cloud, detect_planes
+    from o2recon_core.priors.terms import PRIORS_DIR, plane_settings
+
+    settings = plane_settings(cfg)
+    planes = detect_planes(canonical_cloud(views, seed=cfg.seed), settings)
+    done = flatten_on_planes(mesh.vertices, mesh.vertex_normals, seen, planes, views.center, views.rotation,
+                             settings.tolerance_m, settings.angle_deg)
+    confident = sum(p.confident for p in planes)
+    report = {"status": "on" if done.moved else "off: no seen vertex on a confident plane",
+              "confident_planes": int(confident), **done.to_json()}
+    path = work / PRIORS_DIR / "priors.json"
+    write_json(path, {**(json.loads(path.read_text()) if path.is_file() else {}), "flatten": report})
+    reporter.log(f"flattened {done.moved} seen vertices onto {done.planes_used} of {confident} confident planes "
+                 f"(mean shift {done.mean_shift_m * 100:.2f} cm)")
+    out = mesh.copy()
+    out.vertices = done.vertices
+    return out
+
+
 def extract_mesh(work: Path, out: Path | None = None, resolution: int | None = None,
                  keep_unseen: bool | None = None, device: torch.device | str = "cpu",
                  reporter: Reporter = QUIET, views: ObjectViews | None = None,
@@ -160,6 +187,8 @@ def _extract_mesh(work: Path, out: Path, resolution: int | None, keep_unseen: bo
     seen = None
     if volume is not None:
         colors, seen = vertex_observation(colors, mesh.vertices, volume, cfg.fusion_full_weight)
+        if cfg.priors.flatten_seen:
+            mesh = _flatten_seen(mesh, seen, views, cfg, work, reporter)
     mesh = meshlib.keep_largest_components(meshlib.color_vertices(mesh, colors), protected=seen)
     if not keep:
         mesh = meshlib.remove_unseen_faces(mesh, views.poses, views.intrinsics)
