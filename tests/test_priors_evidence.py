@@ -119,12 +119,16 @@ def test_plane_flattening_moves_seen_points_onto_the_plane_within_the_band_only(
     seen[:100] = False  # not on the fused surface: the field's, left alone
     done = flatten_on_planes(vertices, normals, seen, planes, np.zeros(3), np.eye(3), 0.015, 20.0)
     out = done.vertices
-    on = np.abs(face[100:2000, 1]) < 0.015
-    assert np.all(np.abs(out[100:2000][on, 1] - planes[0].offset * planes[0].normal[1]) < 1e-3)
-    assert np.abs(out[100:2000][on, 1]).std() < 0.2 * np.abs(face[100:2000][on, 1]).std() + 1e-4
-    assert np.allclose(out[100:2000][on][:, [0, 2]], face[100:2000][on][:, [0, 2]], atol=2e-3)  # along the normal
+    n, d = planes[0].normal, planes[0].offset
+    dist, after = np.abs(face[100:2000] @ n - d), np.abs(out[100:2000] @ n - d)
+    full, part = dist < 0.0075, (dist >= 0.0075) & (dist < 0.015)
+    assert full.sum() > 500 and part.sum() > 20
+    assert np.all(after[full] < 1e-9)  # within half the band: onto the plane
+    assert np.all((after[part] > 0) & (after[part] < dist[part]))  # then less and less: no step
+    assert np.allclose(out[100:2000][:, [0, 2]], face[100:2000][:, [0, 2]], atol=1e-3)  # along the normal only
     np.testing.assert_array_equal(out[:100], vertices[:100])
     np.testing.assert_array_equal(out[2000:], vertices[2000:])  # the bump (4 cm out) and the edge face stay
+    on = full | part
     assert done.moved == int(on.sum()) and done.planes_used == 1
 
 
@@ -140,3 +144,22 @@ def test_priors_report_the_new_evidence_and_train_with_it(tmp_path) -> None:
     assert "axis_normals" in seen
     off = Trainer(views, make_config("fast", ["schedule.iters=1", "fit_bounds=false"]), tmp_path / "off")
     assert not {"axis_normals", "mirrored"} & set(off.step())
+
+
+def test_extraction_flattens_the_seen_faces_when_asked(tmp_path) -> None:
+    from o2recon_core.train.extract import extract_mesh
+
+    views = _cabinet_views()
+    Trainer(views, make_config("fast", ["schedule.iters=2", "fit_bounds=false", "priors.planes=false"]),
+            tmp_path).train()
+    extract_mesh(tmp_path, tmp_path / "plain.ply", views=views, keep_unseen=True)
+    assert not (tmp_path / "priors" / "priors.json").is_file()
+    extract_mesh(tmp_path, tmp_path / "flat.ply", views=views, keep_unseen=True, overrides=["priors.flatten_seen=true"])
+    report = json.loads((tmp_path / "priors" / "priors.json").read_text())["flatten"]
+    assert report["status"] == "on" and report["moved_vertices"] > 100 and report["confident_planes"] >= 1
+    import trimesh
+
+    plain, flat = (trimesh.load(tmp_path / name, process=False) for name in ("plain.ply", "flat.ply"))
+    assert len(plain.vertices) == len(flat.vertices)
+    shift = np.linalg.norm(flat.vertices - plain.vertices, axis=1)
+    assert 0 < shift.max() < 0.0151 and (shift > 0).sum() == report["moved_vertices"]

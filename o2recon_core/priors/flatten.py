@@ -7,7 +7,11 @@ confident plane is the least-squares fit of thousands of its points, so on it th
 better estimate of the surface than any one fused voxel. A vertex moves only if it is on the
 fused surface (`seen`), within the plane's visible extent (grown by the band), within
 `band_m` of the plane and with its normal within `angle_deg` of the plane's: a drawer front set
-back 2 cm, or the edge where two faces meet, stays as fused.
+back 2 cm, or the edge where two faces meet, stays as fused. It moves all the way within half
+the band, less and less out to its edge (no step where the pull ends). The normals must be
+taken at a scale above the noise (`surface_normals`): marching cubes' own vertex normals on a
+noisy 1 cm fusion turn every which way, and gating by them left unmoved spikes among moved
+neighbours (NC 0.730 -> 0.698 on the seed-0 cabinet).
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from o2recon_core.priors.planes import Plane
+from o2recon_core.priors.planes import Plane, point_normals
 
 
 @dataclass
@@ -29,6 +33,11 @@ class Flattening:
     def to_json(self) -> dict:
         return {"moved_vertices": int(self.moved), "mean_shift_m": round(self.mean_shift_m, 5),
                 "planes_used": int(self.planes_used)}
+
+
+def surface_normals(vertices: np.ndarray, neighbours: int = 32) -> np.ndarray:
+    """Unit normals (V, 3) of mesh vertices from their `neighbours` nearest vertices (PCA, unoriented)."""
+    return point_normals(np.asarray(vertices, dtype=np.float64), neighbours)
 
 
 def flatten_on_planes(vertices: np.ndarray, normals: np.ndarray, seen: np.ndarray, planes: list[Plane],
@@ -52,7 +61,10 @@ def flatten_on_planes(vertices: np.ndarray, normals: np.ndarray, seen: np.ndarra
         if take.any():
             used += 1
             best[take] = np.abs(dist[take])
-            shift[take] = -dist[take, None] * p.normal
+            # all the way within half the band, then less to none at its edge: no step where it ends
+            pull = np.clip(2.0 - 2.0 * np.abs(dist[take]) / band_m, 0.0, 1.0)
+            shift[take] = -(pull * dist[take])[:, None] * p.normal
     moved = np.isfinite(best)
     out = (c + shift) @ R + center
-    return Flattening(out, int(moved.sum()), float(best[moved].mean()) if moved.any() else 0.0, used)
+    return Flattening(out, int(moved.sum()), float(np.linalg.norm(shift[moved], axis=1).mean()) if moved.any() else 0.0,
+                      used)

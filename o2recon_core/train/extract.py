@@ -121,13 +121,13 @@ def _flatten_seen(mesh: trimesh.Trimesh, seen: np.ndarray, views: ObjectViews, c
                   work: Path, reporter: Reporter) -> trimesh.Trimesh:
     """The mesh with its fused-surface vertices on the confident visible planes (`priors/flatten.py`),
     reported under `flatten` in `WORK/priors/priors.json`."""
-    from o2recon_core.priors.flatten import flatten_on_planes
+    from o2recon_core.priors.flatten import flatten_on_planes, surface_normals
     from o2recon_core.priors.planes import canonical_cloud, detect_planes
     from o2recon_core.priors.terms import PRIORS_DIR, plane_settings
 
     settings = plane_settings(cfg)
     planes = detect_planes(canonical_cloud(views, seed=cfg.seed), settings)
-    done = flatten_on_planes(mesh.vertices, mesh.vertex_normals, seen, planes, views.center, views.rotation,
+    done = flatten_on_planes(mesh.vertices, surface_normals(mesh.vertices), seen, planes, views.center, views.rotation,
                              settings.tolerance_m, settings.angle_deg)
     confident = sum(p.confident for p in planes)
     report = {"status": "on" if done.moved else "off: no seen vertex on a confident plane",
