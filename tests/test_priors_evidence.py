@@ -17,7 +17,7 @@ from test_priors import TABLE, box_views
 from o2recon_core.camera import backproject_depth
 from o2recon_core.priors.axes import axis_loss, fit_axis_frame, fused_normals, yaw_axes
 from o2recon_core.priors.flatten import flatten_on_planes
-from o2recon_core.priors.mirrored import mirrored_targets
+from o2recon_core.priors.mirrored import mirrored_loss, mirrored_targets
 from o2recon_core.priors.planes import detect_planes, point_normals
 from o2recon_core.priors.symmetry import MirrorPlane
 from o2recon_core.train.config import make_config
@@ -62,6 +62,14 @@ def test_axis_loss_pulls_only_gradients_near_an_axis() -> None:
     loss.backward()
     assert loss.item() > 0 and near.grad[0, 1] > 0  # descending it turns the gradient towards x
     assert axis_loss(far, axes, 25.0).item() == 0.0  # a slanted face is left alone
+
+
+def test_mirrored_loss_leaves_the_planes_tolerance_alone() -> None:
+    surface = torch.tensor([0.01, -0.02, 0.08])
+    free, margin = torch.tensor([0.05, -0.01]), torch.tensor([0.02, 0.02])
+    loss = mirrored_loss(surface, free, margin, 0.03)
+    assert abs(loss.item() - (0.05 / 3 + 0.03 / 2)) < 1e-6  # only the 8 cm miss and the inside free point
+    assert mirrored_loss(surface[:2], free[:1], margin[:1], 0.03).item() == 0.0
 
 
 def _table_hidden_right() -> tuple:

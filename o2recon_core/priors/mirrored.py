@@ -101,10 +101,13 @@ def mirrored_targets(views: ObjectViews, plane: MirrorPlane, tolerance: float = 
     return MirroredTargets(surface, free_r[keep], 0.5 * offsets[keep], len(points))
 
 
-def mirrored_loss(sdf_surface: torch.Tensor, sdf_free: torch.Tensor, free_margin: torch.Tensor) -> torch.Tensor:
-    """L1 of the SDF at the mirrored surface points plus the hinge ``relu(margin - sdf)`` at the
-    mirrored free-space points (each a mean; an empty set adds 0)."""
-    terms = [sdf_surface.abs().mean()] if sdf_surface.numel() else []
+def mirrored_loss(sdf_surface: torch.Tensor, sdf_free: torch.Tensor, free_margin: torch.Tensor,
+                  tolerance: float) -> torch.Tensor:
+    """``relu(|sdf| - tolerance)`` at the mirrored surface points (a reflection is only as exact
+    as its plane: on the seed-0 cabinet they lay a median 2.6 cm from the true side, so inside the
+    plane's tolerance they do not pull) plus the hinge ``relu(margin - sdf)`` at the mirrored
+    free-space points (each a mean; an empty set adds 0)."""
+    terms = [F.relu(sdf_surface.abs() - tolerance).mean()] if sdf_surface.numel() else []
     if sdf_free.numel():
         terms.append(F.relu(free_margin - sdf_free).mean())
     return torch.stack(terms).sum() if terms else sdf_surface.sum() + sdf_free.sum()

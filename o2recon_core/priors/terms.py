@@ -118,7 +118,8 @@ def _mirrored(views: ObjectViews, config: TrainConfig, plane: MirrorPlane | None
     if not targets.count:
         return None
     return (_tensor(views.to_normalized(targets.surface), device), _tensor(views.to_normalized(targets.free), device),
-            _tensor(targets.free_margin / views.scale, device), plane.confidence)
+            _tensor(targets.free_margin / views.scale, device), plane.confidence,
+            config.priors.symmetry_tolerance_m / views.scale)
 
 
 def _axis_frame(views: ObjectViews, config: TrainConfig, report: dict[str, Any], reporter: Reporter,
@@ -162,7 +163,8 @@ class ShapePriors:
         self.contact: tuple[torch.Tensor, torch.Tensor] | None = None  # points, quadrant
         self.below: tuple[torch.Tensor, torch.Tensor] | None = None  # points, depth (normalised)
         self.hidden: HiddenTargets | None = None  # the planes prior's targets, for the ray sampler
-        self.mirrored: tuple[torch.Tensor, torch.Tensor, torch.Tensor, float] | None = None  # surface, free, margin, conf
+        # surface, free, margin, confidence, tolerance (normalised)
+        self.mirrored: tuple[torch.Tensor, torch.Tensor, torch.Tensor, float, float] | None = None
         self.axis: tuple[torch.Tensor, torch.Tensor, float, float] | None = None  # candidates, axes, conf, cell
 
     @classmethod
@@ -246,11 +248,11 @@ class ShapePriors:
             out["support"] = (L.contact_loss(s[:len(idx)], quadrant[idx], 4)
                               + L.below_floor_loss(s[len(idx):], depth[jdx]))
         if self.mirrored is not None and config.loss.mirrored > 0:
-            surface, free, margin, confidence = self.mirrored
+            surface, free, margin, confidence, tolerance = self.mirrored
             i = self._pick(len(surface), p.mirrored_samples, generator)
             j = self._pick(len(free), p.mirrored_samples, generator)
             s = field.sdf_only(torch.cat([surface[i], free[j]]))
-            out["mirrored"] = confidence * mirrored_loss(s[:len(i)], s[len(i):], margin[j])
+            out["mirrored"] = confidence * mirrored_loss(s[:len(i)], s[len(i):], margin[j], tolerance)
         if self.axis is not None and config.loss.axis_normals > 0:
             candidates, axes, confidence, cell = self.axis
             idx = self._pick(len(candidates), p.axis_samples, generator)
