@@ -150,6 +150,10 @@ def test_priors_report_the_new_evidence_and_train_with_it(tmp_path) -> None:
     assert "status" in report["mirrored"] and "symmetry" in report
     seen = set(trainer.step()) | set(trainer.step())
     assert "axis_normals" in seen
+    # the plane of a box seen from the front maps what was seen onto itself: nothing to add
+    few = report["mirrored"]
+    assert few["status"] == "on" or (few["status"].startswith("off") and few["surface_share"] < 0.01)
+    assert ("mirrored" in seen) == (few["status"] == "on")
     off = Trainer(views, make_config("fast", ["schedule.iters=1", "fit_bounds=false"]), tmp_path / "off")
     assert not {"axis_normals", "mirrored"} & set(off.step())
 

@@ -111,11 +111,14 @@ def _mirrored(views: ObjectViews, config: TrainConfig, plane: MirrorPlane | None
         reporter.log("mirrored targets: off (no confident mirror plane)")
         return None
     targets = mirrored_targets(views, plane, config.priors.symmetry_tolerance_m, config.seed)
-    status = "on" if targets.count else "off: every reflection lands on seen or seen-through space"
+    share = len(targets.surface) / max(1, targets.sources)
+    status = ("on" if share >= config.priors.mirrored_min_share else
+              f"off: {share:.2%} of the reflected points land in unseen space (the plane maps the seen part "
+              "onto itself)")
     report["mirrored"] = {"status": status, "confidence": round(plane.confidence, 4), **targets.to_json()}
     reporter.log(f"mirrored targets: {len(targets.surface)} surface, {len(targets.free)} free space "
                  f"(of {targets.sources} visible points reflected): {status}")
-    if not targets.count:
+    if status != "on":
         return None
     return (_tensor(views.to_normalized(targets.surface), device), _tensor(views.to_normalized(targets.free), device),
             _tensor(targets.free_margin / views.scale, device), plane.confidence,

@@ -134,7 +134,8 @@ class LossConfig:
     support: float = 0.0
     # axis-aligned normals in unseen space where the seen part is axis-aligned (priors/axes.py),
     # and the seen surface and free space mirrored across a confident plane as SDF targets in
-    # unseen space (priors/mirrored.py); each x its evidence's confidence (0 = off)
+    # unseen space (priors/mirrored.py); each x its evidence's confidence (0 = off). Off: at 0.1
+    # and 0.2 both cost the seed-0 cabinet F@5cm (docs/reconstruction.md, "Axis-aligned normals")
     axis_normals: float = 0.0
     mirrored: float = 0.0
 
@@ -172,8 +173,11 @@ class PriorConfig:
     axis_samples: int = 512  # candidate points per iteration
     axis_cells: int = 32  # candidate grid per side of the bounding cube
     mirrored_samples: int = 512  # mirrored surface and free-space targets per iteration, each
+    # share of the reflected visible points that must land in unseen space for the mirrored
+    # targets to be on (the seed-24 pouf's plane maps its seen part onto itself: 0.17%)
+    mirrored_min_share: float = 0.01
     # extraction: fused surface vertices projected onto the confident visible planes within
-    # `plane_tolerance_m` (priors/flatten.py)
+    # `plane_tolerance_m` (priors/flatten.py). Off: it lowered NC on the seed-0 cabinet
     flatten_seen: bool = False
 
 
@@ -306,7 +310,7 @@ _RULES: tuple[tuple[str, str, Any], ...] = tuple((key, *rule) for key, rule in (
     ("priors.support_max_gap_m", _at_least(0)), ("priors.support_samples", _at_least(1)),
     ("priors.axis_angle_deg", _POSITIVE), ("priors.axis_min_share", _FRACTION), ("priors.axis_snap_deg", _POSITIVE),
     ("priors.axis_band", _POSITIVE), ("priors.axis_samples", _at_least(1)), ("priors.axis_cells", _at_least(2)),
-    ("priors.mirrored_samples", _at_least(1)),
+    ("priors.mirrored_samples", _at_least(1)), ("priors.mirrored_min_share", _FRACTION),
     ("schedule.iters", _at_least(0)), ("schedule.stage1_iters", _at_least(0)), ("schedule.lr", _POSITIVE),
     ("schedule.warmup_iters", _at_least(0)), ("schedule.step_every", _at_least(1)),
     ("schedule.step_gamma", _OPEN_FRACTION), ("schedule.cosine_min", _FRACTION), ("schedule.anneal_end", _at_least(0)),
