@@ -10,7 +10,7 @@ visible points' dominant horizontal direction), refined by a yaw about z:
   (`fusion.tsdf.fuse_views`, the frames' noise averaged), its surface points' PCA normals over
   `NEIGHBOURS` neighbours (~4 cm at 1 cm voxels). Raw depth points' normals over 16
   neighbours are noise at 3 m: on the seed-0 cabinet only 15% lay within 15 degrees of an axis;
-  the fused surface's give 62-75%, the pouf of seed 24 16% of its sides;
+  the fused surface's give 66-68%, the seed-7 chair's 85%, the pouf of seed 24 16% of its sides;
 - *share*: the visible normals within `angle_deg` of one of the frame's three axes;
 - *side share*: the same among the normals that are not vertical (the sides). A round object
   with a flat top can pass the first test on its top alone; its sides turn through every yaw,
