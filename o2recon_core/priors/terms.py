@@ -1,12 +1,12 @@
 """The priors as loss terms of the trainer: found once from the views, sampled every iteration.
 
 `ShapePriors.create` runs the detectors (`symmetry.py`, `support.py`, `planes.py`, `axes.py`,
-`mirrored.py`) on the
-trainer's views (normalised to the bounding sphere), writes `WORK/priors/priors.json` (what was
-found, the planes and their confidences, why a prior is off) and `WORK/priors/symmetry.png`, and
-keeps in the field's frame only what the terms need (the planes' hidden-pixel targets go to the
-ray sampler, `hidden`). `terms` returns the unweighted terms of one iteration;
-its random draws use the trainer's torch generator, so resuming reproduces them.
+`mirrored.py`) on the trainer's views (normalised to the bounding sphere), writes
+`WORK/priors/priors.json` (what was found, the planes and their confidences, why a prior is off)
+and `WORK/priors/symmetry.png`, and keeps in the field's frame only what the terms need (the
+planes' hidden-pixel targets go to the ray sampler, `hidden`). `terms` returns the unweighted
+terms of one iteration; its random draws use the trainer's torch generator, so resuming
+reproduces them.
 """
 
 from __future__ import annotations
@@ -81,7 +81,6 @@ def _plane_targets(views: ObjectViews, config: TrainConfig, report: dict[str, An
     return targets if status == "on" else None
 
 
-
 def _mirror_plane(views: ObjectViews, config: TrainConfig, folder: Path, report: dict[str, Any],
                   reporter: Reporter) -> MirrorPlane | None:
     """The best vertical mirror plane, reported (and drawn) under `symmetry`; None unless confident."""
@@ -103,7 +102,8 @@ def _mirror_plane(views: ObjectViews, config: TrainConfig, folder: Path, report:
 
 
 def _mirrored(views: ObjectViews, config: TrainConfig, plane: MirrorPlane | None, report: dict[str, Any],
-              reporter: Reporter, device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, float] | None:
+              reporter: Reporter, device: torch.device
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, float, float] | None:
     """The confident plane's mirrored targets in the field's frame (surface, free, free margin,
     confidence); reported under `mirrored`."""
     if plane is None:
