@@ -80,7 +80,7 @@ def test_the_blender_reader_follows_a_real_run_scene(small_scene: Path, tmp_path
     summary = next(s for s in list_objects(open_scene(small_scene)) if s.usable)
     work = tmp_path / "work"
     tiny = ["rays.rays_per_iter=32", "renderer.n_samples=4", "renderer.n_depth_samples=4", "renderer.n_importance=0",
-            "schedule.stage1_iters=2", "checkpoint_every=0", "extract_resolution=16"]
+            "schedule.stage1_iters=2", "checkpoint_every=0", "extract.resolution=16"]
     argv = [sys.executable, "-m", "o2recon_core", "--progress", "json", "run-scene", str(small_scene),
             "--work", str(work), "--objects", str(summary.id), "--no-inpaint", "--no-baseline", "--no-metrics",
             "--iters", "2", *sum([["--set", s] for s in tiny], [])]
