@@ -29,10 +29,10 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("o2recon_core.synth",),  # generated scenes (write scans, use objects' rules)
     ("o2recon_core.evaluate",),  # metrics against ground truth
     ("o2recon_core.inpaint",),  # sketches, depth in-painting, projection: ObjectViews -> ObjectViews
-    ("o2recon_core.priors",),  # weight-free shape priors
     ("o2recon_core.field",),  # encodings, grids, SDFs
     ("o2recon_core.render",),  # NeuS sampling and compositing
     ("o2recon_core.fusion",),  # TSDF, blending, carving
+    ("o2recon_core.priors",),  # weight-free shape priors, read from the views and their fusion
     ("o2recon_core.train.config",),  # training's own sections (field, renderer, rays, losses, schedule, extract)
     ("o2recon_core.config",),  # the settings root: assembles every stage's section, presets, --set (#26)
     ("o2recon_core.train",),  # rays, losses, trainer, callbacks, checkpoints (they store the whole tree), extraction

@@ -15,7 +15,8 @@ from test_planes import _box_cloud, _cabinet_views, _sphere_cloud
 from test_priors import TABLE, box_views
 
 from o2recon_core.camera import backproject_depth
-from o2recon_core.priors.axes import axis_loss, fit_axis_frame, fused_normals, yaw_axes
+from o2recon_core.train.losses import axis_normal_loss
+from o2recon_core.priors.axes import fit_axis_frame, fused_normals, yaw_axes
 from o2recon_core.priors.flatten import flatten_on_planes
 from o2recon_core.priors.mirrored import mirrored_loss, mirrored_targets
 from o2recon_core.priors.planes import detect_planes, point_normals
@@ -58,10 +59,10 @@ def test_axis_loss_pulls_only_gradients_near_an_axis() -> None:
     tilt = lambda deg: torch.tensor([[np.cos(np.deg2rad(deg)), np.sin(np.deg2rad(deg)), 0.0]],  # noqa: E731
                                     dtype=torch.float32, requires_grad=True)
     near, far = tilt(10.0), tilt(40.0)
-    loss = axis_loss(near, axes, 25.0)
+    loss = axis_normal_loss(near, axes, 25.0)
     loss.backward()
     assert loss.item() > 0 and near.grad[0, 1] > 0  # descending it turns the gradient towards x
-    assert axis_loss(far, axes, 25.0).item() == 0.0  # a slanted face is left alone
+    assert axis_normal_loss(far, axes, 25.0).item() == 0.0  # a slanted face is left alone
 
 
 def test_mirrored_loss_leaves_the_planes_tolerance_alone() -> None:

@@ -24,17 +24,13 @@ backrest is not turned upright).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
-import torch
-import torch.nn.functional as F
 
 from o2recon_core.errors import O2ReconError
 from o2recon_core.fusion.tsdf import fuse_views
 from o2recon_core.priors.planes import point_normals
-from o2recon_core.train.losses import masked_mean
 from o2recon_core.views import ObjectViews
 
 #: Neighbours per fused-surface normal, and the most surface points used.
@@ -108,12 +104,3 @@ def fit_axis_frame(normals: np.ndarray, angle_deg: float = 15.0, min_share: floa
     assert best is not None
     best.confident = best.share >= min_share and best.side_share >= min_share
     return best
-
-
-def axis_loss(gradients: torch.Tensor, axes: torch.Tensor, snap_deg: float) -> torch.Tensor:
-    """Mean ``1 - |cos|`` between the field's gradients (P, 3) and their nearest axis (rows of
-    `axes`, the field's frame), over the gradients already within `snap_deg` of one; 0 (still
-    differentiable) when none is."""
-    cos = (F.normalize(gradients, dim=-1) @ axes.T).abs().max(dim=-1).values
-    near = cos.detach() >= math.cos(math.radians(snap_deg))
-    return masked_mean(1.0 - cos, near)

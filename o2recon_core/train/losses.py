@@ -9,6 +9,8 @@ front of it is empty, so the hidden part must lie behind its occluder.
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 
@@ -106,3 +108,12 @@ def contact_loss(sdf: torch.Tensor, group: torch.Tensor, groups: int) -> torch.T
 def below_floor_loss(sdf: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
     """Under the floor nothing of the object lies: SDF >= the depth under it (a hinge)."""
     return F.relu(depth - sdf).mean() if sdf.numel() else sdf.sum()
+
+
+def axis_normal_loss(gradients: torch.Tensor, axes: torch.Tensor, snap_deg: float) -> torch.Tensor:
+    """Mean ``1 - |cos|`` between the field's gradients (P, 3) and their nearest axis (rows of
+    `axes`, the field's frame), over the gradients already within `snap_deg` of one; 0 (still
+    differentiable) when none is."""
+    cos = (F.normalize(gradients, dim=-1) @ axes.T).abs().max(dim=-1).values
+    near = cos.detach() >= math.cos(math.radians(snap_deg))
+    return masked_mean(1.0 - cos, near)

@@ -24,7 +24,7 @@ from o2recon_core.config import Config
 from o2recon_core.field.model import NeuSField
 from o2recon_core.field.sdf import sdf_and_gradient
 from o2recon_core.fileio import write_json
-from o2recon_core.priors.axes import axis_loss, fit_axis_frame, fused_normals
+from o2recon_core.priors.axes import fit_axis_frame, fused_normals
 from o2recon_core.priors.mirrored import mirrored_loss, mirrored_targets
 from o2recon_core.priors.observations import unseen, visible_cloud
 from o2recon_core.priors.planes import (HiddenTargets, PlaneSettings, canonical_cloud, detect_planes, hidden_targets,
@@ -263,5 +263,5 @@ class ShapePriors:
             x = candidates[idx] + cell * (torch.rand((len(idx), 3), device=self.device, generator=generator) - 0.5)
             s, _, grad = sdf_and_gradient(field.sdf, x, field.gradient_method, True, field.fd_eps)
             near = s.detach().abs() < p.axis_band
-            out["axis_normals"] = confidence * axis_loss(grad[near], axes, p.axis_snap_deg)
+            out["axis_normals"] = confidence * L.axis_normal_loss(grad[near], axes, p.axis_snap_deg)
         return out
