@@ -460,7 +460,16 @@ def _add_extract(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="change a trained setting for this extraction, e.g. extract_carve=false, "
                         "fusion_full_weight=3 (docs/reconstruction.md)")
+    _add_mesh_product_flags(p)
     p.set_defaults(handler=_run_extract)
+
+
+def _add_mesh_product_flags(p: argparse.ArgumentParser) -> None:
+    """`--faces N` and `--glb` of `extract` and `run` (docs/meshes.md)."""
+    p.add_argument("--faces", type=int, default=None, metavar="N",
+                   help="decimate the mesh to about N faces, keeping its colours and observed/completed attribute")
+    p.add_argument("--glb", action="store_true", help="also write a .glb beside the .ply, its colours baked into a "
+                                                      "texture on a UV atlas")
 
 
 def _run_extract(args: argparse.Namespace, reporter: Reporter) -> int:
@@ -469,7 +478,7 @@ def _run_extract(args: argparse.Namespace, reporter: Reporter) -> int:
 
     path = extract_mesh(args.work, args.out, args.resolution, True if args.keep_unseen else None,
                         resolve_device(args.device), reporter, keep_observed=False if args.field_only else None,
-                        overrides=args.overrides)
+                        overrides=args.overrides, faces=args.faces, glb=args.glb)
     _say(reporter, f"wrote {path}")
     reporter.result(mesh=str(path))
     return 0
@@ -481,6 +490,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--object", type=int, required=True, help="instance id (see `o2recon objects`)")
     p.add_argument("--work", type=Path, required=True, help="the object's work folder")
     _add_object_run_flags(p, "folder of sketch PNGs named <frame id>.png")
+    _add_mesh_product_flags(p)
     _add_resume_or_force(p, "reuse WORK's views and continue its checkpoint")
     _add_train_settings(p)
     p.set_defaults(handler=_run_run)
@@ -507,7 +517,7 @@ def _run_run(args: argparse.Namespace, reporter: Reporter) -> int:
         raise ConfigError("say how the hidden parts are marked: --sketch DIR, --simulate-sketch or --no-inpaint")
     options = RunOptions(sketch_dir=args.sketch, simulate_sketch=bool(args.simulate_sketch),
                          inpaint=not args.no_inpaint, baseline=not args.no_baseline, metrics=not args.no_metrics,
-                         resume=args.resume, force=args.force)
+                         resume=args.resume, force=args.force, faces=args.faces, glb=args.glb)
     # --device runs the in-painting's diffusion model too
     config = _train_config(args, {**_inpaint_flags(args), **_selection_flags(args),
                                   "inpaint.device": args.device})
@@ -532,6 +542,11 @@ def _say_metrics_and_result(reporter: Reporter, summary: dict, footer: str | Non
     for method, by_gt in summary.get("metrics", {}).items():
         for kind, metrics in by_gt.items():
             _say(reporter, f"  {method:8s} vs gt/{kind:8s}: {summary_line(metrics)}")
+    seen = summary.get("observation")
+    if seen:
+        agree = seen.get("agreement_vs_visible")
+        _say(reporter, f"  mesh vertices: {seen['observed_share']:.1%} observed, {seen['completed_share']:.1%} completed"
+                       + ("" if agree is None else f" (the flags agree with gt/visible on {agree:.1%})"))
     if footer:
         _say(reporter, footer)
     reporter.result(**summary)

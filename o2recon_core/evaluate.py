@@ -143,15 +143,23 @@ def load_points(path: str | Path, seed: int = 0, density: float = DENSITY,
     return load_samples(path, seed, density, min_points, max_points, warn).points
 
 
+def _draw_on_faces(mesh: trimesh.Trimesh, count: int, rng: np.random.Generator
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`count` uniform surface positions: faces drawn by area, and (r1, r2) such that the point is
+    ``a + r1 (b - a) + r2 (c - a)`` of its face's corners."""
+    area = np.asarray(mesh.area_faces, dtype=np.float64)
+    face = rng.choice(len(area), size=count, p=area / area.sum())
+    r1, r2 = rng.random(count), rng.random(count)
+    flip = r1 + r2 > 1.0  # fold the unit square onto the triangle
+    r1[flip], r2[flip] = 1.0 - r1[flip], 1.0 - r2[flip]
+    return face, r1, r2
+
+
 def sample_mesh(mesh: trimesh.Trimesh, count: int, rng: np.random.Generator) -> Samples:
     """`count` points uniformly on the surface: faces drawn by area, positions uniform inside
     them; each point carries its face's normal."""
     tris = np.asarray(mesh.triangles, dtype=np.float64)
-    area = np.asarray(mesh.area_faces, dtype=np.float64)
-    face = rng.choice(len(tris), size=count, p=area / area.sum())
-    r1, r2 = rng.random(count), rng.random(count)
-    flip = r1 + r2 > 1.0  # fold the unit square onto the triangle
-    r1[flip], r2[flip] = 1.0 - r1[flip], 1.0 - r2[flip]
+    face, r1, r2 = _draw_on_faces(mesh, count, rng)
     a, b, c = tris[face, 0], tris[face, 1], tris[face, 2]
     cross = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])[face]  # never zero: area-drawn
     normals = cross / np.linalg.norm(cross, axis=1, keepdims=True)
@@ -334,6 +342,50 @@ def score_split(pred: Samples | np.ndarray, complete: Samples | np.ndarray, visi
     split["unavailable"] = {k: why for k, why in reasons.items() if why is not None}
     return {"complete": _metrics(p, c, pred_to_c, c_to_pred, threshold_cm),
             "visible": _metrics(p, v, pred_to_v, v_to_pred, threshold_cm), "split": split}
+
+
+def observed_agreement(vertices: np.ndarray, observed: np.ndarray, visible: Samples | np.ndarray,
+                       seen_cm: float = SEEN_CM) -> dict[str, float]:
+    """How well a mesh's `observed` vertex flags match the seen/hidden split of the visible ground
+    truth: a vertex is seen when it lies within `seen_cm` of gt/visible (the split's rule).
+    {"agreement" (share of vertices where flag and split agree), "observed_share", "seen_share"}."""
+    ref = Samples.of(visible).points
+    d = nearest_neighbours(np.asarray(vertices, dtype=np.float64), ref).distance
+    seen, flagged = d < seen_cm / 100.0, np.asarray(observed) > 0
+    return {"agreement": float(np.mean(seen == flagged)), "observed_share": float(flagged.mean()),
+            "seen_share": float(seen.mean())}
+
+
+def surface_colors(mesh: trimesh.Trimesh, count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """`count` points uniformly on the surface and their colours (RGB in 0..1, sRGB as stored),
+    interpolated barycentrically from the vertex colours, or looked up in the texture at the
+    interpolated UVs (nearest texel) for a textured mesh."""
+    tris = np.asarray(mesh.triangles, dtype=np.float64)
+    face, r1, r2 = _draw_on_faces(mesh, count, rng)
+    lam = np.stack([1.0 - r1 - r2, r1, r2], axis=1)
+    corners = np.asarray(mesh.faces)[face]
+    points = np.einsum("nk,nkc->nc", lam, tris[face])
+    if mesh.visual.kind == "texture":
+        uv = np.einsum("nk,nkc->nc", lam, np.asarray(mesh.visual.uv, dtype=np.float64)[corners])
+        image = np.asarray(mesh.visual.material.baseColorTexture.convert("RGB"), dtype=np.float64) / 255.0
+        h, w = image.shape[:2]
+        x = np.clip((uv[:, 0] * w).astype(int), 0, w - 1)
+        y = np.clip(((1.0 - uv[:, 1]) * h).astype(int), 0, h - 1)
+        return points, image[y, x]
+    rgb = np.asarray(mesh.visual.vertex_colors, dtype=np.float64)[:, :3] / 255.0
+    return points, np.einsum("nk,nkc->nc", lam, rgb[corners])
+
+
+def color_difference(reference: trimesh.Trimesh, other: trimesh.Trimesh, count: int = 100_000,
+                     seed: int = 0) -> float:
+    """Mean absolute difference (0..1 sRGB, over channels) between the colours of points sampled on
+    `other` and of the nearest of 3x as many points sampled on `reference`: how much decimation
+    or baking changed what the mesh looks like."""
+    rng = np.random.default_rng(seed)
+    ref_points, ref_rgb = surface_colors(reference, 3 * count, rng)
+    points, rgb = surface_colors(other, count, rng)
+    _, nearest = cKDTree(ref_points).query(points, workers=-1)
+    return float(np.mean(np.abs(rgb - ref_rgb[nearest])))
 
 
 def evaluate_paths(pred: str | Path, gt: str | Path, threshold_cm: float = 5.0,

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 import trimesh
@@ -200,6 +200,39 @@ def keep_largest_components(mesh: trimesh.Trimesh, min_fraction: float = 0.05,
     return _keep_faces(mesh, keep)
 
 
+#: `remove_floaters`' defaults: a part is a floater when its area is below this share of the
+#: largest part's and below `FLOATER_KEEP_AREA_M2` (a 40 cm chair leg, 3 cm thick, has ~0.05 m^2).
+FLOATER_SHARE = 0.02
+FLOATER_KEEP_AREA_M2 = 0.01
+
+
+def remove_floaters(mesh: trimesh.Trimesh, share: float = FLOATER_SHARE,
+                    keep_area_m2: float = FLOATER_KEEP_AREA_M2) -> trimesh.Trimesh:
+    """Drop small floating pieces: face-connected parts whose surface area is below `share` of the
+    largest part's and below `keep_area_m2`. By area, not faces, so that a decimated mesh (large
+    faces on flat parts) is judged like the dense one; the absolute floor keeps a chair's legs,
+    cut off from the seat by occlusion, in a room-sized mesh whose largest part is the floor."""
+    if len(mesh.faces) == 0:
+        return mesh.copy()
+    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(mesh.faces))
+    area = np.bincount(labels, weights=np.asarray(mesh.area_faces, dtype=np.float64))
+    big = (area >= share * area.max()) | (area >= keep_area_m2)
+    return _keep_faces(mesh, big[labels])
+
+
+def barycentric_2d(points: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Barycentric coordinates (N, 3) of 2-D `points` (N, 2) in `triangles` (N, 3, 2), and whether
+    each point lies inside its triangle (edges included; never in a degenerate one)."""
+    a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
+    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        l1 = ((points[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (points[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])) / area
+        l2 = ((b[:, 0] - a[:, 0]) * (points[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (points[:, 0] - a[:, 0])) / area
+        l0 = 1.0 - l1 - l2
+        inside = (area != 0) & (l0 >= -1e-9) & (l1 >= -1e-9) & (l2 >= -1e-9)
+    return np.stack([l0, l1, l2], axis=1), inside
+
+
 def _rasterize_first_hits(vertices: np.ndarray, faces: np.ndarray, K: Intrinsics, pose: np.ndarray,
                           stride: int, max_pairs: int = 2_000_000) -> tuple[np.ndarray, np.ndarray]:
     """Depth and face id of the first hit along camera rays through every `stride`-th pixel.
@@ -241,15 +274,9 @@ def _rasterize_first_hits(vertices: np.ndarray, faces: np.ndarray, K: Intrinsics
         pi = i0[rep] + local % w[rep]
         pj = j0[rep] + local // w[rep]
         f = cand[rep]
-        p = np.stack([us[pi], vs[pj]], axis=1)
-        a, b, cc = tri_uv[f, 0], tri_uv[f, 1], tri_uv[f, 2]
-        area = (b[:, 0] - a[:, 0]) * (cc[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (cc[:, 0] - a[:, 0])
+        lam, inside = barycentric_2d(np.stack([us[pi], vs[pj]], axis=1), tri_uv[f])
         with np.errstate(divide="ignore", invalid="ignore"):
-            l1 = ((p[:, 0] - a[:, 0]) * (cc[:, 1] - a[:, 1]) - (p[:, 1] - a[:, 1]) * (cc[:, 0] - a[:, 0])) / area
-            l2 = ((b[:, 0] - a[:, 0]) * (p[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (p[:, 0] - a[:, 0])) / area
-            l0 = 1.0 - l1 - l2
-            inside = (area != 0) & (l0 >= -1e-9) & (l1 >= -1e-9) & (l2 >= -1e-9)
-            depth = 1.0 / (l0 / tri_z[f, 0] + l1 / tri_z[f, 1] + l2 / tri_z[f, 2])
+            depth = 1.0 / np.sum(lam / tri_z[f], axis=1)
         pix = (pj * nu + pi)[inside]
         depth, f = depth[inside], f[inside]
         order = np.lexsort((depth, pix))
@@ -305,13 +332,50 @@ def remove_unseen_faces(mesh: trimesh.Trimesh, poses: np.ndarray, intrinsics: In
     for pose, K in zip(poses, Ks):
         zbuf, fbuf = _rasterize_first_hits(vertices, faces, K, pose, stride)
         seen[fbuf[fbuf >= 0]] = True
-        uv, z = project(centres, K, pose)
-        with np.errstate(invalid="ignore"):
-            in_view = (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < K.width - 0.5) \
-                & (uv[:, 1] >= -0.5) & (uv[:, 1] < K.height - 0.5) & ~seen
-        idx = np.nonzero(in_view)[0]
-        seen[idx[z[idx] <= _farthest_neighbour_hit(zbuf, uv[idx], stride) + tol]] = True
+        idx, _, _ = _in_front(centres, ~seen, zbuf, K, pose, stride, tol)
+        seen[idx] = True
     return _keep_faces(mesh, seen)
+
+
+def _in_front(points: np.ndarray, candidates: np.ndarray, zbuf: np.ndarray, K: Intrinsics, pose: np.ndarray,
+              stride: int, tol: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Indices of the `candidates` (bool per point) that project into the image no farther than
+    `tol` behind the first hits around them (`_farthest_neighbour_hit`), with their pixel
+    coordinates and depths: the points on the surface the camera sees."""
+    uv, z = project(points, K, pose)
+    with np.errstate(invalid="ignore"):
+        in_view = (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < K.width - 0.5) \
+            & (uv[:, 1] >= -0.5) & (uv[:, 1] < K.height - 0.5) & candidates
+    idx = np.nonzero(in_view)[0]
+    front = z[idx] <= _farthest_neighbour_hit(zbuf, uv[idx], stride) + tol
+    return idx[front], uv[idx[front]], z[idx[front]]
+
+
+def observed_vertices(mesh: trimesh.Trimesh, frames: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]],
+                      intrinsics: Intrinsics, band_m: float, stride: int = 1) -> np.ndarray:
+    """Which vertices a camera saw (bool per vertex). `frames` gives (camera-to-world pose, the
+    object's mask, sensor depth) on the `intrinsics` grid. A vertex is seen when in one of them
+    it lies on the mesh's surface that camera sees (the mesh itself the only occluder, as in
+    `remove_unseen_faces`, with rays through every `stride`-th pixel), at a pixel of the
+    object's mask, and the sensor's depth there is within `band_m` of the vertex or missing.
+    Missing depth counts as seen: grazing surfaces, projector shadows and depth edges return
+    none, yet the camera saw them and the mask says they are this object's; depth that is there
+    and disagrees says the vertex is not what the sensor saw (a bulge, a completed side)."""
+    vertices, faces = np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces)
+    seen = np.zeros(len(vertices), dtype=bool)
+    if len(faces) == 0:
+        return seen
+    tol = 0.01 * float(np.linalg.norm(np.ptp(vertices, axis=0)))
+    for pose, mask, depth in frames:
+        pose = np.asarray(pose, dtype=np.float64)
+        zbuf, _ = _rasterize_first_hits(vertices, faces, intrinsics, pose, stride)
+        idx, uv, z = _in_front(vertices, ~seen, zbuf, intrinsics, pose, stride, tol)
+        pu = np.clip(np.round(uv[:, 0]).astype(int), 0, intrinsics.width - 1)
+        pv = np.clip(np.round(uv[:, 1]).astype(int), 0, intrinsics.height - 1)
+        d = np.asarray(depth)[pv, pu]
+        ok = np.asarray(mask)[pv, pu] & (~(d > 0) | (np.abs(d - z) < band_m))
+        seen[idx[ok]] = True
+    return seen
 
 
 def color_vertices(mesh: trimesh.Trimesh, colors: np.ndarray) -> trimesh.Trimesh:

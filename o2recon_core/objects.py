@@ -463,6 +463,19 @@ def depth_reader(scene: Scene, edge_jump: float) -> Callable[[int], np.ndarray]:
     return lambda frame_id: drop_depth_edges(scene.depth(frame_id), edge_jump)
 
 
+def object_sightings(scene: Scene, object_id: int, selection: ObjectSelection | None = None
+                     ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(pose, mask, depth) of every usable frame that shows the object, on the depth grid, its
+    mask cleaned and its depth read as the views read theirs: every camera of the scan that saw
+    it, not only the views chosen for training (what `mesh.observed_vertices` asks)."""
+    selection = selection or ObjectSelection()
+    read_depth = depth_reader(scene, selection.edge_jump)
+    for fid in scene.frame_ids:
+        mask = clean_mask(scene.to_depth_grid(scene.instance(fid)) == int(object_id), selection.kernel)
+        if mask.any():
+            yield scene.poses[fid], mask, read_depth(fid)
+
+
 def canonical_rotation(points: np.ndarray, up: np.ndarray, cameras: np.ndarray) -> np.ndarray:
     """World -> the object's canonical frame (3, 3): z is the scan's `up`, x the points' dominant
     horizontal direction (principal axis of their projection on the floor plane), signed towards

@@ -24,6 +24,7 @@ from o2recon_core.views import ObjectViews
 
 METRICS_JSON = "metrics.json"
 MESH_PLY = "mesh.ply"
+MESH_GLB = "mesh.glb"  # beside mesh.ply with --glb
 TSDF_PLY = "tsdf.ply"
 
 
@@ -40,6 +41,8 @@ class RunOptions:
     metrics: bool = True  # score against the scene's ground truth, where it has one
     resume: bool = False  # reuse the work folder's views and continue its checkpoint
     force: bool = False  # start over where the work folder has a checkpoint (else refused without `resume`)
+    faces: int | None = None  # decimate the mesh to about this many faces (`mesh_products.decimate`)
+    glb: bool = False  # a textured GLB beside the mesh
 
 
 def _peak_rss_mib() -> float:
@@ -105,6 +108,26 @@ def evaluate_against_groundtruth(scene: Any, object_id: int, meshes: dict[str, P
             for name, mesh in meshes.items()}
 
 
+def mesh_observation(mesh_path: Path, scene: Any | None, object_id: int) -> dict[str, float]:
+    """The completed mesh's observed / completed shares (`mesh_attributes.py`) and, where `scene`
+    has a gt/visible mesh of the object, how well the observed flags agree with it
+    (`evaluate.observed_agreement`)."""
+    import numpy as np
+
+    from o2recon_core.evaluate import load_samples, observed_agreement
+    from o2recon_core.mesh_attributes import OBSERVED, has_observation, load_mesh, observation_shares
+    from o2recon_core.scan.groundtruth import visible_mesh_path
+
+    mesh = load_mesh(mesh_path)
+    out = {k: round(v, 4) for k, v in observation_shares(mesh).items()}
+    visible = visible_mesh_path(scene, object_id) if scene is not None and has_observation(mesh) else None
+    if visible is not None:
+        agree = observed_agreement(mesh.vertices, np.asarray(mesh.vertex_attributes[OBSERVED]),
+                                   load_samples(visible, seed=1))
+        out.update(agreement_vs_visible=round(agree["agreement"], 4), seen_share_vs_visible=round(agree["seen_share"], 4))
+    return out
+
+
 def run_object(scene_path: str | Path, object_id: int, work: str | Path, config: TrainConfig,
                options: RunOptions | None = None, reporter: Reporter = QUIET) -> dict[str, Any]:
     """Every stage for one object; returns paths, per-stage seconds, metrics and peak memory.
@@ -135,7 +158,8 @@ def start_over(work: Path, force: bool) -> None:
 
     if not force:
         refuse_to_start_over(work)
-    for stale in (checkpoint_path(work), work / VIEWS_JSON, work / MESH_PLY, work / TSDF_PLY, work / METRICS_JSON):
+    for stale in (checkpoint_path(work), work / VIEWS_JSON, work / MESH_PLY, work / MESH_GLB, work / TSDF_PLY,
+                  work / METRICS_JSON):
         stale.unlink(missing_ok=True)
 
 
@@ -166,7 +190,8 @@ def _run_object(scene: Any, object_id: int, work: Path, config: TrainConfig, opt
     gc.collect()  # the semantic step refers back to the trainer
 
     with timed(timings, "extract_s"):
-        mesh_path = extract_mesh(work, work / MESH_PLY, device=config.device, reporter=reporter, views=views)
+        mesh_path = extract_mesh(work, work / MESH_PLY, device=config.device, reporter=reporter, views=views,
+                                 faces=options.faces, glb=options.glb)
     summary["mesh"] = str(mesh_path)
 
     meshes = {"o2recon": mesh_path}
@@ -179,6 +204,7 @@ def _run_object(scene: Any, object_id: int, work: Path, config: TrainConfig, opt
         summary["tsdf_mesh"] = str(meshes["tsdf"])
     with timed(timings, "evaluate_s"):
         metrics = evaluate_against_groundtruth(scene, object_id, meshes) if options.metrics else {}
+        summary["observation"] = mesh_observation(mesh_path, scene if options.metrics else None, object_id)
     timings["total_s"] = time.monotonic() - t0
     summary.update(timings=timings, peak_rss_mib=round(_peak_rss_mib(), 1))
     if any(metrics.values()):

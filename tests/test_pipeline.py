@@ -20,11 +20,13 @@ OCCLUDED = 4  # the generator's seed-0 chair, about half hidden
 @pytest.mark.slow
 def test_run_object_writes_mesh_metrics_and_baseline(small_scene, tmp_path):
     config = make_config("fast", TINY + ["schedule.iters=3"])
-    summary = run_object(small_scene, OCCLUDED, tmp_path, config, RunOptions(simulate_sketch=True))
+    summary = run_object(small_scene, OCCLUDED, tmp_path, config, RunOptions(simulate_sketch=True, glb=True))
     assert summary["iterations"] == 3 and not summary["interrupted"]
     mesh = trimesh.load(summary["mesh"], process=False)
-    assert len(mesh.faces) > 0
+    assert len(mesh.faces) > 0 and (tmp_path / "mesh.glb").is_file()
     saved = json.loads((tmp_path / "metrics.json").read_text())
+    seen = saved["observation"]  # the observed/completed shares (a 3-iteration field: no agreement to ask for)
+    assert 0 < seen["completed_share"] < 1 and 0 <= seen["agreement_vs_visible"] <= 1
     for method in ("o2recon", "tsdf"):
         for kind in ("complete", "visible"):
             m = saved["metrics"][method][kind]
@@ -68,6 +70,12 @@ def test_train_and_extract_commands(small_scene, tmp_path, capsys):
     assert not any(m.startswith("carved") for m in said), said
     assert main(["--progress", "quiet", "extract", str(work), "--out", str(uncarved), "--set", "nope=1"]) == 2
     assert "unknown setting 'nope'" in capsys.readouterr().err
+    product = tmp_path / "p.ply"  # an artist's mesh: a face budget and a textured GLB beside it
+    assert main(["--progress", "quiet", "extract", str(work), "--out", str(product), "--resolution", "24",
+                 "--keep-unseen", "--faces", "200", "--glb"]) == 0
+    assert len(trimesh.load(product, process=False).faces) <= 200 and (tmp_path / "p.glb").is_file()
+    assert main(["--progress", "quiet", "extract", str(work), "--out", str(out), "--glb"]) == 2
+    assert "--faces and --glb make a .ply" in capsys.readouterr().err
     assert main(["--progress", "quiet", "extract", str(tmp_path / "empty"), "--out", str(out)]) == 2
     if not torch.cuda.is_available():  # a clear error, not a crash, where there is no GPU
         assert main(["--progress", "quiet", "train", str(work), "--device", "cuda"]) == 2

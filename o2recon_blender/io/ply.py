@@ -1,13 +1,14 @@
-"""A small PLY reader (numpy only): vertices, optional vertex colours, triangle faces.
+"""A small PLY reader (numpy only): vertices, optional vertex colours, other vertex properties, triangle faces.
 
 Blender's process should not need trimesh or torch to place a result, and the core writes
 plain PLY (binary little-endian or ASCII). Faces with other than three corners are fanned
-into triangles.
+into triangles. Scalar vertex properties besides position and colour, such as a completed
+mesh's `observed` and `confidence` (docs/meshes.md), come back by name in `vertex_properties`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +29,8 @@ class PlyMesh:
     vertices: np.ndarray  # (N, 3) float64
     faces: np.ndarray  # (F, 3) int64
     colors: np.ndarray | None  # (N, 4) float32 in [0, 1], or None
+    #: every other scalar vertex property by name, (N,) in its stored type (e.g. observed: uint8)
+    vertex_properties: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 @dataclass
@@ -143,4 +146,7 @@ def read_ply(path: str | Path) -> PlyMesh:
     face = data.get("face", {})
     key = next((k for k in ("vertex_indices", "vertex_index") if k in face), None)
     faces = _triangles(face[key]) if key else np.zeros((0, 3), np.int64)
-    return PlyMesh(vertices, faces, colors)
+    known = {"x", "y", "z", "red", "green", "blue", "alpha"} if colors is not None else {"x", "y", "z"}
+    extra = {name: np.asarray(values) for name, values in vertex.items()
+             if name not in known and isinstance(values, np.ndarray) and values.ndim == 1}
+    return PlyMesh(vertices, faces, colors, extra)

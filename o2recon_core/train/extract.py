@@ -12,25 +12,33 @@ the mesh fell below TSDF fusion's on the seen surface. Vertex colours come from 
 branch looking along the flipped normal (the most frontal view a camera could have), or from
 the frames themselves where the fusion saw the surface. Floating fragments are dropped and, as
 in the paper, the faces that no training camera sees removed (the mesh itself is the only
-occluder, so completed surfaces behind other objects stay).
+occluder, so completed surfaces behind other objects stay). Each vertex then says whether a
+camera saw it (`mesh.observed_vertices`, `mesh_attributes.py`), and the mesh goes out through
+`mesh_products.py` (floaters, an optional face budget and textured GLB).
 """
 
 from __future__ import annotations
 
 import contextlib
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
 import torch
 
 from o2recon_core import mesh as meshlib
+from o2recon_core.errors import ConfigError, O2ReconError
 from o2recon_core.field.model import NeuSField
 from o2recon_core.field.sdf import sdf_and_gradient
+from o2recon_core.mesh_attributes import label_observation
+from o2recon_core.mesh_products import export_mesh_products
 from o2recon_core.fusion.blend import keep_observed as keep_observed_sdf
 from o2recon_core.fusion.carve import carve_seen_through
 from o2recon_core.fusion.blend import vertex_observation
-from o2recon_core.fusion.tsdf import TSDFVolume, fuse_views
+from o2recon_core.fusion.tsdf import DEFAULT_TRUNCATION_VOXELS, TSDFVolume, fuse_views
+from o2recon_core.objects import object_sightings
 from o2recon_core.progress import QUIET, Reporter
+from o2recon_core.scan import open_scene
 from o2recon_core.train.checkpoint import TrainedField, load_field
 from o2recon_core.train.config import TrainConfig, apply_overrides
 from o2recon_core.views import ObjectViews
@@ -117,22 +125,28 @@ def vertex_colors(field: NeuSField, vertices: np.ndarray, device: torch.device |
 def extract_mesh(work: Path, out: Path | None = None, resolution: int | None = None,
                  keep_unseen: bool | None = None, device: torch.device | str = "cpu",
                  reporter: Reporter = QUIET, views: ObjectViews | None = None,
-                 keep_observed: bool | None = None, overrides: list[str] | None = None) -> Path:
+                 keep_observed: bool | None = None, overrides: list[str] | None = None,
+                 faces: int | None = None, glb: bool = False) -> Path:
     """Write the work folder's mesh (default `work/mesh.ply`); settings default to the trained config's.
 
-    `keep_observed` False gives the field's own level set (no fused depth), for ablations;
+    A PLY goes through `mesh_products.export_mesh_products`: floaters dropped, decimated to
+    `faces` where given, and with `glb` a textured GLB beside it; every vertex carries the
+    `observed` / `confidence` attributes (`mesh_attributes.py`). `keep_observed` False gives the field's own level set (no fused depth), for ablations;
     `overrides` ("KEY=VALUE", as `--set`) change the trained config's settings for this extraction.
     A mesh written into the work folder claims it (`workfolder.claim_work_folder`)."""
     work = Path(work)
     out = Path(out) if out is not None else work / "mesh.ply"
     inside = out.parent.resolve().is_relative_to(work.resolve())  # not the file: it may be a link
     with claim_work_folder(work) if inside else contextlib.nullcontext():
-        return _extract_mesh(work, out, resolution, keep_unseen, device, reporter, views, keep_observed, overrides)
+        return _extract_mesh(work, out, resolution, keep_unseen, device, reporter, views, keep_observed, overrides,
+                             faces, glb)
 
 
 def _extract_mesh(work: Path, out: Path, resolution: int | None, keep_unseen: bool | None,
                   device: torch.device | str, reporter: Reporter, views: ObjectViews | None,
-                  keep_observed: bool | None, overrides: list[str] | None) -> Path:
+                  keep_observed: bool | None, overrides: list[str] | None, faces: int | None, glb: bool) -> Path:
+    if (faces is not None or glb) and out.suffix.lower() != ".ply":
+        raise ConfigError(f"{out}: --faces and --glb make a .ply (and a .glb beside it), not {out.suffix or 'no suffix'}")
     views = views if views is not None else ObjectViews.load(work)
     trained = load_field(work, device, views)
     field, cfg, iteration = trained.field, trained.config, trained.iteration
@@ -163,6 +177,31 @@ def _extract_mesh(work: Path, out: Path, resolution: int | None, keep_unseen: bo
     mesh = meshlib.keep_largest_components(meshlib.color_vertices(mesh, colors), protected=seen)
     if not keep:
         mesh = meshlib.remove_unseen_faces(mesh, views.poses, views.intrinsics)
-    path = meshlib.export_mesh(mesh, out)
-    reporter.progress("extract", 3, 3, message=f"{len(mesh.faces)} faces -> {path}")
+    mesh = label_observation(mesh, meshlib.observed_vertices(mesh, sightings(views, cfg, reporter), views.intrinsics,
+                                                             observed_band_m(cfg)))
+    if out.suffix.lower() == ".ply":
+        products = export_mesh_products(mesh, out, faces, glb)
+        path, faces_out = products.ply, products.faces
+        shares = f"; {products.observed_share:.0%} observed, {products.completed_share:.0%} completed"
+    else:
+        path, faces_out, shares = meshlib.export_mesh(mesh, out), len(mesh.faces), ""
+    reporter.progress("extract", 3, 3, message=f"{faces_out} faces -> {path}{shares}")
     return path
+
+
+def sightings(views: ObjectViews, cfg: TrainConfig, reporter: Reporter = QUIET
+              ) -> Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(pose, mask, depth) of every frame of the scan that shows the object
+    (`objects.object_sightings`); the views' own frames where the scan is no longer there."""
+    try:
+        scene = open_scene(views.scene_path)
+    except O2ReconError as exc:
+        reporter.log(f"observed vertices from the {len(views.frame_ids)} training views only: {exc}")
+        return zip(views.poses, views.visible_masks, views.depths)
+    return object_sightings(scene, views.object_id, cfg.selection)
+
+
+def observed_band_m(cfg: TrainConfig) -> float:
+    """How far (metres) the sensor's depth may lie from a vertex that counts as seen: half the
+    object's fusion truncation, the band in which extraction keeps the fused surface outright."""
+    return 0.5 * DEFAULT_TRUNCATION_VOXELS * cfg.fusion_voxel_m
