@@ -545,8 +545,8 @@ def _say_metrics_and_result(reporter: Reporter, summary: dict, footer: str | Non
     seen = summary.get("observation")
     if seen:
         agree = seen.get("agreement_vs_visible")
-        _say(reporter, f"  mesh vertices: {seen['observed_share']:.1%} observed, {seen['completed_share']:.1%} completed"
-                       + ("" if agree is None else f" (the flags agree with gt/visible on {agree:.1%})"))
+        _say(reporter, f"  mesh surface: {seen['observed_share']:.1%} observed, {seen['completed_share']:.1%} completed"
+                       + ("" if agree is None else f" (the vertices' flags agree with gt/visible on {agree:.1%})"))
     if footer:
         _say(reporter, footer)
     reporter.result(**summary)

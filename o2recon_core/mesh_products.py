@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 
 from o2recon_core import mesh as meshlib
 from o2recon_core.errors import ConfigError
-from o2recon_core.mesh_attributes import load_mesh, observation_shares
+from o2recon_core.mesh_attributes import has_observation, load_mesh, mark_observed, observation_shares
 from o2recon_core.texture_bake import bake_vertex_colors, uv_atlas
 
 
@@ -99,8 +99,12 @@ def textured_mesh(mesh: trimesh.Trimesh, size: int | None = None) -> trimesh.Tri
 def export_mesh_products(mesh_or_path: trimesh.Trimesh | str | Path, out_ply: str | Path,
                          faces: int | None = None, glb: bool = False, drop_floaters: bool = True) -> MeshProducts:
     """Write `out_ply` (and with `glb` `out_ply` with suffix .glb): floaters removed
-    (`mesh.remove_floaters`, unless `drop_floaters` is False), decimated to `faces` where given."""
+    (`mesh.remove_floaters`, unless `drop_floaters` is False), decimated to `faces` where given.
+    A mesh without the `observed` / `confidence` attributes (a TSDF fusion, the room's
+    background) is all data: it gets 1 and 1 everywhere (`mesh_attributes.mark_observed`)."""
     mesh = load_mesh(mesh_or_path) if isinstance(mesh_or_path, (str, Path)) else mesh_or_path
+    if not has_observation(mesh):
+        mesh = mark_observed(mesh)
     out_ply = Path(out_ply)
     if out_ply.suffix.lower() != ".ply":
         raise ConfigError(f"{out_ply}: the mesh products are written as .ply (+ .glb), not {out_ply.suffix or 'no suffix'}")

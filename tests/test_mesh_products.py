@@ -90,6 +90,8 @@ def test_the_attribute_reaches_the_ply_and_both_readers(tmp_path: Path):
     assert products.glb is None and products.observed_share == pytest.approx(0.5, abs=0.05)
     with pytest.raises(ConfigError, match="m.obj"):
         export_mesh_products(labelled, tmp_path / "m.obj")
+    fused = read_ply(export_mesh_products(mesh, tmp_path / "tsdf.ply").ply)  # no attributes: all sensor data
+    assert np.all(fused.vertex_properties[OBSERVED] == 1) and np.all(fused.vertex_properties[CONFIDENCE] == 1)
 
 
 def test_floaters_go_a_chair_leg_stays():
