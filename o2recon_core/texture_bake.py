@@ -25,6 +25,8 @@ PAD_TEXELS = 4
 #: Atlas sizes: about `TEXELS_PER_FACE` texels per triangle, a power of two between these.
 MIN_SIZE, MAX_SIZE = 512, 4096
 TEXELS_PER_FACE = 24
+#: Faces xatlas charts at once at most (`uv_atlas`).
+CHUNK_FACES = 20_000
 
 
 @dataclass(frozen=True)
@@ -45,16 +47,47 @@ def atlas_size(face_count: int) -> int:
 
 
 def uv_atlas(vertices: np.ndarray, faces: np.ndarray, size: int | None = None) -> UVAtlas:
-    """xatlas' charts of the mesh packed into one atlas of about `size` (default `atlas_size`) texels a side."""
+    """xatlas' charts of the mesh packed into one atlas of about `size` (default `atlas_size`) texels
+    a side. xatlas' charting grows about with the square of a mesh's faces (2.5 s at 20k faces,
+    60 s at 87k), so a larger mesh goes in as spatially compact pieces of at most `CHUNK_FACES`
+    (`_compact_chunks`), charted one by one and packed together."""
     size = atlas_size(len(faces)) if size is None else int(size)
+    vertices, faces = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
     atlas = xatlas.Atlas()
-    atlas.add_mesh(np.ascontiguousarray(vertices, dtype=np.float32), np.ascontiguousarray(faces, dtype=np.uint32))
+    chunks = _compact_chunks(vertices[faces].mean(axis=1)) if len(faces) > CHUNK_FACES else [np.arange(len(faces))]
+    used = []
+    for chunk in chunks:
+        corners = np.unique(faces[chunk])
+        used.append(corners)
+        atlas.add_mesh(np.ascontiguousarray(vertices[corners], dtype=np.float32),
+                       np.ascontiguousarray(np.searchsorted(corners, faces[chunk]), dtype=np.uint32))
     pack = xatlas.PackOptions()
     pack.resolution, pack.padding, pack.bilinear = size, PAD_TEXELS, True
     atlas.generate(xatlas.ChartOptions(), pack)
-    vmapping, new_faces, uvs = atlas.get_mesh(0)
-    return UVAtlas(vmapping.astype(np.int64), new_faces.astype(np.int64), uvs.astype(np.float64),
+    vmapping, new_faces, uvs, offset = [], [], [], 0
+    for i, corners in enumerate(used):
+        vm, f, uv = atlas.get_mesh(i)
+        vmapping.append(corners[vm.astype(np.int64)])
+        new_faces.append(f.astype(np.int64) + offset)
+        uvs.append(uv.astype(np.float64))
+        offset += len(vm)
+    return UVAtlas(np.concatenate(vmapping), np.concatenate(new_faces), np.concatenate(uvs),
                    int(atlas.width), int(atlas.height))
+
+
+def _compact_chunks(centres: np.ndarray) -> list[np.ndarray]:
+    """Face indices in pieces of at most `CHUNK_FACES`, split at the median of the longest side
+    (a k-d tree's cells): each piece is spatially compact, so its charts are as good as whole."""
+    pieces, todo = [], [np.arange(len(centres))]
+    while todo:
+        idx = todo.pop()
+        if len(idx) <= CHUNK_FACES:
+            pieces.append(idx)
+            continue
+        axis = int(np.argmax(np.ptp(centres[idx], axis=0)))
+        order = idx[np.argsort(centres[idx, axis], kind="stable")]
+        todo += [order[:len(order) // 2], order[len(order) // 2:]]
+    return pieces
 
 
 def bake_vertex_colors(uvs: np.ndarray, faces: np.ndarray, colors: np.ndarray, width: int, height: int,

@@ -127,10 +127,15 @@ def test_decimation_keeps_the_shape_the_colours_and_the_attribute():
         decimate(mesh, 2)
 
 
-def test_the_glb_texture_shows_the_vertex_colours(tmp_path: Path):
+@pytest.mark.parametrize("chunk_faces", [20_000, 300])  # the whole mesh charted at once, or in compact pieces
+def test_the_glb_texture_shows_the_vertex_colours(tmp_path: Path, monkeypatch, chunk_faces: int):
+    from o2recon_core import texture_bake
+
+    monkeypatch.setattr(texture_bake, "CHUNK_FACES", chunk_faces)
     mesh = label_observation(_sphere(3), np.asarray(_sphere(3).vertices)[:, 0] > 0)
     baked = textured_mesh(mesh)
-    assert color_difference(mesh, baked) < 0.02
+    assert len(baked.faces) == len(mesh.faces) and color_difference(mesh, baked) < 0.02
+    np.testing.assert_allclose(np.sort(baked.area_faces), np.sort(mesh.area_faces))  # every face, once
     assert set(baked.vertex_attributes) >= {OBSERVED, CONFIDENCE}
     products = export_mesh_products(mesh, tmp_path / "m.ply", glb=True)
     assert products.glb == tmp_path / "m.glb" and products.glb.stat().st_size > 0
