@@ -32,6 +32,7 @@ VIEWS_JSON = "views.json"
 TRAIN_DIR = "train"
 CHECKPOINT = "checkpoint.pt"
 MESH_PLY = "mesh.ply"
+MESH_GLB = "mesh.glb"  # beside mesh.ply with --glb
 TSDF_PLY = "tsdf.ply"
 METRICS_JSON = "metrics.json"
 TASK_JSON = "task.json"

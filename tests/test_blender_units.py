@@ -88,9 +88,9 @@ def test_ply_reader_keeps_the_observed_and_confidence_vertex_values(tmp_path: Pa
         (tmp_path / "m.ply").write_text(header.format(len(box.vertices), len(box.faces)) + "\n".join(
             rows + [f"3 {a} {b} {c}" for a, b, c in box.faces]) + "\n")
     got = read_ply(tmp_path / "m.ply")
-    assert set(got.properties) == {"observed", "confidence"}
-    np.testing.assert_array_equal(got.properties["observed"], observed)
-    np.testing.assert_allclose(got.properties["confidence"], confidence, atol=1e-6)
+    assert set(got.vertex_properties) == {"observed", "confidence"}
+    np.testing.assert_array_equal(got.vertex_properties["observed"], observed)
+    np.testing.assert_allclose(got.vertex_properties["confidence"], confidence, atol=1e-6)
     np.testing.assert_allclose(got.colors[:, :3] * 255.0, np.tile([10, 20, 30], (len(box.vertices), 1)), atol=1e-3)
 
 

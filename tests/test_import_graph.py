@@ -25,7 +25,8 @@ LAYERS: tuple[tuple[str, ...], ...] = (
      "o2recon_core.masks", "o2recon_core.progress", "o2recon_core.provenance", "o2recon_core.figures",
      "o2recon_core.workfolder"),
     ("o2recon_core.scan",),  # scan readers, ground-truth paths, up, seen-through evidence
-    ("o2recon_core.views", "o2recon_core.objects", "o2recon_core.mesh"),  # scene -> ObjectViews
+    ("o2recon_core.views", "o2recon_core.objects", "o2recon_core.mesh", "o2recon_core.mesh_attributes",
+     "o2recon_core.mesh_products", "o2recon_core.texture_bake"),  # scene -> ObjectViews; meshes and their products
     ("o2recon_core.synth",),  # generated scenes (write scans, use objects' rules)
     ("o2recon_core.evaluate",),  # metrics against ground truth
     ("o2recon_core.inpaint",),  # sketches, depth in-painting, projection: ObjectViews -> ObjectViews

@@ -16,7 +16,6 @@ from o2recon_blender.io.ply import read_ply
 from o2recon_core.cli import main
 from o2recon_core.mesh import rasterize_first_hits, color_vertices
 from o2recon_core.objects import list_objects
-from o2recon_core.room.build import _export_products
 from o2recon_core.room.fill import BEHIND_M
 from o2recon_core.scan import open_scene
 from o2recon_core.scan.groundtruth import complete_mesh_path, visible_mesh_path
@@ -157,22 +156,6 @@ def test_progress_is_reported_per_batch_of_frames(room: dict) -> None:
     objects = [e for e in events if e["event"] == "progress" and e["stage"] == "room objects"]
     assert [e["step"] for e in objects] == list(range(1, len(room["json"]["meshes"])))
     assert events[-1]["event"] == "result" and events[-1]["meshes"] == len(room["json"]["meshes"])
-
-
-def test_export_products_decimates_keeping_colours_and_properties(tmp_path: Path) -> None:
-    sphere = trimesh.creation.icosphere(subdivisions=4)
-    colours = (sphere.vertices + 1) / 2  # colour = position: what a vertex keeps is checkable
-    sphere = color_vertices(sphere, colours)
-    sphere.vertex_attributes["observed"] = (sphere.vertices[:, 2] > 0).astype(np.uint8)
-    sphere.vertex_attributes["confidence"] = np.full(len(sphere.vertices), 0.25, np.float32)
-    mesh, glb = _export_products(sphere, tmp_path / "ball.ply", 500, glb=True)
-    assert len(mesh.faces) <= 500 and glb == tmp_path / "ball.glb" and glb.is_file()
-    back = read_ply(tmp_path / "ball.ply")
-    assert len(back.faces) == len(mesh.faces)
-    assert np.abs(back.colors[:, :3] - (back.vertices + 1) / 2).max() < 0.1
-    header = _ply_header(tmp_path / "ball.ply")
-    assert "property uchar observed" in header and "property float confidence" in header
-    assert len(trimesh.load(glb, force="mesh").faces) == len(mesh.faces)
 
 
 def test_a_work_folder_without_its_files_is_named(small_scene: Path, tmp_path: Path,

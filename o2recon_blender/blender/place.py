@@ -61,10 +61,10 @@ def mesh_from_ply(name: str, ply: PlyMesh, origin: np.ndarray) -> bpy.types.Mesh
     """The PLY's mesh relative to `origin`, with its `observed` and `confidence` (1 where the
     file has none: a mesh that says nothing is taken as seen, so it is never tinted)."""
     ones = np.ones(len(ply.vertices), np.float32)
-    values = {k: ply.properties.get(k, ones) for k in (OBSERVED_ATTR, CONFIDENCE_ATTR)}
+    values = {k: ply.vertex_properties.get(k, ones) for k in (OBSERVED_ATTR, CONFIDENCE_ATTR)}
     mesh = mesh_from_arrays(name, ply.vertices - origin, ply.faces, ply.colors, values)
-    if OBSERVED_ATTR in ply.properties and len(ply.vertices):  # the panel's "made up" share
-        mesh[MADE_UP_PROP] = float(np.mean(ply.properties[OBSERVED_ATTR] <= 0))
+    if OBSERVED_ATTR in ply.vertex_properties and len(ply.vertices):  # the panel's "made up" share
+        mesh[MADE_UP_PROP] = float(np.mean(ply.vertex_properties[OBSERVED_ATTR] <= 0))
     return mesh
 
 

@@ -38,7 +38,9 @@ from o2recon_core.camera import backproject_depth
 from o2recon_core.errors import ConfigError, O2ReconError
 from o2recon_core.fileio import replace_folder, write_json
 from o2recon_core.fusion.tsdf import MAX_VOXELS, fuse_object
-from o2recon_core.mesh import export_mesh, keep_largest_components
+from o2recon_core.mesh import keep_largest_components
+from o2recon_core.mesh_attributes import load_mesh
+from o2recon_core.mesh_products import export_mesh_products
 from o2recon_core.progress import QUIET, Reporter
 from o2recon_core.room.fill import WALL_POINTS, fill_plane, find_planes, sample_points
 from o2recon_core.room.frames import RoomFrames, read_room_frames
@@ -53,8 +55,6 @@ VERSION = 1
 BLEED_JUMP = 0.04
 #: Fused pieces under this share of the largest piece's faces are specks of sensor noise.
 MIN_PIECE = 0.005
-#: Vertex properties of every room mesh (the contract's; c24-meshes writes them on completions).
-OBSERVED, CONFIDENCE = "observed", "confidence"
 
 
 @dataclass
@@ -234,7 +234,6 @@ def _build_background(frames: RoomFrames, scene: Any, gravity: Any, settings: Ro
     record.steps["planes_s"] = time.monotonic() - t
     record.planes = [f.to_json() for f in fills]
     reporter.progress("room background", 2, 2, message=f"{len(planes)} planes filled")
-    _set_attributes(background, np.ones(len(background.vertices), np.uint8), np.ones(len(background.vertices)))
     return _export_entry(background, BACKGROUND, BACKGROUND, staging, settings, {"kind": BACKGROUND})
 
 
@@ -258,7 +257,7 @@ def _build_object(frames: RoomFrames, scene: Any, object_id: int, label: str, co
     name = mesh_name(object_id, label)
     extra = {"kind": "object", "id": int(object_id), "label": label}
     if completed is not None:
-        mesh = _load_mesh(completed.mesh)
+        mesh = load_mesh(completed.mesh)
         return _export_entry(mesh, name, f"{OBJECTS_DIR}/{name}", staging, settings, {**extra, "source": "completed"})
     masks = np.stack([_without_bleeding(inst == object_id, depth, settings.edge_margin_px + 1)
                       for inst, depth in zip(frames.instances, frames.depths)])
@@ -272,7 +271,6 @@ def _build_object(frames: RoomFrames, scene: Any, object_id: int, label: str, co
     except O2ReconError:  # too little depth to fuse a surface: no mesh, the room goes on
         return None
     mesh = keep_largest_components(mesh, MIN_PIECE)
-    _set_attributes(mesh, np.ones(len(mesh.vertices), np.uint8), np.ones(len(mesh.vertices)))
     return _export_entry(mesh, name, f"{OBJECTS_DIR}/{name}", staging, settings, {**extra, "source": "tsdf"})
 
 
@@ -306,65 +304,17 @@ def _without_bleeding(mask: np.ndarray, depth: np.ndarray, radius: int, jump: fl
     return out
 
 
-def _load_mesh(path: Path) -> trimesh.Trimesh:
-    """A completed mesh with its `observed` / `confidence` vertex properties where it has them."""
-    try:
-        mesh = trimesh.load(path, force="mesh", process=False)
-    except Exception as exc:  # trimesh raises anything on a corrupt file
-        raise O2ReconError(f"{path}: unreadable mesh ({type(exc).__name__}: {exc})") from exc
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        raise O2ReconError(f"{path}: no triangles in it")
-    raw = mesh.metadata.get("_ply_raw", {}).get("vertex", {}).get("data")
-    if raw is not None and raw.dtype.names and OBSERVED in raw.dtype.names:
-        confidence = raw[CONFIDENCE] if CONFIDENCE in raw.dtype.names else np.where(raw[OBSERVED] > 0, 1.0, 0.0)
-        _set_attributes(mesh, raw[OBSERVED], confidence)
-    return mesh
-
-
-def _set_attributes(mesh: trimesh.Trimesh, observed: np.ndarray, confidence: np.ndarray) -> None:
-    mesh.vertex_attributes[OBSERVED] = np.asarray(observed, np.uint8)
-    mesh.vertex_attributes[CONFIDENCE] = np.asarray(confidence, np.float32)
-
-
 def _export_entry(mesh: trimesh.Trimesh, name: str, stem: str, staging: Path, settings: RoomSettings,
                   extra: dict[str, Any]) -> dict[str, Any]:
-    """Write the mesh's products and return its line in room.json."""
-    mesh, glb = _export_products(mesh, staging / f"{stem}.ply", settings.faces, settings.glb)
-    lo, hi = mesh.bounds
+    """Write the mesh's products (`mesh_products.export_mesh_products`: decimated to
+    `settings.faces`, a textured GLB with `settings.glb`; a fused mesh is all observed) and
+    return its line in room.json. Small pieces were dropped already, by the room's own rule."""
+    products = export_mesh_products(mesh, staging / f"{stem}.ply", settings.faces, settings.glb, drop_floaters=False)
+    lo, hi = load_mesh(products.ply).bounds
     entry: dict[str, Any] = {"name": name, **extra, "ply": f"{stem}.ply",
-                             "glb": None if glb is None else f"{stem}.glb", "faces": int(len(mesh.faces)),
+                             "glb": None if products.glb is None else f"{stem}.glb", "faces": products.faces,
                              "bbox_min": lo.tolist(), "bbox_max": hi.tolist(), "center": ((lo + hi) / 2).tolist()}
     if extra.get("kind") == "object":
-        observed = mesh.vertex_attributes.get(OBSERVED)
-        share = None if observed is None or len(observed) == 0 else float(np.mean(np.asarray(observed) > 0))
-        entry["observed_share"] = None if share is None else round(share, 4)
-        entry["completed_share"] = None if share is None else round(1.0 - share, 4)
+        entry["observed_share"] = round(products.observed_share, 4)
+        entry["completed_share"] = round(products.completed_share, 4)
     return entry
-
-
-def _export_products(mesh: trimesh.Trimesh, path: Path, faces: int | None, glb: bool) -> tuple[trimesh.Trimesh, Path | None]:
-    """The one place a room mesh becomes files: decimated to `faces` when given, the PLY at
-    `path`, and with `glb` a .glb beside it. Returns the mesh as written and the GLB's path.
-
-    Decimation is trimesh's quadric decimation; colours and vertex properties follow each kept
-    vertex's nearest original vertex. The GLB carries the vertex colours. (Issue 24: c24-meshes
-    provides colour-keeping decimation and a GLB with a baked UV texture; this is where they go.)"""
-    if faces is not None and len(mesh.faces) > faces:
-        mesh = _decimate(mesh, faces)
-    export_mesh(mesh, path)
-    glb_path = None
-    if glb:
-        glb_path = export_mesh(mesh, path.with_suffix(".glb"))
-    return mesh, glb_path
-
-
-def _decimate(mesh: trimesh.Trimesh, faces: int) -> trimesh.Trimesh:
-    from scipy.spatial import cKDTree
-
-    small = mesh.simplify_quadric_decimation(face_count=int(faces))
-    _, nearest = cKDTree(mesh.vertices).query(small.vertices)
-    out = trimesh.Trimesh(small.vertices, small.faces, process=False)
-    out.visual = trimesh.visual.ColorVisuals(out, vertex_colors=np.asarray(mesh.visual.vertex_colors)[nearest])
-    for key, values in mesh.vertex_attributes.items():
-        out.vertex_attributes[key] = np.asarray(values)[nearest]
-    return out

@@ -26,7 +26,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from o2recon_core.config import Config
-from o2recon_core.contract import MESH_PLY, METRICS_JSON, TSDF_PLY
+from o2recon_core.contract import MESH_GLB, MESH_PLY, METRICS_JSON, TSDF_PLY
 from o2recon_core.fileio import write_json
 from o2recon_core.inpaint.config import InpaintConfig
 from o2recon_core.objects import RELATIVE, ObjectSelection
@@ -47,6 +47,8 @@ class RunOptions:
     metrics: bool = True  # score against the scene's ground truth, where it has one
     resume: bool = False  # reuse the work folder's views and continue its checkpoint
     force: bool = False  # start over where the work folder has a checkpoint (else refused without `resume`)
+    faces: int | None = None  # decimate the mesh to about this many faces (`mesh_products.decimate`)
+    glb: bool = False  # a textured GLB beside the mesh
 
 
 def _peak_rss_mib() -> float:
@@ -89,11 +91,14 @@ def train_field(views: ObjectViews, config: Config, work: Path, reporter: Report
             "losses": result.losses, "priors": trainer.priors.report}
 
 
-def extract(work: Path, views: ObjectViews, config: Config, reporter: Reporter = QUIET) -> Path:
-    """Stage 4: the trained field's mesh, `work/mesh.ply`, with the settings it was trained with."""
+def extract(work: Path, views: ObjectViews, config: Config, reporter: Reporter = QUIET, faces: int | None = None,
+            glb: bool = False) -> Path:
+    """Stage 4: the trained field's mesh, `work/mesh.ply`, with the settings it was trained with
+    (decimated to about `faces` faces, and a textured `work/mesh.glb` beside it with `glb`)."""
     from o2recon_core.train.extract import extract_mesh
 
-    return extract_mesh(work, work / MESH_PLY, device=config.device, reporter=reporter, views=views)
+    return extract_mesh(work, work / MESH_PLY, device=config.device, reporter=reporter, views=views, faces=faces,
+                        glb=glb)
 
 
 # --- the stages in sequence -----------------------------------------------------------------------
@@ -127,7 +132,8 @@ def prepare_views(scene: Any, object_id: int, work: Path, options: RunOptions, c
 
 
 def train_and_extract(views: ObjectViews, work: Path, config: Config, reporter: Reporter, timings: dict[str, float],
-                      resume: bool = False, force: bool = False) -> dict[str, Any]:
+                      resume: bool = False, force: bool = False, faces: int | None = None,
+                      glb: bool = False) -> dict[str, Any]:
     """Stages 3-4 on views in-painted already: the summary of `train_field` and the mesh (none
     when training was interrupted); each stage's seconds go to `timings`."""
     with timed(timings, "train_s"):
@@ -138,7 +144,7 @@ def train_and_extract(views: ObjectViews, work: Path, config: Config, reporter: 
     # observed-SDF volume, optimiser state: ~0.4 GB on a full-size sofa) would only raise its peak
     gc.collect()  # the semantic step refers back to the trainer
     with timed(timings, "extract_s"):
-        summary["mesh"] = str(extract(work, views, config, reporter))
+        summary["mesh"] = str(extract(work, views, config, reporter, faces, glb))
     return summary
 
 
@@ -181,6 +187,26 @@ def evaluate_against_groundtruth(scene: Any, object_id: int, meshes: dict[str, P
             for name, mesh in meshes.items()}
 
 
+def mesh_observation(mesh_path: Path, scene: Any | None, object_id: int) -> dict[str, float]:
+    """The completed mesh's observed / completed shares (`mesh_attributes.py`) and, where `scene`
+    has a gt/visible mesh of the object, how well the observed flags agree with it
+    (`evaluate.observed_agreement`)."""
+    import numpy as np
+
+    from o2recon_core.evaluate import load_samples, observed_agreement
+    from o2recon_core.mesh_attributes import OBSERVED, has_observation, load_mesh, observation_shares
+    from o2recon_core.scan.groundtruth import visible_mesh_path
+
+    mesh = load_mesh(mesh_path)
+    out = {k: round(v, 4) for k, v in observation_shares(mesh).items()}
+    visible = visible_mesh_path(scene, object_id) if scene is not None and has_observation(mesh) else None
+    if visible is not None:
+        agree = observed_agreement(mesh.vertices, np.asarray(mesh.vertex_attributes[OBSERVED]),
+                                   load_samples(visible, seed=1))
+        out.update(agreement_vs_visible=round(agree["agreement"], 4), seen_share_vs_visible=round(agree["seen_share"], 4))
+    return out
+
+
 def run_object(scene_path: str | Path, object_id: int, work: str | Path, config: Config,
                options: RunOptions | None = None, reporter: Reporter = QUIET) -> dict[str, Any]:
     """Every stage for one object; returns paths, per-stage seconds, metrics and peak memory.
@@ -211,7 +237,8 @@ def start_over(work: Path, force: bool) -> None:
 
     if not force:
         refuse_to_start_over(work)
-    for stale in (checkpoint_path(work), work / VIEWS_JSON, work / MESH_PLY, work / TSDF_PLY, work / METRICS_JSON):
+    for stale in (checkpoint_path(work), work / VIEWS_JSON, work / MESH_PLY, work / MESH_GLB, work / TSDF_PLY,
+                  work / METRICS_JSON):
         stale.unlink(missing_ok=True)
 
 
@@ -225,12 +252,14 @@ def _run_object(scene: Any, object_id: int, work: Path, config: Config, options:
     t0 = time.monotonic()
     with timed(timings, "views_and_inpaint_s"):
         views = prepare_views(scene, object_id, work, options, config, reporter)
-    trained = train_and_extract(views, work, config, reporter, timings, options.resume, options.force)
+    trained = train_and_extract(views, work, config, reporter, timings, options.resume, options.force,
+                                options.faces, options.glb)
     summary: dict[str, Any] = {"object_id": int(object_id), "label": views.label, "work": str(work), **trained}
     if trained["interrupted"]:
         summary["timings"] = timings
         return summary
-    meshes = {"o2recon": Path(trained["mesh"])}
+    mesh_path = Path(trained["mesh"])
+    meshes = {"o2recon": mesh_path}
     has_gt = options.metrics and complete_mesh_path(scene, object_id) is not None
     if options.baseline and has_gt:
         with timed(timings, "tsdf_s"):
@@ -238,6 +267,7 @@ def _run_object(scene: Any, object_id: int, work: Path, config: Config, options:
         summary["tsdf_mesh"] = str(meshes["tsdf"])
     with timed(timings, "evaluate_s"):
         metrics = evaluate_against_groundtruth(scene, object_id, meshes) if options.metrics else {}
+        summary["observation"] = mesh_observation(mesh_path, scene if options.metrics else None, object_id)
     timings["total_s"] = time.monotonic() - t0
     summary.update(timings=timings, peak_rss_mib=round(_peak_rss_mib(), 1))
     if any(metrics.values()):
