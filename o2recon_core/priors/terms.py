@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from o2recon_core.field.model import NeuSField
 from o2recon_core.field.sdf import sdf_and_gradient
 from o2recon_core.fileio import write_json
+from o2recon_core.priors.learned import ShapeTargets, shape_targets
 from o2recon_core.priors.observations import visible_cloud
 from o2recon_core.priors.planes import (HiddenTargets, PlaneSettings, canonical_cloud, detect_planes, hidden_targets,
                                         planar_share)
@@ -82,6 +83,7 @@ class ShapePriors:
         self.contact: tuple[torch.Tensor, torch.Tensor] | None = None  # points, quadrant
         self.below: tuple[torch.Tensor, torch.Tensor] | None = None  # points, depth (normalised)
         self.hidden: HiddenTargets | None = None  # the planes prior's targets, for the ray sampler
+        self.shape: ShapeTargets | None = None  # the learned shape prior's targets (priors/learned.py)
 
     @classmethod
     def create(cls, views: ObjectViews, config: TrainConfig, work: Path, device: torch.device,
@@ -124,6 +126,9 @@ class ShapePriors:
                                 _tensor(support.below_depth / views.scale, device))
         if p.planes:
             priors.hidden = _plane_targets(views, config, priors.report, reporter)
+        if p.shape_prior_weight > 0:
+            priors.shape = shape_targets(views, p.shape_prior, p.shape_prior_min_unknown, w.truncation,
+                                         config.renderer.radius, device, priors.report, reporter, seed=config.seed)
         if priors.report:
             write_json(folder / "priors.json", priors.report)
         return priors

@@ -158,6 +158,14 @@ class PriorConfig:
     plane_min_area_m2: float = 0.04
     plane_grow: float = 1.0  # how far a face continues past its visible extent, in its own sizes
     plane_max_unbacked: float = 0.05  # share of a plane's hidden hits with seen-empty space behind
+    # the learned shape prior (priors/learned.py, docs/shape-prior.md): a small 3D network's
+    # occupancy from the object's evidence grid, as SDF targets in unseen voxels only, weighted by
+    # its confidence x `shape_prior_weight`. 'off', 'on' (the shipped weights) or a weights file;
+    # off for an object whose hull is less than `shape_prior_min_unknown` unseen
+    shape_prior: str = "off"
+    shape_prior_weight: float = 0.1
+    shape_prior_min_unknown: float = 0.1
+    shape_prior_samples: int = 1024  # target points per iteration
 
 
 @dataclass
@@ -287,6 +295,8 @@ _RULES: tuple[tuple[str, str, Any], ...] = tuple((key, *rule) for key, rule in (
     ("priors.symmetry_tolerance_m", _POSITIVE), ("priors.symmetry_color_tolerance", _POSITIVE),
     ("priors.symmetry_samples", _at_least(1)), ("priors.symmetry_noise", _at_least(0)),
     ("priors.support_max_gap_m", _at_least(0)), ("priors.support_samples", _at_least(1)),
+    ("priors.shape_prior_weight", _at_least(0)), ("priors.shape_prior_min_unknown", _FRACTION),
+    ("priors.shape_prior_samples", _at_least(1)),
     ("schedule.iters", _at_least(0)), ("schedule.stage1_iters", _at_least(0)), ("schedule.lr", _POSITIVE),
     ("schedule.warmup_iters", _at_least(0)), ("schedule.step_every", _at_least(1)),
     ("schedule.step_gamma", _OPEN_FRACTION), ("schedule.cosine_min", _FRACTION), ("schedule.anneal_end", _at_least(0)),

@@ -159,6 +159,10 @@ class Trainer:
             weight = self.config.priors.planes_weight
             terms["plane_depth"] = (weight, L.depth_loss(out.depth, batch.plane_depth, batch.plane_weight))
             terms["plane_normal"] = (weight, L.normal_loss(out.normal, batch.plane_normal, batch.plane_weight))
+        if self.priors.shape is not None:  # the learned shape prior: SDF targets in unseen voxels
+            terms["shape_prior"] = (self.config.priors.shape_prior_weight,
+                                    self.priors.shape.loss(self.field, self.config.priors.shape_prior_samples,
+                                                           self.generator))
         for name, value in self.priors.terms(self.field, self.config, self.generator).items():
             terms[name] = (getattr(w, name), value)
         return {k: weight * value for k, (weight, value) in terms.items() if weight > 0}
