@@ -3,6 +3,8 @@
     python scripts/train_shape_prior.py data CACHE [--seeds 100-179 11-19]   # generate + grids
     python scripts/train_shape_prior.py train CACHE OUT.pt [--minutes 60]     # fit the network
     python scripts/train_shape_prior.py eval CACHE WEIGHTS.pt                # IoU per split
+    python scripts/train_shape_prior.py figure WEIGHTS.pt OUT.png --work WORK # an object's prediction
+    python scripts/train_shape_prior.py figure WEIGHTS.pt OUT.png --cache CACHE --seed S --object I
 
 `data` generates each seed's small scene with the project's generator (`o2recon synth --small`,
 noise on) in CACHE/scenes, turns every reconstructable object into an (evidence, occupancy)
@@ -34,6 +36,7 @@ HELD_OUT = {"chair": "spindle", "bookshelf": "open", "cabinet": "doors", "table"
             "ottoman": "legged", "sofa": "upholstered", "lamp": "floor"}
 #: Seeds whose trained-on variants are validation too (unseen scenes of seen shapes).
 VALIDATION_SEEDS = set(range(170, 180))
+LR = 2e-3
 
 
 def parse_seeds(items: list[str]) -> list[int]:
@@ -118,7 +121,7 @@ def train(cache: Path, out: Path, minutes: float, base: int, seed: int, max_epoc
     ev = torch.as_tensor(data["evidence"], dtype=torch.float32)
     occ = torch.as_tensor(data["occupancy"].astype(np.float32))
     model = ShapeCompletionNet(base=base)
-    opt = torch.optim.Adam(model.parameters(), lr=2e-3)
+    opt = torch.optim.Adam(model.parameters(), lr=LR)
     gen = torch.Generator().manual_seed(seed)
     print(f"{len(train_idx)} training objects, {model.parameter_count()} parameters", flush=True)
     deadline = time.monotonic() + 60 * minutes
@@ -130,6 +133,9 @@ def train(cache: Path, out: Path, minutes: float, base: int, seed: int, max_epoc
         for start in range(0, len(order), batch):
             pairs = [augment(ev[i], occ[i], gen) for i in order[start:start + batch]]
             x, y = torch.stack([p[0] for p in pairs]), torch.stack([p[1] for p in pairs])
+            progress = min(1.0, 1.0 - (deadline - time.monotonic()) / max(60 * minutes, 1e-9))
+            for group in opt.param_groups:  # cosine decay to a tenth over the time budget
+                group["lr"] = LR * (0.1 + 0.45 * (1.0 + np.cos(np.pi * progress)))
             logits = model(x)
             # the object is a few % of the cube: weigh its voxels up so it is not predicted away
             w = 1.0 + 3.0 * (y > 0.05).float()
@@ -170,6 +176,46 @@ def evaluate(cache: Path, weights: Path) -> None:
     print(json.dumps(report, indent=1))
 
 
+def _projections(volume: np.ndarray, cell: int) -> np.ndarray:
+    """Front (x-z, looking along y) and side (y-z, along x) max-projections, z up, as uint8."""
+    front = volume.max(axis=1).T[::-1]  # (z, x), z up
+    side = volume.max(axis=0).T[::-1]  # (z, y)
+    tiles = [np.kron(np.clip(t, 0, 1), np.ones((cell, cell))) for t in (front, side)]
+    gap = np.ones((tiles[0].shape[0], cell))
+    return (255 * np.concatenate([tiles[0], gap, tiles[1]], axis=1)).astype(np.uint8)
+
+
+def figure(weights: Path, out: Path, evidence: np.ndarray, occupancy: np.ndarray | None, cell: int = 6) -> None:
+    """Rows: the visual hull, the unknown space inside it, the network's occupancy (p >= 0.5),
+    the ground truth where known; each as front and side max-projections."""
+    import cv2
+
+    from o2recon_core.priors.learned import predict
+
+    model = from_pretrained(weights)
+    p = predict(model, evidence.astype(np.float32), torch.device("cpu"))
+    rows = [("hull", evidence[3]), ("unknown in hull", evidence[3] * evidence[2]),
+            ("surface seen", evidence[0]), ("predicted p>=0.5", (p >= 0.5).astype(np.float32))]
+    if occupancy is not None:
+        rows.append(("ground truth", (occupancy >= 0.5).astype(np.float32)))
+    images = []
+    for name, vol in rows:
+        img = cv2.cvtColor(_projections(vol, cell), cv2.COLOR_GRAY2BGR)
+        img = cv2.copyMakeBorder(img, 18, 4, 4, 4, cv2.BORDER_CONSTANT, value=(60, 60, 60))
+        cv2.putText(img, name + " (front | side)", (4, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
+        images.append(img)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(out), np.concatenate(images, axis=0))
+
+
+def _work_evidence(work: Path) -> np.ndarray:
+    from o2recon_core.priors.shape_grid import evidence_grid
+    from o2recon_core.train.bounds import fit_bounding_sphere
+    from o2recon_core.views import ObjectViews
+
+    return evidence_grid(fit_bounding_sphere(ObjectViews.load(work)))
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -180,19 +226,32 @@ def main(argv: list[str] | None = None) -> None:
     t.add_argument("cache", type=Path)
     t.add_argument("out", type=Path)
     t.add_argument("--minutes", type=float, default=60.0)
-    t.add_argument("--base", type=int, default=16)
+    t.add_argument("--base", type=int, default=12)
     t.add_argument("--seed", type=int, default=0)
     e = sub.add_parser("eval")
     e.add_argument("cache", type=Path)
     e.add_argument("weights", type=Path)
+    f = sub.add_parser("figure")
+    f.add_argument("weights", type=Path)
+    f.add_argument("out", type=Path)
+    f.add_argument("--work", type=Path, help="an `o2recon run` work folder (its views)")
+    f.add_argument("--cache", type=Path)
+    f.add_argument("--seed", type=int)
+    f.add_argument("--object", type=int)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     if args.cmd == "data":
         build_data(args.cache, parse_seeds(args.seeds))
     elif args.cmd == "train":
         train(args.cache, args.out, args.minutes, args.base, args.seed)
-    else:
+    elif args.cmd == "eval":
         evaluate(args.cache, args.weights)
+    elif args.work is not None:
+        figure(args.weights, args.out, _work_evidence(args.work), None)
+    else:
+        data = load_cache(args.cache)
+        i = int(np.nonzero((data["seed"] == args.seed) & (data["object_id"] == args.object))[0][0])
+        figure(args.weights, args.out, data["evidence"][i], data["occupancy"][i].astype(np.float32))
 
 
 if __name__ == "__main__":

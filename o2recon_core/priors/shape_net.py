@@ -4,7 +4,7 @@ Input: the four evidence channels of `shape_grid.evidence_grid` (surface, free, 
 plus the voxel's normalised x, y, z (added here, so the caller passes the evidence alone: the
 canonical frame has z up and x towards the cameras, and where a part lies matters, a chair's
 seat is at seat height). Output: occupancy logits at the same resolution. Three levels of two
-3x3x3 convolutions each (GroupNorm, SiLU), skip connections; `base` 16 is ~0.35M parameters.
+3x3x3 convolutions each (GroupNorm, SiLU), skip connections; `base` 12 is ~0.2M parameters.
 
 Weights are a plain dict of tensors plus JSON metadata (`save_weights`), so `from_pretrained`
 reads them with ``torch.load(weights_only=True)``: no pickled code runs.
@@ -33,7 +33,7 @@ def _block(cin: int, cout: int) -> nn.Sequential:
 
 
 class ShapeCompletionNet(nn.Module):
-    def __init__(self, base: int = 16, in_channels: int = len(CHANNELS)) -> None:
+    def __init__(self, base: int = 12, in_channels: int = len(CHANNELS)) -> None:
         super().__init__()
         self.base, self.in_channels = base, in_channels
         self.enc1 = _block(in_channels + 3, base)
