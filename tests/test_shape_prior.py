@@ -147,6 +147,8 @@ def test_trainer_adds_the_shape_prior_term_and_reports_it(tmp_path) -> None:
     off = Trainer(views, make_config("fast", ["priors.planes=false", "schedule.iters=1", "fit_bounds=false"]),
                   tmp_path / "off")
     assert "shape_prior" not in off.step()
+    with pytest.raises(ConfigError, match="priors.shape_prior = .*missing.pt.*no such weights file"):
+        make_config("fast", [f"priors.shape_prior={tmp_path / 'missing.pt'}"]).validate()
 
 
 def test_a_tiny_training_run_writes_loadable_weights(tmp_path) -> None:

@@ -241,6 +241,11 @@ class TrainConfig:
             value = _get(self, key)
             if not (isinstance(value, float) and not math.isfinite(value)) and not ok(value):
                 problems.append(f"{key} = {value!r} must be {rule}")
+        from o2recon_core.priors.learned import weights_path
+
+        weights = weights_path(self.priors.shape_prior)
+        if weights is not None and not weights.is_file():
+            problems.append(f"priors.shape_prior = {self.priors.shape_prior!r}: no such weights file")
         if problems:
             raise ConfigError("bad setting(s): " + "; ".join(problems))
         self.selection.validate()
