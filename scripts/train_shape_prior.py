@@ -177,17 +177,18 @@ def evaluate(cache: Path, weights: Path) -> None:
 
 
 def _projections(volume: np.ndarray, cell: int) -> np.ndarray:
-    """Front (x-z, looking along y) and side (y-z, along x) max-projections, z up, as uint8."""
-    front = volume.max(axis=1).T[::-1]  # (z, x), z up
-    side = volume.max(axis=0).T[::-1]  # (z, y)
-    tiles = [np.kron(np.clip(t, 0, 1), np.ones((cell, cell))) for t in (front, side)]
+    """Max-projections along the canonical y (x-z: x is the visible points' main horizontal
+    axis, signed towards the cameras) and along x (y-z), z up, as uint8."""
+    along_y = volume.max(axis=1).T[::-1]  # (z, x), z up
+    along_x = volume.max(axis=0).T[::-1]  # (z, y)
+    tiles = [np.kron(np.clip(t, 0, 1), np.ones((cell, cell))) for t in (along_y, along_x)]
     gap = np.ones((tiles[0].shape[0], cell))
     return (255 * np.concatenate([tiles[0], gap, tiles[1]], axis=1)).astype(np.uint8)
 
 
 def figure(weights: Path, out: Path, evidence: np.ndarray, occupancy: np.ndarray | None, cell: int = 6) -> None:
-    """Rows: the visual hull, the unknown space inside it, the network's occupancy (p >= 0.5),
-    the ground truth where known; each as front and side max-projections."""
+    """Rows: the visual hull, the unknown space inside it, the surface seen, the network's
+    occupancy (p >= 0.5), the ground truth where known; each as two max-projections."""
     import cv2
 
     from o2recon_core.priors.learned import predict
@@ -202,7 +203,7 @@ def figure(weights: Path, out: Path, evidence: np.ndarray, occupancy: np.ndarray
     for name, vol in rows:
         img = cv2.cvtColor(_projections(vol, cell), cv2.COLOR_GRAY2BGR)
         img = cv2.copyMakeBorder(img, 18, 4, 4, 4, cv2.BORDER_CONSTANT, value=(60, 60, 60))
-        cv2.putText(img, name + " (front | side)", (4, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
+        cv2.putText(img, name + " (along y | along x)", (4, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
         images.append(img)
     out.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(out), np.concatenate(images, axis=0))

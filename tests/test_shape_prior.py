@@ -91,7 +91,7 @@ def test_the_shipped_weights_load_and_say_what_was_held_out() -> None:
     model = from_pretrained(PACKAGED_WEIGHTS)
     assert model.parameter_count() < 1_000_000
     assert model.metadata["held_out_variants"]["chair"] == "spindle"
-    assert not set(model.metadata["training_seeds"]) & set(range(0, 11)) | set(range(20, 30))
+    assert not set(model.metadata["training_seeds"]) & (set(range(0, 11)) | set(range(20, 30)))
     assert PACKAGED_WEIGHTS.stat().st_size < 5_000_000
 
 
