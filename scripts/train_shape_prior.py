@@ -3,7 +3,7 @@
     python scripts/train_shape_prior.py data CACHE [--seeds 100-179 11-19]   # generate + grids
     python scripts/train_shape_prior.py train CACHE OUT.pt [--minutes 60]     # fit the network
     python scripts/train_shape_prior.py eval CACHE WEIGHTS.pt                # IoU per split
-    python scripts/train_shape_prior.py figure WEIGHTS.pt OUT.png --work WORK # an object's prediction
+    python scripts/train_shape_prior.py figure WEIGHTS.pt OUT.png --work WORK [--gt MESH] # a run's object
     python scripts/train_shape_prior.py figure WEIGHTS.pt OUT.png --cache CACHE --seed S --object I
 
 `data` generates each seed's small scene with the project's generator (`o2recon synth --small`,
@@ -209,12 +209,15 @@ def figure(weights: Path, out: Path, evidence: np.ndarray, occupancy: np.ndarray
     cv2.imwrite(str(out), np.concatenate(images, axis=0))
 
 
-def _work_evidence(work: Path) -> np.ndarray:
+def _work_grids(work: Path, gt: Path | None) -> tuple[np.ndarray, np.ndarray | None]:
+    """A work folder's evidence as the trainer builds it, and the occupancy of `gt` on its grid."""
+    from o2recon_core.priors.shape_data import complete_occupancy
     from o2recon_core.priors.shape_grid import evidence_grid
     from o2recon_core.train.bounds import fit_bounding_sphere
     from o2recon_core.views import ObjectViews
 
-    return evidence_grid(fit_bounding_sphere(ObjectViews.load(work)))
+    views = fit_bounding_sphere(ObjectViews.load(work))
+    return evidence_grid(views), None if gt is None else complete_occupancy(views, gt)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -236,6 +239,7 @@ def main(argv: list[str] | None = None) -> None:
     f.add_argument("weights", type=Path)
     f.add_argument("out", type=Path)
     f.add_argument("--work", type=Path, help="an `o2recon run` work folder (its views)")
+    f.add_argument("--gt", type=Path, help="with --work: the object's gt/complete mesh")
     f.add_argument("--cache", type=Path)
     f.add_argument("--seed", type=int)
     f.add_argument("--object", type=int)
@@ -248,7 +252,7 @@ def main(argv: list[str] | None = None) -> None:
     elif args.cmd == "eval":
         evaluate(args.cache, args.weights)
     elif args.work is not None:
-        figure(args.weights, args.out, _work_evidence(args.work), None)
+        figure(args.weights, args.out, *_work_grids(args.work, args.gt))
     else:
         data = load_cache(args.cache)
         i = int(np.nonzero((data["seed"] == args.seed) & (data["object_id"] == args.object))[0][0])
