@@ -118,7 +118,7 @@ def test_targets_never_land_where_the_sensor_saw() -> None:
     i, j, k = ijk.T
     assert (grid[UNKNOWN, i, j, k] == 1).all()
     assert not grid[SURFACE, i, j, k].any() and not grid[FREE, i, j, k].any()
-    assert unseen_voxels(grid, 1.0)[i, j, k].all()  # never next to seen surface either
+    assert unseen_voxels(grid, 1.0, margin=3)[i, j, k].all()  # never within the truncation of seen surface
     # a stricter share of unseen hull than this object has: off, and said so
     report = {}
     assert shape_targets(views, "given", 1.0, 0.16, 1.0, torch.device("cpu"), report, QUIET,

@@ -4,7 +4,7 @@ Decided per object when training starts (`shape_targets`): the evidence grid of 
 views (`shape_grid.evidence_grid`) goes through the network (`shape_net`); its occupancy
 (p >= 0.5) becomes a signed distance grid (normalised units, clipped to the SDF truncation).
 Targets are drawn only in *unseen* voxels: the evidence's unknown channel, minus the voxels
-next to seen surface, inside the renderer's sphere. Seen surface and seen free space keep the
+within the SDF truncation of seen surface, inside the renderer's sphere. Seen surface and seen free space keep the
 sensor's own terms alone. Each target is weighted by the network's confidence there
 (|p - 0.5| * 2). The prior is off for an object with too little unseen space in its hull
 (`priors.shape_prior_min_unknown`): there the sensor says enough. What was decided goes under
@@ -50,11 +50,11 @@ def sdf_from_occupancy(occupied: np.ndarray, voxel: float, truncation: float) ->
     return np.clip(sdf, -truncation, truncation).astype(np.float32)
 
 
-def unseen_voxels(evidence: np.ndarray, radius: float) -> np.ndarray:
-    """(R, R, R) bool: where the prior may set targets. Unknown voxels, not next to seen surface
-    (a 3x3x3 neighbourhood), whose centre lies inside the renderer's sphere."""
+def unseen_voxels(evidence: np.ndarray, radius: float, margin: int = 1) -> np.ndarray:
+    """(R, R, R) bool: where the prior may set targets. Unknown voxels, more than `margin` voxels
+    from seen surface (a cube), whose centre lies inside the renderer's sphere."""
     R = evidence.shape[-1]
-    near_surface = ndimage.binary_dilation(evidence[SURFACE] > 0, np.ones((3, 3, 3), bool))
+    near_surface = ndimage.binary_dilation(evidence[SURFACE] > 0, np.ones((3, 3, 3), bool), iterations=margin)
     c = (np.arange(R) + 0.5) * (2.0 / R) - 1.0
     inside = np.sum(np.stack(np.meshgrid(c, c, c, indexing="ij")) ** 2, axis=0) < radius ** 2
     return (evidence[UNKNOWN] > 0) & ~near_surface & inside
@@ -130,7 +130,8 @@ def shape_targets(views: ObjectViews, setting: str, min_unknown: float, truncati
         return None
     p = predict(model, evidence, device)
     confidence = np.abs(p - 0.5) * 2.0
-    unseen = unseen_voxels(evidence, radius)
+    # the sensor's SDF band is the seen surface's: the prior's coarse surface stays out of it
+    unseen = unseen_voxels(evidence, radius, margin=int(np.ceil(truncation / (2.0 / RESOLUTION))))
     occupied = p >= 0.5
     entry.update({"occupied_voxels": int(occupied.sum()), "occupied_unseen_voxels": int((occupied & unseen).sum()),
                   "target_voxels": int(unseen.sum()),
