@@ -74,14 +74,15 @@ def scene_samples(scene_path: Path, seed: int, resolution: int = RESOLUTION) -> 
 
 
 def save_samples(path: Path, samples: list[ShapeSample]) -> None:
-    """One compressed npz per scene: the grids stacked, the provenance as arrays."""
+    """One compressed npz per scene: the grids stacked (evidence as uint8, occupancy as float16),
+    the provenance as arrays; a scene with no sample gets empty arrays."""
     from o2recon_core.fileio import save_npz
 
-    R = RESOLUTION if not samples else samples[0].occupancy.shape[0]
-    save_npz(path, evidence=np.stack([s.evidence for s in samples]).astype(np.uint8) if samples
-             else np.zeros((0, 4, R, R, R), np.uint8),
-             occupancy=np.stack([s.occupancy for s in samples]).astype(np.float16) if samples
-             else np.zeros((0, R, R, R), np.float16),
+    R = RESOLUTION
+    evidence = [s.evidence for s in samples] or [np.zeros((0, 4, R, R, R))]
+    occupancy = [s.occupancy for s in samples] or [np.zeros((0, R, R, R))]
+    stack = np.stack if samples else np.concatenate
+    save_npz(path, evidence=stack(evidence).astype(np.uint8), occupancy=stack(occupancy).astype(np.float16),
              seed=np.array([s.seed for s in samples], np.int64), object_id=np.array([s.object_id for s in samples]),
-             label=np.array([s.label for s in samples], dtype=str), variant=np.array([s.variant for s in samples],
-                                                                                     dtype=str))
+             label=np.array([s.label for s in samples], dtype=str),
+             variant=np.array([s.variant for s in samples], dtype=str))
