@@ -167,6 +167,14 @@ class PriorConfig:
     # extraction: fused surface vertices projected onto the confident visible planes within
     # `plane_tolerance_m` (priors/flatten.py). Off: it lowered NC on the seed-0 cabinet
     flatten_seen: bool = False
+    # the learned shape prior (train/shape_prior.py, docs/shape-prior.md): a small 3D network's
+    # occupancy from the object's evidence grid, as SDF targets in unseen voxels only, weighted by
+    # its confidence x `shape_prior_weight`. 'off', 'on' (the shipped weights) or a weights file;
+    # off for an object whose hull is less than `shape_prior_min_unknown` unseen
+    shape_prior: str = "off"
+    shape_prior_weight: float = 0.1
+    shape_prior_min_unknown: float = 0.1
+    shape_prior_samples: int = 1024  # target points per iteration
 
 
 @dataclass
@@ -246,6 +254,8 @@ TRAIN_RULES: tuple[tuple[str, str, Any], ...] = tuple((key, *rule) for key, rule
     ("priors.axis_angle_deg", _POSITIVE), ("priors.axis_min_share", _FRACTION), ("priors.axis_snap_deg", _POSITIVE),
     ("priors.axis_band", _POSITIVE), ("priors.axis_samples", _at_least(1)), ("priors.axis_cells", _at_least(2)),
     ("priors.mirrored_samples", _at_least(1)), ("priors.mirrored_min_share", _FRACTION),
+    ("priors.shape_prior_weight", _at_least(0)), ("priors.shape_prior_min_unknown", _FRACTION),
+    ("priors.shape_prior_samples", _at_least(1)),
     ("schedule.iters", _at_least(0)), ("schedule.stage1_iters", _at_least(0)), ("schedule.lr", _POSITIVE),
     ("schedule.warmup_iters", _at_least(0)), ("schedule.step_every", _at_least(1)),
     ("schedule.step_gamma", _OPEN_FRACTION), ("schedule.cosine_min", _FRACTION), ("schedule.anneal_end", _at_least(0)),

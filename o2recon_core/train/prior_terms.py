@@ -33,6 +33,7 @@ from o2recon_core.priors.support import build_support
 from o2recon_core.priors.symmetry import MirrorPlane, detect_mirror_plane, plane_figure
 from o2recon_core.progress import Reporter
 from o2recon_core.train import losses as L
+from o2recon_core.train.shape_prior import ShapeTargets, shape_targets
 from o2recon_core.views import ObjectViews
 
 PRIORS_DIR = "priors"
@@ -167,6 +168,7 @@ class ShapePriors:
         self.contact: tuple[torch.Tensor, torch.Tensor] | None = None  # points, quadrant
         self.below: tuple[torch.Tensor, torch.Tensor] | None = None  # points, depth (normalised)
         self.hidden: HiddenTargets | None = None  # the planes prior's targets, for the ray sampler
+        self.shape: ShapeTargets | None = None  # the learned shape prior's targets (train/shape_prior.py)
         # surface, free, margin, confidence, tolerance (normalised)
         self.mirrored: tuple[torch.Tensor, torch.Tensor, torch.Tensor, float, float] | None = None
         self.axis: tuple[torch.Tensor, torch.Tensor, float, float] | None = None  # candidates, axes, conf, cell
@@ -203,6 +205,9 @@ class ShapePriors:
                                 _tensor(support.below_depth / views.scale, device))
         if p.planes:
             priors.hidden = _plane_targets(views, config, priors.report, reporter)
+        if p.shape_prior_weight > 0:
+            priors.shape = shape_targets(views, p.shape_prior, p.shape_prior_min_unknown, w.truncation,
+                                         config.renderer.radius, device, priors.report, reporter, seed=config.seed)
         if priors.report:
             write_json(folder / "priors.json", priors.report)
         return priors
