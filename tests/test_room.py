@@ -14,7 +14,8 @@ import trimesh
 
 from o2recon_blender.io.ply import read_ply
 from o2recon_core.cli import main
-from o2recon_core.mesh import rasterize_first_hits, color_vertices
+from o2recon_core.mesh import color_vertices, rasterize_first_hits
+from o2recon_core.mesh_attributes import observation_shares
 from o2recon_core.objects import list_objects
 from o2recon_core.room.fill import BEHIND_M
 from o2recon_core.scan import open_scene
@@ -30,7 +31,8 @@ SMALL_BOX_TOLERANCE_M = 0.07
 
 def _completed_work(scene: Path, folder: Path) -> tuple[Path, float]:
     """An `o2recon run` work folder whose mesh is the ottoman's complete ground truth, vertices
-    near gt/visible marked observed; returns it and the observed share."""
+    near gt/visible marked observed; returns it and the observed share of its surface (by area,
+    as `mesh_attributes.observation_shares` reports it)."""
     sc = open_scene(scene)
     mesh = trimesh.load(complete_mesh_path(sc, COMPLETED_ID), process=False)
     visible = trimesh.load(visible_mesh_path(sc, COMPLETED_ID), process=False)
@@ -43,7 +45,7 @@ def _completed_work(scene: Path, folder: Path) -> tuple[Path, float]:
     folder.mkdir(parents=True)
     (folder / "views.json").write_text(json.dumps({"object_id": COMPLETED_ID}))
     (folder / "mesh.ply").write_bytes(mesh.export(file_type="ply"))
-    return folder, float(near.mean())
+    return folder, observation_shares(mesh)["observed_share"]
 
 
 @pytest.fixture(scope="module")
