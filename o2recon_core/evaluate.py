@@ -47,6 +47,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from o2recon_core.errors import O2ReconError
+from o2recon_core.mesh_attributes import read_geometry
 
 DENSITY = 3e5  # surface samples per square metre
 MIN_POINTS = 10_000
@@ -111,12 +112,7 @@ def load_samples(path: str | Path, seed: int = 0, density: float = DENSITY,
     (PLY/OBJ/GLB...; normals estimated); NaN vertices and points: `require_finite_faces`,
     `finite_points` (`warn`: a warning by default)."""
     path = Path(path)
-    if not path.is_file():
-        raise O2ReconError(f"{path}: no such mesh or point-cloud file")
-    try:
-        loaded = trimesh.load(path, process=False)
-    except Exception as exc:  # trimesh raises many types for malformed files
-        raise O2ReconError(f"{path}: unreadable mesh or point cloud ({type(exc).__name__}: {exc})") from exc
+    loaded = read_geometry(path, "mesh or point-cloud")
     geometries = loaded.dump() if isinstance(loaded, trimesh.Scene) else [loaded]
     meshes = [g for g in geometries if isinstance(g, trimesh.Trimesh) and len(g.faces) > 0]
     clouds = [np.asarray(g.vertices) for g in geometries

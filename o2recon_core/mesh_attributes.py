@@ -77,16 +77,22 @@ def observation_shares(mesh: trimesh.Trimesh) -> dict[str, float]:
             "mean_confidence": float(np.sum(weight * np.asarray(mesh.vertex_attributes[CONFIDENCE])))}
 
 
+def read_geometry(path: Path, what: str = "mesh") -> trimesh.Trimesh | trimesh.PointCloud | trimesh.Scene:
+    """What trimesh reads from `path` (vertex order as stored); a missing or malformed file is one
+    error naming it and `what` was expected there."""
+    if not path.is_file():
+        raise O2ReconError(f"{path}: no such {what} file")
+    try:
+        return trimesh.load(path, process=False)
+    except Exception as exc:  # trimesh raises many types for malformed files
+        raise O2ReconError(f"{path}: unreadable {what} ({type(exc).__name__}: {exc})") from exc
+
+
 def load_mesh(path: str | Path) -> trimesh.Trimesh:
     """A mesh file as one `Trimesh` (vertex order as stored), with `observed` / `confidence` back
     in `vertex_attributes` where a PLY carries them."""
     path = Path(path)
-    if not path.is_file():
-        raise O2ReconError(f"{path}: no such mesh file")
-    try:
-        loaded = trimesh.load(path, process=False)
-    except Exception as exc:  # trimesh raises many types for malformed files
-        raise O2ReconError(f"{path}: unreadable mesh ({type(exc).__name__}: {exc})") from exc
+    loaded = read_geometry(path)
     if isinstance(loaded, trimesh.Scene):
         loaded = loaded.to_geometry()
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
