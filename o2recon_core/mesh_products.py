@@ -39,6 +39,8 @@ class MeshProducts:
     vertices: int
     observed_share: float
     completed_share: float
+    bbox_min: tuple[float, float, float]  # of the mesh as written (decimation moves vertices)
+    bbox_max: tuple[float, float, float]
 
     def to_json(self) -> dict:
         return {"ply": str(self.ply), "glb": None if self.glb is None else str(self.glb), "faces": self.faces,
@@ -115,6 +117,7 @@ def export_mesh_products(mesh_or_path: trimesh.Trimesh | str | Path, out_ply: st
     meshlib.export_mesh(mesh, out_ply)
     glb_path = meshlib.export_mesh(textured_mesh(mesh), out_ply.with_suffix(".glb")) if glb else None
     shares = observation_shares(mesh)
+    lo, hi = (tuple(float(v) for v in b) for b in mesh.bounds)
     return MeshProducts(out_ply, glb_path, len(mesh.faces), len(mesh.vertices), shares["observed_share"],
-                        shares["completed_share"])
+                        shares["completed_share"], lo, hi)
 

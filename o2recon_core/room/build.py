@@ -310,7 +310,7 @@ def _export_entry(mesh: trimesh.Trimesh, name: str, stem: str, staging: Path, se
     `settings.faces`, a textured GLB with `settings.glb`; a fused mesh is all observed) and
     return its line in room.json. Small pieces were dropped already, by the room's own rule."""
     products = export_mesh_products(mesh, staging / f"{stem}.ply", settings.faces, settings.glb, drop_floaters=False)
-    lo, hi = load_mesh(products.ply).bounds
+    lo, hi = np.asarray(products.bbox_min), np.asarray(products.bbox_max)
     entry: dict[str, Any] = {"name": name, **extra, "ply": f"{stem}.ply",
                              "glb": None if products.glb is None else f"{stem}.glb", "faces": products.faces,
                              "bbox_min": lo.tolist(), "bbox_max": hi.tolist(), "center": ((lo + hi) / 2).tolist()}
