@@ -68,7 +68,7 @@ def box_views(boxes: list[Box], n_views: int = 8, width: int = 64, height: int =
         poses.append(pose)
         depths.append(z.reshape(height, width).astype(np.float32))
         masks.append(obj.reshape(height, width))
-        amodal.append((t_obj <= t_floor).reshape(height, width))
+        amodal.append(((t_obj <= t_floor) & np.isfinite(t_obj)).reshape(height, width))  # not the sky
         colors.append(np.where(obj[:, None], [200, 60, 40], [90, 90, 90]).reshape(height, width, 3).astype(np.uint8))
     m = np.stack(masks)
     return ObjectViews(object_id=1, label="table", scene_path="", frame_ids=list(range(n_views)), intrinsics=K,

@@ -16,7 +16,7 @@ from test_priors import TABLE, box_views
 
 from o2recon_core.camera import backproject_depth
 from o2recon_core.train.losses import axis_normal_loss
-from o2recon_core.priors.axes import fit_axis_frame, fused_normals, yaw_axes
+from o2recon_core.priors.axes import fit_axis_frame, fused_normals, fused_surface, yaw_axes
 from o2recon_core.priors.flatten import flatten_on_planes
 from o2recon_core.priors.mirrored import mirrored_loss, mirrored_targets
 from o2recon_core.priors.planes import detect_planes, point_normals
@@ -48,9 +48,9 @@ def test_a_box_is_axis_aligned_a_sphere_is_not_and_the_yaw_is_found() -> None:
 def test_fused_normals_of_a_cabinet_pass_the_gate_a_balls_do_not() -> None:
     from recon_helpers import sphere_views
 
-    cabinet = fit_axis_frame(fused_normals(_cabinet_views(), 0.01))
+    cabinet = fit_axis_frame(fused_normals(fused_surface(_cabinet_views(), 0.01)))
     assert cabinet.confident
-    ball = fit_axis_frame(fused_normals(sphere_views(n_views=6, width=96, height=72), 0.01))
+    ball = fit_axis_frame(fused_normals(fused_surface(sphere_views(n_views=6, width=96, height=72), 0.01)))
     assert not ball.confident
 
 

@@ -61,18 +61,24 @@ class AxisFrame:
                 "confident": bool(self.confident)}
 
 
-def fused_normals(views: ObjectViews, voxel_m: float, seed: int = 0) -> np.ndarray:
-    """Unit normals (P, 3), canonical frame, of the object's fused visible surface (see the module doc)."""
+def fused_surface(views: ObjectViews, voxel_m: float, seed: int = 0) -> np.ndarray:
+    """Points (P, 3), canonical frame (metres about ``views.center``), of the object's fused visible
+    surface: the frames' noise averaged, at most `MAX_POINTS` of them (a fixed random subset)."""
     volume = fuse_views(views, voxel_m)
     try:
         points = np.asarray(volume.mesh().vertices)
     except O2ReconError:  # nothing fused: no crossing
         return np.zeros((0, 3))
-    if len(points) < NEIGHBOURS:
-        return np.zeros((0, 3))
     if len(points) > MAX_POINTS:
         points = points[np.random.default_rng(seed).choice(len(points), MAX_POINTS, replace=False)]
-    return point_normals((points - views.center) @ np.asarray(views.rotation).T, NEIGHBOURS)
+    return (points - views.center) @ np.asarray(views.rotation).T
+
+
+def fused_normals(points: np.ndarray) -> np.ndarray:
+    """Unit normals (P, 3) of `fused_surface` points (see the module doc); none below `NEIGHBOURS` points."""
+    if len(points) < NEIGHBOURS:
+        return np.zeros((0, 3))
+    return point_normals(points, NEIGHBOURS)
 
 
 def yaw_axes(yaw_deg: float) -> np.ndarray:

@@ -126,6 +126,10 @@ class LossConfig:
     # and 0.2 both cost the seed-0 cabinet F@5cm (docs/reconstruction.md, "Axis-aligned normals")
     axis_normals: float = 0.0
     mirrored: float = 0.0
+    # the solid box (priors/solid_box.py): where the seen part is the corner of one axis-aligned
+    # solid that explains the in-painted masks, the box's signed distance as targets in unseen
+    # space, x its confidence (0 = off)
+    solid_box: float = 0.0
 
 
 @dataclass
@@ -175,6 +179,15 @@ class PriorConfig:
     shape_prior_weight: float = 0.1
     shape_prior_min_unknown: float = 0.1
     shape_prior_samples: int = 1024  # target points per iteration
+    # the solid box (priors/solid_box.py): confident when the share of visible points within
+    # `box_tolerance_m` of its faces, the mean IoU of its projection with the updated masks and
+    # the share of its inside seen empty pass these
+    box_tolerance_m: float = 0.03
+    box_min_on_faces: float = 0.6
+    box_min_silhouette_iou: float = 0.75  # seed-0 cabinet 0.92, seed-7 chair (its backrest's box) 0.67
+    box_max_seen_empty: float = 0.05
+    box_samples: int = 1024  # target points per iteration
+    box_cells: int = 48  # candidate grid per side of the bounding cube
 
 
 @dataclass
@@ -245,7 +258,8 @@ TRAIN_RULES: tuple[tuple[str, str, Any], ...] = tuple((key, *rule) for key, rule
     ("rays.rays_per_iter", _at_least(1)), ("rays.mask_fraction", _FRACTION),
     *((f"loss.{name}", _at_least(0)) for name in ("color", "silhouette", "eikonal", "depth", "sdf", "free_space",
                                                  "normal", "normal_warmup", "observed_sdf", "symmetry",
-                                                 "symmetry_color", "support", "axis_normals", "mirrored")),
+                                                 "symmetry_color", "support", "axis_normals", "mirrored",
+                                                 "solid_box")),
     ("loss.truncation", _POSITIVE),
     ("priors.symmetry_min_confidence", _FRACTION), ("priors.symmetry_min_support", _FRACTION),
     ("priors.symmetry_tolerance_m", _POSITIVE), ("priors.symmetry_color_tolerance", _POSITIVE),
@@ -256,6 +270,9 @@ TRAIN_RULES: tuple[tuple[str, str, Any], ...] = tuple((key, *rule) for key, rule
     ("priors.mirrored_samples", _at_least(1)), ("priors.mirrored_min_share", _FRACTION),
     ("priors.shape_prior_weight", _at_least(0)), ("priors.shape_prior_min_unknown", _FRACTION),
     ("priors.shape_prior_samples", _at_least(1)),
+    ("priors.box_tolerance_m", _POSITIVE), ("priors.box_min_on_faces", _FRACTION),
+    ("priors.box_min_silhouette_iou", _FRACTION), ("priors.box_max_seen_empty", _FRACTION),
+    ("priors.box_samples", _at_least(1)), ("priors.box_cells", _at_least(2)),
     ("schedule.iters", _at_least(0)), ("schedule.stage1_iters", _at_least(0)), ("schedule.lr", _POSITIVE),
     ("schedule.warmup_iters", _at_least(0)), ("schedule.step_every", _at_least(1)),
     ("schedule.step_gamma", _OPEN_FRACTION), ("schedule.cosine_min", _FRACTION), ("schedule.anneal_end", _at_least(0)),

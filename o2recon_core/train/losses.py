@@ -117,3 +117,17 @@ def axis_normal_loss(gradients: torch.Tensor, axes: torch.Tensor, snap_deg: floa
     cos = (F.normalize(gradients, dim=-1) @ axes.T).abs().max(dim=-1).values
     near = cos.detach() >= math.cos(math.radians(snap_deg))
     return masked_mean(1.0 - cos, near)
+
+
+def sdf_target_loss(sdf: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | float,
+                    truncation: float) -> torch.Tensor:
+    """A prior's SDF targets in unseen space (the learned shape prior, the solid box): L1 within
+    the truncation band; beyond it a hinge (at least the truncation outside, at most minus it
+    inside: the true distance may be larger), weighted per point (a float mask: `masked_mean`)."""
+    outside, inside = target >= truncation, target <= -truncation
+    err = torch.where(outside, F.relu(truncation - sdf),
+                      torch.where(inside, F.relu(sdf + truncation), (sdf - target).abs()))
+    if not torch.is_tensor(weight):
+        weight = torch.full_like(sdf, float(weight))
+    return masked_mean(err, weight)
+

@@ -1,7 +1,7 @@
 """The priors as loss terms of the trainer: found once from the views, sampled every iteration.
 
 `ShapePriors.create` runs the detectors (`priors/symmetry.py`, `support.py`, `planes.py`, `axes.py`,
-`mirrored.py`) on the trainer's views (normalised to the bounding sphere), writes
+`mirrored.py`, `solid_box.py`) on the trainer's views (normalised to the bounding sphere), writes
 `WORK/priors/priors.json` (what was found, the planes and their confidences, why a prior is off)
 and `WORK/priors/symmetry.png`, and keeps in the field's frame only what the terms need (the
 planes' hidden-pixel targets go to the ray sampler, `hidden`). `terms` returns the unweighted
@@ -24,11 +24,12 @@ from o2recon_core.config import Config
 from o2recon_core.field.model import NeuSField
 from o2recon_core.field.sdf import sdf_and_gradient
 from o2recon_core.fileio import write_json
-from o2recon_core.priors.axes import fit_axis_frame, fused_normals
+from o2recon_core.priors.axes import fit_axis_frame, fused_normals, fused_surface
 from o2recon_core.priors.mirrored import mirrored_loss, mirrored_targets
 from o2recon_core.priors.observations import unseen, visible_cloud
 from o2recon_core.priors.planes import (HiddenTargets, PlaneSettings, canonical_cloud, detect_planes, hidden_targets,
                                         planar_share)
+from o2recon_core.priors.solid_box import BoxSettings, SolidBox, box_targets, fit_solid_box
 from o2recon_core.priors.support import build_support
 from o2recon_core.priors.symmetry import MirrorPlane, detect_mirror_plane, plane_figure
 from o2recon_core.progress import Reporter
@@ -127,12 +128,13 @@ def _mirrored(views: ObjectViews, config: Config, plane: MirrorPlane | None, rep
             config.priors.symmetry_tolerance_m / views.scale)
 
 
-def _axis_frame(views: ObjectViews, config: Config, report: dict[str, Any], reporter: Reporter,
+def _axis_frame(views: ObjectViews, config: Config, surface: np.ndarray, report: dict[str, Any], reporter: Reporter,
                 device: torch.device) -> tuple[torch.Tensor, torch.Tensor, float, float] | None:
-    """Whether the seen normals are axis-aligned (reported under `axis_normals`) and, if so, the
-    candidate points in unseen space (field's frame), the axes, the confidence and the grid cell."""
+    """Whether the normals of the fused visible `surface` are axis-aligned (reported under
+    `axis_normals`) and, if so, the candidate points in unseen space (field's frame), the axes,
+    the confidence and the grid cell."""
     p = config.priors
-    normals = fused_normals(views, config.fusion.voxel_m, config.seed)
+    normals = fused_normals(surface)
     if len(normals) == 0:
         report["axis_normals"] = {"status": "off: no visible depth"}
         return None
@@ -157,6 +159,40 @@ def _axis_frame(views: ObjectViews, config: Config, report: dict[str, Any], repo
     return _tensor(grid[keep], device), _tensor(frame.axes, device), frame.confidence, 2 * r / p.axis_cells
 
 
+def _solid_box(views: ObjectViews, config: Config, surface: np.ndarray, report: dict[str, Any], reporter: Reporter,
+               device: torch.device) -> tuple[torch.Tensor, torch.Tensor, float] | None:
+    """The solid box (reported under `solid_box`) and, when confident, its targets in the field's
+    frame: unseen grid points, the box's SDF there (normalised, clipped) and the confidence."""
+    p = config.priors
+    normals = fused_normals(surface)
+    frame = fit_axis_frame(normals, p.axis_angle_deg, p.axis_min_share) if len(normals) else None
+    if frame is None or not frame.confident:
+        report["solid_box"] = {"status": "off: the seen normals are not axis-aligned",
+                               **({} if frame is None else {"axes": frame.to_json()})}
+        reporter.log("solid box: off (the seen normals are not axis-aligned)")
+        return None
+    settings = BoxSettings(p.box_tolerance_m, p.box_min_on_faces, p.box_min_silhouette_iou, p.box_max_seen_empty,
+                           config.seed)
+    box: SolidBox | None = fit_solid_box(views, surface, frame, settings)
+    if box is None:
+        report["solid_box"] = {"status": "off: too little fused visible surface"}
+        return None
+    status = "on" if box.confident else "off: the evidence does not fit one solid box"
+    points = targets = None
+    if box.confident:
+        points, targets = box_targets(views, box, config.renderer.radius, p.box_cells, config.loss.truncation,
+                                      config.seed)
+        if len(points) == 0:
+            status = "off: no unseen space"
+    report["solid_box"] = {"status": status, **box.to_json(),
+                           "target_points": 0 if points is None else int(len(points))}
+    reporter.log(f"solid box: size {np.round(box.hi - box.lo, 2).tolist()} m, on faces {box.on_faces:.2f}, "
+                 f"silhouette IoU {box.silhouette_iou:.2f}, seen empty {box.seen_empty:.2f}: {status}")
+    if status != "on":
+        return None
+    return _tensor(points, device), _tensor(targets, device), box.confidence
+
+
 class ShapePriors:
     def __init__(self, device: torch.device) -> None:
         self.device = device
@@ -172,6 +208,7 @@ class ShapePriors:
         # surface, free, margin, confidence, tolerance (normalised)
         self.mirrored: tuple[torch.Tensor, torch.Tensor, torch.Tensor, float, float] | None = None
         self.axis: tuple[torch.Tensor, torch.Tensor, float, float] | None = None  # candidates, axes, conf, cell
+        self.box: tuple[torch.Tensor, torch.Tensor, float] | None = None  # points, SDF, confidence
 
     @classmethod
     def create(cls, views: ObjectViews, config: Config, work: Path, device: torch.device,
@@ -190,8 +227,12 @@ class ShapePriors:
                 priors.color = plane.color_holds and w.symmetry_color > 0
             if w.mirrored > 0:
                 priors.mirrored = _mirrored(views, config, plane, priors.report, reporter, device)
-        if w.axis_normals > 0:
-            priors.axis = _axis_frame(views, config, priors.report, reporter, device)
+        if w.axis_normals > 0 or w.solid_box > 0:
+            surface = fused_surface(views, config.fusion.voxel_m, config.seed)
+            if w.axis_normals > 0:
+                priors.axis = _axis_frame(views, config, surface, priors.report, reporter, device)
+            if w.solid_box > 0:
+                priors.box = _solid_box(views, config, surface, priors.report, reporter, device)
         if w.support > 0:
             support, why = build_support(views, config.renderer.radius, p.support_max_gap_m, seed=config.seed)
             priors.report["support"] = {"status": why, **({} if support is None else support.to_json())}
@@ -269,4 +310,9 @@ class ShapePriors:
             s, _, grad = sdf_and_gradient(field.sdf, x, field.gradient_method, True, field.fd_eps)
             near = s.detach().abs() < p.axis_band
             out["axis_normals"] = confidence * L.axis_normal_loss(grad[near], axes, p.axis_snap_deg)
+        if self.box is not None and config.loss.solid_box > 0:
+            points, target, confidence = self.box
+            idx = self._pick(len(points), p.box_samples, generator)
+            out["solid_box"] = L.sdf_target_loss(field.sdf_only(points[idx]), target[idx], confidence,
+                                                 config.loss.truncation)
         return out

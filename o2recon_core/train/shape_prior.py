@@ -25,7 +25,7 @@ from o2recon_core.field.model import NeuSField
 from o2recon_core.priors.shape_grid import CHANNELS, RESOLUTION, evidence_grid
 from o2recon_core.priors.shape_net import ShapeCompletionNet, from_pretrained, weights_path
 from o2recon_core.progress import Reporter
-from o2recon_core.train.losses import masked_mean
+from o2recon_core.train.losses import sdf_target_loss
 from o2recon_core.views import ObjectViews
 
 SURFACE, FREE, UNKNOWN, HULL = (CHANNELS.index(c) for c in ("surface", "free", "unknown", "hull"))
@@ -50,16 +50,6 @@ def unseen_voxels(evidence: np.ndarray, radius: float, margin: int = 1) -> np.nd
     c = (np.arange(R) + 0.5) * (2.0 / R) - 1.0
     inside = np.sum(np.stack(np.meshgrid(c, c, c, indexing="ij")) ** 2, axis=0) < radius ** 2
     return (evidence[UNKNOWN] > 0) & ~near_surface & inside
-
-
-def shape_prior_loss(sdf: torch.Tensor, target: torch.Tensor, weight: torch.Tensor, truncation: float) -> torch.Tensor:
-    """L1 to the target SDF within the truncation band; beyond it a hinge (at least the
-    truncation outside, at most minus it inside: the true distance may be larger), weighted by
-    the network's confidence (a float mask: `masked_mean`)."""
-    outside, inside = target >= truncation, target <= -truncation
-    err = torch.where(outside, F.relu(truncation - sdf),
-                      torch.where(inside, F.relu(sdf + truncation), (sdf - target).abs()))
-    return masked_mean(err, weight)
 
 
 @dataclass
@@ -89,7 +79,7 @@ class ShapeTargets:
 
     def loss(self, field: NeuSField, samples: int, generator: torch.Generator) -> torch.Tensor:
         x, target, weight = self.sample(samples, generator)
-        return shape_prior_loss(field.sdf_only(x), target, weight, self.truncation)
+        return sdf_target_loss(field.sdf_only(x), target, weight, self.truncation)
 
 
 def predict(model: ShapeCompletionNet, evidence: np.ndarray, device: torch.device) -> np.ndarray:

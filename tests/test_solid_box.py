@@ -1,0 +1,91 @@
+"""The solid box prior (`priors/solid_box.py`): a cabinet hidden behind a sofa is closed as its
+box, a table (open under its top) and a sphere are not boxes, and targets stay in unseen space."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from scipy.spatial import cKDTree
+from test_planes import CABINET
+from test_priors import TABLE, box_views
+
+from o2recon_core.config import make_config
+from o2recon_core.priors.axes import fit_axis_frame, fused_normals, fused_surface
+from o2recon_core.priors.observations import visible_cloud
+from o2recon_core.priors.solid_box import BoxSettings, box_targets, fit_solid_box, to_canonical, to_world
+from o2recon_core.train.trainer import Trainer
+
+
+#: A long sideboard in front of the cabinet, higher than the sofa of test_planes: the cabinet
+#: shows only its upper half, sides included, so the box's bottom must grow to the floor.
+SIDEBOARD = ((-1.5, -0.6, 0.0), (1.5, -0.4, 0.75))
+
+
+def _cabinet_views():
+    return box_views(CABINET, n_views=6, width=160, height=120, arc_deg=60.0, occluders=(SIDEBOARD,))
+
+
+def _box(views):
+    surface = fused_surface(views, 0.01)
+    frame = fit_axis_frame(fused_normals(surface), 15.0, 0.5)
+    assert frame.confident
+    return fit_solid_box(views, surface, frame, BoxSettings())
+
+
+def test_a_cabinet_behind_a_sofa_is_closed_as_its_own_box() -> None:
+    views = _cabinet_views()
+    box = _box(views)
+    assert box is not None and box.confident, box.to_json()
+    assert box.on_faces > 0.9 and box.silhouette_iou > 0.85 and box.seen_empty < 0.01
+    # the box in the world is the cabinet's, down to the floor behind the sofa
+    corners = to_world(views, box.corners())
+    lo, hi = corners.min(axis=0), corners.max(axis=0)
+    assert np.allclose(lo, CABINET[0][0], atol=0.04) and np.allclose(hi, CABINET[0][1], atol=0.04), (lo, hi)
+    assert box.grown_m[4] > 0.3  # the bottom grew down behind the sideboard (nothing under 0.46 m is seen)
+
+
+def test_a_table_is_not_a_solid_box() -> None:
+    views = box_views(TABLE, n_views=8, width=96, height=72)
+    surface = fused_surface(views, 0.01)
+    box = fit_solid_box(views, surface, fit_axis_frame(fused_normals(surface), 15.0, 0.5), BoxSettings())
+    assert box is not None and not box.confident, box.to_json()
+
+
+def test_box_sdf_is_negative_inside_and_the_distance_outside() -> None:
+    views = _cabinet_views()
+    box = _box(views)
+    centre = to_canonical(views, np.array([[0.0, 0.0, 0.45]]))
+    outside = to_canonical(views, np.array([[0.0, 0.0, 1.4]]))  # half a metre over the top
+    assert box.sdf(centre)[0] < -0.2
+    assert abs(box.sdf(outside)[0] - 0.5) < 0.04
+
+
+def test_targets_lie_only_in_unseen_space(tmp_path) -> None:
+    views = _cabinet_views()
+    box = _box(views)
+    points, target = box_targets(views, box, 1.0, 24, 0.16)
+    assert len(points) > 100 and np.all(np.abs(target) <= 0.16 + 1e-9)
+    world = views.to_world(points)
+    seen, _ = visible_cloud(views, 40_000)
+    assert cKDTree(seen).query(world)[0].min() > 0.03  # never on what was seen
+    # the hidden lower half behind the sideboard gets "inside" targets
+    lower = (np.abs(world[:, 0]) < 0.2) & (np.abs(world[:, 1]) < 0.15) & (world[:, 2] > 0.05) & (world[:, 2] < 0.4)
+    assert lower.any() and np.all(target[lower] < 0)
+    # and under the floor, where everything projects into the cabinet's masks, "outside" ones
+    below = (np.abs(world[:, 0]) < 0.2) & (np.abs(world[:, 1]) < 0.15) & (world[:, 2] < -0.03)
+    assert below.any() and np.all(target[below] > 0)
+    # the back, turned away from every camera, is open: the box there is only a lower bound
+    assert box.open_faces == [False, False, False, True, False, False]
+    assert not np.any((world[:, 1] > 0.3) & (target > 0))
+
+
+def test_trainer_reports_the_box_and_trains_with_it(tmp_path) -> None:
+    views = _cabinet_views()
+    cfg = make_config("fast", ["loss.solid_box=1", "schedule.iters=2", "fit_bounds=false", "priors.box_cells=24"])
+    trainer = Trainer(views, cfg, tmp_path)
+    report = json.loads((tmp_path / "priors" / "priors.json").read_text())["solid_box"]
+    assert report["status"] == "on" and report["target_points"] > 0 and report["confidence"] > 0.6
+    assert "solid_box" in trainer.step()
+    off = Trainer(views, make_config("fast", ["schedule.iters=1", "fit_bounds=false"]), tmp_path / "off")
+    assert "solid_box" not in off.step()
