@@ -13,7 +13,8 @@ from test_priors import TABLE, box_views
 from o2recon_core.config import make_config
 from o2recon_core.priors.axes import fit_axis_frame, fused_normals, fused_surface
 from o2recon_core.priors.observations import visible_cloud
-from o2recon_core.priors.solid_box import BoxSettings, box_targets, fit_solid_box, to_canonical, to_world
+from o2recon_core.priors.solid_box import (MIN_SIDE_M, BoxSettings, _extent, box_targets, fit_solid_box, to_canonical,
+                                           to_world)
 from o2recon_core.train.trainer import Trainer
 
 
@@ -43,6 +44,25 @@ def test_a_cabinet_behind_a_sofa_is_closed_as_its_own_box() -> None:
     lo, hi = corners.min(axis=0), corners.max(axis=0)
     assert np.allclose(lo, CABINET[0][0], atol=0.04) and np.allclose(hi, CABINET[0][1], atol=0.04), (lo, hi)
     assert box.grown_m[4] > 0.3  # the bottom grew down behind the sideboard (nothing under 0.46 m is seen)
+
+
+def test_a_face_is_found_behind_its_handles_and_its_noise() -> None:
+    rng = np.random.default_rng(0)
+    front = rng.normal(-0.25, 0.006, 20_000)  # a face seen head-on, fused noise
+    handles = rng.uniform(-0.32, -0.26, 400)  # 2% of the points stick out up to 7 cm
+    side = rng.uniform(-0.25, 0.25, 8_000)  # the perpendicular faces run on to the back edge
+    values = np.concatenate([front, handles, side])
+    assert abs(_extent(values, -1) + 0.25) < 0.005
+    # the back edge is no face: the extent stays at the points' end
+    assert abs(_extent(values, 1) - 0.25) < 0.01
+
+
+def test_a_board_is_not_a_solid_box() -> None:
+    # a backrest-like slab, 3 cm thick, seen from the front
+    views = box_views([((-0.25, -0.015, 0.45), (0.25, 0.015, 0.95))], n_views=6, width=96, height=72, arc_deg=60.0)
+    surface = fused_surface(views, 0.01)
+    box = fit_solid_box(views, surface, fit_axis_frame(fused_normals(surface), 15.0, 0.5), BoxSettings())
+    assert box is not None and (box.hi - box.lo).min() < MIN_SIDE_M and not box.confident
 
 
 def test_a_table_is_not_a_solid_box() -> None:

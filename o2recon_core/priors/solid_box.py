@@ -21,7 +21,8 @@ coordinates in metres about ``views.center``):
   (the box explains what the masks say the object covers; a chair's seat and legs stick out
   of the box of its seen backrest); `seen_empty`, the share of the box's inside that the views
   or the scan's frames saw through (an open shelf, the space under a seat).
-  Confident when all three pass; confidence = on_faces x silhouette_iou.
+  Confident when all three pass and no side is thinner than `MIN_SIDE_M` (a board is not a
+  solid); confidence = on_faces x silhouette_iou.
 - *targets* (`box_targets`): points of a grid in unseen space only (`observations.unseen`), with
   the box's signed distance as their target. Where the sensor saw surface or free space, its
   own terms decide alone.
@@ -59,6 +60,12 @@ CLOUD_POINTS = 40_000
 MIN_POINTS = 100
 #: Percentiles of the fused surface taken as the visible extent (its stray voxels left out).
 EXTENT_PERCENTILE = 0.5
+#: A face at the extent: within `FACE_SEARCH_M` inside it, a 1 cm bin holding this many times
+#: the window's mean count (a face seen head-on; an edge of the perpendicular faces is flat there).
+FACE_PEAK = 2.0
+FACE_SEARCH_M = 0.10
+#: The thinnest side of a solid box: a board (a backrest, a door) is not a solid to close.
+MIN_SIDE_M = 0.12
 
 
 @dataclass
@@ -153,6 +160,22 @@ def _grow(views: ObjectViews, axes: np.ndarray, lo: np.ndarray, hi: np.ndarray, 
     return grown
 
 
+def _extent(values: np.ndarray, side: int) -> float:
+    """Where the visible surface ends along one axis, on one side (-1: low, +1: high). The extreme
+    percentile lies outside a face seen head-on: fused noise and stray voxels put it 2-4 cm out,
+    handles 5-7 cm (the seed-1 cabinet's drawers). Where a face lies within `FACE_SEARCH_M` inside
+    it, its position is the median of the points within half a centimetre of that face's peak."""
+    edge = float(np.percentile(values, EXTENT_PERCENTILE if side < 0 else 100 - EXTENT_PERCENTILE))
+    inner = edge - side * FACE_SEARCH_M
+    a, b = min(edge, inner), max(edge, inner)
+    window = values[(values >= a) & (values <= b)]
+    counts, edges = np.histogram(window, bins=int(round(FACE_SEARCH_M / 0.01)), range=(a, b))
+    if len(window) == 0 or counts.max() < FACE_PEAK * counts.mean():
+        return edge
+    peak = (edges[np.argmax(counts)] + edges[np.argmax(counts) + 1]) / 2
+    return float(np.median(window[np.abs(window - peak) <= 0.005]))
+
+
 def silhouette_iou(views: ObjectViews, corners_world: np.ndarray) -> float:
     """Mean IoU over the views of the box's projection (the convex hull of its corners' pixels)
     and the updated mask; views that see a corner behind the camera are skipped."""
@@ -178,7 +201,8 @@ def fit_solid_box(views: ObjectViews, surface: np.ndarray, frame: AxisFrame, set
         return None
     axes = np.asarray(frame.axes, dtype=np.float64)
     u = surface @ axes.T
-    lo, hi = np.percentile(u, EXTENT_PERCENTILE, axis=0), np.percentile(u, 100 - EXTENT_PERCENTILE, axis=0)
+    lo = np.array([_extent(u[:, k], -1) for k in range(3)])
+    hi = np.array([_extent(u[:, k], 1) for k in range(3)])
     cameras = to_canonical(views, views.poses[:, :3, 3]) @ axes.T
     toward = cameras - (lo + hi) / 2
     toward = (toward / np.linalg.norm(toward, axis=1, keepdims=True)).mean(axis=0)
@@ -207,7 +231,7 @@ def fit_solid_box(views: ObjectViews, surface: np.ndarray, frame: AxisFrame, set
         if all(len(t) for t in ticks):
             grid = np.stack(np.meshgrid(*ticks, indexing="ij"), axis=-1).reshape(-1, 3)
             box.seen_empty = float(seen_empty(views, to_world(views, grid @ axes)).mean())
-    box.confident = (box.on_faces >= settings.min_on_faces and box.silhouette_iou >= settings.min_silhouette_iou
+    box.confident = (bool(np.all(hi - lo >= MIN_SIDE_M)) and box.on_faces >= settings.min_on_faces and box.silhouette_iou >= settings.min_silhouette_iou
                      and box.seen_empty <= settings.max_seen_empty)
     return box
 
