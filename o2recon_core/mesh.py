@@ -306,7 +306,8 @@ def _farthest_neighbour_hit(zbuf: np.ndarray, uv: np.ndarray, stride: int) -> np
 
 
 def remove_unseen_faces(mesh: trimesh.Trimesh, poses: np.ndarray, intrinsics: Intrinsics | Sequence[Intrinsics],
-                        stride: int = 2, tolerance: float | None = None) -> trimesh.Trimesh:
+                        stride: int = 2, tolerance: float | None = None,
+                        spare: np.ndarray | None = None) -> trimesh.Trimesh:
     """Drop the faces that no training camera sees, as the authors do, by ray casting from every pose.
 
     Rays go through every `stride`-th pixel of each camera (`poses` are camera-to-world in the
@@ -317,7 +318,8 @@ def remove_unseen_faces(mesh: trimesh.Trimesh, poses: np.ndarray, intrinsics: In
     itself occludes: completed surfaces that lie inside a camera's frustum but behind other
     objects of the scene are kept, which is the point of the method; what goes is the inside
     and the far side that no view could ever show. `tolerance` defaults to 1% of the mesh's
-    bounding-box diagonal.
+    bounding-box diagonal. Faces where `spare` (F,) is True stay whether seen or not (a confident
+    prior vouches for them: `priors/solid_box.py`).
     """
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
     Ks = [intrinsics] * len(poses) if isinstance(intrinsics, Intrinsics) else list(intrinsics)
@@ -334,6 +336,8 @@ def remove_unseen_faces(mesh: trimesh.Trimesh, poses: np.ndarray, intrinsics: In
         seen[fbuf[fbuf >= 0]] = True
         idx, _, _ = _in_front(centres, ~seen, zbuf, K, pose, stride, tol)
         seen[idx] = True
+    if spare is not None:
+        seen |= np.asarray(spare, dtype=bool)
     return _keep_faces(mesh, seen)
 
 

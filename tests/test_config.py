@@ -82,8 +82,9 @@ def test_a_checkpoint_of_the_flat_settings_is_stale_not_a_crash(tmp_path: Path) 
     old = config_to_dict(make_config("fast"))
     for section in ("extract", "fusion"):
         for key, value in old.pop(section).items():
-            flat = next(k for k, v in RENAMED.items() if v == f"{section}.{key}")
-            old[flat] = value
+            flat = next((k for k, v in RENAMED.items() if v == f"{section}.{key}"), None)
+            if flat is not None:  # a setting added since had no flat name
+                old[flat] = value
     state = {"iteration": 1, "field": {}, "optimizer": {}, "numpy_rng": {}, "torch_generator": torch.zeros(1),
              "config": old, "center": [0.0, 0.0, 0.0], "scale": 1.0,
              "views": {"frame_ids": [0], "digest": "x"}}

@@ -15,6 +15,7 @@ from o2recon_core.priors.axes import fit_axis_frame, fused_normals, fused_surfac
 from o2recon_core.priors.observations import visible_cloud
 from o2recon_core.priors.solid_box import (MIN_SIDE_M, BoxSettings, _extent, box_targets, fit_solid_box, to_canonical,
                                            to_world)
+from o2recon_core.progress import QUIET
 from o2recon_core.train.trainer import Trainer
 
 
@@ -107,5 +108,35 @@ def test_trainer_reports_the_box_and_trains_with_it(tmp_path) -> None:
     report = json.loads((tmp_path / "priors" / "priors.json").read_text())["solid_box"]
     assert report["status"] == "on" and report["target_points"] > 0 and report["confidence"] > 0.6
     assert "solid_box" in trainer.step()
-    off = Trainer(views, make_config("fast", ["schedule.iters=1", "fit_bounds=false"]), tmp_path / "off")
+    off = Trainer(views, make_config("fast", ["loss.solid_box=0", "schedule.iters=1", "fit_bounds=false"]),
+                  tmp_path / "off")
     assert "solid_box" not in off.step()
+
+
+def test_extraction_spares_the_unseen_faces_the_box_vouches_for(tmp_path) -> None:
+    import trimesh
+
+    from o2recon_core import mesh as meshlib
+    from o2recon_core.train.extract import _box_faces
+
+    views = _cabinet_views()
+    box = _box(views)
+    (tmp_path / "priors").mkdir()
+    (tmp_path / "priors" / "priors.json").write_text(json.dumps({"solid_box": {"status": "on", **box.to_json()}}))
+    trained = type("Trained", (), {"center": views.center, "rotation": views.rotation})()
+    near = trimesh.creation.box(extents=(0.6, 0.5, 0.9)).apply_translation((0.0, 0.0, 0.45))  # the cabinet
+    far = trimesh.creation.box(extents=(0.2, 0.2, 0.2)).apply_translation((1.0, 1.0, 0.5))  # a stray blob
+    both = trimesh.util.concatenate([near, far])
+    spare = _box_faces(both, tmp_path, trained, 0.06, QUIET)
+    assert spare is not None and spare[:len(near.faces)].all() and not spare[len(near.faces):].any()
+    # no camera sees the cabinet's back (y = +0.25) nor the blob's (y = 1.1); the box keeps the first only
+    kept = meshlib.remove_unseen_faces(both, views.poses, views.intrinsics, spare=spare)
+    culled = meshlib.remove_unseen_faces(both, views.poses, views.intrinsics)
+
+    def backs(m: trimesh.Trimesh, y: float) -> int:
+        centres = m.triangles_center
+        return int(((m.face_normals[:, 1] > 0.99) & (np.abs(centres[:, 1] - y) < 1e-6)).sum())
+
+    assert backs(kept, 0.25) > 0 and backs(culled, 0.25) == 0
+    assert backs(kept, 1.1) == 0
+    assert _box_faces(both, tmp_path, trained, 0.0, QUIET) is None  # extract.box_unseen_m = 0: as the paper

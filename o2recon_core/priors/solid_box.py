@@ -108,6 +108,14 @@ class SolidBox:
         pick = np.array([[i >> k & 1 for k in range(3)] for i in range(8)], bool)
         return np.where(pick, self.hi, self.lo) @ self.axes
 
+    @classmethod
+    def from_json(cls, entry: dict) -> "SolidBox":
+        """The box `to_json` wrote (under `solid_box` in `WORK/priors/priors.json`)."""
+        return cls(np.asarray(entry["yaw_axes"], dtype=np.float64), np.asarray(entry["lo_m"], dtype=np.float64),
+                   np.asarray(entry["hi_m"], dtype=np.float64), list(entry["grown_m"]), list(entry["open_faces"]),
+                   float(entry["on_faces"]), float(entry["silhouette_iou"]), float(entry["seen_empty"]),
+                   bool(entry["confident"]))
+
     def to_json(self) -> dict:
         return {"yaw_axes": np.round(self.axes, 4).tolist(), "lo_m": np.round(self.lo, 4).tolist(),
                 "hi_m": np.round(self.hi, 4).tolist(), "size_m": np.round(self.hi - self.lo, 4).tolist(),

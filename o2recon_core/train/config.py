@@ -128,8 +128,9 @@ class LossConfig:
     mirrored: float = 0.0
     # the solid box (priors/solid_box.py): where the seen part is the corner of one axis-aligned
     # solid that explains the in-painted masks, the box's signed distance as targets in unseen
-    # space, x its confidence (0 = off)
-    solid_box: float = 0.0
+    # space, x its confidence (0 = off). On: the fidelity suite's three cabinets, F@5cm
+    # 0.62 -> 0.86 (docs/reconstruction.md, "Solid box"); off by its evidence on chairs and shelves
+    solid_box: float = 1.0
 
 
 @dataclass
@@ -230,6 +231,9 @@ class ExtractConfig:
     carve: bool = True
     carve_margin_m: float = 0.02
     keep_unseen: bool = False  # keep faces no training camera sees
+    # faces no training camera sees stay where a confident solid box (priors/solid_box.py) vouches
+    # for them: inside it or within this distance outside it (metres; 0 = removed, as the paper does)
+    box_unseen_m: float = 0.06
 
 
 def _at_least(n: float) -> tuple[str, Any]:
@@ -281,5 +285,6 @@ TRAIN_RULES: tuple[tuple[str, str, Any], ...] = tuple((key, *rule) for key, rule
     ("checkpoint_every", _at_least(0)), ("log_every", _at_least(1)), ("extract.resolution", _at_least(2)),
     ("extract.voxel_m", _POSITIVE), ("fusion.voxel_m", _POSITIVE), ("fusion.free_space_m", _at_least(0)),
     ("fusion.full_weight", _POSITIVE), ("extract.carve_margin_m", _at_least(0)),
+    ("extract.box_unseen_m", _at_least(0)),
 ))
 

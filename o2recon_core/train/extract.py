@@ -150,6 +150,28 @@ def _flatten_seen(mesh: trimesh.Trimesh, seen: np.ndarray, views: ObjectViews, c
     return out
 
 
+def _box_faces(mesh: trimesh.Trimesh, work: Path, trained: TrainedField, margin_m: float,
+               reporter: Reporter) -> np.ndarray | None:
+    """(F,) bool: the faces a confident solid box vouches for (inside it or within `margin_m`
+    outside), from what training wrote under `solid_box` in `WORK/priors/priors.json` (canonical
+    metres about the trained normalisation's centre); None
+    when there is no such box. Those faces stay even where no training camera sees them: the
+    far side of a cabinet is the box's, not the field's guess (docs/reconstruction.md)."""
+    from o2recon_core.priors.solid_box import SolidBox
+    from o2recon_core.train.prior_terms import PRIORS_DIR
+
+    path = work / PRIORS_DIR / "priors.json"
+    entry = json.loads(path.read_text()).get("solid_box", {}) if path.is_file() and margin_m > 0 else {}
+    if entry.get("status") != "on" or len(mesh.faces) == 0:
+        return None
+    box = SolidBox.from_json(entry)
+    centres = np.asarray(mesh.vertices)[np.asarray(mesh.faces)].mean(axis=1)
+    canonical = (centres - trained.center) @ trained.rotation.T
+    spare = box.sdf(canonical) <= margin_m
+    reporter.log(f"solid box: {spare.mean():.0%} of the faces lie on or in it and stay, seen or not")
+    return spare
+
+
 def extract_mesh(work: Path, out: Path | None = None, resolution: int | None = None,
                  keep_unseen: bool | None = None, device: torch.device | str = "cpu",
                  reporter: Reporter = QUIET, views: ObjectViews | None = None,
@@ -206,7 +228,8 @@ def _extract_mesh(work: Path, out: Path, resolution: int | None, keep_unseen: bo
             mesh = _flatten_seen(mesh, seen, views, cfg, work, reporter)
     mesh = meshlib.keep_largest_components(meshlib.color_vertices(mesh, colors), protected=seen)
     if not keep:
-        mesh = meshlib.remove_unseen_faces(mesh, views.poses, views.intrinsics)
+        spare = _box_faces(mesh, work, trained, cfg.extract.box_unseen_m, reporter)
+        mesh = meshlib.remove_unseen_faces(mesh, views.poses, views.intrinsics, spare=spare)
     mesh = label_observation(mesh, meshlib.observed_vertices(mesh, sightings(views, cfg, reporter), views.intrinsics,
                                                              observed_band_m(cfg)))
     if out.suffix.lower() == ".ply":
