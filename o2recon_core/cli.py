@@ -251,6 +251,9 @@ def _add_benchmark(sub: argparse._SubParsersAction) -> None:
                         "suite's cost checks assume; 2 for small and full on a 2-core CPU)")
     p.add_argument("--report-only", action="store_true",
                    help="run nothing: write the reports from the units finished so far")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="a setting for every learned unit, as `o2recon run --set` takes it: an ablation "
+                        "of the suite, e.g. --set loss.solid_box=0 (recorded in results.json; repeatable)")
     _add_executor_flags(p)
     p.set_defaults(handler=_run_benchmark)
 
@@ -259,9 +262,11 @@ def _run_benchmark(args: argparse.Namespace, reporter: Reporter) -> int:
     from o2recon_core.benchmark import run_benchmark
     from o2recon_core.benchmark.acceptance import summary_lines
     from o2recon_core.benchmark.inputs import RunSettings
+    from o2recon_core.config import make_config
 
+    make_config(args.preset, args.overrides)  # a wrong key or value is refused before any unit runs
     settings = RunSettings(preset=args.preset, iterations=args.iterations, device=args.device,
-                           clip_path=args.clip)
+                           clip_path=args.clip, train_overrides=dict(item.split("=", 1) for item in args.overrides))
     results = run_benchmark(args.suite, args.out, args.methods, settings, reporter,
                             force=args.force, report_only=args.report_only, execution=_execution(args))
     if "comparison" in results:

@@ -533,3 +533,12 @@ def test_scenes_are_prepared_side_by_side_as_units_with_the_serial_paths_result(
     assert serial.records == parallel.records[1:] and serial.scenes["synth-small-001"]["peak_rss_mb"] is None
     again = prepare_suite(two, tmp_path / "parallel", QUIET, Execution(jobs=2))
     assert again.scenes == {} and again.records == parallel.records
+
+
+def test_benchmark_set_refuses_a_wrong_setting_before_any_unit_runs(tmp_path, capsys) -> None:
+    from o2recon_core.cli import main
+
+    assert main(["--progress", "quiet", "benchmark", "--suite", "small", "--out", str(tmp_path / "b"),
+                 "--set", "loss.solid_bx=0"]) != 0
+    assert "loss.solid_bx" in capsys.readouterr().err
+    assert not (tmp_path / "b").exists()
