@@ -129,7 +129,7 @@ class LossConfig:
     # the solid box (priors/solid_box.py): where the seen part is the corner of one axis-aligned
     # solid that explains the in-painted masks, the box's signed distance as targets in unseen
     # space, x its confidence (0 = off). On: the fidelity suite's three cabinets, F@5cm
-    # 0.62 -> 0.86 (docs/reconstruction.md, "Solid box"); off by its evidence on chairs and shelves
+    # 0.623 -> 0.884 (docs/reconstruction.md, "Solid box"); off by its evidence on chairs and shelves
     solid_box: float = 1.0
 
 
