@@ -13,10 +13,13 @@ from test_priors import TABLE, box_views
 from o2recon_core.config import make_config
 from o2recon_core.priors.axes import fit_axis_frame, fused_normals, fused_surface
 from o2recon_core.priors.observations import visible_cloud
-from o2recon_core.priors.solid_box import (MIN_SIDE_M, BoxSettings, _extent, box_targets, fit_solid_box, to_canonical,
+from o2recon_core.priors.solid_box import (MIN_SIDE_M, _extent, box_targets, fit_solid_box, to_canonical,
                                            to_world)
 from o2recon_core.progress import QUIET
+from o2recon_core.train.prior_terms import box_settings
 from o2recon_core.train.trainer import Trainer
+
+SETTINGS = box_settings(make_config("fast"))
 
 
 #: A long sideboard in front of the cabinet, higher than the sofa of test_planes: the cabinet
@@ -32,7 +35,7 @@ def _box(views):
     surface = fused_surface(views, 0.01)
     frame = fit_axis_frame(fused_normals(surface), 15.0, 0.5)
     assert frame.confident
-    return fit_solid_box(views, surface, frame, BoxSettings())
+    return fit_solid_box(views, surface, frame, SETTINGS)
 
 
 def test_a_cabinet_behind_a_sofa_is_closed_as_its_own_box() -> None:
@@ -62,14 +65,14 @@ def test_a_board_is_not_a_solid_box() -> None:
     # a backrest-like slab, 3 cm thick, seen from the front
     views = box_views([((-0.25, -0.015, 0.45), (0.25, 0.015, 0.95))], n_views=6, width=96, height=72, arc_deg=60.0)
     surface = fused_surface(views, 0.01)
-    box = fit_solid_box(views, surface, fit_axis_frame(fused_normals(surface), 15.0, 0.5), BoxSettings())
+    box = fit_solid_box(views, surface, fit_axis_frame(fused_normals(surface), 15.0, 0.5), SETTINGS)
     assert box is not None and (box.hi - box.lo).min() < MIN_SIDE_M and not box.confident
 
 
 def test_a_table_is_not_a_solid_box() -> None:
     views = box_views(TABLE, n_views=8, width=96, height=72)
     surface = fused_surface(views, 0.01)
-    box = fit_solid_box(views, surface, fit_axis_frame(fused_normals(surface), 15.0, 0.5), BoxSettings())
+    box = fit_solid_box(views, surface, fit_axis_frame(fused_normals(surface), 15.0, 0.5), SETTINGS)
     assert box is not None and not box.confident, box.to_json()
 
 

@@ -70,10 +70,13 @@ MIN_SIDE_M = 0.12
 
 @dataclass
 class BoxSettings:
-    tolerance_m: float = 0.03
-    min_on_faces: float = 0.6
-    min_silhouette_iou: float = 0.75
-    max_seen_empty: float = 0.05
+    """The detector's thresholds, from `priors.box_*` (`train/prior_terms.box_settings`: the
+    settings tree holds the defaults)."""
+
+    tolerance_m: float
+    min_on_faces: float
+    min_silhouette_iou: float
+    max_seen_empty: float
     seed: int = 0
 
 

@@ -54,6 +54,13 @@ def plane_settings(config: Config) -> PlaneSettings:
                          grow=p.plane_grow, max_unbacked=p.plane_max_unbacked, seed=config.seed)
 
 
+def box_settings(config: Config) -> BoxSettings:
+    """The solid box detector's settings from `priors.box_*`."""
+    p = config.priors
+    return BoxSettings(p.box_tolerance_m, p.box_min_on_faces, p.box_min_silhouette_iou, p.box_max_seen_empty,
+                       config.seed)
+
+
 def _plane_targets(views: ObjectViews, config: Config, report: dict[str, Any],
                    reporter: Reporter) -> HiddenTargets | None:
     """Detect the planes, continue the confident ones into the hidden pixels; report either way."""
@@ -171,9 +178,7 @@ def _solid_box(views: ObjectViews, config: Config, surface: np.ndarray, report: 
                                **({} if frame is None else {"axes": frame.to_json()})}
         reporter.log("solid box: off (the seen normals are not axis-aligned)")
         return None
-    settings = BoxSettings(p.box_tolerance_m, p.box_min_on_faces, p.box_min_silhouette_iou, p.box_max_seen_empty,
-                           config.seed)
-    box: SolidBox | None = fit_solid_box(views, surface, frame, settings)
+    box: SolidBox | None = fit_solid_box(views, surface, frame, box_settings(config))
     if box is None:
         report["solid_box"] = {"status": "off: too little fused visible surface"}
         return None
