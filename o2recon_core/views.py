@@ -72,6 +72,14 @@ class ObjectViews:
     def to_world(self, points_norm: np.ndarray) -> np.ndarray:
         return np.asarray(points_norm) @ self.rotation * self.scale + self.center
 
+    def to_canonical(self, points_world: np.ndarray) -> np.ndarray:
+        """World points in the canonical frame in metres about `center` (the priors' frame: the
+        normalised one before the scale)."""
+        return (np.asarray(points_world, dtype=np.float64) - self.center) @ np.asarray(self.rotation).T
+
+    def canonical_to_world(self, points_canonical: np.ndarray) -> np.ndarray:
+        return np.asarray(points_canonical) @ np.asarray(self.rotation) + self.center
+
     def directions_to_normalized(self, directions_world: np.ndarray) -> np.ndarray:
         """World directions (rays, normals) in the normalised frame (rotation only)."""
         return np.asarray(directions_world) @ self.rotation.T

@@ -13,8 +13,7 @@ from test_priors import TABLE, box_views
 from o2recon_core.config import make_config
 from o2recon_core.priors.axes import fit_axis_frame, fused_normals, fused_surface
 from o2recon_core.priors.observations import visible_cloud
-from o2recon_core.priors.solid_box import (MIN_SIDE_M, _extent, box_targets, fit_solid_box, to_canonical,
-                                           to_world)
+from o2recon_core.priors.solid_box import MIN_SIDE_M, _extent, box_targets, fit_solid_box
 from o2recon_core.progress import QUIET
 from o2recon_core.train.prior_terms import box_settings
 from o2recon_core.train.trainer import Trainer
@@ -44,7 +43,7 @@ def test_a_cabinet_behind_a_sofa_is_closed_as_its_own_box() -> None:
     assert box is not None and box.confident, box.to_json()
     assert box.on_faces > 0.9 and box.silhouette_iou > 0.85 and box.seen_empty < 0.01
     # the box in the world is the cabinet's, down to the floor behind the sofa
-    corners = to_world(views, box.corners())
+    corners = views.canonical_to_world(box.corners())
     lo, hi = corners.min(axis=0), corners.max(axis=0)
     assert np.allclose(lo, CABINET[0][0], atol=0.04) and np.allclose(hi, CABINET[0][1], atol=0.04), (lo, hi)
     assert box.grown_m[4] > 0.3  # the bottom grew down behind the sideboard (nothing under 0.46 m is seen)
@@ -79,8 +78,8 @@ def test_a_table_is_not_a_solid_box() -> None:
 def test_box_sdf_is_negative_inside_and_the_distance_outside() -> None:
     views = _cabinet_views()
     box = _box(views)
-    centre = to_canonical(views, np.array([[0.0, 0.0, 0.45]]))
-    outside = to_canonical(views, np.array([[0.0, 0.0, 1.4]]))  # half a metre over the top
+    centre = views.to_canonical(np.array([[0.0, 0.0, 0.45]]))
+    outside = views.to_canonical(np.array([[0.0, 0.0, 1.4]]))  # half a metre over the top
     assert box.sdf(centre)[0] < -0.2
     assert abs(box.sdf(outside)[0] - 0.5) < 0.04
 

@@ -71,7 +71,7 @@ def fused_surface(views: ObjectViews, voxel_m: float, seed: int = 0) -> np.ndarr
         return np.zeros((0, 3))
     if len(points) > MAX_POINTS:
         points = points[np.random.default_rng(seed).choice(len(points), MAX_POINTS, replace=False)]
-    return (points - views.center) @ np.asarray(views.rotation).T
+    return views.to_canonical(points)
 
 
 def fused_normals(points: np.ndarray) -> np.ndarray:

@@ -99,6 +99,18 @@ def evidence(views: ObjectViews, points: np.ndarray, margin: float = FREE_MARGIN
     return Evidence(not_object, inside, hidden_out)
 
 
+def unseen_grid(views: ObjectViews, radius_norm: float, cells: int, seed: int = 0,
+                max_visible: int = 40_000) -> np.ndarray:
+    """The centres (P, 3), normalised frame, of a `cells`^3 grid over the field's bounding cube that
+    lie inside its sphere and in `unseen` space (against `max_visible` visible points): where the
+    axis-normals prior and the solid box may put targets."""
+    ticks = (np.arange(cells) + 0.5) / cells * 2 * radius_norm - radius_norm
+    grid = np.stack(np.meshgrid(ticks, ticks, ticks, indexing="ij"), axis=-1).reshape(-1, 3)
+    grid = grid[np.linalg.norm(grid, axis=1) < radius_norm]
+    seen, _ = visible_cloud(views, max_visible, seed)
+    return grid[unseen(views, views.to_world(grid), cKDTree(seen))]
+
+
 def unseen(views: ObjectViews, points: np.ndarray, visible: cKDTree, margin: float = FREE_MARGIN_M) -> np.ndarray:
     """(P,) bool: world `points` no view accounts for: farther than `margin` from every visible
     point (`visible`, a tree of them), not seen empty by the views nor by the scan's frames

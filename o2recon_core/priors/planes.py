@@ -113,7 +113,7 @@ def canonical_cloud(views: ObjectViews, max_points: int = MAX_POINTS, seed: int 
     points = np.concatenate(pts) if pts else np.zeros((0, 3))
     if len(points) > max_points:
         points = points[np.random.default_rng(seed).choice(len(points), max_points, replace=False)]
-    return (points - views.center) @ np.asarray(views.rotation).T
+    return views.to_canonical(points)
 
 
 def point_normals(points: np.ndarray, k: int = NORMAL_NEIGHBOURS) -> np.ndarray:
@@ -259,7 +259,7 @@ def _face_pixels(views: ObjectViews, i: int, plane: Plane, tolerance: float) -> 
     out = np.zeros((h, w), bool)
     if len(pts) == 0:
         return out
-    c = (pts - views.center) @ np.asarray(views.rotation).T
+    c = views.to_canonical(pts)
     uv = plane.coords(c)
     on = ((np.abs(c @ plane.normal - plane.offset) < tolerance)
           & np.all((uv >= plane.lo - tolerance) & (uv <= plane.hi + tolerance), axis=1))

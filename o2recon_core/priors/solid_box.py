@@ -34,11 +34,10 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 
 from o2recon_core.camera import project
 from o2recon_core.priors.axes import AxisFrame
-from o2recon_core.priors.observations import Evidence, evidence, unseen, visible_cloud
+from o2recon_core.priors.observations import Evidence, evidence, unseen_grid
 from o2recon_core.priors.support import floor_height
 from o2recon_core.views import ObjectViews
 
@@ -128,14 +127,6 @@ class SolidBox:
                 "confidence": round(self.confidence, 4), "confident": bool(self.confident)}
 
 
-def to_canonical(views: ObjectViews, world: np.ndarray) -> np.ndarray:
-    return (np.asarray(world, dtype=np.float64) - views.center) @ np.asarray(views.rotation).T
-
-
-def to_world(views: ObjectViews, canonical: np.ndarray) -> np.ndarray:
-    return np.asarray(canonical) @ np.asarray(views.rotation) + views.center
-
-
 def seen_empty(views: ObjectViews, world: np.ndarray, ev: Evidence | None = None) -> np.ndarray:
     """(P,) bool: the views (`ev`, computed when not given) or two of the scan's frames saw
     through the points."""
@@ -162,7 +153,7 @@ def _grow(views: ObjectViews, axes: np.ndarray, lo: np.ndarray, hi: np.ndarray, 
     grown = 0.0
     while grown + STEP_M <= min(MAX_GROW_M, limit) + 1e-9:
         position = (hi[axis] + grown + STEP_M) if sign > 0 else (lo[axis] - grown - STEP_M)
-        world = to_world(views, _face_grid(lo, hi, axis, position) @ axes)
+        world = views.canonical_to_world(_face_grid(lo, hi, axis, position) @ axes)
         ev = evidence(views, world)
         empty = seen_empty(views, world, ev)
         if (ev.claimed & ~empty).mean() < SLAB_MIN_CLAIMED or empty.mean() > SLAB_MAX_EMPTY:
@@ -214,7 +205,7 @@ def fit_solid_box(views: ObjectViews, surface: np.ndarray, frame: AxisFrame, set
     u = surface @ axes.T
     lo = np.array([_extent(u[:, k], -1) for k in range(3)])
     hi = np.array([_extent(u[:, k], 1) for k in range(3)])
-    cameras = to_canonical(views, views.poses[:, :3, 3]) @ axes.T
+    cameras = views.to_canonical(views.poses[:, :3, 3]) @ axes.T
     toward = cameras - (lo + hi) / 2
     toward = (toward / np.linalg.norm(toward, axis=1, keepdims=True)).mean(axis=0)
     floor, _ = floor_height(views)
@@ -235,13 +226,13 @@ def fit_solid_box(views: ObjectViews, surface: np.ndarray, frame: AxisFrame, set
     hi = hi + np.array(grown[1::2])
     box = SolidBox(axes, lo, hi, grown, open_faces, 0.0, 0.0, 0.0, False)
     box.on_faces = float((np.abs(box.sdf(surface)) <= settings.tolerance_m).mean())
-    box.silhouette_iou = silhouette_iou(views, to_world(views, box.corners()))
+    box.silhouette_iou = silhouette_iou(views, views.canonical_to_world(box.corners()))
     inner_lo, inner_hi = lo + settings.tolerance_m, hi - settings.tolerance_m
     if np.all(inner_hi > inner_lo):
         ticks = [np.arange(a + INSIDE_CELL_M / 2, b, INSIDE_CELL_M) for a, b in zip(inner_lo, inner_hi)]
         if all(len(t) for t in ticks):
             grid = np.stack(np.meshgrid(*ticks, indexing="ij"), axis=-1).reshape(-1, 3)
-            box.seen_empty = float(seen_empty(views, to_world(views, grid @ axes)).mean())
+            box.seen_empty = float(seen_empty(views, views.canonical_to_world(grid @ axes)).mean())
     box.confident = (bool(np.all(hi - lo >= MIN_SIDE_M)) and box.on_faces >= settings.min_on_faces and box.silhouette_iou >= settings.min_silhouette_iou
                      and box.seen_empty <= settings.max_seen_empty)
     return box
@@ -253,13 +244,8 @@ def box_targets(views: ObjectViews, box: SolidBox, radius_norm: float, cells: in
     signed distance there (P,), normalised units clipped to +-`truncation`. Beyond an open face
     (the back, seen from the front) the box is only a lower bound: no "outside" target there, the
     field keeps what the silhouettes say."""
-    ticks = (np.arange(cells) + 0.5) / cells * 2 * radius_norm - radius_norm
-    grid = np.stack(np.meshgrid(ticks, ticks, ticks, indexing="ij"), axis=-1).reshape(-1, 3)
-    grid = grid[np.linalg.norm(grid, axis=1) < radius_norm]
-    world = views.to_world(grid)
-    seen, _ = visible_cloud(views, CLOUD_POINTS, seed)
-    keep = unseen(views, world, cKDTree(seen))
-    canonical = to_canonical(views, world[keep])
+    grid = unseen_grid(views, radius_norm, cells, seed, CLOUD_POINTS)
+    canonical = grid * views.scale  # the normalised frame is the canonical one, scaled
     target = box.sdf(canonical) / views.scale
     u = canonical @ box.axes.T
     beyond_open = np.zeros(len(u), bool)
@@ -268,4 +254,4 @@ def box_targets(views: ObjectViews, box: SolidBox, radius_norm: float, cells: in
         if is_open:
             beyond_open |= (u[:, axis] > box.hi[axis]) if sign else (u[:, axis] < box.lo[axis])
     ok = ~(beyond_open & (target > 0))
-    return grid[keep][ok], np.clip(target[ok], -truncation, truncation)
+    return grid[ok], np.clip(target[ok], -truncation, truncation)

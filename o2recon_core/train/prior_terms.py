@@ -18,7 +18,6 @@ from typing import Any
 import numpy as np
 import torch
 import torch.nn.functional as F
-from scipy.spatial import cKDTree
 
 from o2recon_core.config import Config
 from o2recon_core.field.model import NeuSField
@@ -26,7 +25,7 @@ from o2recon_core.field.sdf import sdf_and_gradient
 from o2recon_core.fileio import write_json
 from o2recon_core.priors.axes import fit_axis_frame, fused_normals, fused_surface
 from o2recon_core.priors.mirrored import mirrored_loss, mirrored_targets
-from o2recon_core.priors.observations import unseen, visible_cloud
+from o2recon_core.priors.observations import unseen_grid, visible_cloud
 from o2recon_core.priors.planes import (HiddenTargets, PlaneSettings, canonical_cloud, detect_planes, hidden_targets,
                                         planar_share)
 from o2recon_core.priors.solid_box import BoxSettings, SolidBox, box_targets, fit_solid_box
@@ -151,19 +150,14 @@ def _axis_frame(views: ObjectViews, config: Config, surface: np.ndarray, report:
         reporter.log(f"axis normals: share {frame.share:.2f}, sides {frame.side_share:.2f}: off")
         return None
     r = config.renderer.radius
-    ticks = (np.arange(p.axis_cells) + 0.5) / p.axis_cells * 2 * r - r
-    grid = np.stack(np.meshgrid(ticks, ticks, ticks, indexing="ij"), axis=-1).reshape(-1, 3)
-    grid = grid[np.linalg.norm(grid, axis=1) < r]
-    world = views.to_world(grid)
-    seen, _ = visible_cloud(views, ANCHOR_POINTS, config.seed)
-    keep = unseen(views, world, cKDTree(seen))
-    report["axis_normals"] = {"status": "on" if keep.any() else "off: no unseen space", **frame.to_json(),
-                              "candidates": int(keep.sum())}
+    candidates = unseen_grid(views, r, p.axis_cells, config.seed, ANCHOR_POINTS)
+    report["axis_normals"] = {"status": "on" if len(candidates) else "off: no unseen space", **frame.to_json(),
+                              "candidates": len(candidates)}
     reporter.log(f"axis normals: share {frame.share:.2f}, sides {frame.side_share:.2f}, yaw {frame.yaw_deg:+.0f} "
-                 f"deg; {int(keep.sum())} unseen candidate points: {'on' if keep.any() else 'off'}")
-    if not keep.any():
+                 f"deg; {len(candidates)} unseen candidate points: {'on' if len(candidates) else 'off'}")
+    if not len(candidates):
         return None
-    return _tensor(grid[keep], device), _tensor(frame.axes, device), frame.confidence, 2 * r / p.axis_cells
+    return _tensor(candidates, device), _tensor(frame.axes, device), frame.confidence, 2 * r / p.axis_cells
 
 
 def _solid_box(views: ObjectViews, config: Config, surface: np.ndarray, report: dict[str, Any], reporter: Reporter,
