@@ -319,7 +319,7 @@ def remove_unseen_faces(mesh: trimesh.Trimesh, poses: np.ndarray, intrinsics: In
     objects of the scene are kept, which is the point of the method; what goes is the inside
     and the far side that no view could ever show. `tolerance` defaults to 1% of the mesh's
     bounding-box diagonal. Faces where `spare` (F,) is True stay whether seen or not (a confident
-    prior vouches for them: `priors/solid_box.py`).
+    prior vouches for them: `priors/solid_box.py`, `priors/chair.py`).
     """
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
     Ks = [intrinsics] * len(poses) if isinstance(intrinsics, Intrinsics) else list(intrinsics)

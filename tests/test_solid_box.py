@@ -13,7 +13,7 @@ from test_priors import TABLE, box_views
 from o2recon_core.config import make_config
 from o2recon_core.priors.axes import fit_axis_frame, fused_normals, fused_surface
 from o2recon_core.priors.observations import visible_cloud
-from o2recon_core.priors.solid_box import MIN_SIDE_M, _extent, box_targets, fit_solid_box
+from o2recon_core.priors.solid_box import MIN_SIDE_M, _extent, solid_targets, fit_solid_box
 from o2recon_core.progress import QUIET
 from o2recon_core.train.prior_terms import box_settings
 from o2recon_core.train.trainer import Trainer
@@ -30,11 +30,16 @@ def _cabinet_views():
     return box_views(CABINET, n_views=6, width=160, height=120, arc_deg=60.0, occluders=(SIDEBOARD,))
 
 
-def _box(views):
+def surface_and_frame(views):
+    """The fused visible surface and its confident axis frame, as training finds them."""
     surface = fused_surface(views, 0.01)
     frame = fit_axis_frame(fused_normals(surface), 15.0, 0.5)
     assert frame.confident
-    return fit_solid_box(views, surface, frame, SETTINGS)
+    return surface, frame
+
+
+def _box(views):
+    return fit_solid_box(views, *surface_and_frame(views), SETTINGS)
 
 
 def test_a_cabinet_behind_a_sofa_is_closed_as_its_own_box() -> None:
@@ -87,7 +92,7 @@ def test_box_sdf_is_negative_inside_and_the_distance_outside() -> None:
 def test_targets_lie_only_in_unseen_space(tmp_path) -> None:
     views = _cabinet_views()
     box = _box(views)
-    points, target = box_targets(views, box, 1.0, 24, 0.16)
+    points, target = solid_targets(views, box, 1.0, 24, 0.16)
     assert len(points) > 100 and np.all(np.abs(target) <= 0.16 + 1e-9)
     world = views.to_world(points)
     seen, _ = visible_cloud(views, 40_000)
@@ -119,7 +124,7 @@ def test_extraction_spares_the_unseen_faces_the_box_vouches_for(tmp_path) -> Non
     import trimesh
 
     from o2recon_core import mesh as meshlib
-    from o2recon_core.train.extract import _box_faces
+    from o2recon_core.train.extract import _solid_faces
 
     views = _cabinet_views()
     box = _box(views)
@@ -129,7 +134,7 @@ def test_extraction_spares_the_unseen_faces_the_box_vouches_for(tmp_path) -> Non
     near = trimesh.creation.box(extents=(0.6, 0.5, 0.9)).apply_translation((0.0, 0.0, 0.45))  # the cabinet
     far = trimesh.creation.box(extents=(0.2, 0.2, 0.2)).apply_translation((1.0, 1.0, 0.5))  # a stray blob
     both = trimesh.util.concatenate([near, far])
-    spare = _box_faces(both, tmp_path, trained, 0.06, QUIET)
+    spare = _solid_faces(both, tmp_path, trained, 0.06, QUIET)
     assert spare is not None and spare[:len(near.faces)].all() and not spare[len(near.faces):].any()
     # no camera sees the cabinet's back (y = +0.25) nor the blob's (y = 1.1); the box keeps the first only
     kept = meshlib.remove_unseen_faces(both, views.poses, views.intrinsics, spare=spare)
@@ -141,4 +146,4 @@ def test_extraction_spares_the_unseen_faces_the_box_vouches_for(tmp_path) -> Non
 
     assert backs(kept, 0.25) > 0 and backs(culled, 0.25) == 0
     assert backs(kept, 1.1) == 0
-    assert _box_faces(both, tmp_path, trained, 0.0, QUIET) is None  # extract.box_unseen_m = 0: as the paper
+    assert _solid_faces(both, tmp_path, trained, 0.0, QUIET) is None  # extract.box_unseen_m = 0: as the paper

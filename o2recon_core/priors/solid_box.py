@@ -23,7 +23,7 @@ coordinates in metres about ``views.center``):
   or the scan's frames saw through (an open shelf, the space under a seat).
   Confident when all three pass and no side is thinner than `MIN_SIDE_M` (a board is not a
   solid); confidence = on_faces x silhouette_iou.
-- *targets* (`box_targets`): points of a grid in unseen space only (`observations.unseen`), with
+- *targets* (`solid_targets`): points of a grid in unseen space only (`observations.unseen`), with
   the box's signed distance as their target. Where the sensor saw surface or free space, its
   own terms decide alone.
 """
@@ -31,6 +31,7 @@ coordinates in metres about ``views.center``):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol, Sequence
 
 import cv2
 import numpy as np
@@ -67,6 +68,12 @@ FACE_SEARCH_M = 0.10
 MIN_SIDE_M = 0.12
 
 
+def box_sdf(u: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Signed distance (P,) of points (P, 3) in a box's axis coordinates to the box [lo, hi]."""
+    q = np.abs(u - (lo + hi) / 2) - (hi - lo) / 2
+    return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
+
+
 @dataclass
 class BoxSettings:
     """The detector's thresholds, from `priors.box_*` (`train/prior_terms.box_settings`: the
@@ -101,9 +108,7 @@ class SolidBox:
 
     def sdf(self, canonical: np.ndarray) -> np.ndarray:
         """Signed distance (P,) in metres of canonical points (P, 3) to the box, negative inside."""
-        u = np.asarray(canonical, dtype=np.float64) @ self.axes.T
-        q = np.abs(u - (self.lo + self.hi) / 2) - (self.hi - self.lo) / 2
-        return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
+        return box_sdf(np.asarray(canonical, dtype=np.float64) @ self.axes.T, self.lo, self.hi)
 
     def corners(self) -> np.ndarray:
         """The eight corners (8, 3), canonical coordinates."""
@@ -238,9 +243,24 @@ def fit_solid_box(views: ObjectViews, surface: np.ndarray, frame: AxisFrame, set
     return box
 
 
-def box_targets(views: ObjectViews, box: SolidBox, radius_norm: float, cells: int, truncation: float,
-                seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Grid points (P, 3) in the field's normalised frame, in unseen space only, and the box's
+class Solid(Protocol):
+    """What `solid_targets` needs of a fitted solid: the box here, the chair (`priors/chair.py`)."""
+
+    axes: np.ndarray
+    open_faces: Sequence[bool]
+
+    @property
+    def lo(self) -> np.ndarray: ...
+
+    @property
+    def hi(self) -> np.ndarray: ...
+
+    def sdf(self, canonical: np.ndarray) -> np.ndarray: ...
+
+
+def solid_targets(views: ObjectViews, box: Solid, radius_norm: float, cells: int, truncation: float,
+                  seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Grid points (P, 3) in the field's normalised frame, in unseen space only, and the solid's
     signed distance there (P,), normalised units clipped to +-`truncation`. Beyond an open face
     (the back, seen from the front) the box is only a lower bound: no "outside" target there, the
     field keeps what the silhouettes say."""

@@ -131,6 +131,10 @@ class LossConfig:
     # space, x its confidence (0 = off). On: the fidelity suite's three cabinets, F@5cm
     # 0.623 -> 0.884 (docs/reconstruction.md, "Solid box"); off by its evidence on chairs and shelves
     solid_box: float = 1.0
+    # the chair template (priors/chair.py): where an object labelled a chair shows an upright board
+    # on top and the box is not confident, a seat on four legs fitted to the masks, as SDF targets
+    # in unseen space, x its confidence (0 = off)
+    chair: float = 1.0
 
 
 @dataclass
@@ -187,6 +191,9 @@ class PriorConfig:
     box_min_on_faces: float = 0.6
     box_min_silhouette_iou: float = 0.75  # seed-0 cabinet 0.92, seed-7 chair (its backrest's box) 0.67
     box_max_seen_empty: float = 0.05
+    # the chair template is held to the box's tolerances but to this IoU: re-projected masks drop
+    # thin legs (the fidelity suite's chairs: updated masks against amodal 0.68-0.84)
+    chair_min_silhouette_iou: float = 0.6
     box_samples: int = 1024  # target points per iteration
     box_cells: int = 48  # candidate grid per side of the bounding cube
 
@@ -231,9 +238,12 @@ class ExtractConfig:
     carve: bool = True
     carve_margin_m: float = 0.02
     keep_unseen: bool = False  # keep faces no training camera sees
-    # faces no training camera sees stay where a confident solid box (priors/solid_box.py) vouches
-    # for them: inside it or within this distance outside it (metres; 0 = removed, as the paper does)
+    # faces no training camera sees stay where a confident solid box (priors/solid_box.py) or chair
+    # (priors/chair.py) vouches for them: inside it or within this distance outside it (metres; 0 = removed, as the paper does)
     box_unseen_m: float = 0.06
+    # a confident chair (priors/chair.py): its template's SDF stands in for the field's before the
+    # fused depth is blended in, so the hidden part is its seat and legs, not the field's skirt
+    chair_template: bool = True
 
 
 def _at_least(n: float) -> tuple[str, Any]:
@@ -263,7 +273,7 @@ TRAIN_RULES: tuple[tuple[str, str, Any], ...] = tuple((key, *rule) for key, rule
     *((f"loss.{name}", _at_least(0)) for name in ("color", "silhouette", "eikonal", "depth", "sdf", "free_space",
                                                  "normal", "normal_warmup", "observed_sdf", "symmetry",
                                                  "symmetry_color", "support", "axis_normals", "mirrored",
-                                                 "solid_box")),
+                                                 "solid_box", "chair")),
     ("loss.truncation", _POSITIVE),
     ("priors.symmetry_min_confidence", _FRACTION), ("priors.symmetry_min_support", _FRACTION),
     ("priors.symmetry_tolerance_m", _POSITIVE), ("priors.symmetry_color_tolerance", _POSITIVE),
@@ -276,6 +286,7 @@ TRAIN_RULES: tuple[tuple[str, str, Any], ...] = tuple((key, *rule) for key, rule
     ("priors.shape_prior_samples", _at_least(1)),
     ("priors.box_tolerance_m", _POSITIVE), ("priors.box_min_on_faces", _FRACTION),
     ("priors.box_min_silhouette_iou", _FRACTION), ("priors.box_max_seen_empty", _FRACTION),
+    ("priors.chair_min_silhouette_iou", _FRACTION),
     ("priors.box_samples", _at_least(1)), ("priors.box_cells", _at_least(2)),
     ("schedule.iters", _at_least(0)), ("schedule.stage1_iters", _at_least(0)), ("schedule.lr", _POSITIVE),
     ("schedule.warmup_iters", _at_least(0)), ("schedule.step_every", _at_least(1)),

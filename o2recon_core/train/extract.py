@@ -22,7 +22,7 @@ from __future__ import annotations
 import contextlib
 import json
 from pathlib import Path
-from typing import Iterable
+from typing import Any, Iterable
 
 import numpy as np
 import torch
@@ -150,26 +150,51 @@ def _flatten_seen(mesh: trimesh.Trimesh, seen: np.ndarray, views: ObjectViews, c
     return out
 
 
-def _box_faces(mesh: trimesh.Trimesh, work: Path, trained: TrainedField, margin_m: float,
-               reporter: Reporter) -> np.ndarray | None:
-    """(F,) bool: the faces a confident solid box vouches for (inside it or within `margin_m`
-    outside), from what training wrote under `solid_box` in `WORK/priors/priors.json` (canonical
-    metres about the trained normalisation's centre); None
-    when there is no such box. Those faces stay even where no training camera sees them: the
-    far side of a cabinet is the box's, not the field's guess (docs/reconstruction.md)."""
+def _confident_solid(work: Path) -> tuple[str, Any] | None:
+    """The confident solid training found (`solid_box` or `chair` in `WORK/priors/priors.json`,
+    canonical metres about the trained normalisation's centre) and its name; None if none."""
+    from o2recon_core.priors.chair import Chair
     from o2recon_core.priors.solid_box import SolidBox
     from o2recon_core.train.prior_terms import PRIORS_DIR
 
     path = work / PRIORS_DIR / "priors.json"
-    entry = json.loads(path.read_text()).get("solid_box", {}) if path.is_file() and margin_m > 0 else {}
-    if entry.get("status") != "on" or len(mesh.faces) == 0:
+    report = json.loads(path.read_text()) if path.is_file() else {}
+    for name, key, kind in (("solid box", "solid_box", SolidBox), ("chair", "chair", Chair)):
+        if report.get(key, {}).get("status") == "on":
+            return name, kind.from_json(report[key])
+    return None
+
+
+def _solid_faces(mesh: trimesh.Trimesh, work: Path, trained: TrainedField, margin_m: float,
+                 reporter: Reporter) -> np.ndarray | None:
+    """(F,) bool: the faces a confident solid (`_confident_solid`) vouches for (inside it or
+    within `margin_m` outside); None when there is no such solid. Those faces stay even where no
+    training camera sees them: the far side of a cabinet is the box's, not the field's guess
+    (docs/reconstruction.md)."""
+    found = _confident_solid(work) if margin_m > 0 else None
+    if found is None or len(mesh.faces) == 0:
         return None
-    box = SolidBox.from_json(entry)
+    name, solid = found
     centres = np.asarray(mesh.vertices)[np.asarray(mesh.faces)].mean(axis=1)
     canonical = (centres - trained.center) @ trained.rotation.T
-    spare = box.sdf(canonical) <= margin_m
-    reporter.log(f"solid box: {spare.mean():.0%} of the faces lie on or in it and stay, seen or not")
+    spare = solid.sdf(canonical) <= margin_m
+    reporter.log(f"{name}: {spare.mean():.0%} of the faces lie on or in it and stay, seen or not")
     return spare
+
+
+def _chair_sdf(grid: meshlib.Grid, work: Path, trained: TrainedField, chunk: int = 1 << 20) -> np.ndarray | None:
+    """The confident chair's signed distance (metres) on the world `grid`, or None without one.
+    It stands in for the field's: the field, taught by silhouettes that cover the gaps between
+    the legs, grows a skirt there even with the chair's targets (docs/reconstruction.md)."""
+    found = _confident_solid(work)
+    if found is None or found[0] != "chair":
+        return None
+    chair = found[1]
+    out = np.empty(grid.size, np.float32)
+    for start in range(0, grid.size, chunk):
+        canonical = (grid.points(start, start + chunk) - trained.center) @ trained.rotation.T
+        out[start:start + chunk] = chair.sdf(canonical)
+    return out.reshape(grid.shape)
 
 
 def extract_mesh(work: Path, out: Path | None = None, resolution: int | None = None,
@@ -209,7 +234,10 @@ def _extract_mesh(work: Path, out: Path, resolution: int | None, keep_unseen: bo
     grid = object_grid(trained, cfg, volume, resolution)
     reporter.progress("extract", 0, 3, message=f"marching cubes at {'x'.join(map(str, grid.shape))}, "
                                                f"{grid.voxel_size * 100:.2f} cm voxels (iteration {iteration})")
-    sdf = field_volume(trained, grid, device)
+    chair = _chair_sdf(grid, work, trained) if cfg.extract.chair_template else None
+    if chair is not None:
+        reporter.log("chair: its template's SDF stands in for the field's; the fused depth keeps what was seen")
+    sdf = field_volume(trained, grid, device) if chair is None else chair
     if volume is not None:
         sdf, share = keep_observed_sdf(sdf, grid, volume, cfg.fusion.full_weight)
         reporter.log(f"kept the fused depth in {share:.1%} of the grid (observed space)")
@@ -228,7 +256,7 @@ def _extract_mesh(work: Path, out: Path, resolution: int | None, keep_unseen: bo
             mesh = _flatten_seen(mesh, seen, views, cfg, work, reporter)
     mesh = meshlib.keep_largest_components(meshlib.color_vertices(mesh, colors), protected=seen)
     if not keep:
-        spare = _box_faces(mesh, work, trained, cfg.extract.box_unseen_m, reporter)
+        spare = _solid_faces(mesh, work, trained, cfg.extract.box_unseen_m, reporter)
         mesh = meshlib.remove_unseen_faces(mesh, views.poses, views.intrinsics, spare=spare)
     mesh = label_observation(mesh, meshlib.observed_vertices(mesh, sightings(views, cfg, reporter), views.intrinsics,
                                                              observed_band_m(cfg)))

@@ -1,7 +1,7 @@
 """The priors as loss terms of the trainer: found once from the views, sampled every iteration.
 
 `ShapePriors.create` runs the detectors (`priors/symmetry.py`, `support.py`, `planes.py`, `axes.py`,
-`mirrored.py`, `solid_box.py`) on the trainer's views (normalised to the bounding sphere), writes
+`mirrored.py`, `solid_box.py`, `chair.py`) on the trainer's views (normalised to the bounding sphere), writes
 `WORK/priors/priors.json` (what was found, the planes and their confidences, why a prior is off)
 and `WORK/priors/symmetry.png`, and keeps in the field's frame only what the terms need (the
 planes' hidden-pixel targets go to the ray sampler, `hidden`). `terms` returns the unweighted
@@ -23,12 +23,13 @@ from o2recon_core.config import Config
 from o2recon_core.field.model import NeuSField
 from o2recon_core.field.sdf import sdf_and_gradient
 from o2recon_core.fileio import write_json
-from o2recon_core.priors.axes import fit_axis_frame, fused_normals, fused_surface
+from o2recon_core.priors.axes import AxisFrame, fit_axis_frame, fused_normals, fused_surface
+from o2recon_core.priors.chair import Chair, fit_chair, is_chair
 from o2recon_core.priors.mirrored import mirrored_loss, mirrored_targets
 from o2recon_core.priors.observations import unseen_grid, visible_cloud
 from o2recon_core.priors.planes import (HiddenTargets, PlaneSettings, canonical_cloud, detect_planes, hidden_targets,
                                         planar_share)
-from o2recon_core.priors.solid_box import BoxSettings, SolidBox, box_targets, fit_solid_box
+from o2recon_core.priors.solid_box import BoxSettings, SolidBox, solid_targets, fit_solid_box
 from o2recon_core.priors.support import build_support
 from o2recon_core.priors.symmetry import MirrorPlane, detect_mirror_plane, plane_figure
 from o2recon_core.progress import Reporter
@@ -160,36 +161,76 @@ def _axis_frame(views: ObjectViews, config: Config, surface: np.ndarray, report:
     return _tensor(candidates, device), _tensor(frame.axes, device), frame.confidence, 2 * r / p.axis_cells
 
 
-def _solid_box(views: ObjectViews, config: Config, surface: np.ndarray, report: dict[str, Any], reporter: Reporter,
-               device: torch.device) -> tuple[torch.Tensor, torch.Tensor, float] | None:
-    """The solid box (reported under `solid_box`) and, when confident, its targets in the field's
-    frame: unseen grid points, the box's SDF there (normalised, clipped) and the confidence."""
+def _solid_targets(views: ObjectViews, config: Config, solid: SolidBox | Chair, device: torch.device
+                   ) -> tuple[torch.Tensor, torch.Tensor, float] | None:
+    """A confident solid's targets in the field's frame: unseen grid points, its SDF there
+    (normalised, clipped) and its confidence; None where no unseen space is left."""
+    points, targets = solid_targets(views, solid, config.renderer.radius, config.priors.box_cells,
+                                    config.loss.truncation, config.seed)
+    if len(points) == 0:
+        return None
+    return _tensor(points, device), _tensor(targets, device), solid.confidence
+
+
+def _axis_frame_for_solids(config: Config, surface: np.ndarray) -> AxisFrame | None:
+    """The axis frame the solids are fitted in, or None where the seen normals are not axis-aligned."""
     p = config.priors
     normals = fused_normals(surface)
     frame = fit_axis_frame(normals, p.axis_angle_deg, p.axis_min_share) if len(normals) else None
-    if frame is None or not frame.confident:
-        report["solid_box"] = {"status": "off: the seen normals are not axis-aligned",
-                               **({} if frame is None else {"axes": frame.to_json()})}
+    return frame if frame is not None and frame.confident else None
+
+
+def _fitted_solid(key: str, solid: SolidBox | Chair, off: str, details: str, views: ObjectViews, config: Config,
+                  report: dict[str, Any], reporter: Reporter, device: torch.device
+                  ) -> tuple[torch.Tensor, torch.Tensor, float] | None:
+    """A fitted solid reported under `key` (status `off` when not confident) and, when confident,
+    its targets (`_solid_targets`)."""
+    out = _solid_targets(views, config, solid, device) if solid.confident else None
+    status = off if not solid.confident else ("on" if out is not None else "off: no unseen space")
+    report[key] = {"status": status, **solid.to_json(), "target_points": 0 if out is None else len(out[0])}
+    reporter.log(f"{key.replace('_', ' ')}: size {np.round(solid.hi - solid.lo, 2).tolist()} m{details}, on faces "
+                 f"{solid.on_faces:.2f}, silhouette IoU {solid.silhouette_iou:.2f}, seen empty "
+                 f"{solid.seen_empty:.2f}: {status}")
+    return out
+
+
+def _solid_box(views: ObjectViews, config: Config, surface: np.ndarray, frame: AxisFrame | None,
+               report: dict[str, Any], reporter: Reporter, device: torch.device
+               ) -> tuple[torch.Tensor, torch.Tensor, float] | None:
+    """The solid box (reported under `solid_box`) and, when confident, its targets (`_solid_targets`)."""
+    if frame is None:
+        report["solid_box"] = {"status": "off: the seen normals are not axis-aligned"}
         reporter.log("solid box: off (the seen normals are not axis-aligned)")
         return None
     box: SolidBox | None = fit_solid_box(views, surface, frame, box_settings(config))
     if box is None:
         report["solid_box"] = {"status": "off: too little fused visible surface"}
         return None
-    status = "on" if box.confident else "off: the evidence does not fit one solid box"
-    points = targets = None
-    if box.confident:
-        points, targets = box_targets(views, box, config.renderer.radius, p.box_cells, config.loss.truncation,
-                                      config.seed)
-        if len(points) == 0:
-            status = "off: no unseen space"
-    report["solid_box"] = {"status": status, **box.to_json(),
-                           "target_points": 0 if points is None else int(len(points))}
-    reporter.log(f"solid box: size {np.round(box.hi - box.lo, 2).tolist()} m, on faces {box.on_faces:.2f}, "
-                 f"silhouette IoU {box.silhouette_iou:.2f}, seen empty {box.seen_empty:.2f}: {status}")
-    if status != "on":
+    return _fitted_solid("solid_box", box, "off: the evidence does not fit one solid box", "", views, config, report,
+                         reporter, device)
+
+
+def _chair(views: ObjectViews, config: Config, surface: np.ndarray, frame: AxisFrame | None,
+           report: dict[str, Any], reporter: Reporter, device: torch.device
+           ) -> tuple[torch.Tensor, torch.Tensor, float] | None:
+    """The chair template (reported under `chair`) and, when confident, its targets (`_solid_targets`)."""
+    if not is_chair(views.label):
+        report["chair"] = {"status": f"off: the label {views.label!r} is not a chair"}
         return None
-    return _tensor(points, device), _tensor(targets, device), box.confidence
+    if frame is None:
+        report["chair"] = {"status": "off: the seen normals are not axis-aligned"}
+        reporter.log("chair: off (the seen normals are not axis-aligned)")
+        return None
+    p = config.priors
+    settings = BoxSettings(p.box_tolerance_m, p.box_min_on_faces, p.chair_min_silhouette_iou, p.box_max_seen_empty,
+                           config.seed)
+    chair = fit_chair(views, surface, frame, settings)
+    if chair is None:
+        report["chair"] = {"status": "off: no upright board on top, no floor, or every template seen through"}
+        reporter.log("chair: off (no upright board on top, no floor, or every template seen through)")
+        return None
+    return _fitted_solid("chair", chair, "off: the evidence does not fit a seat on legs",
+                         f", seat at {chair.to_json()['seat_height_m']:.2f} m", views, config, report, reporter, device)
 
 
 class ShapePriors:
@@ -208,6 +249,7 @@ class ShapePriors:
         self.mirrored: tuple[torch.Tensor, torch.Tensor, torch.Tensor, float, float] | None = None
         self.axis: tuple[torch.Tensor, torch.Tensor, float, float] | None = None  # candidates, axes, conf, cell
         self.box: tuple[torch.Tensor, torch.Tensor, float] | None = None  # points, SDF, confidence
+        self.chair: tuple[torch.Tensor, torch.Tensor, float] | None = None  # the same, for the chair template
 
     @classmethod
     def create(cls, views: ObjectViews, config: Config, work: Path, device: torch.device,
@@ -226,12 +268,15 @@ class ShapePriors:
                 priors.color = plane.color_holds and w.symmetry_color > 0
             if w.mirrored > 0:
                 priors.mirrored = _mirrored(views, config, plane, priors.report, reporter, device)
-        if w.axis_normals > 0 or w.solid_box > 0:
+        if w.axis_normals > 0 or w.solid_box > 0 or w.chair > 0:
             surface = fused_surface(views, config.fusion.voxel_m, config.seed)
             if w.axis_normals > 0:
                 priors.axis = _axis_frame(views, config, surface, priors.report, reporter, device)
+            frame = _axis_frame_for_solids(config, surface) if w.solid_box > 0 or w.chair > 0 else None
             if w.solid_box > 0:
-                priors.box = _solid_box(views, config, surface, priors.report, reporter, device)
+                priors.box = _solid_box(views, config, surface, frame, priors.report, reporter, device)
+            if w.chair > 0 and priors.box is None:  # a confident box is the better account
+                priors.chair = _chair(views, config, surface, frame, priors.report, reporter, device)
         if w.support > 0:
             support, why = build_support(views, config.renderer.radius, p.support_max_gap_m, seed=config.seed)
             priors.report["support"] = {"status": why, **({} if support is None else support.to_json())}
@@ -309,9 +354,10 @@ class ShapePriors:
             s, _, grad = sdf_and_gradient(field.sdf, x, field.gradient_method, True, field.fd_eps)
             near = s.detach().abs() < p.axis_band
             out["axis_normals"] = confidence * L.axis_normal_loss(grad[near], axes, p.axis_snap_deg)
-        if self.box is not None and config.loss.solid_box > 0:
-            points, target, confidence = self.box
-            idx = self._pick(len(points), p.box_samples, generator)
-            out["solid_box"] = L.sdf_target_loss(field.sdf_only(points[idx]), target[idx], confidence,
-                                                 config.loss.truncation)
+        for name, solid in (("solid_box", self.box), ("chair", self.chair)):
+            if solid is not None and getattr(config.loss, name) > 0:
+                points, target, confidence = solid
+                idx = self._pick(len(points), p.box_samples, generator)
+                out[name] = L.sdf_target_loss(field.sdf_only(points[idx]), target[idx], confidence,
+                                              config.loss.truncation)
         return out
