@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 from scipy.spatial import cKDTree
 from test_planes import CABINET
 from test_priors import TABLE, box_views
@@ -147,3 +148,23 @@ def test_extraction_spares_the_unseen_faces_the_box_vouches_for(tmp_path) -> Non
     assert backs(kept, 0.25) > 0 and backs(culled, 0.25) == 0
     assert backs(kept, 1.1) == 0
     assert _solid_faces(both, tmp_path, trained, 0.0, QUIET) is None  # extract.box_unseen_m = 0: as the paper
+
+
+def test_extraction_takes_the_boxs_sdf_and_the_field_beyond_its_open_back(tmp_path) -> None:
+    from o2recon_core.mesh import Grid
+    from o2recon_core.train.extract import _solid_sdf
+
+    views = _cabinet_views()
+    box = _box(views)
+    (tmp_path / "priors").mkdir()
+    (tmp_path / "priors" / "priors.json").write_text(json.dumps({"solid_box": {"status": "on", **box.to_json()}}))
+    trained = type("Trained", (), {"center": views.center, "rotation": views.rotation})()
+    # along y through the cabinet's middle: 20 cm in front of it, inside, 5 cm behind its open back
+    grid = Grid(np.array([0.0, -0.45, 0.45]), 0.375, (1, 3, 1))
+
+    def field() -> np.ndarray:  # the field says the object goes on behind the back
+        return np.array([0.2, 0.1, -0.05], np.float32).reshape(grid.shape)
+
+    name, sdf = _solid_sdf(grid, tmp_path, trained, field)
+    front, inside, behind = sdf.ravel()
+    assert name == "solid box" and front > 0.15 and inside < -0.12 and behind == pytest.approx(-0.05)

@@ -30,7 +30,7 @@ and only when the solid box was not confident:
   Confidence = on_faces x silhouette_iou.
 - *targets*: as the box's (`solid_box.solid_targets`), its signed distance in unseen space
   only: inside the seat and legs, and empty between and under them, where a skirt grows.
-  Extraction (`extract.chair_template`) goes further: the template's SDF stands in for the
+  Extraction (`extract.solid_sdf`) goes further: the template's SDF stands in for the
   field's, and the fused depth is blended over it where it was seen. The field, taught by masks
   that cover the gaps between legs, grew a skirt there even with these targets.
 
@@ -213,28 +213,27 @@ def _inside_points(parts: np.ndarray, margin: float) -> np.ndarray:
     return np.concatenate(out)
 
 
-def _place_legs(parts: np.ndarray, axis: int, empty: "_EmptyGrid", surface_u: np.ndarray, margin: float) -> np.ndarray:
-    """The parts with each leg moved in from its corner (`LEG_INSETS_M` along each horizontal
-    axis) to where the least of it was seen empty and, among those, where most seen surface lies
-    on it (a leg's foot seen under a table)."""
-    parts = parts.copy()
+def _leg_shifts(parts: np.ndarray, axis: int, empty: "_EmptyGrid", surface_u: np.ndarray, margin: float) -> np.ndarray:
+    """(4, 3): how far each leg moves in from its corner (`LEG_INSETS_M` along each horizontal
+    axis): to where the least of it was seen empty and, among those, where most seen surface lies
+    on it (a leg's foot seen under a table). Judged on the legs' lowest `MIN_SEAT_M`, which every
+    seat height shares, so one answer serves all of them."""
     seat_lo = parts[1, 0]
-    low = surface_u[surface_u[:, 2] < seat_lo[2]]
+    low = surface_u[surface_u[:, 2] < parts[2, 0, 2] + MIN_SEAT_M]
+    shifts = np.zeros((4, 3))
     for k in range(2, 6):
-        lo, hi = parts[k]
+        lo, hi = parts[k, 0], parts[k, 1].copy()
+        hi[2] = min(hi[2], lo[2] + MIN_SEAT_M)
         step = np.where(np.isclose(lo[:2], seat_lo[:2]), 1.0, -1.0)  # inwards, per horizontal axis
-        best_key, best = None, parts[k]
-        for da in LEG_INSETS_M:
-            for db in LEG_INSETS_M:
-                shift = np.zeros(3)
-                shift[:2] = step * (np.array([da, db]) if axis == 0 else np.array([db, da]))
-                leg = np.stack([lo + shift, hi + shift])
-                on = int((box_sdf(low, leg[0], leg[1]) <= margin).sum()) if len(low) else 0
-                key = (empty.share(leg[None], margin / 2), -on, da + db)
-                if best_key is None or key < best_key:
-                    best_key, best = key, leg
-        parts[k] = best
-    return parts
+        best_key = None
+        for da, db in itertools.product(LEG_INSETS_M, LEG_INSETS_M):
+            shift = np.zeros(3)
+            shift[:2] = step * (np.array([da, db]) if axis == 0 else np.array([db, da]))
+            on = int((box_sdf(low, lo + shift, hi + shift) <= margin).sum()) if len(low) else 0
+            key = (empty.share(np.stack([lo + shift, hi + shift])[None], margin / 2), -on, da + db)
+            if best_key is None or key < best_key:
+                best_key, shifts[k - 2] = key, shift
+    return shifts
 
 
 def _sides(empty: "_EmptyGrid", axis: int, face: float, toward: int, top: float, floor: float,
@@ -301,10 +300,14 @@ def fit_chair(views: ObjectViews, surface: np.ndarray, frame: AxisFrame, setting
     empty = _EmptyGrid(views, axes, axis, face, width, floor_u, top)
     best, best_iou, best_score = None, 0.0, -np.inf
     seats = np.arange(floor_u + MIN_SEAT_M + SEAT_M, min(top - MIN_BACK_M, floor_u + MAX_SEAT_M) + 1e-9, SEAT_STEP_M)
-    for side, depth, seat, overhang in itertools.product(_sides(empty, axis, face, toward, top, floor_u, width),
-                                                         DEPTHS_M, seats, OVERHANGS_M):
+    shifts: dict[tuple, np.ndarray] = {}
+    for side, depth, overhang, seat in itertools.product(_sides(empty, axis, face, toward, top, floor_u, width),
+                                                         DEPTHS_M, OVERHANGS_M, seats):
         parts = _template(axis, face, toward, side, float(depth), float(seat), top, floor_u, width, overhang)
-        parts = _place_legs(parts, axis, empty, u, settings.tolerance_m)
+        key = (side, float(depth), overhang)
+        if key not in shifts:
+            shifts[key] = _leg_shifts(parts, axis, empty, u, settings.tolerance_m)
+        parts[2:] += shifts[key][:, None, :]
         share = empty.share(parts[1:], settings.tolerance_m / 2)
         if share > settings.max_seen_empty:
             continue

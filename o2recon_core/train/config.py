@@ -241,9 +241,10 @@ class ExtractConfig:
     # faces no training camera sees stay where a confident solid box (priors/solid_box.py) or chair
     # (priors/chair.py) vouches for them: inside it or within this distance outside it (metres; 0 = removed, as the paper does)
     box_unseen_m: float = 0.06
-    # a confident chair (priors/chair.py): its template's SDF stands in for the field's before the
-    # fused depth is blended in, so the hidden part is its seat and legs, not the field's skirt
-    chair_template: bool = True
+    # a confident solid box or chair (priors/solid_box.py, chair.py): its SDF stands in for the
+    # field's before the fused depth is blended in (beyond a box's open faces the field may add to
+    # it), so the hidden part is the solid's seat and legs or flat sides, not the field's guess
+    solid_sdf: bool = True
 
 
 def _at_least(n: float) -> tuple[str, Any]:

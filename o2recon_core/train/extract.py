@@ -22,7 +22,7 @@ from __future__ import annotations
 import contextlib
 import json
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 import torch
@@ -182,19 +182,31 @@ def _solid_faces(mesh: trimesh.Trimesh, work: Path, trained: TrainedField, margi
     return spare
 
 
-def _chair_sdf(grid: meshlib.Grid, work: Path, trained: TrainedField, chunk: int = 1 << 20) -> np.ndarray | None:
-    """The confident chair's signed distance (metres) on the world `grid`, or None without one.
-    It stands in for the field's: the field, taught by silhouettes that cover the gaps between
-    the legs, grows a skirt there even with the chair's targets (docs/reconstruction.md)."""
+def _solid_sdf(grid: meshlib.Grid, work: Path, trained: TrainedField, field: Callable[[], np.ndarray],
+               chunk: int = 1 << 20) -> tuple[str, np.ndarray] | None:
+    """The confident solid's name and signed distance (metres) on the world `grid`, to stand in
+    for the field's (`field()`, computed only where needed); None without one. Beyond an open
+    face of a box (its back, seen from the front: only a lower bound) the field may still add
+    to it (the union). The field, taught by masks, left a skirt between a chair's legs and
+    ripples on a cabinet's unseen sides (docs/reconstruction.md)."""
     found = _confident_solid(work)
-    if found is None or found[0] != "chair":
+    if found is None:
         return None
-    chair = found[1]
+    name, solid = found
     out = np.empty(grid.size, np.float32)
+    beyond = np.zeros(grid.size, bool)
     for start in range(0, grid.size, chunk):
         canonical = (grid.points(start, start + chunk) - trained.center) @ trained.rotation.T
-        out[start:start + chunk] = chair.sdf(canonical)
-    return out.reshape(grid.shape)
+        out[start:start + chunk] = solid.sdf(canonical)
+        u = canonical @ solid.axes.T
+        for face, is_open in enumerate(solid.open_faces):
+            axis, sign = divmod(face, 2)
+            if is_open:
+                beyond[start:start + chunk] |= (u[:, axis] > solid.hi[axis]) if sign else (u[:, axis] < solid.lo[axis])
+    if beyond.any():
+        f = np.asarray(field(), dtype=np.float32).reshape(-1)
+        out[beyond] = np.minimum(out[beyond], f[beyond])
+    return name, out.reshape(grid.shape)
 
 
 def extract_mesh(work: Path, out: Path | None = None, resolution: int | None = None,
@@ -234,10 +246,10 @@ def _extract_mesh(work: Path, out: Path, resolution: int | None, keep_unseen: bo
     grid = object_grid(trained, cfg, volume, resolution)
     reporter.progress("extract", 0, 3, message=f"marching cubes at {'x'.join(map(str, grid.shape))}, "
                                                f"{grid.voxel_size * 100:.2f} cm voxels (iteration {iteration})")
-    chair = _chair_sdf(grid, work, trained) if cfg.extract.chair_template else None
-    if chair is not None:
-        reporter.log("chair: its template's SDF stands in for the field's; the fused depth keeps what was seen")
-    sdf = field_volume(trained, grid, device) if chair is None else chair
+    solid = _solid_sdf(grid, work, trained, lambda: field_volume(trained, grid, device)) if cfg.extract.solid_sdf else None
+    if solid is not None:
+        reporter.log(f"{solid[0]}: its SDF stands in for the field's; the fused depth keeps what was seen")
+    sdf = field_volume(trained, grid, device) if solid is None else solid[1]
     if volume is not None:
         sdf, share = keep_observed_sdf(sdf, grid, volume, cfg.fusion.full_weight)
         reporter.log(f"kept the fused depth in {share:.1%} of the grid (observed space)")
