@@ -47,9 +47,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from o2recon_core.camera import Intrinsics, project
+from o2recon_core.camera import Intrinsics
 from o2recon_core.priors.axes import AxisFrame
-from o2recon_core.priors.solid_box import INSIDE_CELL_M, MIN_POINTS, BoxSettings, box_sdf, seen_empty
+from o2recon_core.priors.solid_box import (INSIDE_CELL_M, MIN_POINTS, BoxSettings, box_corners, box_sdf, hulls_iou,
+                                            seen_empty)
 from o2recon_core.priors.support import floor_height
 from o2recon_core.views import ObjectViews
 
@@ -138,11 +139,6 @@ class Chair:
                 "confident": bool(self.confident)}
 
 
-def _corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    pick = np.array([[i >> k & 1 for k in range(3)] for i in range(8)], bool)
-    return np.where(pick, hi, lo)
-
-
 class _Silhouettes:
     """The updated masks shrunk to `MASK_WIDTH`, to score many templates' projections quickly."""
 
@@ -156,21 +152,10 @@ class _Silhouettes:
                       for m in views.updated_masks]
 
     def iou(self, parts: np.ndarray) -> float:
-        """Mean IoU over the views of the union of the parts' projections and the mask; views that
-        see a corner behind the camera are skipped."""
-        corners = self.views.canonical_to_world(np.concatenate([_corners(lo, hi) for lo, hi in parts]) @ self.axes)
-        ious = []
-        for pose, mask in zip(self.views.poses, self.masks):
-            px, z = project(corners, self.K, pose)
-            if np.any(z <= 0.05) or not mask.any():
-                continue
-            canvas = np.zeros(mask.shape, np.uint8)
-            for k in range(len(parts)):
-                cv2.fillConvexPoly(canvas, cv2.convexHull(np.round(px[8 * k:8 * k + 8]).astype(np.int32)), 1)
-            shape = canvas.astype(bool)
-            union = (shape | mask).sum()
-            ious.append((shape & mask).sum() / union if union else 0.0)
-        return float(np.mean(ious)) if ious else 0.0
+        """Mean IoU over the views of the union of the parts' projections and the mask
+        (`solid_box.hulls_iou`)."""
+        corners = self.views.canonical_to_world(np.concatenate([box_corners(lo, hi) for lo, hi in parts]) @ self.axes)
+        return hulls_iou(self.views.poses, self.K, self.masks, corners)
 
 
 def _template(axis: int, face: float, toward: int, side: int, depth: float, seat: float, top: float, floor: float,

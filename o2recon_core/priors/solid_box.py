@@ -36,7 +36,7 @@ from typing import Protocol, Sequence
 import cv2
 import numpy as np
 
-from o2recon_core.camera import project
+from o2recon_core.camera import Intrinsics, project
 from o2recon_core.priors.axes import AxisFrame
 from o2recon_core.priors.observations import Evidence, evidence, unseen_grid
 from o2recon_core.priors.support import floor_height
@@ -66,6 +66,12 @@ FACE_PEAK = 2.0
 FACE_SEARCH_M = 0.10
 #: The thinnest side of a solid box: a board (a backrest, a door) is not a solid to close.
 MIN_SIDE_M = 0.12
+
+
+def box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The eight corners (8, 3) of the box [lo, hi], in its own coordinates."""
+    pick = np.array([[i >> k & 1 for k in range(3)] for i in range(8)], bool)
+    return np.where(pick, hi, lo)
 
 
 def box_sdf(u: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -112,8 +118,7 @@ class SolidBox:
 
     def corners(self) -> np.ndarray:
         """The eight corners (8, 3), canonical coordinates."""
-        pick = np.array([[i >> k & 1 for k in range(3)] for i in range(8)], bool)
-        return np.where(pick, self.hi, self.lo) @ self.axes
+        return box_corners(self.lo, self.hi) @ self.axes
 
     @classmethod
     def from_json(cls, entry: dict) -> "SolidBox":
@@ -186,18 +191,24 @@ def _extent(values: np.ndarray, side: int) -> float:
 def silhouette_iou(views: ObjectViews, corners_world: np.ndarray) -> float:
     """Mean IoU over the views of the box's projection (the convex hull of its corners' pixels)
     and the updated mask; views that see a corner behind the camera are skipped."""
+    return hulls_iou(views.poses, views.intrinsics, views.updated_masks, corners_world)
+
+
+def hulls_iou(poses: np.ndarray, K: Intrinsics, masks: Sequence[np.ndarray], corners_world: np.ndarray) -> float:
+    """Mean IoU over the views (`poses`, `K`, `masks`) of the union of the convex hulls of each
+    8 consecutive corners' pixels (one box each) and the mask; views that see a corner behind the
+    camera, or whose mask is empty, are skipped."""
     ious = []
-    K = views.intrinsics
-    for pose, mask in zip(views.poses, views.updated_masks):
+    for pose, mask in zip(poses, masks):
         px, z = project(corners_world, K, pose)
         if np.any(z <= 0.05) or not mask.any():
             continue
-        hull = cv2.convexHull(np.round(px).astype(np.int32))
         canvas = np.zeros(mask.shape, np.uint8)
-        cv2.fillConvexPoly(canvas, hull, 1)
-        box = canvas.astype(bool)
-        union = (box | mask).sum()
-        ious.append((box & mask).sum() / union if union else 0.0)
+        for k in range(0, len(px), 8):
+            cv2.fillConvexPoly(canvas, cv2.convexHull(np.round(px[k:k + 8]).astype(np.int32)), 1)
+        shape = canvas.astype(bool)
+        union = (shape | mask).sum()
+        ious.append((shape & mask).sum() / union if union else 0.0)
     return float(np.mean(ious)) if ious else 0.0
 
 
@@ -258,6 +269,18 @@ class Solid(Protocol):
     def sdf(self, canonical: np.ndarray) -> np.ndarray: ...
 
 
+def beyond_open_faces(solid: Solid, canonical: np.ndarray) -> np.ndarray:
+    """(P,) bool: canonical points beyond one of the solid's open faces, where it is only a lower
+    bound of the object (the back of a box seen from the front)."""
+    u = canonical @ solid.axes.T
+    beyond = np.zeros(len(u), bool)
+    for face, is_open in enumerate(solid.open_faces):
+        axis, sign = divmod(face, 2)
+        if is_open:
+            beyond |= (u[:, axis] > solid.hi[axis]) if sign else (u[:, axis] < solid.lo[axis])
+    return beyond
+
+
 def solid_targets(views: ObjectViews, box: Solid, radius_norm: float, cells: int, truncation: float,
                   seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Grid points (P, 3) in the field's normalised frame, in unseen space only, and the solid's
@@ -267,11 +290,5 @@ def solid_targets(views: ObjectViews, box: Solid, radius_norm: float, cells: int
     grid = unseen_grid(views, radius_norm, cells, seed, CLOUD_POINTS)
     canonical = grid * views.scale  # the normalised frame is the canonical one, scaled
     target = box.sdf(canonical) / views.scale
-    u = canonical @ box.axes.T
-    beyond_open = np.zeros(len(u), bool)
-    for face, is_open in enumerate(box.open_faces):
-        axis, sign = divmod(face, 2)
-        if is_open:
-            beyond_open |= (u[:, axis] > box.hi[axis]) if sign else (u[:, axis] < box.lo[axis])
-    ok = ~(beyond_open & (target > 0))
+    ok = ~(beyond_open_faces(box, canonical) & (target > 0))
     return grid[ok], np.clip(target[ok], -truncation, truncation)

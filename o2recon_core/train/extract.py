@@ -193,16 +193,14 @@ def _solid_sdf(grid: meshlib.Grid, work: Path, trained: TrainedField, field: Cal
     if found is None:
         return None
     name, solid = found
+    from o2recon_core.priors.solid_box import beyond_open_faces
+
     out = np.empty(grid.size, np.float32)
     beyond = np.zeros(grid.size, bool)
     for start in range(0, grid.size, chunk):
         canonical = (grid.points(start, start + chunk) - trained.center) @ trained.rotation.T
         out[start:start + chunk] = solid.sdf(canonical)
-        u = canonical @ solid.axes.T
-        for face, is_open in enumerate(solid.open_faces):
-            axis, sign = divmod(face, 2)
-            if is_open:
-                beyond[start:start + chunk] |= (u[:, axis] > solid.hi[axis]) if sign else (u[:, axis] < solid.lo[axis])
+        beyond[start:start + chunk] = beyond_open_faces(solid, canonical)
     if beyond.any():
         f = np.asarray(field(), dtype=np.float32).reshape(-1)
         out[beyond] = np.minimum(out[beyond], f[beyond])

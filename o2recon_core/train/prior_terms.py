@@ -12,6 +12,7 @@ what they find into loss terms.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -221,9 +222,7 @@ def _chair(views: ObjectViews, config: Config, surface: np.ndarray, frame: AxisF
         report["chair"] = {"status": "off: the seen normals are not axis-aligned"}
         reporter.log("chair: off (the seen normals are not axis-aligned)")
         return None
-    p = config.priors
-    settings = BoxSettings(p.box_tolerance_m, p.box_min_on_faces, p.chair_min_silhouette_iou, p.box_max_seen_empty,
-                           config.seed)
+    settings = replace(box_settings(config), min_silhouette_iou=config.priors.chair_min_silhouette_iou)
     chair = fit_chair(views, surface, frame, settings)
     if chair is None:
         report["chair"] = {"status": "off: no upright board on top, no floor, or every template seen through"}
