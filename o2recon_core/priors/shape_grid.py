@@ -82,7 +82,6 @@ def occupancy_grid(vertices_norm: np.ndarray, faces: np.ndarray, resolution: int
     step = 2.0 / n
     # sample columns off any vertex or edge of axis-aligned furniture (a line through an edge counts twice)
     xy = (np.arange(n) + 0.5) * step - 1.0 + 1.234567e-5
-    zs = (np.arange(n) + 0.5) * step - 1.0
     v = np.asarray(vertices_norm, dtype=np.float64)
     tri = v[np.asarray(faces)]  # (T, 3, 3)
     a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
