@@ -9,14 +9,13 @@ from dataclasses import replace
 
 import numpy as np
 from test_priors import TABLE, box_views
-from test_solid_box import surface_and_frame
+from test_solid_box import assert_survives_json, assert_trainer_uses_template, surface_and_frame
 
 from o2recon_core.config import make_config
 from o2recon_core.priors.axes import fit_axis_frame, fused_normals, fused_surface
 from o2recon_core.priors.chair import Chair, fit_chair, is_chair
 from o2recon_core.priors.solid_box import BoxSettings
 from o2recon_core.train.prior_terms import box_settings
-from o2recon_core.train.trainer import Trainer
 
 BASE = box_settings(make_config("fast"))
 SETTINGS = BoxSettings(BASE.tolerance_m, BASE.min_on_faces, make_config("fast").priors.chair_min_silhouette_iou,
@@ -64,22 +63,11 @@ def test_only_chairs_with_a_board_on_top_get_the_template() -> None:
 
 
 def test_the_chair_survives_its_json() -> None:
-    chair = _fit(_chair_views())
-    again = Chair.from_json(json.loads(json.dumps(chair.to_json())))
-    points = np.random.default_rng(0).uniform(-0.5, 0.5, (200, 3))
-    assert np.allclose(again.sdf(points), chair.sdf(points), atol=1e-3)
+    assert_survives_json(_fit(_chair_views()), Chair, 0.5)
 
 
 def test_trainer_reports_the_chair_and_trains_with_it(tmp_path) -> None:
-    views = _chair_views()
-    cfg = make_config("fast", ["schedule.iters=2", "fit_bounds=false", "priors.box_cells=24"])
-    trainer = Trainer(views, cfg, tmp_path)
-    report = json.loads((tmp_path / "priors" / "priors.json").read_text())
-    assert report["solid_box"]["status"] != "on" and report["chair"]["status"] == "on", report["chair"]
-    assert report["chair"]["target_points"] > 0
-    assert "chair" in trainer.step()
-    off = Trainer(views, make_config("fast", ["loss.chair=0", "schedule.iters=1", "fit_bounds=false"]), tmp_path / "off")
-    assert "chair" not in off.step()
+    assert_trainer_uses_template(_chair_views(), "chair", tmp_path)
 
 
 def test_extraction_takes_the_confident_chairs_sdf(tmp_path) -> None:

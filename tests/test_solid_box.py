@@ -14,7 +14,7 @@ from test_priors import TABLE, box_views
 from o2recon_core.config import make_config
 from o2recon_core.priors.axes import fit_axis_frame, fused_normals, fused_surface
 from o2recon_core.priors.observations import visible_cloud
-from o2recon_core.priors.solid_box import MIN_SIDE_M, _extent, solid_targets, fit_solid_box
+from o2recon_core.priors.solid_box import MIN_SIDE_M, face_extent, solid_targets, fit_solid_box
 from o2recon_core.progress import QUIET
 from o2recon_core.train.prior_terms import box_settings
 from o2recon_core.train.trainer import Trainer
@@ -39,6 +39,27 @@ def surface_and_frame(views):
     return surface, frame
 
 
+def assert_survives_json(solid, kind, reach: float) -> None:
+    """`kind.from_json(solid.to_json())` (through JSON text) has the same SDF within `reach` of the centre."""
+    again = kind.from_json(json.loads(json.dumps(solid.to_json())))
+    points = np.random.default_rng(0).uniform(-reach, reach, (200, 3))
+    assert np.allclose(again.sdf(points), solid.sdf(points), atol=1e-3)
+
+
+def assert_trainer_uses_template(views, key: str, tmp_path) -> dict:
+    """Training on `views` reports the template prior `key` on, with targets, instead of the box,
+    and its term is in a step's losses; `loss.KEY=0` leaves it out. Returns the priors report."""
+    cfg = make_config("fast", ["schedule.iters=2", "fit_bounds=false", "priors.box_cells=24"])
+    trainer = Trainer(views, cfg, tmp_path)
+    report = json.loads((tmp_path / "priors" / "priors.json").read_text())
+    assert report["solid_box"]["status"] != "on" and report[key]["status"] == "on", report[key]
+    assert report[key]["target_points"] > 0
+    assert key in trainer.step()
+    off = Trainer(views, make_config("fast", [f"loss.{key}=0", "schedule.iters=1", "fit_bounds=false"]), tmp_path / "off")
+    assert key not in off.step()
+    return report
+
+
 def _box(views):
     return fit_solid_box(views, *surface_and_frame(views), SETTINGS)
 
@@ -61,9 +82,9 @@ def test_a_face_is_found_behind_its_handles_and_its_noise() -> None:
     handles = rng.uniform(-0.32, -0.26, 400)  # 2% of the points stick out up to 7 cm
     side = rng.uniform(-0.25, 0.25, 8_000)  # the perpendicular faces run on to the back edge
     values = np.concatenate([front, handles, side])
-    assert abs(_extent(values, -1) + 0.25) < 0.005
+    assert abs(face_extent(values, -1) + 0.25) < 0.005
     # the back edge is no face: the extent stays at the points' end
-    assert abs(_extent(values, 1) - 0.25) < 0.01
+    assert abs(face_extent(values, 1) - 0.25) < 0.01
 
 
 def test_a_board_is_not_a_solid_box() -> None:

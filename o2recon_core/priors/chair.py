@@ -17,7 +17,7 @@ and only when the solid box was not confident:
   the seen surface lies on them, down to the floor (`support.floor_height`).
 - *the search*: over the side (towards the cameras or away), the seat's depth, height and
   overhang, for the best mean IoU of the template's projection with the updated masks (at most
-  `MASK_WIDTH` pixels wide: 640 x 480 masks 4 times smaller, enough for a 5 cm leg at 3 m),
+  `box_parts.MASK_WIDTH` pixels wide: 640 x 480 masks 4 times smaller, enough for a 5 cm leg at 3 m),
   less the share of the seat and legs seen empty (none may exceed `max_seen_empty`; this is what
   tells a seat in front of a backrest from one behind it), less `PULL_PER_M` per metre the seat
   strays from `SEAT_HEIGHT_M` and from being as deep as it is wide, and per metre of overhang:
@@ -42,15 +42,12 @@ armchairs' thick backs fail the board test.
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
-from o2recon_core.camera import Intrinsics
 from o2recon_core.priors.axes import AxisFrame
-from o2recon_core.priors.solid_box import (INSIDE_CELL_M, MIN_POINTS, BoxSettings, box_corners, box_sdf, hulls_iou,
-                                            seen_empty)
+from o2recon_core.priors.box_parts import BoxParts, EmptyGrid, Silhouettes
+from o2recon_core.priors.solid_box import INSIDE_CELL_M, MIN_POINTS, BoxSettings, box_sdf
 from o2recon_core.priors.support import floor_height
 from o2recon_core.views import ObjectViews
 
@@ -78,8 +75,6 @@ SIDE_MARGIN = 0.05
 OVERHANGS_M = (0.0, 0.02, 0.04, 0.06)
 #: How far in from the seat's corners a leg may stand, along each horizontal axis (metres).
 LEG_INSETS_M = (0.0, 0.02, 0.04, 0.06)
-#: The masks are compared shrunk by a whole factor to at most this width (pixels).
-MASK_WIDTH = 160
 #: Part names, in `Chair.parts` order.
 PARTS = ("back", "seat", "leg", "leg", "leg", "leg")
 
@@ -90,72 +85,14 @@ def is_chair(label: str) -> bool:
     return "chair" in label.lower()
 
 
-@dataclass
-class Chair:
-    """A backrest, a seat and four legs as axis-aligned boxes in the object's axis frame, and how
-    well the evidence fits them."""
-
-    axes: np.ndarray  # (3, 3) rows: the frame's axes in canonical coordinates (z up)
-    parts: np.ndarray  # (6, 2, 3): per part (`PARTS`), its low and high corner along the axes
-    on_faces: float
-    silhouette_iou: float
-    seen_empty: float
-    confident: bool
-
-    #: No face of the template is only a lower bound: its every side is fitted to the masks.
-    open_faces = (False,) * 6
-
-    @property
-    def confidence(self) -> float:
-        return self.on_faces * self.silhouette_iou
-
-    def sdf(self, canonical: np.ndarray) -> np.ndarray:
-        """Signed distance (P,) in metres of canonical points (P, 3) to the union of the parts."""
-        u = np.asarray(canonical, dtype=np.float64) @ self.axes.T
-        return np.min([box_sdf(u, lo, hi) for lo, hi in self.parts], axis=0)
-
-    @property
-    def lo(self) -> np.ndarray:
-        return self.parts[:, 0].min(axis=0)
-
-    @property
-    def hi(self) -> np.ndarray:
-        return self.parts[:, 1].max(axis=0)
-
-    @classmethod
-    def from_json(cls, entry: dict) -> "Chair":
-        """The chair `to_json` wrote (under `chair` in `WORK/priors/priors.json`)."""
-        return cls(np.asarray(entry["yaw_axes"], dtype=np.float64), np.asarray(entry["parts_m"], dtype=np.float64),
-                   float(entry["on_faces"]), float(entry["silhouette_iou"]), float(entry["seen_empty"]),
-                   bool(entry["confident"]))
+class Chair(BoxParts):
+    """A backrest, a seat and four legs (`PARTS`) as axis-aligned boxes in the object's axis
+    frame, and how well the evidence fits them."""
 
     def to_json(self) -> dict:
         seat = self.parts[1]
-        return {"yaw_axes": np.round(self.axes, 4).tolist(), "parts_m": np.round(self.parts, 4).tolist(),
-                "part_names": list(PARTS), "size_m": np.round(self.hi - self.lo, 4).tolist(),
-                "seat_height_m": round(float(seat[1, 2] - self.lo[2]), 4),
-                "on_faces": round(self.on_faces, 4), "silhouette_iou": round(self.silhouette_iou, 4),
-                "seen_empty": round(self.seen_empty, 4), "confidence": round(self.confidence, 4),
-                "confident": bool(self.confident)}
-
-
-class _Silhouettes:
-    """The updated masks shrunk to `MASK_WIDTH`, to score many templates' projections quickly."""
-
-    def __init__(self, views: ObjectViews, axes: np.ndarray) -> None:
-        K = views.intrinsics
-        step = max(1, K.width // MASK_WIDTH)
-        s = 1.0 / step
-        self.K = Intrinsics(K.fx * s, K.fy * s, K.cx * s, K.cy * s, -(-K.width // step), -(-K.height // step))
-        self.views, self.axes = views, axes
-        self.masks = [cv2.resize(m.astype(np.uint8), (self.K.width, self.K.height), interpolation=cv2.INTER_AREA) > 0
-                      for m in views.updated_masks]
-
-    def iou(self, parts: np.ndarray) -> float:
-        """Mean IoU over the views of the union of the parts' projections and the mask
-        (`solid_box.hulls_iou`)."""
-        corners = self.views.canonical_to_world(np.concatenate([box_corners(lo, hi) for lo, hi in parts]) @ self.axes)
-        return hulls_iou(self.views.poses, self.K, self.masks, corners)
+        return {**super().to_json(), "part_names": list(PARTS),
+                "seat_height_m": round(float(seat[1, 2] - self.lo[2]), 4)}
 
 
 def _template(axis: int, face: float, toward: int, side: int, depth: float, seat: float, top: float, floor: float,
@@ -185,20 +122,7 @@ def _template(axis: int, face: float, toward: int, side: int, depth: float, seat
     return parts
 
 
-def _inside_points(parts: np.ndarray, margin: float) -> np.ndarray:
-    """Points (P, 3), axis coordinates, on an `INSIDE_CELL_M` grid inside the parts shrunk by
-    `margin` (thin parts: their mid-plane)."""
-    out = []
-    for lo, hi in parts:
-        ticks = []
-        for a, b in zip(lo + margin, hi - margin):
-            ticks.append(np.arange(a + INSIDE_CELL_M / 2, b, INSIDE_CELL_M) if b - a > INSIDE_CELL_M
-                         else np.array([(a + b) / 2]))
-        out.append(np.stack(np.meshgrid(*ticks, indexing="ij"), axis=-1).reshape(-1, 3))
-    return np.concatenate(out)
-
-
-def _leg_shifts(parts: np.ndarray, axis: int, empty: "_EmptyGrid", surface_u: np.ndarray, margin: float) -> np.ndarray:
+def _leg_shifts(parts: np.ndarray, axis: int, empty: EmptyGrid, surface_u: np.ndarray, margin: float) -> np.ndarray:
     """(4, 3): how far each leg moves in from its corner (`LEG_INSETS_M` along each horizontal
     axis): to where the least of it was seen empty and, among those, where most seen surface lies
     on it (a leg's foot seen under a table). Judged on the legs' lowest `MIN_SEAT_M`, which every
@@ -221,7 +145,7 @@ def _leg_shifts(parts: np.ndarray, axis: int, empty: "_EmptyGrid", surface_u: np
     return shifts
 
 
-def _sides(empty: "_EmptyGrid", axis: int, face: float, toward: int, top: float, floor: float,
+def _sides(empty: EmptyGrid, axis: int, face: float, toward: int, top: float, floor: float,
            width: tuple[float, float]) -> tuple[int, ...]:
     """The sides of the board the seat may be on: the one whose seat, at `SEAT_HEIGHT_M` and as
     deep as wide, was seen through less by `SIDE_MARGIN` (a seat in front of a backrest seen from
@@ -234,29 +158,15 @@ def _sides(empty: "_EmptyGrid", axis: int, face: float, toward: int, top: float,
     return (min(shares, key=shares.__getitem__),)
 
 
-class _EmptyGrid:
-    """Seen-empty answers (`solid_box.seen_empty`) on an `INSIDE_CELL_M` grid over every template
-    the search may try, looked up by nearest cell."""
-
-    def __init__(self, views: ObjectViews, axes: np.ndarray, axis: int, face: float, width: tuple[float, float],
-                 floor: float, top: float) -> None:
-        reach = float(DEPTHS_M.max()) + BACK_M + INSIDE_CELL_M
-        lo = np.zeros(3)
-        hi = np.zeros(3)
-        lo[axis], hi[axis] = face - reach, face + reach
-        lo[1 - axis], hi[1 - axis] = width[0] - max(OVERHANGS_M), width[1] + max(OVERHANGS_M)
-        lo[2], hi[2] = floor, top
-        self.lo = lo
-        self.shape = np.maximum(1, np.ceil((hi - lo) / INSIDE_CELL_M).astype(int))
-        ticks = [lo[k] + (np.arange(self.shape[k]) + 0.5) * INSIDE_CELL_M for k in range(3)]
-        grid = np.stack(np.meshgrid(*ticks, indexing="ij"), axis=-1).reshape(-1, 3)
-        self.empty = seen_empty(views, views.canonical_to_world(grid @ axes)).reshape(tuple(self.shape))
-
-    def share(self, parts: np.ndarray, margin: float) -> float:
-        """The share of the parts' inside (`_inside_points`) seen empty."""
-        cells = np.floor((_inside_points(parts, margin) - self.lo) / INSIDE_CELL_M).astype(int)
-        cells = np.clip(cells, 0, self.shape - 1)
-        return float(self.empty[cells[:, 0], cells[:, 1], cells[:, 2]].mean())
+def _empty_grid(views: ObjectViews, axes: np.ndarray, axis: int, face: float, width: tuple[float, float],
+                floor: float, top: float) -> EmptyGrid:
+    """Seen-empty answers over every template the search may try."""
+    reach = float(DEPTHS_M.max()) + BACK_M + INSIDE_CELL_M
+    lo, hi = np.zeros(3), np.zeros(3)
+    lo[axis], hi[axis] = face - reach, face + reach
+    lo[1 - axis], hi[1 - axis] = width[0] - max(OVERHANGS_M), width[1] + max(OVERHANGS_M)
+    lo[2], hi[2] = floor, top
+    return EmptyGrid(views, axes, lo, hi)
 
 
 def fit_chair(views: ObjectViews, surface: np.ndarray, frame: AxisFrame, settings: BoxSettings) -> Chair | None:
@@ -281,8 +191,8 @@ def fit_chair(views: ObjectViews, surface: np.ndarray, frame: AxisFrame, setting
     width = (float(np.percentile(upper[:, other], 0.5)), float(np.percentile(upper[:, other], 99.5)))
     cameras = views.to_canonical(views.poses[:, :3, 3]) @ axes.T
     toward = 1 if float(np.mean(cameras[:, axis] - face)) > 0 else -1
-    silhouettes = _Silhouettes(views, axes)
-    empty = _EmptyGrid(views, axes, axis, face, width, floor_u, top)
+    silhouettes = Silhouettes(views, axes)
+    empty = _empty_grid(views, axes, axis, face, width, floor_u, top)
     best, best_iou, best_score = None, 0.0, -np.inf
     seats = np.arange(floor_u + MIN_SEAT_M + SEAT_M, min(top - MIN_BACK_M, floor_u + MAX_SEAT_M) + 1e-9, SEAT_STEP_M)
     shifts: dict[tuple, np.ndarray] = {}

@@ -172,7 +172,7 @@ def _grow(views: ObjectViews, axes: np.ndarray, lo: np.ndarray, hi: np.ndarray, 
     return grown
 
 
-def _extent(values: np.ndarray, side: int) -> float:
+def face_extent(values: np.ndarray, side: int) -> float:
     """Where the visible surface ends along one axis, on one side (-1: low, +1: high). The extreme
     percentile lies outside a face seen head-on: fused noise and stray voxels put it 2-4 cm out,
     handles 5-7 cm (the seed-1 cabinet's drawers). Where a face lies within `FACE_SEARCH_M` inside
@@ -219,8 +219,8 @@ def fit_solid_box(views: ObjectViews, surface: np.ndarray, frame: AxisFrame, set
         return None
     axes = np.asarray(frame.axes, dtype=np.float64)
     u = surface @ axes.T
-    lo = np.array([_extent(u[:, k], -1) for k in range(3)])
-    hi = np.array([_extent(u[:, k], 1) for k in range(3)])
+    lo = np.array([face_extent(u[:, k], -1) for k in range(3)])
+    hi = np.array([face_extent(u[:, k], 1) for k in range(3)])
     cameras = views.to_canonical(views.poses[:, :3, 3]) @ axes.T
     toward = cameras - (lo + hi) / 2
     toward = (toward / np.linalg.norm(toward, axis=1, keepdims=True)).mean(axis=0)
