@@ -180,8 +180,8 @@ def test_priors_report_and_terms(tmp_path) -> None:
     assert set(terms) == {"symmetry", "symmetry_color", "support"}
     sum(terms.values()).backward()
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in field.parameters())
-    # symmetry and support are off by default; planes, the solid box and the chair on
-    off = make_config("fast", ["priors.planes=false", "loss.solid_box=0", "loss.chair=0"])
+    # symmetry and support are off by default; planes, the solid box, the chair and the shelf on
+    off = make_config("fast", ["priors.planes=false", "loss.solid_box=0", "loss.chair=0", "loss.shelf=0"])
     silent = ShapePriors.create(views, off, tmp_path / "off", torch.device("cpu"), QUIET)
     assert silent.report == {} and silent.terms(field, off, torch.Generator()) == {}
 

@@ -135,6 +135,10 @@ class LossConfig:
     # on top and the box is not confident, a seat on four legs fitted to the masks, as SDF targets
     # in unseen space, x its confidence (0 = off)
     chair: float = 1.0
+    # the shelf unit (priors/shelf.py): where an object labelled a shelf shows the top of an open
+    # carcass and the box is not confident, side panels, back and boards at the seen pitch down to
+    # the floor, as SDF targets in unseen space, x its confidence (0 = off)
+    shelf: float = 1.0
 
 
 @dataclass
@@ -274,7 +278,7 @@ TRAIN_RULES: tuple[tuple[str, str, Any], ...] = tuple((key, *rule) for key, rule
     *((f"loss.{name}", _at_least(0)) for name in ("color", "silhouette", "eikonal", "depth", "sdf", "free_space",
                                                  "normal", "normal_warmup", "observed_sdf", "symmetry",
                                                  "symmetry_color", "support", "axis_normals", "mirrored",
-                                                 "solid_box", "chair")),
+                                                 "solid_box", "chair", "shelf")),
     ("loss.truncation", _POSITIVE),
     ("priors.symmetry_min_confidence", _FRACTION), ("priors.symmetry_min_support", _FRACTION),
     ("priors.symmetry_tolerance_m", _POSITIVE), ("priors.symmetry_color_tolerance", _POSITIVE),

@@ -1,7 +1,7 @@
 """The priors as loss terms of the trainer: found once from the views, sampled every iteration.
 
 `ShapePriors.create` runs the detectors (`priors/symmetry.py`, `support.py`, `planes.py`, `axes.py`,
-`mirrored.py`, `solid_box.py`, `chair.py`) on the trainer's views (normalised to the bounding sphere), writes
+`mirrored.py`, `solid_box.py`, `chair.py`, `shelf.py`) on the trainer's views (normalised to the bounding sphere), writes
 `WORK/priors/priors.json` (what was found, the planes and their confidences, why a prior is off)
 and `WORK/priors/symmetry.png`, and keeps in the field's frame only what the terms need (the
 planes' hidden-pixel targets go to the ray sampler, `hidden`). `terms` returns the unweighted
@@ -28,6 +28,7 @@ from o2recon_core.priors.axes import AxisFrame, fit_axis_frame, fused_normals, f
 from o2recon_core.priors.chair import Chair, fit_chair, is_chair
 from o2recon_core.priors.mirrored import mirrored_loss, mirrored_targets
 from o2recon_core.priors.observations import unseen_grid, visible_cloud
+from o2recon_core.priors.shelf import Shelf, fit_shelf, is_shelf
 from o2recon_core.priors.planes import (HiddenTargets, PlaneSettings, canonical_cloud, detect_planes, hidden_targets,
                                         planar_share)
 from o2recon_core.priors.solid_box import BoxSettings, SolidBox, solid_targets, fit_solid_box
@@ -162,7 +163,7 @@ def _axis_frame(views: ObjectViews, config: Config, surface: np.ndarray, report:
     return _tensor(candidates, device), _tensor(frame.axes, device), frame.confidence, 2 * r / p.axis_cells
 
 
-def _solid_targets(views: ObjectViews, config: Config, solid: SolidBox | Chair, device: torch.device
+def _solid_targets(views: ObjectViews, config: Config, solid: SolidBox | Chair | Shelf, device: torch.device
                    ) -> tuple[torch.Tensor, torch.Tensor, float] | None:
     """A confident solid's targets in the field's frame: unseen grid points, its SDF there
     (normalised, clipped) and its confidence; None where no unseen space is left."""
@@ -174,14 +175,14 @@ def _solid_targets(views: ObjectViews, config: Config, solid: SolidBox | Chair, 
 
 
 def _axis_frame_for_solids(config: Config, surface: np.ndarray) -> AxisFrame | None:
-    """The axis frame the solids are fitted in, or None where the seen normals are not axis-aligned."""
+    """The axis frame the solids are fitted in (confident or not: the shelf takes its best yaw),
+    or None without enough fused surface."""
     p = config.priors
     normals = fused_normals(surface)
-    frame = fit_axis_frame(normals, p.axis_angle_deg, p.axis_min_share) if len(normals) else None
-    return frame if frame is not None and frame.confident else None
+    return fit_axis_frame(normals, p.axis_angle_deg, p.axis_min_share) if len(normals) else None
 
 
-def _fitted_solid(key: str, solid: SolidBox | Chair, off: str, details: str, views: ObjectViews, config: Config,
+def _fitted_solid(key: str, solid: SolidBox | Chair | Shelf, off: str, details: str, views: ObjectViews, config: Config,
                   report: dict[str, Any], reporter: Reporter, device: torch.device
                   ) -> tuple[torch.Tensor, torch.Tensor, float] | None:
     """A fitted solid reported under `key` (status `off` when not confident) and, when confident,
@@ -199,7 +200,7 @@ def _solid_box(views: ObjectViews, config: Config, surface: np.ndarray, frame: A
                report: dict[str, Any], reporter: Reporter, device: torch.device
                ) -> tuple[torch.Tensor, torch.Tensor, float] | None:
     """The solid box (reported under `solid_box`) and, when confident, its targets (`_solid_targets`)."""
-    if frame is None:
+    if frame is None or not frame.confident:
         report["solid_box"] = {"status": "off: the seen normals are not axis-aligned"}
         reporter.log("solid box: off (the seen normals are not axis-aligned)")
         return None
@@ -218,7 +219,7 @@ def _chair(views: ObjectViews, config: Config, surface: np.ndarray, frame: AxisF
     if not is_chair(views.label):
         report["chair"] = {"status": f"off: the label {views.label!r} is not a chair"}
         return None
-    if frame is None:
+    if frame is None or not frame.confident:
         report["chair"] = {"status": "off: the seen normals are not axis-aligned"}
         reporter.log("chair: off (the seen normals are not axis-aligned)")
         return None
@@ -230,6 +231,25 @@ def _chair(views: ObjectViews, config: Config, surface: np.ndarray, frame: AxisF
         return None
     return _fitted_solid("chair", chair, "off: the evidence does not fit a seat on legs",
                          f", seat at {chair.to_json()['seat_height_m']:.2f} m", views, config, report, reporter, device)
+
+
+def _shelf(views: ObjectViews, config: Config, surface: np.ndarray, frame: AxisFrame | None,
+           report: dict[str, Any], reporter: Reporter, device: torch.device
+           ) -> tuple[torch.Tensor, torch.Tensor, float] | None:
+    """The shelf unit (reported under `shelf`) and, when confident, its targets (`_solid_targets`).
+    Its frame is the axis frame's best yaw even where the seen normals' shares fall short: a
+    bookshelf's are noise at 3-4 m, its yaw is not (`priors/shelf.py`)."""
+    if not is_shelf(views.label):
+        report["shelf"] = {"status": f"off: the label {views.label!r} is not a shelf"}
+        return None
+    shelf = fit_shelf(views, surface, frame, box_settings(config)) if frame is not None else None
+    if shelf is None:
+        report["shelf"] = {"status": "off: too little fused surface, no floor, or no carcass of a shelf's proportions"}
+        reporter.log("shelf: off (too little fused surface, no floor, or no carcass of a shelf's proportions)")
+        return None
+    return _fitted_solid("shelf", shelf, "off: the evidence does not fit a shelf unit",
+                         f", {shelf.boards} boards at {shelf.pitch_m:.3f} m (comb {shelf.comb:.2f})", views, config,
+                         report, reporter, device)
 
 
 class ShapePriors:
@@ -249,6 +269,7 @@ class ShapePriors:
         self.axis: tuple[torch.Tensor, torch.Tensor, float, float] | None = None  # candidates, axes, conf, cell
         self.box: tuple[torch.Tensor, torch.Tensor, float] | None = None  # points, SDF, confidence
         self.chair: tuple[torch.Tensor, torch.Tensor, float] | None = None  # the same, for the chair template
+        self.shelf: tuple[torch.Tensor, torch.Tensor, float] | None = None  # the same, for the shelf unit
 
     @classmethod
     def create(cls, views: ObjectViews, config: Config, work: Path, device: torch.device,
@@ -267,15 +288,17 @@ class ShapePriors:
                 priors.color = plane.color_holds and w.symmetry_color > 0
             if w.mirrored > 0:
                 priors.mirrored = _mirrored(views, config, plane, priors.report, reporter, device)
-        if w.axis_normals > 0 or w.solid_box > 0 or w.chair > 0:
+        if w.axis_normals > 0 or w.solid_box > 0 or w.chair > 0 or w.shelf > 0:
             surface = fused_surface(views, config.fusion.voxel_m, config.seed)
             if w.axis_normals > 0:
                 priors.axis = _axis_frame(views, config, surface, priors.report, reporter, device)
-            frame = _axis_frame_for_solids(config, surface) if w.solid_box > 0 or w.chair > 0 else None
+            frame = _axis_frame_for_solids(config, surface) if w.solid_box > 0 or w.chair > 0 or w.shelf > 0 else None
             if w.solid_box > 0:
                 priors.box = _solid_box(views, config, surface, frame, priors.report, reporter, device)
             if w.chair > 0 and priors.box is None:  # a confident box is the better account
                 priors.chair = _chair(views, config, surface, frame, priors.report, reporter, device)
+            if w.shelf > 0 and priors.box is None:  # a closed bookcase is a box
+                priors.shelf = _shelf(views, config, surface, frame, priors.report, reporter, device)
         if w.support > 0:
             support, why = build_support(views, config.renderer.radius, p.support_max_gap_m, seed=config.seed)
             priors.report["support"] = {"status": why, **({} if support is None else support.to_json())}
@@ -353,7 +376,7 @@ class ShapePriors:
             s, _, grad = sdf_and_gradient(field.sdf, x, field.gradient_method, True, field.fd_eps)
             near = s.detach().abs() < p.axis_band
             out["axis_normals"] = confidence * L.axis_normal_loss(grad[near], axes, p.axis_snap_deg)
-        for name, solid in (("solid_box", self.box), ("chair", self.chair)):
+        for name, solid in (("solid_box", self.box), ("chair", self.chair), ("shelf", self.shelf)):
             if solid is not None and getattr(config.loss, name) > 0:
                 points, target, confidence = solid
                 idx = self._pick(len(points), p.box_samples, generator)

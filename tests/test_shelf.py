@@ -1,0 +1,103 @@
+"""The shelf unit (`priors/shelf.py`): a bookshelf behind a sofa shows its upper compartments;
+the template continues its panels to the floor and its boards at the seen pitch, empty between
+them, and it is tried only on objects labelled shelves."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from functools import lru_cache
+
+import numpy as np
+from test_priors import TABLE, box_views
+from test_solid_box import assert_survives_json, assert_trainer_uses_template
+
+from o2recon_core.camera import backproject_depth
+from o2recon_core.config import make_config
+from o2recon_core.priors.axes import fit_axis_frame, fused_normals, fused_surface
+from o2recon_core.priors.shelf import Shelf, fit_shelf, is_shelf
+from o2recon_core.train.prior_terms import box_settings
+
+SETTINGS = box_settings(make_config("fast"))
+
+#: An open bookshelf facing the cameras (at -y): 2 cm sides, a 1 cm back at +y, 2 cm boards every
+#: 30 cm from 6 cm above the floor, the top one the top; 0.9 m wide, 0.3 m deep, 1.58 m tall.
+PITCH, BOTTOM = 0.30, 0.06
+BOARDS = [BOTTOM + k * PITCH for k in range(6)]
+SHELF = ([((-0.45, -0.15, 0.0), (-0.43, 0.15, 1.58)), ((0.43, -0.15, 0.0), (0.45, 0.15, 1.58)),
+          ((-0.43, 0.14, 0.0), (0.43, 0.15, 1.58))]
+         + [((-0.43, -0.15, z), (0.43, 0.14, z + 0.02)) for z in BOARDS])
+#: A sofa's back in front of it hides the lower half.
+SOFA = ((-0.9, -1.0, 0.0), (0.9, -0.45, 0.85))
+
+
+def _shelf_views():
+    views = box_views(SHELF, n_views=10, width=160, height=120, arc_deg=60.0, occluders=(SOFA,))
+    return replace(views, label="bookshelf")
+
+
+def _fit(views):
+    surface = fused_surface(views, 0.01)
+    return fit_shelf(views, surface, fit_axis_frame(fused_normals(surface), 15.0, 0.5), SETTINGS)
+
+
+@lru_cache(maxsize=1)
+def _fitted():
+    """The bookshelf's views and its fit, shared by the tests that only read them (4 s a fit)."""
+    views = _shelf_views()
+    return views, _fit(views)
+
+
+def test_a_bookshelf_behind_a_sofa_gets_its_lower_boards() -> None:
+    views, shelf = _fitted()
+    # the lowest two boards are hidden behind the sofa: no visible pixel sees them
+    world = [backproject_depth(views.depths[i], views.intrinsics, views.poses[i], views.visible_masks[i])[0]
+             for i in range(len(views))]
+    assert np.concatenate(world)[:, 2].min() > BOARDS[1] + 0.02
+    assert shelf is not None and shelf.confident, shelf.to_json()
+    assert abs(shelf.pitch_m - PITCH) < 0.01, shelf.to_json()
+    parts = np.sort(views.canonical_to_world(shelf.parts.reshape(-1, 3) @ shelf.axes).reshape(-1, 2, 3), axis=1)
+    assert parts[:, 0, 2].min() < 0.01  # it stands on the floor
+    boards = sorted(p[0, 2] for p in parts[3:3 + shelf.boards])
+    assert len(boards) >= 5 and abs(boards[0] - BOTTOM) < 0.03, boards  # the lowest board, hidden
+    hidden = views.to_canonical(np.array([[0.0, 0.0, BOARDS[1] + 0.01],  # inside a hidden board
+                                          [0.0, 0.0, BOARDS[1] + PITCH / 2],  # a hidden compartment
+                                          [-0.44, 0.0, 0.5]]))  # the side panel, behind the sofa
+    sdf = shelf.sdf(hidden)
+    assert sdf[0] < 0 and sdf[1] > 0.08 and sdf[2] < 0, sdf
+
+
+def test_only_shelves_get_the_template() -> None:
+    assert is_shelf("bookshelf") and is_shelf("Kitchen Shelves") and is_shelf("bookcase")
+    assert not is_shelf("cabinet") and not is_shelf("chair")
+    # a table labelled a shelf has no carcass of a shelf's proportions, or none the evidence fits
+    shelf = _fit(replace(box_views(TABLE, n_views=8, width=96, height=72), label="shelf"))
+    assert shelf is None or not shelf.confident
+
+
+def test_the_shelf_survives_its_json() -> None:
+    assert_survives_json(_fitted()[1], Shelf, 0.9)
+
+
+def test_trainer_reports_the_shelf_and_trains_with_it(tmp_path) -> None:
+    report = assert_trainer_uses_template(_shelf_views(), "shelf", tmp_path)
+    assert report["chair"]["status"].startswith("off: the label")
+
+
+def test_extraction_takes_the_confident_shelfs_sdf(tmp_path) -> None:
+    from o2recon_core.mesh import Grid
+    from o2recon_core.train.extract import _solid_sdf
+
+    views, shelf = _fitted()
+    trained = type("Trained", (), {"center": views.center, "rotation": views.rotation})()
+    # the middle of a hidden compartment and of the hidden board below it
+    grid = Grid(np.array([0.0, 0.0, BOARDS[1] + 0.01]), PITCH / 2, (1, 1, 2))
+
+    def field() -> np.ndarray:  # a sack: the field says "inside" everywhere
+        return -np.ones(grid.shape, np.float32)
+
+    (tmp_path / "priors").mkdir()
+    (tmp_path / "priors" / "priors.json").write_text(json.dumps({"solid_box": {"status": "off"},
+                                                                 "shelf": {"status": "on", **shelf.to_json()}}))
+    name, sdf = _solid_sdf(grid, tmp_path, trained, field)
+    assert name == "shelf" and sdf.ravel()[0] < 0 and sdf.ravel()[1] > 0.08, sdf.ravel()
