@@ -60,6 +60,7 @@ def test_a_bookshelf_behind_a_sofa_gets_its_lower_boards() -> None:
     assert parts[:, 0, 2].min() < 0.01  # it stands on the floor
     boards = sorted(p[0, 2] for p in parts[3:3 + shelf.boards])
     assert len(boards) >= 5 and abs(boards[0] - BOTTOM) < 0.03, boards  # the lowest board, hidden
+    assert abs(boards[-1] - BOARDS[-1]) < 0.01, boards  # the cameras saw over the top: a board closes it
     hidden = views.to_canonical(np.array([[0.0, 0.0, BOARDS[1] + 0.01],  # inside a hidden board
                                           [0.0, 0.0, BOARDS[1] + PITCH / 2],  # a hidden compartment
                                           [-0.44, 0.0, 0.5]]))  # the side panel, behind the sofa

@@ -15,7 +15,8 @@ Decided per object, in that frame (`axes.fit_axis_frame`'s best yaw, z up, canon
   front and back where `_carcass` puts them; its front is the face towards the cameras. Side
   panels `SIDE_M`, a back `BACK_M` thick, full height.
 - *the boards*: `BOARD_M` thick, evenly spaced from the lowest, `BOTTOMS_M` above the floor
-  (a kick plate `KICK_RECESS_M` behind the front fills that gap), up to the top. Pitch and
+  (a kick plate `KICK_RECESS_M` behind the front fills that gap), up to the top, and one flush
+  with the top where the space above it was seen empty (`_top_seen`). Pitch and
   lowest board are those whose comb best correlates (`_board_comb`) with the height histogram
   of the seen horizontal surface inside the carcass: a board's top seen from above, its underside
   from below. The seen range's ends (`RIM_M`) are left out: where the occluder cuts the view
@@ -61,6 +62,11 @@ MIN_KICK_M = 0.03
 BIN_M = 0.005
 RIM_M = 0.05
 HORIZONTAL_COS = 0.85
+#: A top board: the comb's boards stay this far below it (metres); it closes the top where the
+#: space `ABOVE_M` over the carcass was seen empty at this share.
+MIN_GAP_M = 0.05
+ABOVE_M = 0.03
+MIN_TOP_EMPTY = 0.5
 #: The least comb correlation that counts as boards seen.
 MIN_COMB = 0.3
 #: The carcass's plausible depth and width (metres): narrower is a board, deeper a wardrobe.
@@ -141,11 +147,12 @@ def _carcass(u: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, axis: int, f
     return lo, hi
 
 
-def _template(lo: np.ndarray, hi: np.ndarray, axis: int, front: int, pitch: float, bottom: float
-              ) -> tuple[np.ndarray, int]:
+def _template(lo: np.ndarray, hi: np.ndarray, axis: int, front: int, pitch: float, bottom: float,
+              top_board: bool) -> tuple[np.ndarray, int]:
     """The parts (N, 2, 3) and how many are boards: two side panels and the back (full height),
-    the boards from `bottom` above `lo`'s bottom at `pitch` up to the top, and a kick plate under
-    the lowest one; the front is `hi` along `axis` when `front` > 0, else `lo`."""
+    the boards from `bottom` above `lo`'s bottom at `pitch` up to the top (with `top_board`, one
+    flush with it, the comb's boards at least `MIN_GAP_M` below it), and a kick plate under the
+    lowest one; the front is `hi` along `axis` when `front` > 0, else `lo`."""
     other = 1 - axis
     parts = []
 
@@ -161,14 +168,31 @@ def _template(lo: np.ndarray, hi: np.ndarray, axis: int, front: int, pitch: floa
     put(depth, (width[1] - SIDE_M, width[1]), height)
     put((depth[0], depth[0] + BACK_M) if front > 0 else (depth[1] - BACK_M, depth[1]), width, height)
     z, boards = height[0] + bottom, 0
-    while z + BOARD_M <= height[1] + 1e-9:
+    last = height[1] - (BOARD_M + MIN_GAP_M if top_board else 0.0)
+    while z + BOARD_M <= last + 1e-9:
         put(depth, width, (z, z + BOARD_M))
         z, boards = z + pitch, boards + 1
+    if top_board:
+        put(depth, width, (height[1] - BOARD_M, height[1]))
+        boards += 1
     if bottom >= MIN_KICK_M:
         face = depth[1] - KICK_RECESS_M if front > 0 else depth[0] + KICK_RECESS_M
         put((min(face, face - front * BOARD_M), max(face, face - front * BOARD_M)), width,
             (height[0], height[0] + bottom))
     return np.stack(parts), boards
+
+
+def _top_seen(views: ObjectViews, axes: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
+    """Whether the space just above the carcass (`ABOVE_M`, over its inner footprint) was seen
+    empty at `MIN_TOP_EMPTY`: then its top is the unit's top, closed by a board. A top cut off
+    by every frame (the fidelity suite's two bookshelves lost 0.2-0.3 m so) is not closed: above
+    it nothing was seen."""
+    inner_lo, inner_hi = lo.copy(), hi.copy()
+    inner_lo[:2] += SIDE_M
+    inner_hi[:2] -= SIDE_M
+    inner_lo[2] = inner_hi[2] = hi[2] + ABOVE_M
+    above = inside_points(np.stack([inner_lo, inner_hi])[None], 0.0, EMPTY_CELL_M)
+    return float(seen_empty(views, views.canonical_to_world(above @ axes)).mean()) >= MIN_TOP_EMPTY
 
 
 def _seen_empty(views: ObjectViews, axes: np.ndarray, parts: np.ndarray, tolerance: float) -> float:
@@ -213,7 +237,7 @@ def fit_shelf(views: ObjectViews, surface: np.ndarray, frame: AxisFrame, setting
     if not (DEPTH_RANGE_M[0] <= size[axis] <= DEPTH_RANGE_M[1]) or size[1 - axis] < MIN_WIDTH_M:
         return None
     pitch, bottom, comb = _board_comb(u, fused_normals(surface), lo, hi, axis)
-    parts, boards = _template(lo, hi, axis, front, pitch, bottom)
+    parts, boards = _template(lo, hi, axis, front, pitch, bottom, _top_seen(views, axes, lo, hi))
     shelf = Shelf(axes, parts, 0.0, Silhouettes(views, axes).iou(parts), 0.0, False, boards, pitch, comb)
     shelf.on_faces = float((np.abs(shelf.sdf(surface)) <= settings.tolerance_m).mean())
     shelf.seen_empty = _seen_empty(views, axes, parts, settings.tolerance_m)

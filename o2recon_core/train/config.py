@@ -242,12 +242,13 @@ class ExtractConfig:
     carve: bool = True
     carve_margin_m: float = 0.02
     keep_unseen: bool = False  # keep faces no training camera sees
-    # faces no training camera sees stay where a confident solid box (priors/solid_box.py) or chair
-    # (priors/chair.py) vouches for them: inside it or within this distance outside it (metres; 0 = removed, as the paper does)
+    # faces no training camera sees stay where a confident solid box (priors/solid_box.py), chair
+    # (chair.py) or shelf unit (shelf.py) vouches for them: inside it or within this distance outside it (metres; 0 = removed, as the paper does)
     box_unseen_m: float = 0.06
-    # a confident solid box or chair (priors/solid_box.py, chair.py): its SDF stands in for the
-    # field's before the fused depth is blended in (beyond a box's open faces the field may add to
-    # it), so the hidden part is the solid's seat and legs or flat sides, not the field's guess
+    # a confident solid box, chair or shelf unit (priors/solid_box.py, chair.py, shelf.py): its SDF
+    # stands in for the field's before the fused depth is blended in (beyond a box's open faces the
+    # field may add to it), so the hidden part is the solid's flat sides, seat and legs or boards,
+    # not the field's guess
     solid_sdf: bool = True
 
 
