@@ -62,8 +62,12 @@ MIN_POINTS = 100
 EXTENT_PERCENTILE = 0.5
 #: A face at the extent: within `FACE_SEARCH_M` inside it, a 1 cm bin holding this many times
 #: the window's mean count (a face seen head-on; an edge of the perpendicular faces is flat there).
+#: Handles put the extreme 5-7 cm out (the seed-1 cabinet's drawers), flying pixels at a floor
+#: lamp's edge fused into a fin 11 cm in front of the seed-24 cabinet: the sides are searched
+#: deeper. Not the top and bottom: a shelf's boards 20 cm in are faces too.
 FACE_PEAK = 2.0
 FACE_SEARCH_M = 0.10
+SIDE_FACE_SEARCH_M = 0.20
 #: The thinnest side of a solid box: a board (a backrest, a door) is not a solid to close.
 MIN_SIDE_M = 0.12
 
@@ -172,16 +176,17 @@ def _grow(views: ObjectViews, axes: np.ndarray, lo: np.ndarray, hi: np.ndarray, 
     return grown
 
 
-def face_extent(values: np.ndarray, side: int) -> float:
+def face_extent(values: np.ndarray, side: int, search_m: float = FACE_SEARCH_M) -> float:
     """Where the visible surface ends along one axis, on one side (-1: low, +1: high). The extreme
     percentile lies outside a face seen head-on: fused noise and stray voxels put it 2-4 cm out,
-    handles 5-7 cm (the seed-1 cabinet's drawers). Where a face lies within `FACE_SEARCH_M` inside
-    it, its position is the median of the points within half a centimetre of that face's peak."""
+    handles 5-7 cm (the seed-1 cabinet's drawers), fused flying pixels up to 11 cm (seed 24).
+    Where a face lies within `search_m` inside it, its position is the median of the points
+    within half a centimetre of that face's peak."""
     edge = float(np.percentile(values, EXTENT_PERCENTILE if side < 0 else 100 - EXTENT_PERCENTILE))
-    inner = edge - side * FACE_SEARCH_M
+    inner = edge - side * search_m
     a, b = min(edge, inner), max(edge, inner)
     window = values[(values >= a) & (values <= b)]
-    counts, edges = np.histogram(window, bins=int(round(FACE_SEARCH_M / 0.01)), range=(a, b))
+    counts, edges = np.histogram(window, bins=int(round(search_m / 0.01)), range=(a, b))
     if len(window) == 0 or counts.max() < FACE_PEAK * counts.mean():
         return edge
     peak = (edges[np.argmax(counts)] + edges[np.argmax(counts) + 1]) / 2
@@ -219,8 +224,9 @@ def fit_solid_box(views: ObjectViews, surface: np.ndarray, frame: AxisFrame, set
         return None
     axes = np.asarray(frame.axes, dtype=np.float64)
     u = surface @ axes.T
-    lo = np.array([face_extent(u[:, k], -1) for k in range(3)])
-    hi = np.array([face_extent(u[:, k], 1) for k in range(3)])
+    search = (SIDE_FACE_SEARCH_M, SIDE_FACE_SEARCH_M, FACE_SEARCH_M)
+    lo = np.array([face_extent(u[:, k], -1, search[k]) for k in range(3)])
+    hi = np.array([face_extent(u[:, k], 1, search[k]) for k in range(3)])
     cameras = views.to_canonical(views.poses[:, :3, 3]) @ axes.T
     toward = cameras - (lo + hi) / 2
     toward = (toward / np.linalg.norm(toward, axis=1, keepdims=True)).mean(axis=0)
