@@ -10,7 +10,7 @@ from recon_helpers import CENTER, RADIUS, hide_positive_x, sphere_views
 
 from o2recon_core.camera import look_at
 from o2recon_core.config import Config
-from o2recon_core.fusion.blend import keep_observed, vertex_observation
+from o2recon_core.fusion.blend import keep_observed, snap_to_solid, vertex_observation
 from o2recon_core.fusion.tsdf import fuse_views
 from o2recon_core.mesh import marching_cubes_volume
 from o2recon_core.train.extract import extraction_grid
@@ -107,3 +107,15 @@ def test_extraction_keeps_what_was_seen_and_completes_the_rest_without_a_double_
     # colours: the frames' own where seen, the field's (here black) elsewhere
     col, _ = vertex_observation(np.zeros((len(world), 3)), world, vol, FULL)
     assert col[seen].mean() > 0.2 and np.abs(col[hidden]).max() < 1e-6
+
+
+def test_a_solids_face_replaces_the_fused_surface_only_where_they_agree() -> None:
+    z = np.linspace(-0.1, 0.1, 21)  # 1 cm samples across a face at z = 0
+    solid = z.astype(np.float32)
+    noisy = (z - 0.008).astype(np.float32)  # the fused face, 8 mm off: within the band
+    handle = (z - 0.05).astype(np.float32)  # a detail 5 cm out of the face: beyond it
+    seen_empty = np.full_like(solid, 0.05)  # space the sensor saw through: a truncation
+    out, share = snap_to_solid(np.stack([noisy, handle, seen_empty]), np.stack([solid] * 3), 0.02)
+    crossing = [float(np.interp(0.0, row, z)) for row in out[:2]]
+    assert abs(crossing[0]) < 1e-6 and abs(crossing[1] - 0.05) < 1e-6  # the face is the solid's; the handle stays
+    assert out[2].min() > 0 and 0 < share < 1  # nothing grows where the sensor saw nothing

@@ -91,3 +91,14 @@ def vertex_observation(field_colors: np.ndarray, vertices_world: np.ndarray, vol
     conf = conf * (volume.color_weight.max() > 0)
     colors = conf[:, None] * volume.colors_at(vertices_world) + (1 - conf[:, None]) * np.asarray(field_colors, dtype=np.float64)
     return colors, on_surface
+
+
+def snap_to_solid(blended: np.ndarray, solid: np.ndarray, band_m: float) -> tuple[np.ndarray, float]:
+    """`blended` (metres, `keep_observed`'s) with the confident solid's SDF (`solid`, the same
+    grid) wherever both lie within `band_m` of their surfaces, and the share of the grid so
+    taken: where the fused surface agrees with a solid's face, the face is the solid's, flat;
+    the sensor's noise, averaged over a few frames, left it speckled (issue 23). A detail that
+    stands out of the face by more than the band (a handle, a book) keeps the fused surface,
+    and so does space the sensor saw empty: its fused distance is a truncation."""
+    near = (np.abs(solid) < band_m) & (np.abs(blended) < band_m)
+    return np.where(near, solid, blended).astype(np.float32), float(near.mean())

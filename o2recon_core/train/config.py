@@ -250,6 +250,11 @@ class ExtractConfig:
     # field may add to it), so the hidden part is the solid's flat sides, seat and legs or boards,
     # not the field's guess
     solid_sdf: bool = True
+    # where the fused surface lies within this of a confident solid box's face (and the box's within
+    # it of the fused), the box's SDF: a cabinet's seen faces flat, not speckled by the sensor's
+    # noise (fusion/blend.py, snap_to_solid; not the chair's or shelf's: train/extract.py,
+    # SNAPPED_SOLIDS); 0 = off. Four cabinets: NC 0.867 -> 0.906, F@2cm -0.004 (docs/reconstruction.md)
+    snap_seen_m: float = 0.02
 
 
 def _at_least(n: float) -> tuple[str, Any]:
@@ -302,6 +307,6 @@ TRAIN_RULES: tuple[tuple[str, str, Any], ...] = tuple((key, *rule) for key, rule
     ("checkpoint_every", _at_least(0)), ("log_every", _at_least(1)), ("extract.resolution", _at_least(2)),
     ("extract.voxel_m", _POSITIVE), ("fusion.voxel_m", _POSITIVE), ("fusion.free_space_m", _at_least(0)),
     ("fusion.full_weight", _POSITIVE), ("extract.carve_margin_m", _at_least(0)),
-    ("extract.box_unseen_m", _at_least(0)),
+    ("extract.box_unseen_m", _at_least(0)), ("extract.snap_seen_m", _at_least(0)),
 ))
 

@@ -37,6 +37,7 @@ from o2recon_core.field.sdf import sdf_and_gradient
 from o2recon_core.mesh_attributes import label_observation
 from o2recon_core.mesh_products import export_mesh_products
 from o2recon_core.fusion.blend import keep_observed as keep_observed_sdf
+from o2recon_core.fusion.blend import snap_to_solid
 from o2recon_core.fusion.carve import carve_seen_through
 from o2recon_core.fusion.blend import vertex_observation
 from o2recon_core.fileio import write_json
@@ -150,6 +151,13 @@ def _flatten_seen(mesh: trimesh.Trimesh, seen: np.ndarray, views: ObjectViews, c
     return out
 
 
+#: The solids whose faces the seen surface snaps to (`extract.snap_seen_m`): the box's faces are
+#: where the fused surface's are (`solid_box.face_extent`); the chair's and the shelf's parts have
+#: fixed sizes and are placed to a centimetre or two, and snapping to them moved seen legs and
+#: boards off the sensor's (recall@2cm against gt/visible 0.910 -> 0.854 on one bookshelf).
+SNAPPED_SOLIDS = ("solid box",)
+
+
 def _confident_solid(work: Path) -> tuple[str, Any] | None:
     """The confident solid training found (`solid_box`, `chair` or `shelf` in `WORK/priors/priors.json`,
     canonical metres about the trained normalisation's centre) and its name; None if none."""
@@ -252,6 +260,10 @@ def _extract_mesh(work: Path, out: Path, resolution: int | None, keep_unseen: bo
     if volume is not None:
         sdf, share = keep_observed_sdf(sdf, grid, volume, cfg.fusion.full_weight)
         reporter.log(f"kept the fused depth in {share:.1%} of the grid (observed space)")
+        if solid is not None and solid[0] in SNAPPED_SOLIDS and cfg.extract.snap_seen_m > 0:
+            sdf, snapped = snap_to_solid(sdf, solid[1], cfg.extract.snap_seen_m)
+            reporter.log(f"{solid[0]}: {snapped:.2%} of the grid snapped to its faces, where the fused surface "
+                         f"lies within {cfg.extract.snap_seen_m * 100:.1f} cm of them")
     if cfg.extract.carve and views.seen_through is not None:
         sdf, carved = carve_seen_through(sdf, grid, views.seen_through, cfg.extract.carve_margin_m)
         reporter.log(f"carved {carved:.1%} of the grid: space {len(views.seen_through.frame_ids)} frames of "
