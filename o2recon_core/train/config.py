@@ -253,8 +253,9 @@ class ExtractConfig:
     # where the fused surface lies within this of a confident solid box's face (and the box's within
     # it of the fused), the box's SDF: a cabinet's seen faces flat, not speckled by the sensor's
     # noise (fusion/blend.py, snap_to_solid; not the chair's or shelf's: train/extract.py,
-    # SNAPPED_SOLIDS); 0 = off. Four cabinets: NC 0.867 -> 0.906, F@2cm -0.004 (docs/reconstruction.md)
-    snap_seen_m: float = 0.02
+    # SNAPPED_SOLIDS); 0 = off. At 2 cm the seed-1 cabinet's seen surface moved past the fidelity
+    # bound (completion against gt/visible 0.60 cm, TSDF's 0.31 + 0.2); 1 cm: 0.50 (docs/reconstruction.md)
+    snap_seen_m: float = 0.01
 
 
 def _at_least(n: float) -> tuple[str, Any]:
