@@ -487,7 +487,7 @@ def _srgb_colors(mesh) -> np.ndarray:
 
 
 def test_completion_places_the_result_at_its_centre(addon, scan):
-    state, complete, place = scan.state, addon.complete, addon.place
+    state, place = scan.state, addon.place
     oid = _usable(scan)
     state.active_object = next(i for i, o in enumerate(state.objects) if o.object_id == oid)
     state.simulate_sketch, state.iters = True, 5

@@ -12,7 +12,7 @@ from scipy.spatial import cKDTree
 
 from o2recon_core.cli import main
 from o2recon_core.errors import O2ReconError
-from o2recon_core.evaluate import (Samples, evaluate_paths, load_points, load_samples, nearest_neighbours, sample_mesh,
+from o2recon_core.evaluate import (evaluate_paths, load_points, load_samples, nearest_neighbours, sample_mesh,
                                    sample_surface, score, score_split)
 
 

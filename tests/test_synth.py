@@ -19,7 +19,7 @@ from o2recon_core.synth import describe_scene, generate_scene, settings_for
 from o2recon_core.synth.groundtruth import bisect_to_size
 from o2recon_core.synth.frames import ScenePlan
 from o2recon_core.synth.layout import FIRST_CURVED_SEED, _fits, _materials, make_layout
-from o2recon_core.synth.shapes import (VARIANTS, Box, Cylinder, Furniture, Lathe, Primitive, RoundedBox, Variant,
+from o2recon_core.synth.shapes import (VARIANTS, Box, Cylinder, Furniture, Primitive, RoundedBox, Variant,
                                        is_curved, pouf)
 from o2recon_core.synth.texture import Material
 
