@@ -38,7 +38,8 @@ def _shelf_views():
 
 def _fit(views):
     surface = fused_surface(views, 0.01)
-    return fit_shelf(views, surface, fit_axis_frame(fused_normals(surface), 15.0, 0.5), SETTINGS)
+    normals = fused_normals(surface)
+    return fit_shelf(views, surface, normals, fit_axis_frame(normals, 15.0, 0.5), SETTINGS)
 
 
 @lru_cache(maxsize=1)

@@ -39,7 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from o2recon_core.priors.axes import AxisFrame, fused_normals
+from o2recon_core.priors.axes import AxisFrame
 from o2recon_core.priors.box_parts import BoxParts, Silhouettes, inside_points
 from o2recon_core.priors.solid_box import MIN_POINTS, BoxSettings, face_extent, fit_solid_box, seen_empty
 from o2recon_core.priors.support import floor_height
@@ -213,10 +213,11 @@ def _seen_empty(views: ObjectViews, axes: np.ndarray, parts: np.ndarray, toleran
     return float(np.concatenate(empty).mean())
 
 
-def fit_shelf(views: ObjectViews, surface: np.ndarray, frame: AxisFrame, settings: BoxSettings) -> Shelf | None:
+def fit_shelf(views: ObjectViews, surface: np.ndarray, normals: np.ndarray, frame: AxisFrame,
+              settings: BoxSettings) -> Shelf | None:
     """The shelf unit the evidence supports (see the module doc) for the fused visible `surface`
-    (canonical points), or None with too little surface, no floor, or no carcass of a shelf's
-    proportions."""
+    (canonical points) and its `normals` (`axes.fused_normals`), or None with too little surface,
+    no floor, or no carcass of a shelf's proportions."""
     if len(surface) < MIN_POINTS:
         return None
     floor, _ = floor_height(views)
@@ -236,7 +237,7 @@ def fit_shelf(views: ObjectViews, surface: np.ndarray, frame: AxisFrame, setting
     size = hi - lo
     if not (DEPTH_RANGE_M[0] <= size[axis] <= DEPTH_RANGE_M[1]) or size[1 - axis] < MIN_WIDTH_M:
         return None
-    pitch, bottom, comb = _board_comb(u, fused_normals(surface), lo, hi, axis)
+    pitch, bottom, comb = _board_comb(u, normals, lo, hi, axis)
     parts, boards = _template(lo, hi, axis, front, pitch, bottom, _top_seen(views, axes, lo, hi))
     shelf = Shelf(axes, parts, 0.0, Silhouettes(views, axes).iou(parts), 0.0, False, boards, pitch, comb)
     shelf.on_faces = float((np.abs(shelf.sdf(surface)) <= settings.tolerance_m).mean())

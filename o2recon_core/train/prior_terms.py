@@ -137,13 +137,12 @@ def _mirrored(views: ObjectViews, config: Config, plane: MirrorPlane | None, rep
             config.priors.symmetry_tolerance_m / views.scale)
 
 
-def _axis_frame(views: ObjectViews, config: Config, surface: np.ndarray, report: dict[str, Any], reporter: Reporter,
+def _axis_frame(views: ObjectViews, config: Config, normals: np.ndarray, report: dict[str, Any], reporter: Reporter,
                 device: torch.device) -> tuple[torch.Tensor, torch.Tensor, float, float] | None:
-    """Whether the normals of the fused visible `surface` are axis-aligned (reported under
+    """Whether the `normals` of the fused visible surface are axis-aligned (reported under
     `axis_normals`) and, if so, the candidate points in unseen space (field's frame), the axes,
     the confidence and the grid cell."""
     p = config.priors
-    normals = fused_normals(surface)
     if len(normals) == 0:
         report["axis_normals"] = {"status": "off: no visible depth"}
         return None
@@ -174,11 +173,10 @@ def _solid_targets(views: ObjectViews, config: Config, solid: SolidBox | Chair |
     return _tensor(points, device), _tensor(targets, device), solid.confidence
 
 
-def _axis_frame_for_solids(config: Config, surface: np.ndarray) -> AxisFrame | None:
-    """The axis frame the solids are fitted in (confident or not: the shelf takes its best yaw),
-    or None without enough fused surface."""
+def _axis_frame_for_solids(config: Config, normals: np.ndarray) -> AxisFrame | None:
+    """The axis frame the solids are fitted in, from the fused surface's `normals` (confident or
+    not: the shelf takes its best yaw), or None without enough fused surface."""
     p = config.priors
-    normals = fused_normals(surface)
     return fit_axis_frame(normals, p.axis_angle_deg, p.axis_min_share) if len(normals) else None
 
 
@@ -233,7 +231,7 @@ def _chair(views: ObjectViews, config: Config, surface: np.ndarray, frame: AxisF
                          f", seat at {chair.to_json()['seat_height_m']:.2f} m", views, config, report, reporter, device)
 
 
-def _shelf(views: ObjectViews, config: Config, surface: np.ndarray, frame: AxisFrame | None,
+def _shelf(views: ObjectViews, config: Config, surface: np.ndarray, normals: np.ndarray, frame: AxisFrame | None,
            report: dict[str, Any], reporter: Reporter, device: torch.device
            ) -> tuple[torch.Tensor, torch.Tensor, float] | None:
     """The shelf unit (reported under `shelf`) and, when confident, its targets (`_solid_targets`).
@@ -242,7 +240,7 @@ def _shelf(views: ObjectViews, config: Config, surface: np.ndarray, frame: AxisF
     if not is_shelf(views.label):
         report["shelf"] = {"status": f"off: the label {views.label!r} is not a shelf"}
         return None
-    shelf = fit_shelf(views, surface, frame, box_settings(config)) if frame is not None else None
+    shelf = fit_shelf(views, surface, normals, frame, box_settings(config)) if frame is not None else None
     if shelf is None:
         report["shelf"] = {"status": "off: too little fused surface, no floor, or no carcass of a shelf's proportions"}
         reporter.log("shelf: off (too little fused surface, no floor, or no carcass of a shelf's proportions)")
@@ -290,15 +288,16 @@ class ShapePriors:
                 priors.mirrored = _mirrored(views, config, plane, priors.report, reporter, device)
         if w.axis_normals > 0 or w.solid_box > 0 or w.chair > 0 or w.shelf > 0:
             surface = fused_surface(views, config.fusion.voxel_m, config.seed)
+            normals = fused_normals(surface)  # 1 s on a full-size object: once for every prior
             if w.axis_normals > 0:
-                priors.axis = _axis_frame(views, config, surface, priors.report, reporter, device)
-            frame = _axis_frame_for_solids(config, surface) if w.solid_box > 0 or w.chair > 0 or w.shelf > 0 else None
+                priors.axis = _axis_frame(views, config, normals, priors.report, reporter, device)
+            frame = _axis_frame_for_solids(config, normals) if w.solid_box > 0 or w.chair > 0 or w.shelf > 0 else None
             if w.solid_box > 0:
                 priors.box = _solid_box(views, config, surface, frame, priors.report, reporter, device)
             if w.chair > 0 and priors.box is None:  # a confident box is the better account
                 priors.chair = _chair(views, config, surface, frame, priors.report, reporter, device)
             if w.shelf > 0 and priors.box is None:  # a closed bookcase is a box
-                priors.shelf = _shelf(views, config, surface, frame, priors.report, reporter, device)
+                priors.shelf = _shelf(views, config, surface, normals, frame, priors.report, reporter, device)
         if w.support > 0:
             support, why = build_support(views, config.renderer.radius, p.support_max_gap_m, seed=config.seed)
             priors.report["support"] = {"status": why, **({} if support is None else support.to_json())}
