@@ -8,6 +8,7 @@ are known exactly.
 from __future__ import annotations
 
 import dataclasses
+from typing import Callable
 
 import numpy as np
 import pytest
@@ -50,16 +51,25 @@ def box_views(boxes: list[Box], n_views: int = 8, width: int = 64, height: int =
     """Depth, masks and colours of `boxes` on a floor (z = 0) from a ring of cameras on one side,
     behind `occluders` (not the object): the visible masks are what the cameras see of the boxes,
     the updated masks their whole silhouettes (what a perfect in-painting gives)."""
-    K = Intrinsics(fx=width * 0.8, fy=width * 0.8, cx=(width - 1) / 2, cy=(height - 1) / 2, width=width, height=height)
     lo = np.min([b[0] for b in boxes], axis=0)
     hi = np.max([b[1] for b in boxes], axis=0)
+    return solid_views(lambda o, d: _hit_boxes(o, d, boxes), lo, hi, n_views, width, height, arc_deg, occluders)
+
+
+def solid_views(hit: Callable[[np.ndarray, np.ndarray], np.ndarray], lo: np.ndarray, hi: np.ndarray,
+                n_views: int = 8, width: int = 64, height: int = 48, arc_deg: float = 140.0,
+                occluders: tuple[Box, ...] = ()) -> ObjectViews:
+    """`box_views` for any solid within [lo, hi] whose `hit(origins, directions)` gives each ray's
+    nearest hit parameter (inf: none)."""
+    K = Intrinsics(fx=width * 0.8, fy=width * 0.8, cx=(width - 1) / 2, cy=(height - 1) / 2, width=width, height=height)
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
     center = (lo + hi) / 2
     poses, depths, masks, amodal, colors = [], [], [], [], []
     for a in np.deg2rad(np.linspace(-arc_deg / 2, arc_deg / 2, n_views)) - np.pi / 2:
         pose = look_at(center + np.array([2.2 * np.cos(a), 2.2 * np.sin(a), 1.0]), center)
         u, v = np.meshgrid(np.arange(width), np.arange(height))
         o, d = camera_rays(K, pose, u.ravel(), v.ravel())
-        t_obj = _hit_boxes(o, d, boxes)
+        t_obj = hit(o, d)
         with np.errstate(divide="ignore", invalid="ignore"):
             t_floor = np.where(d[:, 2] < 0, -o[:, 2] / d[:, 2], np.inf)
         t = np.minimum(np.minimum(t_obj, t_floor), _hit_boxes(o, d, list(occluders)))
@@ -180,8 +190,10 @@ def test_priors_report_and_terms(tmp_path) -> None:
     assert set(terms) == {"symmetry", "symmetry_color", "support"}
     sum(terms.values()).backward()
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in field.parameters())
-    # symmetry and support are off by default; planes, the solid box, the chair and the shelf on
-    off = make_config("fast", ["priors.planes=false", "loss.solid_box=0", "loss.chair=0", "loss.shelf=0"])
+    # symmetry and support are off by default; planes, the solid box, the chair, the shelf and the
+    # turned solid on
+    off = make_config("fast", ["priors.planes=false", "loss.solid_box=0", "loss.chair=0", "loss.shelf=0",
+                               "loss.turned=0"])
     silent = ShapePriors.create(views, off, tmp_path / "off", torch.device("cpu"), QUIET)
     assert silent.report == {} and silent.terms(field, off, torch.Generator()) == {}
 

@@ -199,18 +199,19 @@ def silhouette_iou(views: ObjectViews, corners_world: np.ndarray) -> float:
     return hulls_iou(views.poses, views.intrinsics, views.updated_masks, corners_world)
 
 
-def hulls_iou(poses: np.ndarray, K: Intrinsics, masks: Sequence[np.ndarray], corners_world: np.ndarray) -> float:
+def hulls_iou(poses: np.ndarray, K: Intrinsics, masks: Sequence[np.ndarray], corners_world: np.ndarray,
+              group: int = 8) -> float:
     """Mean IoU over the views (`poses`, `K`, `masks`) of the union of the convex hulls of each
-    8 consecutive corners' pixels (one box each) and the mask; views that see a corner behind the
-    camera, or whose mask is empty, are skipped."""
+    `group` consecutive corners' pixels (8: one box each) and the mask; views that see a corner
+    behind the camera, or whose mask is empty, are skipped."""
     ious = []
     for pose, mask in zip(poses, masks):
         px, z = project(corners_world, K, pose)
         if np.any(z <= 0.05) or not mask.any():
             continue
         canvas = np.zeros(mask.shape, np.uint8)
-        for k in range(0, len(px), 8):
-            cv2.fillConvexPoly(canvas, cv2.convexHull(np.round(px[k:k + 8]).astype(np.int32)), 1)
+        for k in range(0, len(px), group):
+            cv2.fillConvexPoly(canvas, cv2.convexHull(np.round(px[k:k + group]).astype(np.int32)), 1)
         shape = canvas.astype(bool)
         union = (shape | mask).sum()
         ious.append((shape & mask).sum() / union if union else 0.0)

@@ -139,6 +139,10 @@ class LossConfig:
     # carcass and the box is not confident, side panels, back and boards at the seen pitch down to
     # the floor, as SDF targets in unseen space, x its confidence (0 = off)
     shelf: float = 1.0
+    # the turned solid (priors/turned.py): where the seen part is round about a vertical axis (a
+    # pouf, a round ottoman, a lamp's base) and no box-made template is confident, the seen profile
+    # turned round, as SDF targets in unseen space, x its confidence (0 = off)
+    turned: float = 1.0
 
 
 @dataclass
@@ -198,6 +202,10 @@ class PriorConfig:
     # the chair template is held to the box's tolerances but to this IoU: re-projected masks drop
     # thin legs (the fidelity suite's chairs: updated masks against amodal 0.68-0.84)
     chair_min_silhouette_iou: float = 0.6
+    # the turned solid is held to the box's tolerances but to this share on its faces: a profile
+    # free at every height fits a box seen across its corner to 0.65 (tests/test_turned.py); the
+    # full suite's poufs 0.96-0.99
+    turned_min_on_faces: float = 0.85
     box_samples: int = 1024  # target points per iteration
     box_cells: int = 48  # candidate grid per side of the bounding cube
 
@@ -285,7 +293,7 @@ TRAIN_RULES: tuple[tuple[str, str, Any], ...] = tuple((key, *rule) for key, rule
     *((f"loss.{name}", _at_least(0)) for name in ("color", "silhouette", "eikonal", "depth", "sdf", "free_space",
                                                  "normal", "normal_warmup", "observed_sdf", "symmetry",
                                                  "symmetry_color", "support", "axis_normals", "mirrored",
-                                                 "solid_box", "chair", "shelf")),
+                                                 "solid_box", "chair", "shelf", "turned")),
     ("loss.truncation", _POSITIVE),
     ("priors.symmetry_min_confidence", _FRACTION), ("priors.symmetry_min_support", _FRACTION),
     ("priors.symmetry_tolerance_m", _POSITIVE), ("priors.symmetry_color_tolerance", _POSITIVE),
@@ -298,7 +306,7 @@ TRAIN_RULES: tuple[tuple[str, str, Any], ...] = tuple((key, *rule) for key, rule
     ("priors.shape_prior_samples", _at_least(1)),
     ("priors.box_tolerance_m", _POSITIVE), ("priors.box_min_on_faces", _FRACTION),
     ("priors.box_min_silhouette_iou", _FRACTION), ("priors.box_max_seen_empty", _FRACTION),
-    ("priors.chair_min_silhouette_iou", _FRACTION),
+    ("priors.chair_min_silhouette_iou", _FRACTION), ("priors.turned_min_on_faces", _FRACTION),
     ("priors.box_samples", _at_least(1)), ("priors.box_cells", _at_least(2)),
     ("schedule.iters", _at_least(0)), ("schedule.stage1_iters", _at_least(0)), ("schedule.lr", _POSITIVE),
     ("schedule.warmup_iters", _at_least(0)), ("schedule.step_every", _at_least(1)),

@@ -159,16 +159,18 @@ SNAPPED_SOLIDS = ("solid box",)
 
 
 def _confident_solid(work: Path) -> tuple[str, Any] | None:
-    """The confident solid training found (`solid_box`, `chair` or `shelf` in `WORK/priors/priors.json`,
+    """The confident solid training found (`solid_box`, `chair`, `shelf` or `turned` in `WORK/priors/priors.json`,
     canonical metres about the trained normalisation's centre) and its name; None if none."""
     from o2recon_core.priors.chair import Chair
     from o2recon_core.priors.shelf import Shelf
     from o2recon_core.priors.solid_box import SolidBox
+    from o2recon_core.priors.turned import Turned
     from o2recon_core.train.prior_terms import PRIORS_DIR
 
     path = work / PRIORS_DIR / "priors.json"
     report = json.loads(path.read_text()) if path.is_file() else {}
-    for name, key, kind in (("solid box", "solid_box", SolidBox), ("chair", "chair", Chair), ("shelf", "shelf", Shelf)):
+    for name, key, kind in (("solid box", "solid_box", SolidBox), ("chair", "chair", Chair), ("shelf", "shelf", Shelf),
+                            ("turned solid", "turned", Turned)):
         if report.get(key, {}).get("status") == "on":
             return name, kind.from_json(report[key])
     return None

@@ -1,7 +1,7 @@
 """The priors as loss terms of the trainer: found once from the views, sampled every iteration.
 
 `ShapePriors.create` runs the detectors (`priors/symmetry.py`, `support.py`, `planes.py`, `axes.py`,
-`mirrored.py`, `solid_box.py`, `chair.py`, `shelf.py`) on the trainer's views (normalised to the bounding sphere), writes
+`mirrored.py`, `solid_box.py`, `chair.py`, `shelf.py`, `turned.py`) on the trainer's views (normalised to the bounding sphere), writes
 `WORK/priors/priors.json` (what was found, the planes and their confidences, why a prior is off)
 and `WORK/priors/symmetry.png`, and keeps in the field's frame only what the terms need (the
 planes' hidden-pixel targets go to the ray sampler, `hidden`). `terms` returns the unweighted
@@ -34,6 +34,7 @@ from o2recon_core.priors.planes import (HiddenTargets, PlaneSettings, canonical_
 from o2recon_core.priors.solid_box import BoxSettings, SolidBox, solid_targets, fit_solid_box
 from o2recon_core.priors.support import build_support
 from o2recon_core.priors.symmetry import MirrorPlane, detect_mirror_plane, plane_figure
+from o2recon_core.priors.turned import Turned, fit_turned
 from o2recon_core.progress import Reporter
 from o2recon_core.train import losses as L
 from o2recon_core.train.shape_prior import ShapeTargets, shape_targets
@@ -162,7 +163,7 @@ def _axis_frame(views: ObjectViews, config: Config, normals: np.ndarray, report:
     return _tensor(candidates, device), _tensor(frame.axes, device), frame.confidence, 2 * r / p.axis_cells
 
 
-def _solid_targets(views: ObjectViews, config: Config, solid: SolidBox | Chair | Shelf, device: torch.device
+def _solid_targets(views: ObjectViews, config: Config, solid: SolidBox | Chair | Shelf | Turned, device: torch.device
                    ) -> tuple[torch.Tensor, torch.Tensor, float] | None:
     """A confident solid's targets in the field's frame: unseen grid points, its SDF there
     (normalised, clipped) and its confidence; None where no unseen space is left."""
@@ -180,7 +181,7 @@ def _axis_frame_for_solids(config: Config, normals: np.ndarray) -> AxisFrame | N
     return fit_axis_frame(normals, p.axis_angle_deg, p.axis_min_share) if len(normals) else None
 
 
-def _fitted_solid(key: str, solid: SolidBox | Chair | Shelf, off: str, details: str, views: ObjectViews, config: Config,
+def _fitted_solid(key: str, solid: SolidBox | Chair | Shelf | Turned, off: str, details: str, views: ObjectViews, config: Config,
                   report: dict[str, Any], reporter: Reporter, device: torch.device
                   ) -> tuple[torch.Tensor, torch.Tensor, float] | None:
     """A fitted solid reported under `key` (status `off` when not confident) and, when confident,
@@ -250,6 +251,19 @@ def _shelf(views: ObjectViews, config: Config, surface: np.ndarray, normals: np.
                          report, reporter, device)
 
 
+def _turned(views: ObjectViews, config: Config, surface: np.ndarray, normals: np.ndarray, report: dict[str, Any],
+            reporter: Reporter, device: torch.device) -> tuple[torch.Tensor, torch.Tensor, float] | None:
+    """The turned solid (reported under `turned`) and, when confident, its targets (`_solid_targets`)."""
+    settings = replace(box_settings(config), min_on_faces=config.priors.turned_min_on_faces)
+    turned = fit_turned(views, surface, normals, settings)
+    if turned is None:
+        report["turned"] = {"status": "off: too little fused surface or no axis"}
+        reporter.log("turned solid: off (too little fused surface or no axis)")
+        return None
+    return _fitted_solid("turned", turned, "off: the seen part is not round about a vertical axis",
+                         f", seen arc {turned.arc_deg:.0f} deg", views, config, report, reporter, device)
+
+
 class ShapePriors:
     def __init__(self, device: torch.device) -> None:
         self.device = device
@@ -268,6 +282,7 @@ class ShapePriors:
         self.box: tuple[torch.Tensor, torch.Tensor, float] | None = None  # points, SDF, confidence
         self.chair: tuple[torch.Tensor, torch.Tensor, float] | None = None  # the same, for the chair template
         self.shelf: tuple[torch.Tensor, torch.Tensor, float] | None = None  # the same, for the shelf unit
+        self.turned: tuple[torch.Tensor, torch.Tensor, float] | None = None  # the same, for the turned solid
 
     @classmethod
     def create(cls, views: ObjectViews, config: Config, work: Path, device: torch.device,
@@ -286,7 +301,7 @@ class ShapePriors:
                 priors.color = plane.color_holds and w.symmetry_color > 0
             if w.mirrored > 0:
                 priors.mirrored = _mirrored(views, config, plane, priors.report, reporter, device)
-        if w.axis_normals > 0 or w.solid_box > 0 or w.chair > 0 or w.shelf > 0:
+        if w.axis_normals > 0 or w.solid_box > 0 or w.chair > 0 or w.shelf > 0 or w.turned > 0:
             surface = fused_surface(views, config.fusion.voxel_m, config.seed)
             normals = fused_normals(surface)  # 1 s on a full-size object: once for every prior
             if w.axis_normals > 0:
@@ -298,6 +313,8 @@ class ShapePriors:
                 priors.chair = _chair(views, config, surface, frame, priors.report, reporter, device)
             if w.shelf > 0 and priors.box is None:  # a closed bookcase is a box
                 priors.shelf = _shelf(views, config, surface, normals, frame, priors.report, reporter, device)
+            if w.turned > 0 and priors.box is None and priors.chair is None and priors.shelf is None:
+                priors.turned = _turned(views, config, surface, normals, priors.report, reporter, device)
         if w.support > 0:
             support, why = build_support(views, config.renderer.radius, p.support_max_gap_m, seed=config.seed)
             priors.report["support"] = {"status": why, **({} if support is None else support.to_json())}
@@ -375,7 +392,8 @@ class ShapePriors:
             s, _, grad = sdf_and_gradient(field.sdf, x, field.gradient_method, True, field.fd_eps)
             near = s.detach().abs() < p.axis_band
             out["axis_normals"] = confidence * L.axis_normal_loss(grad[near], axes, p.axis_snap_deg)
-        for name, solid in (("solid_box", self.box), ("chair", self.chair), ("shelf", self.shelf)):
+        for name, solid in (("solid_box", self.box), ("chair", self.chair), ("shelf", self.shelf),
+                            ("turned", self.turned)):
             if solid is not None and getattr(config.loss, name) > 0:
                 points, target, confidence = solid
                 idx = self._pick(len(points), p.box_samples, generator)
