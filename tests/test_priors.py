@@ -193,7 +193,7 @@ def test_priors_report_and_terms(tmp_path) -> None:
     # symmetry and support are off by default; planes, the solid box, the chair, the shelf and the
     # turned solid on
     off = make_config("fast", ["priors.planes=false", "loss.solid_box=0", "loss.chair=0", "loss.shelf=0",
-                               "loss.turned=0"])
+                               "loss.sofa=0", "loss.turned=0"])
     silent = ShapePriors.create(views, off, tmp_path / "off", torch.device("cpu"), QUIET)
     assert silent.report == {} and silent.terms(field, off, torch.Generator()) == {}
 

@@ -164,7 +164,8 @@ def test_extraction_flattens_the_seen_faces_when_asked(tmp_path) -> None:
 
     views = _cabinet_views()
     Trainer(views, make_config("fast", ["schedule.iters=2", "fit_bounds=false", "priors.planes=false",
-                                        "loss.solid_box=0", "loss.chair=0", "loss.shelf=0", "loss.turned=0"]),
+                                        "loss.solid_box=0", "loss.chair=0", "loss.shelf=0", "loss.sofa=0",
+                                        "loss.turned=0"]),
             tmp_path).train()
     extract_mesh(tmp_path, tmp_path / "plain.ply", views=views, keep_unseen=True)
     assert not (tmp_path / "priors" / "priors.json").is_file()

@@ -161,9 +161,10 @@ def _face_grid(lo: np.ndarray, hi: np.ndarray, axis: int, position: float) -> np
     return pts
 
 
-def _grow(views: ObjectViews, axes: np.ndarray, lo: np.ndarray, hi: np.ndarray, axis: int, sign: int,
-          limit: float) -> float:
-    """How far (metres) the face (`axis`, `sign`) grows: slab by slab, while the masks claim it."""
+def grow_face(views: ObjectViews, axes: np.ndarray, lo: np.ndarray, hi: np.ndarray, axis: int, sign: int,
+              limit: float) -> float:
+    """How far (metres) the face (`axis`, `sign`) of the box [lo, hi] grows, at most `limit`: slab
+    by slab, while the masks claim it."""
     grown = 0.0
     while grown + STEP_M <= min(MAX_GROW_M, limit) + 1e-9:
         position = (hi[axis] + grown + STEP_M) if sign > 0 else (lo[axis] - grown - STEP_M)
@@ -243,7 +244,7 @@ def fit_solid_box(views: ObjectViews, surface: np.ndarray, frame: AxisFrame, set
                 grown.append(0.0)
                 continue
             limit = MAX_GROW_M if not bottom else (0.0 if floor_u is None else max(0.0, lo[2] - floor_u))
-            g = _grow(views, axes, lo, hi, axis, sign, limit)
+            g = grow_face(views, axes, lo, hi, axis, sign, limit)
             grown.append(g)
     lo = lo - np.array(grown[0::2])
     hi = hi + np.array(grown[1::2])

@@ -19,8 +19,8 @@ frame (z up, metres about ``views.center``), and only when no box-made template 
   seen arc about the axis at least `MIN_ARC_DEG` (a flat face fits a huge circle over a narrow
   arc) and the radius in `RADIUS_RANGE_M`; `on_faces`, the share of the fused visible surface
   within `tolerance_m` of the solid's skin (a profile free at every height fits a box seen
-  across its corner to 0.65, a round pouf to 0.96 or more); `silhouette_iou`; `seen_empty`, the share of its inside the views or the scan's
-  frames saw through. Confidence = on_faces x silhouette_iou.
+  across its corner to 0.65, a round pouf to 0.96 or more); `silhouette_iou`; `seen_empty`,
+  the share of its inside the views or the scan's frames saw through. Confidence = on_faces x silhouette_iou.
 - *targets and extraction*: as the box's (`solid_box.solid_targets`, `extract.solid_sdf`): its
   signed distance in unseen space; at extraction it stands in for the field's and the fused
   depth is blended over it where it was seen.

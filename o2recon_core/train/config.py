@@ -139,6 +139,10 @@ class LossConfig:
     # carcass and the box is not confident, side panels, back and boards at the seen pitch down to
     # the floor, as SDF targets in unseen space, x its confidence (0 = off)
     shelf: float = 1.0
+    # the upholstered seat (priors/sofa.py): where an object labelled a sofa or an armchair shows a
+    # seat below a back and the box and the chair are not confident, a base, arms, a back and legs
+    # fitted to the seen surface and the masks, as SDF targets in unseen space, x its confidence (0 = off)
+    sofa: float = 1.0
     # the turned solid (priors/turned.py): where the seen part is round about a vertical axis (a
     # pouf, a round ottoman, a lamp's base) and no box-made template is confident, the seen profile
     # turned round, as SDF targets in unseen space, x its confidence (0 = off)
@@ -293,7 +297,7 @@ TRAIN_RULES: tuple[tuple[str, str, Any], ...] = tuple((key, *rule) for key, rule
     *((f"loss.{name}", _at_least(0)) for name in ("color", "silhouette", "eikonal", "depth", "sdf", "free_space",
                                                  "normal", "normal_warmup", "observed_sdf", "symmetry",
                                                  "symmetry_color", "support", "axis_normals", "mirrored",
-                                                 "solid_box", "chair", "shelf", "turned")),
+                                                 "solid_box", "chair", "shelf", "sofa", "turned")),
     ("loss.truncation", _POSITIVE),
     ("priors.symmetry_min_confidence", _FRACTION), ("priors.symmetry_min_support", _FRACTION),
     ("priors.symmetry_tolerance_m", _POSITIVE), ("priors.symmetry_color_tolerance", _POSITIVE),

@@ -159,10 +159,11 @@ SNAPPED_SOLIDS = ("solid box",)
 
 
 def _confident_solid(work: Path) -> tuple[str, Any] | None:
-    """The confident solid training found (`solid_box`, `chair`, `shelf` or `turned` in `WORK/priors/priors.json`,
+    """The confident solid training found (`solid_box`, `chair`, `shelf`, `sofa` or `turned` in `WORK/priors/priors.json`,
     canonical metres about the trained normalisation's centre) and its name; None if none."""
     from o2recon_core.priors.chair import Chair
     from o2recon_core.priors.shelf import Shelf
+    from o2recon_core.priors.sofa import Sofa
     from o2recon_core.priors.solid_box import SolidBox
     from o2recon_core.priors.turned import Turned
     from o2recon_core.train.prior_terms import PRIORS_DIR
@@ -170,7 +171,7 @@ def _confident_solid(work: Path) -> tuple[str, Any] | None:
     path = work / PRIORS_DIR / "priors.json"
     report = json.loads(path.read_text()) if path.is_file() else {}
     for name, key, kind in (("solid box", "solid_box", SolidBox), ("chair", "chair", Chair), ("shelf", "shelf", Shelf),
-                            ("turned solid", "turned", Turned)):
+                            ("sofa", "sofa", Sofa), ("turned solid", "turned", Turned)):
         if report.get(key, {}).get("status") == "on":
             return name, kind.from_json(report[key])
     return None
@@ -193,6 +194,12 @@ def _solid_faces(mesh: trimesh.Trimesh, work: Path, trained: TrainedField, margi
     return spare
 
 
+#: Farther than this outside a solid's bounding box, its SDF on the extraction grid is the
+#: distance to that box: a lower bound of the right sign, and marching cubes reads values only
+#: at the surface. A sofa's eight parts over its 367^3 grid took 40 s otherwise (metres).
+SOLID_SDF_BAND_M = 0.2
+
+
 def _solid_sdf(grid: meshlib.Grid, work: Path, trained: TrainedField, field: Callable[[], np.ndarray],
                chunk: int = 1 << 20) -> tuple[str, np.ndarray] | None:
     """The confident solid's name and signed distance (metres) on the world `grid`, to stand in
@@ -204,13 +211,16 @@ def _solid_sdf(grid: meshlib.Grid, work: Path, trained: TrainedField, field: Cal
     if found is None:
         return None
     name, solid = found
-    from o2recon_core.priors.solid_box import beyond_open_faces
+    from o2recon_core.priors.solid_box import beyond_open_faces, box_sdf
 
     out = np.empty(grid.size, np.float32)
     beyond = np.zeros(grid.size, bool)
     for start in range(0, grid.size, chunk):
         canonical = (grid.points(start, start + chunk) - trained.center) @ trained.rotation.T
-        out[start:start + chunk] = solid.sdf(canonical)
+        bound = box_sdf(canonical @ np.asarray(solid.axes).T, solid.lo, solid.hi)
+        near = bound < SOLID_SDF_BAND_M
+        bound[near] = solid.sdf(canonical[near])
+        out[start:start + chunk] = bound
         beyond[start:start + chunk] = beyond_open_faces(solid, canonical)
     if beyond.any():
         f = np.asarray(field(), dtype=np.float32).reshape(-1)

@@ -1,7 +1,8 @@
 """The priors as loss terms of the trainer: found once from the views, sampled every iteration.
 
 `ShapePriors.create` runs the detectors (`priors/symmetry.py`, `support.py`, `planes.py`, `axes.py`,
-`mirrored.py`, `solid_box.py`, `chair.py`, `shelf.py`, `turned.py`) on the trainer's views (normalised to the bounding sphere), writes
+`mirrored.py`, `solid_box.py`, `chair.py`, `shelf.py`, `sofa.py`, `turned.py`) on the trainer's
+views (normalised to the bounding sphere), writes
 `WORK/priors/priors.json` (what was found, the planes and their confidences, why a prior is off)
 and `WORK/priors/symmetry.png`, and keeps in the field's frame only what the terms need (the
 planes' hidden-pixel targets go to the ray sampler, `hidden`). `terms` returns the unweighted
@@ -31,6 +32,7 @@ from o2recon_core.priors.observations import unseen_grid, visible_cloud
 from o2recon_core.priors.shelf import Shelf, fit_shelf, is_shelf
 from o2recon_core.priors.planes import (HiddenTargets, PlaneSettings, canonical_cloud, detect_planes, hidden_targets,
                                         planar_share)
+from o2recon_core.priors.sofa import Sofa, fit_sofa, is_sofa
 from o2recon_core.priors.solid_box import BoxSettings, SolidBox, solid_targets, fit_solid_box
 from o2recon_core.priors.support import build_support
 from o2recon_core.priors.symmetry import MirrorPlane, detect_mirror_plane, plane_figure
@@ -41,6 +43,8 @@ from o2recon_core.train.shape_prior import ShapeTargets, shape_targets
 from o2recon_core.views import ObjectViews
 
 PRIORS_DIR = "priors"
+#: What a fitted solid may be: the box or one of the templates.
+FittedSolid = SolidBox | Chair | Shelf | Sofa | Turned
 #: Visible points kept as the anchors of the symmetry pairs.
 ANCHOR_POINTS = 20_000
 
@@ -163,7 +167,7 @@ def _axis_frame(views: ObjectViews, config: Config, normals: np.ndarray, report:
     return _tensor(candidates, device), _tensor(frame.axes, device), frame.confidence, 2 * r / p.axis_cells
 
 
-def _solid_targets(views: ObjectViews, config: Config, solid: SolidBox | Chair | Shelf | Turned, device: torch.device
+def _solid_targets(views: ObjectViews, config: Config, solid: FittedSolid, device: torch.device
                    ) -> tuple[torch.Tensor, torch.Tensor, float] | None:
     """A confident solid's targets in the field's frame: unseen grid points, its SDF there
     (normalised, clipped) and its confidence; None where no unseen space is left."""
@@ -181,7 +185,7 @@ def _axis_frame_for_solids(config: Config, normals: np.ndarray) -> AxisFrame | N
     return fit_axis_frame(normals, p.axis_angle_deg, p.axis_min_share) if len(normals) else None
 
 
-def _fitted_solid(key: str, solid: SolidBox | Chair | Shelf | Turned, off: str, details: str, views: ObjectViews, config: Config,
+def _fitted_solid(key: str, solid: FittedSolid, off: str, details: str, views: ObjectViews, config: Config,
                   report: dict[str, Any], reporter: Reporter, device: torch.device
                   ) -> tuple[torch.Tensor, torch.Tensor, float] | None:
     """A fitted solid reported under `key` (status `off` when not confident) and, when confident,
@@ -251,6 +255,24 @@ def _shelf(views: ObjectViews, config: Config, surface: np.ndarray, normals: np.
                          report, reporter, device)
 
 
+def _sofa(views: ObjectViews, config: Config, surface: np.ndarray, normals: np.ndarray, frame: AxisFrame | None,
+          report: dict[str, Any], reporter: Reporter, device: torch.device
+          ) -> tuple[torch.Tensor, torch.Tensor, float] | None:
+    """The upholstered seat (reported under `sofa`) and, when confident, its targets
+    (`_solid_targets`). Like the shelf's, its frame is the axis frame's best yaw even where the
+    seen normals' shares fall short (a cushioned sofa's)."""
+    if not is_sofa(views.label):
+        report["sofa"] = {"status": f"off: the label {views.label!r} is not a sofa or an armchair"}
+        return None
+    sofa = fit_sofa(views, surface, normals, frame, box_settings(config)) if frame is not None else None
+    if sofa is None:
+        report["sofa"] = {"status": "off: too little fused surface, no floor, or no seat seen below a back"}
+        reporter.log("sofa: off (too little fused surface, no floor, or no seat seen below a back)")
+        return None
+    return _fitted_solid("sofa", sofa, "off: the evidence does not fit a seat between arms before a back",
+                         f", seat at {sofa.to_json()['seat_height_m']:.2f} m", views, config, report, reporter, device)
+
+
 def _turned(views: ObjectViews, config: Config, surface: np.ndarray, normals: np.ndarray, report: dict[str, Any],
             reporter: Reporter, device: torch.device) -> tuple[torch.Tensor, torch.Tensor, float] | None:
     """The turned solid (reported under `turned`) and, when confident, its targets (`_solid_targets`)."""
@@ -282,6 +304,7 @@ class ShapePriors:
         self.box: tuple[torch.Tensor, torch.Tensor, float] | None = None  # points, SDF, confidence
         self.chair: tuple[torch.Tensor, torch.Tensor, float] | None = None  # the same, for the chair template
         self.shelf: tuple[torch.Tensor, torch.Tensor, float] | None = None  # the same, for the shelf unit
+        self.sofa: tuple[torch.Tensor, torch.Tensor, float] | None = None  # the same, for the upholstered seat
         self.turned: tuple[torch.Tensor, torch.Tensor, float] | None = None  # the same, for the turned solid
 
     @classmethod
@@ -301,19 +324,22 @@ class ShapePriors:
                 priors.color = plane.color_holds and w.symmetry_color > 0
             if w.mirrored > 0:
                 priors.mirrored = _mirrored(views, config, plane, priors.report, reporter, device)
-        if w.axis_normals > 0 or w.solid_box > 0 or w.chair > 0 or w.shelf > 0 or w.turned > 0:
+        solids = w.solid_box > 0 or w.chair > 0 or w.shelf > 0 or w.sofa > 0 or w.turned > 0
+        if w.axis_normals > 0 or solids:
             surface = fused_surface(views, config.fusion.voxel_m, config.seed)
             normals = fused_normals(surface)  # 1 s on a full-size object: once for every prior
             if w.axis_normals > 0:
                 priors.axis = _axis_frame(views, config, normals, priors.report, reporter, device)
-            frame = _axis_frame_for_solids(config, normals) if w.solid_box > 0 or w.chair > 0 or w.shelf > 0 else None
+            frame = _axis_frame_for_solids(config, normals) if solids else None
             if w.solid_box > 0:
                 priors.box = _solid_box(views, config, surface, frame, priors.report, reporter, device)
             if w.chair > 0 and priors.box is None:  # a confident box is the better account
                 priors.chair = _chair(views, config, surface, frame, priors.report, reporter, device)
             if w.shelf > 0 and priors.box is None:  # a closed bookcase is a box
                 priors.shelf = _shelf(views, config, surface, normals, frame, priors.report, reporter, device)
-            if w.turned > 0 and priors.box is None and priors.chair is None and priors.shelf is None:
+            if w.sofa > 0 and priors.box is None and priors.chair is None:  # an armchair tries the chair first
+                priors.sofa = _sofa(views, config, surface, normals, frame, priors.report, reporter, device)
+            if w.turned > 0 and not any((priors.box, priors.chair, priors.shelf, priors.sofa)):
                 priors.turned = _turned(views, config, surface, normals, priors.report, reporter, device)
         if w.support > 0:
             support, why = build_support(views, config.renderer.radius, p.support_max_gap_m, seed=config.seed)
@@ -393,7 +419,7 @@ class ShapePriors:
             near = s.detach().abs() < p.axis_band
             out["axis_normals"] = confidence * L.axis_normal_loss(grad[near], axes, p.axis_snap_deg)
         for name, solid in (("solid_box", self.box), ("chair", self.chair), ("shelf", self.shelf),
-                            ("turned", self.turned)):
+                            ("sofa", self.sofa), ("turned", self.turned)):
             if solid is not None and getattr(config.loss, name) > 0:
                 points, target, confidence = solid
                 idx = self._pick(len(points), p.box_samples, generator)
