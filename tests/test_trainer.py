@@ -186,7 +186,8 @@ def test_extract_untrained_sphere_lands_in_world_coordinates(tmp_path):
     # in a turned object frame: the mesh must still come back to world coordinates exactly
     frame = look_at([0, 0, 0], [0.3, 1.0, -0.4])[:3, :3].T
     views = dataclasses.replace(sphere_views(n_views=4, width=24, height=18), rotation=frame)
-    trainer = Trainer(views, tiny_config(0), tmp_path)
+    # the field's own level set: a sphere is a turned solid (priors/turned.py), whose SDF would stand in
+    trainer = Trainer(views, tiny_config(0, **{"loss.turned": 0}), tmp_path)
     trainer.save_checkpoint()
     out = extract_mesh(tmp_path, tmp_path / "m.ply", resolution=40, keep_unseen=True, views=views, keep_observed=False)
     mesh = trimesh.load(out, process=False)

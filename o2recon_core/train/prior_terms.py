@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -236,23 +236,36 @@ def _chair(views: ObjectViews, config: Config, surface: np.ndarray, frame: AxisF
                          f", seat at {chair.to_json()['seat_height_m']:.2f} m", views, config, report, reporter, device)
 
 
+def _labelled_template(key: str, what: str, labelled: bool, fit: Callable[[], FittedSolid | None], why_none: str,
+                       off: str, details: Callable[[Any], str], views: ObjectViews, config: Config,
+                       report: dict[str, Any], reporter: Reporter, device: torch.device
+                       ) -> tuple[torch.Tensor, torch.Tensor, float] | None:
+    """A template tried only on objects `labelled` as `what` (reported under `key`): `fit()`'s
+    solid, None (`why_none`) or fitted (`_fitted_solid`, `off` when not confident)."""
+    if not labelled:
+        report[key] = {"status": f"off: the label {views.label!r} is not {what}"}
+        return None
+    solid = fit()
+    if solid is None:
+        report[key] = {"status": f"off: {why_none}"}
+        reporter.log(f"{key}: off ({why_none})")
+        return None
+    return _fitted_solid(key, solid, off, details(solid), views, config, report, reporter, device)
+
+
 def _shelf(views: ObjectViews, config: Config, surface: np.ndarray, normals: np.ndarray, frame: AxisFrame | None,
            report: dict[str, Any], reporter: Reporter, device: torch.device
            ) -> tuple[torch.Tensor, torch.Tensor, float] | None:
     """The shelf unit (reported under `shelf`) and, when confident, its targets (`_solid_targets`).
     Its frame is the axis frame's best yaw even where the seen normals' shares fall short: a
     bookshelf's are noise at 3-4 m, its yaw is not (`priors/shelf.py`)."""
-    if not is_shelf(views.label):
-        report["shelf"] = {"status": f"off: the label {views.label!r} is not a shelf"}
-        return None
-    shelf = fit_shelf(views, surface, normals, frame, box_settings(config)) if frame is not None else None
-    if shelf is None:
-        report["shelf"] = {"status": "off: too little fused surface, no floor, or no carcass of a shelf's proportions"}
-        reporter.log("shelf: off (too little fused surface, no floor, or no carcass of a shelf's proportions)")
-        return None
-    return _fitted_solid("shelf", shelf, "off: the evidence does not fit a shelf unit",
-                         f", {shelf.boards} boards at {shelf.pitch_m:.3f} m (comb {shelf.comb:.2f})", views, config,
-                         report, reporter, device)
+    return _labelled_template(
+        "shelf", "a shelf", is_shelf(views.label),
+        lambda: fit_shelf(views, surface, normals, frame, box_settings(config)) if frame is not None else None,
+        "too little fused surface, no floor, or no carcass of a shelf's proportions",
+        "off: the evidence does not fit a shelf unit",
+        lambda shelf: f", {shelf.boards} boards at {shelf.pitch_m:.3f} m (comb {shelf.comb:.2f})",
+        views, config, report, reporter, device)
 
 
 def _sofa(views: ObjectViews, config: Config, surface: np.ndarray, normals: np.ndarray, frame: AxisFrame | None,
@@ -261,16 +274,12 @@ def _sofa(views: ObjectViews, config: Config, surface: np.ndarray, normals: np.n
     """The upholstered seat (reported under `sofa`) and, when confident, its targets
     (`_solid_targets`). Like the shelf's, its frame is the axis frame's best yaw even where the
     seen normals' shares fall short (a cushioned sofa's)."""
-    if not is_sofa(views.label):
-        report["sofa"] = {"status": f"off: the label {views.label!r} is not a sofa or an armchair"}
-        return None
-    sofa = fit_sofa(views, surface, normals, frame, box_settings(config)) if frame is not None else None
-    if sofa is None:
-        report["sofa"] = {"status": "off: too little fused surface, no floor, or no seat seen below a back"}
-        reporter.log("sofa: off (too little fused surface, no floor, or no seat seen below a back)")
-        return None
-    return _fitted_solid("sofa", sofa, "off: the evidence does not fit a seat between arms before a back",
-                         f", seat at {sofa.to_json()['seat_height_m']:.2f} m", views, config, report, reporter, device)
+    return _labelled_template(
+        "sofa", "a sofa or an armchair", is_sofa(views.label),
+        lambda: fit_sofa(views, surface, normals, frame, box_settings(config)) if frame is not None else None,
+        "too little fused surface, no floor, or no seat seen below a back",
+        "off: the evidence does not fit a seat between arms before a back",
+        lambda sofa: f", seat at {sofa.to_json()['seat_height_m']:.2f} m", views, config, report, reporter, device)
 
 
 def _turned(views: ObjectViews, config: Config, surface: np.ndarray, normals: np.ndarray, report: dict[str, Any],
