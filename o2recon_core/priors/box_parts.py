@@ -70,6 +70,16 @@ class BoxParts:
                 "confident": bool(self.confident)}
 
 
+def facing_side(views: ObjectViews, axes: np.ndarray, centre: np.ndarray) -> tuple[int, int]:
+    """(axis, side): the horizontal axis of the frame `axes` along which the cameras, on average,
+    look at `centre` (axis coordinates), and the side (+-1) of it they are on: a template's front."""
+    cameras = views.to_canonical(views.poses[:, :3, 3]) @ np.asarray(axes).T
+    toward = (cameras - centre)[:, :2]
+    toward = (toward / np.linalg.norm(toward, axis=1, keepdims=True)).mean(axis=0)
+    axis = int(np.argmax(np.abs(toward)))
+    return axis, (1 if toward[axis] > 0 else -1)
+
+
 def inside_points(parts: np.ndarray, margin: float, cell: float = INSIDE_CELL_M) -> np.ndarray:
     """Points (P, 3), axis coordinates, on a `cell` grid inside the parts shrunk by `margin`
     (thin parts: their mid-plane)."""

@@ -48,7 +48,7 @@ import numpy as np
 from o2recon_core.priors.axes import AxisFrame
 from o2recon_core.priors.box_parts import BoxParts, EmptyGrid, Silhouettes
 from o2recon_core.priors.solid_box import INSIDE_CELL_M, MIN_POINTS, BoxSettings, box_sdf
-from o2recon_core.priors.support import floor_height
+from o2recon_core.priors.support import canonical_floor
 from o2recon_core.views import ObjectViews
 
 #: The top band of the seen surface that must be a board, and the thickest board (metres).
@@ -174,12 +174,11 @@ def fit_chair(views: ObjectViews, surface: np.ndarray, frame: AxisFrame, setting
     (canonical points), or None where there is no board on top, no floor or too little surface."""
     if len(surface) < MIN_POINTS:
         return None
-    floor, _ = floor_height(views)
-    if floor is None:
+    floor_u = canonical_floor(views)
+    if floor_u is None:
         return None
     axes = np.asarray(frame.axes, dtype=np.float64)
     u = surface @ axes.T
-    floor_u = float(floor - np.asarray(views.center) @ views.up)
     top = float(np.percentile(u[:, 2], 99.5))
     upper = u[u[:, 2] > top - BOARD_BAND_M]
     spread = [float(np.percentile(upper[:, k], 95) - np.percentile(upper[:, k], 5)) for k in range(2)]

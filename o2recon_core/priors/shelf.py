@@ -40,9 +40,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from o2recon_core.priors.axes import AxisFrame
-from o2recon_core.priors.box_parts import BoxParts, Silhouettes, inside_points
+from o2recon_core.priors.box_parts import BoxParts, Silhouettes, facing_side, inside_points
 from o2recon_core.priors.solid_box import MIN_POINTS, BoxSettings, face_extent, fit_solid_box, seen_empty
-from o2recon_core.priors.support import floor_height
+from o2recon_core.priors.support import canonical_floor
 from o2recon_core.views import ObjectViews
 
 #: The carcass's fixed sizes (metres): side panels, back, boards, and the kick plate's recess.
@@ -220,18 +220,13 @@ def fit_shelf(views: ObjectViews, surface: np.ndarray, normals: np.ndarray, fram
     no floor, or no carcass of a shelf's proportions."""
     if len(surface) < MIN_POINTS:
         return None
-    floor, _ = floor_height(views)
+    floor_u = canonical_floor(views)
     box = fit_solid_box(views, surface, frame, settings)
-    if box is None or floor is None:
+    if box is None or floor_u is None:
         return None
     axes, u = box.axes, surface @ box.axes.T
-    cameras = views.to_canonical(views.poses[:, :3, 3]) @ axes.T
-    toward = (cameras - (box.lo + box.hi) / 2)[:, :2]
-    toward = (toward / np.linalg.norm(toward, axis=1, keepdims=True)).mean(axis=0)
-    axis = int(np.argmax(np.abs(toward)))
-    front = 1 if toward[axis] > 0 else -1
+    axis, front = facing_side(views, axes, (box.lo + box.hi) / 2)
     lo, hi = _carcass(u, box.lo, box.hi, axis, front)
-    floor_u = float(floor - np.asarray(views.center) @ views.up)
     if lo[2] - floor_u <= FLOOR_REACH_M:
         lo[2] = floor_u
     size = hi - lo

@@ -42,9 +42,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from o2recon_core.priors.axes import AxisFrame
-from o2recon_core.priors.box_parts import BoxParts, EmptyGrid, Silhouettes
+from o2recon_core.priors.box_parts import BoxParts, EmptyGrid, Silhouettes, facing_side
 from o2recon_core.priors.solid_box import MIN_POINTS, BoxSettings, grow_face, seen_empty
-from o2recon_core.priors.support import floor_height
+from o2recon_core.priors.support import canonical_floor
 from o2recon_core.views import ObjectViews
 
 #: The fused surface's percentile taken as the block's edge (its stray voxels left out), how far
@@ -165,13 +165,13 @@ def _base_height(views: ObjectViews, axes: np.ndarray, lo: np.ndarray, hi: np.nd
     edge = hi[axis] if front > 0 else lo[axis]
     depth = edge - front * np.arange(0.01, LEGS_STRIP_M, 0.02)
     width = np.arange(lo[other] + LEGS_CLEAR_M, hi[other] - LEGS_CLEAR_M, 0.04)
-    for z in np.arange(lo[2] + LEGS_STEP_M / 2, lo[2] + MAX_LEGS_M, LEGS_STEP_M):
-        a, b = np.meshgrid(depth, width, indexing="ij")
-        level = np.zeros((a.size, 3))
-        level[:, axis], level[:, other], level[:, 2] = a.ravel(), b.ravel(), z
-        if seen_empty(views, views.canonical_to_world(level @ axes)).mean() < 0.5:
-            return float(z - LEGS_STEP_M / 2)
-    return float(lo[2])
+    levels = np.arange(lo[2] + LEGS_STEP_M / 2, lo[2] + MAX_LEGS_M, LEGS_STEP_M)
+    z, a, b = np.meshgrid(levels, depth, width, indexing="ij")
+    strip = np.zeros((z.size, 3))
+    strip[:, axis], strip[:, other], strip[:, 2] = a.ravel(), b.ravel(), z.ravel()
+    empty = seen_empty(views, views.canonical_to_world(strip @ axes)).reshape(len(levels), -1).mean(axis=1)
+    solid = np.flatnonzero(empty < 0.5)  # one evidence pass for every level
+    return float(levels[solid[0]] - LEGS_STEP_M / 2) if len(solid) else float(lo[2])
 
 
 def fit_sofa(views: ObjectViews, surface: np.ndarray, normals: np.ndarray, frame: AxisFrame,
@@ -181,18 +181,14 @@ def fit_sofa(views: ObjectViews, surface: np.ndarray, normals: np.ndarray, frame
     little surface, no floor, or no seat seen below a back."""
     if len(surface) < MIN_POINTS:
         return None
-    floor, _ = floor_height(views)
-    if floor is None:
+    floor_u = canonical_floor(views)
+    if floor_u is None:
         return None
     axes = np.asarray(frame.axes, dtype=np.float64)
     u, n = surface @ axes.T, normals @ axes.T
     lo, hi = np.percentile(u, EDGE_PERCENTILE, axis=0), np.percentile(u, 100 - EDGE_PERCENTILE, axis=0)
-    cameras = views.to_canonical(views.poses[:, :3, 3]) @ axes.T
-    toward = (cameras - (lo + hi) / 2)[:, :2]
-    toward = (toward / np.linalg.norm(toward, axis=1, keepdims=True)).mean(axis=0)
-    axis = int(np.argmax(np.abs(toward)))
-    other, front = 1 - axis, (1 if toward[axis] > 0 else -1)
-    floor_u = float(floor - np.asarray(views.center) @ views.up)
+    axis, front = facing_side(views, axes, (lo + hi) / 2)
+    other = 1 - axis
     if lo[2] - floor_u > FLOOR_REACH_M:  # its bottom hidden: down while the masks claim it
         lo[2] -= grow_face(views, axes, lo, hi, 2, -1, lo[2] - floor_u)
     if lo[2] - floor_u <= FLOOR_REACH_M:

@@ -39,7 +39,7 @@ import numpy as np
 from o2recon_core.camera import Intrinsics, project
 from o2recon_core.priors.axes import AxisFrame
 from o2recon_core.priors.observations import Evidence, evidence, unseen_grid
-from o2recon_core.priors.support import floor_height
+from o2recon_core.priors.support import canonical_floor
 from o2recon_core.views import ObjectViews
 
 #: Face growth step and the most a face may grow (metres).
@@ -232,8 +232,7 @@ def fit_solid_box(views: ObjectViews, surface: np.ndarray, frame: AxisFrame, set
     cameras = views.to_canonical(views.poses[:, :3, 3]) @ axes.T
     toward = cameras - (lo + hi) / 2
     toward = (toward / np.linalg.norm(toward, axis=1, keepdims=True)).mean(axis=0)
-    floor, _ = floor_height(views)
-    floor_u = None if floor is None else float(floor - np.asarray(views.center) @ views.up)
+    floor_u = canonical_floor(views)
     grown, open_faces = [], []
     for axis in range(3):
         for sign in (-1, 1):

@@ -75,6 +75,13 @@ def floor_height(views: ObjectViews) -> tuple[float | None, str]:
     return None, "none"
 
 
+def canonical_floor(views: ObjectViews) -> float | None:
+    """The floor's height along up in the canonical frame (metres about ``views.center``), where
+    the templates stand their bottoms; None where no floor is known (`floor_height`)."""
+    floor, _ = floor_height(views)
+    return None if floor is None else float(floor - np.asarray(views.center) @ views.up)
+
+
 def build_support(views: ObjectViews, radius_norm: float, max_gap_m: float = 0.35, cell_m: float = 0.02,
                   seed: int = 0) -> tuple[SupportPrior | None, str]:
     """The support prior's points for `views` (already normalised to the bounding sphere, whose

@@ -37,7 +37,7 @@ import numpy as np
 
 from o2recon_core.priors.box_parts import Silhouettes, inside_points
 from o2recon_core.priors.solid_box import INSIDE_CELL_M, MIN_POINTS, BoxSettings, hulls_iou, seen_empty
-from o2recon_core.priors.support import floor_height
+from o2recon_core.priors.support import canonical_floor
 from o2recon_core.views import ObjectViews
 
 #: Side points: normals within this |z| of horizontal.
@@ -160,14 +160,18 @@ def _axis(side: np.ndarray, bins: np.ndarray, count: int, tolerance: float) -> n
     return centre
 
 
-def _profile(u: np.ndarray, side: np.ndarray, centre: np.ndarray, lo: float, hi: float
+def _bins(z: np.ndarray, lo: float, hi: float, count: int) -> np.ndarray:
+    """Each height's bin of `count` equal ones over [lo, hi] (those outside: the end bins)."""
+    return np.clip(((z - lo) / (hi - lo) * count).astype(int), 0, count - 1)
+
+
+def _profile(u: np.ndarray, side: np.ndarray, centre: np.ndarray, lo: float, hi: float, count: int
              ) -> tuple[np.ndarray, np.ndarray] | None:
-    """(z, r): the profile's heights and radii from `lo` to `hi` (see the module doc), or None
-    where fewer than two bins hold enough points."""
-    count = int(min(MAX_BINS, max(2, np.ceil((hi - lo) / BIN_M))))
+    """(z, r): the profile's heights and radii from `lo` to `hi` in `count` bins (see the module
+    doc), or None where fewer than two bins hold enough points."""
     edges = np.linspace(lo, hi, count + 1)
     rho = np.linalg.norm(u[:, :2] - centre, axis=1)
-    bins = np.clip(np.searchsorted(edges, u[:, 2]) - 1, 0, count - 1)
+    bins = _bins(u[:, 2], lo, hi, count)
     radius = np.full(count, np.nan)
     for k in range(count):
         in_bin = bins == k
@@ -224,19 +228,16 @@ def fit_turned(views: ObjectViews, surface: np.ndarray, normals: np.ndarray, set
         return None
     lo, hi = heights
     body = (u[:, 2] >= lo) & (u[:, 2] <= hi)
-    floor, _ = floor_height(views)
-    if floor is not None:
-        floor_u = float(floor - np.asarray(views.center) @ views.up)
-        if lo - floor_u <= FLOOR_REACH_M:
-            lo = floor_u
+    floor_u = canonical_floor(views)
+    if floor_u is not None and lo - floor_u <= FLOOR_REACH_M:
+        lo = floor_u
     sided = body & (np.abs(normals[:, 2]) < SIDE_NZ)
     side = u[sided]
     count = int(min(MAX_BINS, max(2, np.ceil((hi - lo) / BIN_M))))
-    bins = np.clip(((side[:, 2] - lo) / (hi - lo) * count).astype(int), 0, count - 1)
-    centre = _axis(side, bins, count, settings.tolerance_m)
+    centre = _axis(side, _bins(side[:, 2], lo, hi, count), count, settings.tolerance_m)
     if centre is None:
         return None
-    profile = _profile(u[body], sided[body], centre, lo, hi)
+    profile = _profile(u[body], sided[body], centre, lo, hi, count)
     if profile is None:
         return None
     z, r = profile
