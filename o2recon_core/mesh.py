@@ -200,6 +200,30 @@ def keep_largest_components(mesh: trimesh.Trimesh, min_fraction: float = 0.05,
     return _keep_faces(mesh, keep)
 
 
+#: Taubin's shrink and inflate factors (lambda, -mu): their pass band k = 1/lambda - 1/mu = 0.11
+#: keeps a surface's shape and removes what varies over a few vertices (G. Taubin, SIGGRAPH 1995).
+TAUBIN_SHRINK = 0.5
+TAUBIN_INFLATE = 0.53
+
+
+def smooth_vertices(mesh: trimesh.Trimesh, movable: np.ndarray, iterations: int) -> trimesh.Trimesh:
+    """Copy with the `movable` vertices (bool per vertex) smoothed by `iterations` of Taubin's
+    alternating shrink/inflate steps over their ring of neighbours (uniform weights); the others
+    are pinned. Unlike plain Laplacian smoothing it does not shrink the surface, so a 2 cm board
+    keeps its thickness while the sensor's ripples on it go."""
+    out = mesh.copy()
+    movable = np.asarray(movable, dtype=bool)
+    if iterations <= 0 or not movable.any() or len(mesh.faces) == 0:
+        return out
+    average = trimesh.smoothing.laplacian_calculation(out, equal_weight=True).tocsr()[movable]
+    vertices = np.array(out.vertices, dtype=np.float64)
+    for step in range(int(iterations)):
+        factor = TAUBIN_SHRINK if step % 2 == 0 else -TAUBIN_INFLATE
+        vertices[movable] += factor * (average @ vertices - vertices[movable])
+    out.vertices = vertices
+    return out
+
+
 #: `remove_floaters`' defaults: a part is a floater when its area is below this share of the
 #: largest part's and below `FLOATER_KEEP_AREA_M2` (a 40 cm chair leg, 3 cm thick, has ~0.05 m^2).
 FLOATER_SHARE = 0.02

@@ -208,3 +208,25 @@ def test_the_extraction_grid_lies_on_the_fusion_lattice():
     np.testing.assert_allclose(loose.origin, [-0.1, -0.2, 1.2])
 
 
+
+
+def test_smoothing_takes_the_noise_off_the_movable_vertices_and_keeps_the_shape():
+    """A 1 cm box of 20 cm side with the sensor's 3 mm of noise: Taubin's steps bring its face
+    normals back to the faces' and keep its size (plain Laplacian smoothing shrinks it); the
+    pinned vertices do not move."""
+    box = trimesh.creation.box((0.2, 0.2, 0.2)).subdivide_to_size(0.01)
+    rng = np.random.default_rng(0)
+    noisy = box.copy()
+    noisy.vertices = box.vertices + rng.normal(0.0, 0.003, box.vertices.shape)
+    movable = noisy.vertices[:, 2] > -0.09  # the bottom face pinned
+    out = meshlib.smooth_vertices(noisy, movable, 30)
+
+    def flatness(m):  # mean |cos| of the top face's normals with +z, its rim left out
+        c = m.triangles_center
+        top = (c[:, 2] > 0.09) & np.all(np.abs(c[:, :2]) < 0.07, axis=1)
+        return float(np.abs(m.face_normals[top, 2]).mean())
+
+    assert flatness(noisy) < 0.7 and flatness(out) > 0.98
+    assert np.array_equal(out.vertices[~movable], noisy.vertices[~movable])
+    assert np.allclose(out.vertices[movable].max(axis=0)[:2], 0.1, atol=0.01)  # the size is kept
+    assert np.array_equal(meshlib.smooth_vertices(noisy, movable, 0).vertices, noisy.vertices)

@@ -167,9 +167,11 @@ def test_extraction_flattens_the_seen_faces_when_asked(tmp_path) -> None:
                                         "loss.solid_box=0", "loss.chair=0", "loss.shelf=0", "loss.sofa=0",
                                         "loss.turned=0"]),
             tmp_path).train()
-    extract_mesh(tmp_path, tmp_path / "plain.ply", views=views, keep_unseen=True)
+    rough = ["extract.smooth_seen_iterations=0"]  # the flattening alone
+    extract_mesh(tmp_path, tmp_path / "plain.ply", views=views, keep_unseen=True, overrides=rough)
     assert not (tmp_path / "priors" / "priors.json").is_file()
-    extract_mesh(tmp_path, tmp_path / "flat.ply", views=views, keep_unseen=True, overrides=["priors.flatten_seen=true"])
+    extract_mesh(tmp_path, tmp_path / "flat.ply", views=views, keep_unseen=True,
+                 overrides=rough + ["priors.flatten_seen=true"])
     report = json.loads((tmp_path / "priors" / "priors.json").read_text())["flatten"]
     assert report["status"] == "on" and report["moved_vertices"] > 100 and report["confident_planes"] >= 1
     import trimesh

@@ -268,6 +268,10 @@ class ExtractConfig:
     # SNAPPED_SOLIDS); 0 = off. At 2 cm the seed-1 cabinet's seen surface moved past the fidelity
     # bound (completion against gt/visible 0.60 cm, TSDF's 0.31 + 0.2); 1 cm: 0.50 (docs/reconstruction.md)
     snap_seen_m: float = 0.01
+    # the fused surface's vertices smoothed by this many of Taubin's steps (mesh.smooth_vertices;
+    # the completed ones pinned): a 1 cm fusion of depth with the sensor's noise turns its face
+    # normals every which way (normal consistency of the seen part 0.66 on a bookshelf); 0 = off
+    smooth_seen_iterations: int = 30
 
 
 def _at_least(n: float) -> tuple[str, Any]:
@@ -321,5 +325,6 @@ TRAIN_RULES: tuple[tuple[str, str, Any], ...] = tuple((key, *rule) for key, rule
     ("extract.voxel_m", _POSITIVE), ("fusion.voxel_m", _POSITIVE), ("fusion.free_space_m", _at_least(0)),
     ("fusion.full_weight", _POSITIVE), ("extract.carve_margin_m", _at_least(0)),
     ("extract.box_unseen_m", _at_least(0)), ("extract.snap_seen_m", _at_least(0)),
+    ("extract.smooth_seen_iterations", _at_least(0)),
 ))
 

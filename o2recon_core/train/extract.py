@@ -289,6 +289,10 @@ def _extract_mesh(work: Path, out: Path, resolution: int | None, keep_unseen: bo
         colors, seen = vertex_observation(colors, mesh.vertices, volume, cfg.fusion.full_weight)
         if cfg.priors.flatten_seen:
             mesh = _flatten_seen(mesh, seen, views, cfg, work, reporter)
+        if cfg.extract.smooth_seen_iterations > 0:
+            mesh = meshlib.smooth_vertices(mesh, seen, cfg.extract.smooth_seen_iterations)
+            reporter.log(f"smoothed the {int(seen.sum())} fused-surface vertices "
+                         f"({cfg.extract.smooth_seen_iterations} Taubin steps; the completed ones pinned)")
     mesh = meshlib.keep_largest_components(meshlib.color_vertices(mesh, colors), protected=seen)
     if not keep:
         spare = _solid_faces(mesh, work, trained, cfg.extract.box_unseen_m, reporter)
