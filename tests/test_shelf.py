@@ -103,25 +103,3 @@ def test_extraction_takes_the_confident_shelfs_sdf(tmp_path) -> None:
                                                                  "shelf": {"status": "on", **shelf.to_json()}}))
     name, sdf = _solid_sdf(grid, tmp_path, trained, field)
     assert name == "shelf" and sdf.ravel()[0] < 0 and sdf.ravel()[1] > 0.08, sdf.ravel()
-
-
-def test_the_carcass_goes_down_to_the_floor_over_a_gap_no_frame_saw_into() -> None:
-    from o2recon_core.priors.shelf import _stands_on_floor
-    from o2recon_core.priors.support import canonical_floor
-
-    views, shelf = _fitted()
-    lo, hi = shelf.parts[:, 0].min(axis=0), shelf.parts[:, 1].max(axis=0)
-    floor = canonical_floor(views)
-    lifted = lo.copy()
-    lifted[2] = floor + 0.12  # where the masks' slab might end: behind the sofa, nothing seen under it
-    assert _stands_on_floor(views, shelf.axes, lifted, hi, floor)
-
-
-def test_a_shelf_on_a_wall_stays_off_the_floor_the_cameras_saw_under_it() -> None:
-    lift = np.array([0.0, 0.0, 0.5])
-    raised = [(tuple(np.add(a, lift)), tuple(np.add(b, lift))) for a, b in SHELF]
-    views = replace(box_views(raised, n_views=10, width=160, height=120, arc_deg=60.0), label="bookshelf")
-    shelf = _fit(views)
-    assert shelf is not None, "no shelf fitted"
-    parts = views.canonical_to_world(shelf.parts.reshape(-1, 3) @ shelf.axes).reshape(-1, 2, 3)
-    assert parts[:, :, 2].min() > 0.45, parts[:, :, 2].min()

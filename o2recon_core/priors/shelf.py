@@ -11,7 +11,7 @@ Decided per object, in that frame (`axes.fit_axis_frame`'s best yaw, z up, canon
 
 - *the carcass*: the solid box's outer extent (`solid_box.fit_solid_box`: the fused surface's
   extent, faces grown while the masks claim the slab beyond), standing on the floor
-  (`support.floor_height`) unless the space under it was seen empty (`_stands_on_floor`), its sides,
+  (`support.floor_height`) where its bottom reached within `FLOOR_REACH_M` of it, its sides,
   front and back where `_carcass` puts them; its front is the face towards the cameras. Side
   panels `SIDE_M`, a back `BACK_M` thick, full height.
 - *the boards*: `BOARD_M` thick, evenly spaced from the lowest, `BOTTOMS_M` above the floor
@@ -63,11 +63,10 @@ BIN_M = 0.005
 RIM_M = 0.05
 HORIZONTAL_COS = 0.85
 #: A top board: the comb's boards stay this far below it (metres); it closes the top where the
-#: space `ABOVE_M` over the carcass was seen empty at `MIN_EMPTY_SHARE` (and the space under a
-#: carcass seen empty at that share keeps it off the floor).
+#: space `ABOVE_M` over the carcass was seen empty at this share.
 MIN_GAP_M = 0.05
 ABOVE_M = 0.03
-MIN_EMPTY_SHARE = 0.5
+MIN_TOP_EMPTY = 0.5
 #: The least comb correlation that counts as boards seen.
 MIN_COMB = 0.3
 #: The carcass's plausible depth and width (metres): narrower is a board, deeper a wardrobe.
@@ -152,8 +151,7 @@ def _template(lo: np.ndarray, hi: np.ndarray, axis: int, front: int, pitch: floa
               top_board: bool) -> tuple[np.ndarray, int]:
     """The parts (N, 2, 3) and how many are boards: two side panels and the back (full height),
     the boards from `bottom` above `lo`'s bottom at `pitch` up to the top (with `top_board`, one
-    flush with it, the comb's boards at least `MIN_GAP_M` below it; without, one the comb puts
-    across the top lowered to be flush with it), and a kick plate under the
+    flush with it, the comb's boards at least `MIN_GAP_M` below it), and a kick plate under the
     lowest one; the front is `hi` along `axis` when `front` > 0, else `lo`."""
     other = 1 - axis
     parts = []
@@ -171,9 +169,8 @@ def _template(lo: np.ndarray, hi: np.ndarray, axis: int, front: int, pitch: floa
     put((depth[0], depth[0] + BACK_M) if front > 0 else (depth[1] - BACK_M, depth[1]), width, height)
     z, boards = height[0] + bottom, 0
     last = height[1] - (BOARD_M + MIN_GAP_M if top_board else 0.0)
-    while z + (BOARD_M if top_board else 0.0) <= last + 1e-9:
-        base = min(z, height[1] - BOARD_M)  # a board the comb puts across an open top is the top's
-        put(depth, width, (base, base + BOARD_M))
+    while z + BOARD_M <= last + 1e-9:
+        put(depth, width, (z, z + BOARD_M))
         z, boards = z + pitch, boards + 1
     if top_board:
         put(depth, width, (height[1] - BOARD_M, height[1]))
@@ -185,36 +182,17 @@ def _template(lo: np.ndarray, hi: np.ndarray, axis: int, front: int, pitch: floa
     return np.stack(parts), boards
 
 
-def _inner_slab_empty(views: ObjectViews, axes: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-                      z: tuple[float, float]) -> float:
-    """The share of the carcass's inner footprint (between its side panels), from height `z[0]`
-    to `z[1]` (canonical metres), that the views or the scan's frames saw empty."""
+def _top_seen(views: ObjectViews, axes: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
+    """Whether the space just above the carcass (`ABOVE_M`, over its inner footprint) was seen
+    empty at `MIN_TOP_EMPTY`: then its top is the unit's top, closed by a board. A top cut off
+    by every frame (the fidelity suite's two bookshelves lost 0.2-0.3 m so) is not closed: above
+    it nothing was seen."""
     inner_lo, inner_hi = lo.copy(), hi.copy()
     inner_lo[:2] += SIDE_M
     inner_hi[:2] -= SIDE_M
-    inner_lo[2], inner_hi[2] = z
-    slab = inside_points(np.stack([inner_lo, inner_hi])[None], 0.0, EMPTY_CELL_M)
-    return float(seen_empty(views, views.canonical_to_world(slab @ axes)).mean())
-
-
-def _top_seen(views: ObjectViews, axes: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
-    """Whether the space just above the carcass (`ABOVE_M`, over its inner footprint) was seen
-    empty at `MIN_EMPTY_SHARE`: then its top is the unit's top, closed by a board. A top cut off
-    by every frame (the fidelity suite's two bookshelves lost 0.2-0.3 m so) is not closed: above
-    it nothing was seen."""
-    top = hi[2] + ABOVE_M
-    return _inner_slab_empty(views, axes, lo, hi, (top, top)) >= MIN_EMPTY_SHARE
-
-
-def _stands_on_floor(views: ObjectViews, axes: np.ndarray, lo: np.ndarray, hi: np.ndarray, floor_u: float) -> bool:
-    """Whether the carcass's bottom goes down to the floor: it reaches within `FLOOR_REACH_M` of
-    it, or the space between them was not seen empty at `MIN_EMPTY_SHARE` (the template has no
-    legs; three of the full suite's bookshelves behind a sofa stopped 6-9 cm above the floor,
-    where the masks' slab ended, over a gap no frame saw into)."""
-    gap = lo[2] - floor_u
-    if gap <= FLOOR_REACH_M:
-        return True
-    return _inner_slab_empty(views, axes, lo, hi, (floor_u + EMPTY_CELL_M / 2, lo[2] - EMPTY_CELL_M / 2)) < MIN_EMPTY_SHARE
+    inner_lo[2] = inner_hi[2] = hi[2] + ABOVE_M
+    above = inside_points(np.stack([inner_lo, inner_hi])[None], 0.0, EMPTY_CELL_M)
+    return float(seen_empty(views, views.canonical_to_world(above @ axes)).mean()) >= MIN_TOP_EMPTY
 
 
 def _seen_empty(views: ObjectViews, axes: np.ndarray, parts: np.ndarray, tolerance: float) -> float:
@@ -249,7 +227,7 @@ def fit_shelf(views: ObjectViews, surface: np.ndarray, normals: np.ndarray, fram
     axes, u = box.axes, surface @ box.axes.T
     axis, front = facing_side(views, axes, (box.lo + box.hi) / 2)
     lo, hi = _carcass(u, box.lo, box.hi, axis, front)
-    if _stands_on_floor(views, axes, lo, hi, floor_u):
+    if lo[2] - floor_u <= FLOOR_REACH_M:
         lo[2] = floor_u
     size = hi - lo
     if not (DEPTH_RANGE_M[0] <= size[axis] <= DEPTH_RANGE_M[1]) or size[1 - axis] < MIN_WIDTH_M:
