@@ -194,6 +194,18 @@ def _solid_faces(mesh: trimesh.Trimesh, work: Path, trained: TrainedField, margi
     return spare
 
 
+def _on_snapped_faces(vertices: np.ndarray, work: Path, trained: TrainedField, band_m: float) -> np.ndarray:
+    """(V,) bool: the world `vertices` within `band_m` of the faces of a confident solid the seen
+    surface snaps to (`SNAPPED_SOLIDS`). They are the solid's, flat already; smoothing them
+    rounded a cabinet's edges and moved its completion against gt/visible past the fidelity bound
+    (synth-001/1: 0.51 cm against TSDF's 0.31 + 0.2)."""
+    found = _confident_solid(work) if band_m > 0 else None
+    if found is None or found[0] not in SNAPPED_SOLIDS:
+        return np.zeros(len(vertices), bool)
+    canonical = (np.asarray(vertices, dtype=np.float64) - trained.center) @ trained.rotation.T
+    return np.abs(found[1].sdf(canonical)) < band_m
+
+
 #: Farther than this outside a solid's bounding box, its SDF on the extraction grid is the
 #: distance to that box: a lower bound of the right sign, and marching cubes reads values only
 #: at the surface. A sofa's eight parts over its 367^3 grid took 40 s otherwise (metres).
@@ -290,9 +302,11 @@ def _extract_mesh(work: Path, out: Path, resolution: int | None, keep_unseen: bo
         if cfg.priors.flatten_seen:
             mesh = _flatten_seen(mesh, seen, views, cfg, work, reporter)
         if cfg.extract.smooth_seen_iterations > 0:
-            mesh = meshlib.smooth_vertices(mesh, seen, cfg.extract.smooth_seen_iterations)
-            reporter.log(f"smoothed the {int(seen.sum())} fused-surface vertices "
-                         f"({cfg.extract.smooth_seen_iterations} Taubin steps; the completed ones pinned)")
+            movable = seen & ~_on_snapped_faces(mesh.vertices, work, trained, cfg.extract.snap_seen_m)
+            mesh = meshlib.smooth_vertices(mesh, movable, cfg.extract.smooth_seen_iterations)
+            reporter.log(f"smoothed {int(movable.sum())} of the {int(seen.sum())} fused-surface vertices "
+                         f"({cfg.extract.smooth_seen_iterations} Taubin steps; the completed ones and those "
+                         "on a snapped solid's faces pinned)")
     mesh = meshlib.keep_largest_components(meshlib.color_vertices(mesh, colors), protected=seen)
     if not keep:
         spare = _solid_faces(mesh, work, trained, cfg.extract.box_unseen_m, reporter)
