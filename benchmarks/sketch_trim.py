@@ -9,7 +9,8 @@ no trim (`sketch_trim=0`), the old fixed trim (`sketch_trim_rule=fixed`: 3 % of 
 the default (`spill`), as `o2recon inpaint SCENE --object ID --simulate-sketch LEVEL --set
 inpaint.sketch_trim...` does. It prints, per object and level and per trim: the mean IoU of the
 unsketched frames' updated masks with the amodal masks, the share of the hidden part (amodal
-minus visible) the trimmed sketches keep, and the trim's radius; then the means per level.
+minus visible) the trimmed sketches keep, the trim's radius and whether reconstruction gets the
+same input as with no trim (then the trim cannot cost F@5cm); then the means per level.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from o2recon_core.objects import suggest_sketch_frames  # noqa: E402
 from o2recon_core.run.object import inpaint_views, load_views  # noqa: E402
 from o2recon_core.scan import open_scene  # noqa: E402
 from o2recon_core.scan.groundtruth import amodal_masks  # noqa: E402
+from o2recon_core.views import ObjectViews  # noqa: E402
 
 TRIMS = {"none": {"sketch_trim": 0.0}, "fixed": {"sketch_trim_rule": "fixed"}, "spill": {}}
 
@@ -45,18 +47,30 @@ def measure(scene_path: Path, object_id: int, work: Path, levels: list[str], tri
         hidden = {f: hidden_masks(views.visible_masks[i], amodal[i]) for i, f in enumerate(views.frame_ids)
                   if f in sketches}
         out[level] = {}
+        untrimmed = None
         for name in trims:
             overrides = TRIMS[name]
             folder = work / f"{scene_path.name}-{object_id}" / f"{level}-{name}"
-            inpaint_views(views, sketches, folder, InpaintConfig(**overrides), amodal=amodal)
+            result = inpaint_views(views, sketches, folder, InpaintConfig(**overrides), amodal=amodal)
+            untrimmed = result if name == "none" else untrimmed
             report = json.loads((folder / "inpaint" / "report.json").read_text())
             mean = report["iou"]["mean_unsketched"]
             kept = sum(int(np.asarray(_kept_mask(folder, f) & h).sum()) for f, h in hidden.items())
             out[level][name] = {"iou": None if mean is None else mean["updated"],
                                 "visible_iou": None if mean is None else mean["visible"],
                                 "hidden_kept": kept / max(sum(int(h.sum()) for h in hidden.values()), 1),
-                                "radius_px": report["sketch_trim"]["radius_px"]}
+                                "radius_px": report["sketch_trim"]["radius_px"],
+                                "same_as_none": None if untrimmed is None else _same_input(result, untrimmed)}
     return out
+
+
+def _same_input(a: ObjectViews, b: ObjectViews) -> bool:
+    """Whether two in-painted views give reconstruction the same input (masks, colours, depths):
+    then the trim cannot change the mesh, and its F@5cm loss against no trim is 0 by construction."""
+    same = all(np.array_equal(getattr(a, k), getattr(b, k)) for k in ("updated_masks", "colors", "depths"))
+    if a.inpainted_depths is None or b.inpainted_depths is None:
+        return same and a.inpainted_depths is b.inpainted_depths
+    return same and np.array_equal(a.inpainted_depths, b.inpainted_depths)
 
 
 def _kept_mask(folder: Path, frame: int) -> np.ndarray:
@@ -82,6 +96,8 @@ def main() -> int:
         results[key] = measure(Path(scene), int(oid), args.work, args.levels, args.trims)
         for level, row in results[key].items():
             cells = [f"{t} IoU {r['iou']:.3f} hidden kept {r['hidden_kept']:.1%} r {r['radius_px']}px"
+                     + ("" if r["same_as_none"] is None or t == "none" else
+                        f" ({'the same input as' if r['same_as_none'] else 'another input than'} no trim)")
                      for t, r in row.items()]
             print(f"{key} {level}: " + ", ".join(cells), flush=True)
     print("\nmean IoU of the unsketched frames' masks with the amodal masks (hidden part kept by the sketch)")
@@ -93,6 +109,14 @@ def main() -> int:
             rows = [r[level][t] for r in results.values()]
             cells.append(f"{np.mean([r['iou'] for r in rows]):.3f} ({np.mean([r['hidden_kept'] for r in rows]):.1%})")
         print(f"| {level} | " + " | ".join(cells) + " |")
+    if "none" in args.trims:
+        for t in args.trims:
+            if t != "none":
+                for level in args.levels:
+                    same = [k for k, r in results.items() if r[level][t]["same_as_none"]]
+                    print(f"{t}, {level} sketches: the same in-painted input as no trim on {len(same)} of "
+                          f"{len(results)} objects" + ("" if len(same) == len(results) else
+                          f" (not: {', '.join(k for k in results if k not in same)})"))
     if args.json is not None:
         args.json.write_text(json.dumps(results, indent=1))
     return 0
