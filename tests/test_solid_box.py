@@ -64,6 +64,16 @@ def _box(views):
     return fit_solid_box(views, *surface_and_frame(views), SETTINGS)
 
 
+def _box_in_work_folder(tmp_path):
+    """The cabinet's views, its confident box written to `tmp_path`'s priors report as training
+    writes it, and the trained normalisation extraction reads (the views' own frame)."""
+    views = _cabinet_views()
+    box = _box(views)
+    (tmp_path / "priors").mkdir()
+    (tmp_path / "priors" / "priors.json").write_text(json.dumps({"solid_box": {"status": "on", **box.to_json()}}))
+    return views, box, type("Trained", (), {"center": views.center, "rotation": views.rotation})()
+
+
 def test_a_cabinet_behind_a_sofa_is_closed_as_its_own_box() -> None:
     views = _cabinet_views()
     box = _box(views)
@@ -148,11 +158,7 @@ def test_extraction_spares_the_unseen_faces_the_box_vouches_for(tmp_path) -> Non
     from o2recon_core import mesh as meshlib
     from o2recon_core.train.extract import _solid_faces
 
-    views = _cabinet_views()
-    box = _box(views)
-    (tmp_path / "priors").mkdir()
-    (tmp_path / "priors" / "priors.json").write_text(json.dumps({"solid_box": {"status": "on", **box.to_json()}}))
-    trained = type("Trained", (), {"center": views.center, "rotation": views.rotation})()
+    views, box, trained = _box_in_work_folder(tmp_path)
     near = trimesh.creation.box(extents=(0.6, 0.5, 0.9)).apply_translation((0.0, 0.0, 0.45))  # the cabinet
     far = trimesh.creation.box(extents=(0.2, 0.2, 0.2)).apply_translation((1.0, 1.0, 0.5))  # a stray blob
     both = trimesh.util.concatenate([near, far])
@@ -175,11 +181,7 @@ def test_extraction_takes_the_boxs_sdf_and_the_field_beyond_its_open_back(tmp_pa
     from o2recon_core.mesh import Grid
     from o2recon_core.train.extract import _solid_sdf
 
-    views = _cabinet_views()
-    box = _box(views)
-    (tmp_path / "priors").mkdir()
-    (tmp_path / "priors" / "priors.json").write_text(json.dumps({"solid_box": {"status": "on", **box.to_json()}}))
-    trained = type("Trained", (), {"center": views.center, "rotation": views.rotation})()
+    views, box, trained = _box_in_work_folder(tmp_path)
     # along y through the cabinet's middle: 20 cm in front of it, inside, 5 cm behind its open back
     grid = Grid(np.array([0.0, -0.45, 0.45]), 0.375, (1, 3, 1))
 
@@ -189,3 +191,16 @@ def test_extraction_takes_the_boxs_sdf_and_the_field_beyond_its_open_back(tmp_pa
     name, sdf = _solid_sdf(grid, tmp_path, trained, field)
     front, inside, behind = sdf.ravel()
     assert name == "solid box" and front > 0.15 and inside < -0.12 and behind == pytest.approx(-0.05)
+
+
+def test_smoothing_leaves_the_vertices_on_the_snapped_boxs_faces(tmp_path) -> None:
+    from o2recon_core.train.extract import _on_snapped_faces
+
+    views, box, trained = _box_in_work_folder(tmp_path)
+    # on the box's front face (towards the cameras, -y), 3 cm in front of it, and in its middle
+    front = float(box.lo[1])
+    points = views.canonical_to_world(np.array([[0.0, front, 0.15], [0.0, front - 0.03, 0.15], [0.0, 0.0, 0.0]]))
+    assert _on_snapped_faces(points, tmp_path, trained, 0.01).tolist() == [True, False, False]
+    assert not _on_snapped_faces(points, tmp_path, trained, 0.0).any()  # no snap: nothing pinned
+    (tmp_path / "priors" / "priors.json").write_text(json.dumps({"solid_box": {"status": "off"}}))
+    assert not _on_snapped_faces(points, tmp_path, trained, 0.01).any()
