@@ -8,8 +8,10 @@ field's SDF is first replaced by the fused depth (`fusion/blend.py`: one level s
 and no double surface), so the mesh keeps what the sensor saw and the field only completes the
 rest. The grid's nodes are the fusion's own voxels (`extraction_voxel`): resampled between them,
 thin parts the fusion holds, such as 2 cm shelf boards, were eroded by the interpolation, and
-the mesh fell below TSDF fusion's on the seen surface. Vertex colours come from the colour
-branch looking along the flipped normal (the most frontal view a camera could have), or from
+the mesh fell below TSDF fusion's on the seen surface. The fused surface's vertices are then
+smoothed (`mesh.smooth_vertices`: Taubin's steps, the completed vertices and a snapped box's
+faces pinned), so the sensor's noise does not turn their normals. Vertex colours come from the
+colour branch looking along the flipped normal (the most frontal view a camera could have), or from
 the frames themselves where the fusion saw the surface. Floating fragments are dropped and, as
 in the paper, the faces that no training camera sees removed (the mesh itself is the only
 occluder, so completed surfaces behind other objects stay). Each vertex then says whether a
