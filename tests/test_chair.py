@@ -72,7 +72,7 @@ def test_trainer_reports_the_chair_and_trains_with_it(tmp_path) -> None:
 
 def test_extraction_takes_the_confident_chairs_sdf(tmp_path) -> None:
     from o2recon_core.mesh import Grid
-    from o2recon_core.train.extract import _solid_sdf
+    from o2recon_core.train.extract import _confident_solid, _solid_sdf
 
     views = _chair_views()
     chair = _fit(views)
@@ -82,12 +82,12 @@ def test_extraction_takes_the_confident_chairs_sdf(tmp_path) -> None:
     def field() -> np.ndarray:  # a skirt: the field says "inside" everywhere
         return -np.ones(grid.shape, np.float32)
 
-    assert _solid_sdf(grid, tmp_path, trained, field) is None  # nothing trained: the field's own SDF
+    assert _solid_sdf(grid, _confident_solid(tmp_path), trained, field) is None  # nothing trained: the field's own SDF
     (tmp_path / "priors").mkdir()
     entry = {"status": "on", **chair.to_json()}
     (tmp_path / "priors" / "priors.json").write_text(json.dumps({"solid_box": {"status": "off"}, "chair": entry}))
-    name, sdf = _solid_sdf(grid, tmp_path, trained, field)
+    name, sdf = _solid_sdf(grid, _confident_solid(tmp_path), trained, field)
     assert name == "chair" and sdf.ravel()[0] > 0.1 and sdf.ravel()[1] > 0.1 and sdf.ravel()[2] < 0
     entry["status"] = "off: the evidence does not fit a seat on legs"
     (tmp_path / "priors" / "priors.json").write_text(json.dumps({"chair": entry}))
-    assert _solid_sdf(grid, tmp_path, trained, field) is None
+    assert _solid_sdf(grid, _confident_solid(tmp_path), trained, field) is None

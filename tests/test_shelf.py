@@ -10,11 +10,10 @@ from functools import lru_cache
 
 import numpy as np
 from test_priors import TABLE, box_views
-from test_solid_box import assert_survives_json, assert_trainer_uses_template
+from test_solid_box import assert_survives_json, assert_trainer_uses_template, fused_evidence
 
 from o2recon_core.camera import backproject_depth
 from o2recon_core.config import make_config
-from o2recon_core.priors.axes import fit_axis_frame, fused_normals, fused_surface
 from o2recon_core.priors.shelf import Shelf, fit_shelf, is_shelf
 from o2recon_core.train.prior_terms import box_settings
 
@@ -37,9 +36,7 @@ def _shelf_views():
 
 
 def _fit(views):
-    surface = fused_surface(views, 0.01)
-    normals = fused_normals(surface)
-    return fit_shelf(views, surface, normals, fit_axis_frame(normals, 15.0, 0.5), SETTINGS)
+    return fit_shelf(views, *fused_evidence(views), SETTINGS)
 
 
 @lru_cache(maxsize=1)
@@ -88,7 +85,7 @@ def test_trainer_reports_the_shelf_and_trains_with_it(tmp_path) -> None:
 
 def test_extraction_takes_the_confident_shelfs_sdf(tmp_path) -> None:
     from o2recon_core.mesh import Grid
-    from o2recon_core.train.extract import _solid_sdf
+    from o2recon_core.train.extract import _confident_solid, _solid_sdf
 
     views, shelf = _fitted()
     trained = type("Trained", (), {"center": views.center, "rotation": views.rotation})()
@@ -101,5 +98,5 @@ def test_extraction_takes_the_confident_shelfs_sdf(tmp_path) -> None:
     (tmp_path / "priors").mkdir()
     (tmp_path / "priors" / "priors.json").write_text(json.dumps({"solid_box": {"status": "off"},
                                                                  "shelf": {"status": "on", **shelf.to_json()}}))
-    name, sdf = _solid_sdf(grid, tmp_path, trained, field)
+    name, sdf = _solid_sdf(grid, _confident_solid(tmp_path), trained, field)
     assert name == "shelf" and sdf.ravel()[0] < 0 and sdf.ravel()[1] > 0.08, sdf.ravel()

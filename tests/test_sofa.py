@@ -10,10 +10,9 @@ from functools import lru_cache
 
 import numpy as np
 from test_priors import TABLE, box_views
-from test_solid_box import assert_survives_json, assert_trainer_uses_template
+from test_solid_box import assert_survives_json, assert_trainer_uses_template, fused_evidence
 
 from o2recon_core.config import make_config
-from o2recon_core.priors.axes import fit_axis_frame, fused_normals, fused_surface
 from o2recon_core.priors.sofa import Sofa, fit_sofa, is_sofa
 from o2recon_core.train.prior_terms import box_settings
 
@@ -39,9 +38,7 @@ def _sofa_views(occluder=CABINET):
 
 
 def _fit(views):
-    surface = fused_surface(views, 0.01)
-    normals = fused_normals(surface)
-    return fit_sofa(views, surface, normals, fit_axis_frame(normals, 15.0, 0.5), SETTINGS)
+    return fit_sofa(views, *fused_evidence(views), SETTINGS)
 
 
 @lru_cache(maxsize=1)
@@ -101,7 +98,7 @@ def test_trainer_reports_the_sofa_and_trains_with_it(tmp_path) -> None:
 
 def test_extraction_takes_the_confident_sofas_sdf(tmp_path) -> None:
     from o2recon_core.mesh import Grid
-    from o2recon_core.train.extract import _solid_sdf
+    from o2recon_core.train.extract import _confident_solid, _solid_sdf
 
     views, sofa = _fitted()
     trained = type("Trained", (), {"center": views.center, "rotation": views.rotation})()
@@ -110,20 +107,20 @@ def test_extraction_takes_the_confident_sofas_sdf(tmp_path) -> None:
     (tmp_path / "priors").mkdir()
     (tmp_path / "priors" / "priors.json").write_text(json.dumps({"solid_box": {"status": "off"},
                                                                  "sofa": {"status": "on", **sofa.to_json()}}))
-    name, sdf = _solid_sdf(grid, tmp_path, trained, lambda: np.ones(grid.shape, np.float32))
+    name, sdf = _solid_sdf(grid, _confident_solid(tmp_path), trained, lambda: np.ones(grid.shape, np.float32))
     assert name == "sofa" and sdf.ravel()[0] < 0 and sdf.ravel()[1] > 0.03, sdf.ravel()
 
 
 def test_far_from_the_solid_extraction_takes_a_lower_bound_of_the_right_sign(tmp_path) -> None:
     from o2recon_core.mesh import Grid
-    from o2recon_core.train.extract import SOLID_SDF_BAND_M, _solid_sdf
+    from o2recon_core.train.extract import SOLID_SDF_BAND_M, _confident_solid, _solid_sdf
 
     views, sofa = _fitted()
     trained = type("Trained", (), {"center": views.center, "rotation": views.rotation})()
     grid = Grid(np.array([-2.0, -2.0, -0.5]), 0.1, (41, 41, 21))
     (tmp_path / "priors").mkdir()
     (tmp_path / "priors" / "priors.json").write_text(json.dumps({"sofa": {"status": "on", **sofa.to_json()}}))
-    sdf = _solid_sdf(grid, tmp_path, trained, lambda: np.ones(grid.shape, np.float32))[1].reshape(-1)
+    sdf = _solid_sdf(grid, _confident_solid(tmp_path), trained, lambda: np.ones(grid.shape, np.float32))[1].reshape(-1)
     written = Sofa.from_json(json.loads(json.dumps(sofa.to_json())))  # to the 0.1 mm priors.json keeps
     exact = written.sdf((grid.points(0, grid.size) - views.center) @ views.rotation.T)
     near = exact < SOLID_SDF_BAND_M

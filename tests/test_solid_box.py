@@ -31,10 +31,17 @@ def _cabinet_views():
     return box_views(CABINET, n_views=6, width=160, height=120, arc_deg=60.0, occluders=(SIDEBOARD,))
 
 
+def fused_evidence(views):
+    """The fused visible surface, its normals and its axis frame (confident or not: the
+    templates take its best yaw), as training finds them."""
+    surface = fused_surface(views, 0.01)
+    normals = fused_normals(surface)
+    return surface, normals, fit_axis_frame(normals, 15.0, 0.5)
+
+
 def surface_and_frame(views):
     """The fused visible surface and its confident axis frame, as training finds them."""
-    surface = fused_surface(views, 0.01)
-    frame = fit_axis_frame(fused_normals(surface), 15.0, 0.5)
+    surface, _, frame = fused_evidence(views)
     assert frame.confident
     return surface, frame
 
@@ -156,13 +163,13 @@ def test_extraction_spares_the_unseen_faces_the_box_vouches_for(tmp_path) -> Non
     import trimesh
 
     from o2recon_core import mesh as meshlib
-    from o2recon_core.train.extract import _solid_faces
+    from o2recon_core.train.extract import _confident_solid, _solid_faces
 
     views, box, trained = _box_in_work_folder(tmp_path)
     near = trimesh.creation.box(extents=(0.6, 0.5, 0.9)).apply_translation((0.0, 0.0, 0.45))  # the cabinet
     far = trimesh.creation.box(extents=(0.2, 0.2, 0.2)).apply_translation((1.0, 1.0, 0.5))  # a stray blob
     both = trimesh.util.concatenate([near, far])
-    spare = _solid_faces(both, tmp_path, trained, 0.06, QUIET)
+    spare = _solid_faces(both, _confident_solid(tmp_path), trained, 0.06, QUIET)
     assert spare is not None and spare[:len(near.faces)].all() and not spare[len(near.faces):].any()
     # no camera sees the cabinet's back (y = +0.25) nor the blob's (y = 1.1); the box keeps the first only
     kept = meshlib.remove_unseen_faces(both, views.poses, views.intrinsics, spare=spare)
@@ -174,12 +181,12 @@ def test_extraction_spares_the_unseen_faces_the_box_vouches_for(tmp_path) -> Non
 
     assert backs(kept, 0.25) > 0 and backs(culled, 0.25) == 0
     assert backs(kept, 1.1) == 0
-    assert _solid_faces(both, tmp_path, trained, 0.0, QUIET) is None  # extract.box_unseen_m = 0: as the paper
+    assert _solid_faces(both, _confident_solid(tmp_path), trained, 0.0, QUIET) is None  # extract.box_unseen_m = 0: as the paper
 
 
 def test_extraction_takes_the_boxs_sdf_and_the_field_beyond_its_open_back(tmp_path) -> None:
     from o2recon_core.mesh import Grid
-    from o2recon_core.train.extract import _solid_sdf
+    from o2recon_core.train.extract import _confident_solid, _solid_sdf
 
     views, box, trained = _box_in_work_folder(tmp_path)
     # along y through the cabinet's middle: 20 cm in front of it, inside, 5 cm behind its open back
@@ -188,19 +195,19 @@ def test_extraction_takes_the_boxs_sdf_and_the_field_beyond_its_open_back(tmp_pa
     def field() -> np.ndarray:  # the field says the object goes on behind the back
         return np.array([0.2, 0.1, -0.05], np.float32).reshape(grid.shape)
 
-    name, sdf = _solid_sdf(grid, tmp_path, trained, field)
+    name, sdf = _solid_sdf(grid, _confident_solid(tmp_path), trained, field)
     front, inside, behind = sdf.ravel()
     assert name == "solid box" and front > 0.15 and inside < -0.12 and behind == pytest.approx(-0.05)
 
 
 def test_smoothing_leaves_the_vertices_on_the_snapped_boxs_faces(tmp_path) -> None:
-    from o2recon_core.train.extract import _on_snapped_faces
+    from o2recon_core.train.extract import _confident_solid, _on_snapped_faces
 
     views, box, trained = _box_in_work_folder(tmp_path)
     # on the box's front face (towards the cameras, -y), 3 cm in front of it, and in its middle
     front = float(box.lo[1])
     points = views.canonical_to_world(np.array([[0.0, front, 0.15], [0.0, front - 0.03, 0.15], [0.0, 0.0, 0.0]]))
-    assert _on_snapped_faces(points, tmp_path, trained, 0.01).tolist() == [True, False, False]
-    assert not _on_snapped_faces(points, tmp_path, trained, 0.0).any()  # no snap: nothing pinned
+    assert _on_snapped_faces(points, _confident_solid(tmp_path), trained, 0.01).tolist() == [True, False, False]
+    assert not _on_snapped_faces(points, _confident_solid(tmp_path), trained, 0.0).any()  # no snap: nothing pinned
     (tmp_path / "priors" / "priors.json").write_text(json.dumps({"solid_box": {"status": "off"}}))
-    assert not _on_snapped_faces(points, tmp_path, trained, 0.01).any()
+    assert not _on_snapped_faces(points, _confident_solid(tmp_path), trained, 0.01).any()

@@ -96,7 +96,7 @@ def test_trainer_reports_the_turned_solid_and_trains_with_it(tmp_path) -> None:
 
 def test_extraction_takes_the_confident_turned_solids_sdf(tmp_path) -> None:
     from o2recon_core.mesh import Grid
-    from o2recon_core.train.extract import _solid_sdf
+    from o2recon_core.train.extract import _confident_solid, _solid_sdf
 
     views, turned = _fitted()
     trained = type("Trained", (), {"center": views.center, "rotation": views.rotation})()
@@ -109,5 +109,5 @@ def test_extraction_takes_the_confident_turned_solids_sdf(tmp_path) -> None:
     (tmp_path / "priors").mkdir()
     (tmp_path / "priors" / "priors.json").write_text(json.dumps({"solid_box": {"status": "off"},
                                                                  "turned": {"status": "on", **turned.to_json()}}))
-    name, sdf = _solid_sdf(grid, tmp_path, trained, field)
+    name, sdf = _solid_sdf(grid, _confident_solid(tmp_path), trained, field)
     assert name == "turned solid" and sdf.ravel()[0] < 0 and sdf.ravel()[1] > 0.05, sdf.ravel()

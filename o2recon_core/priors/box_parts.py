@@ -5,7 +5,8 @@ what they share, so that each template module holds only its own form and search
   fits it (the `solid_box.Solid` protocol that training's targets and extraction read);
 - `Silhouettes`: the updated masks shrunk, to score many templates' projections quickly;
 - `EmptyGrid`: seen-empty answers (`solid_box.seen_empty`) on a grid over a search's reach,
-  looked up by nearest cell, so that a search of thousands of templates asks the views once.
+  looked up by nearest cell, so that a search of thousands of templates asks the views once;
+- `template_frame` and `facing_side`: where a template stands and which side faces the cameras.
 """
 
 from __future__ import annotations
@@ -16,7 +17,9 @@ import cv2
 import numpy as np
 
 from o2recon_core.camera import Intrinsics
-from o2recon_core.priors.solid_box import INSIDE_CELL_M, box_corners, box_sdf, hulls_iou, seen_empty
+from o2recon_core.priors.axes import AxisFrame
+from o2recon_core.priors.solid_box import INSIDE_CELL_M, MIN_POINTS, box_corners, box_sdf, hulls_iou, seen_empty
+from o2recon_core.priors.support import canonical_floor
 from o2recon_core.views import ObjectViews
 
 #: The masks are compared shrunk by a whole factor to at most this width (pixels): 640 x 480
@@ -68,6 +71,15 @@ class BoxParts:
                 "on_faces": round(self.on_faces, 4), "silhouette_iou": round(self.silhouette_iou, 4),
                 "seen_empty": round(self.seen_empty, 4), "confidence": round(self.confidence, 4),
                 "confident": bool(self.confident)}
+
+
+def template_frame(views: ObjectViews, surface: np.ndarray, frame: AxisFrame) -> tuple[float, np.ndarray] | None:
+    """(floor, axes): where a template fitted to the fused `surface` stands (`support.canonical_floor`)
+    and the frame's axes as rows; None with fewer than `MIN_POINTS` points or no floor known."""
+    if len(surface) < MIN_POINTS:
+        return None
+    floor_u = canonical_floor(views)
+    return None if floor_u is None else (floor_u, np.asarray(frame.axes, dtype=np.float64))
 
 
 def facing_side(views: ObjectViews, axes: np.ndarray, centre: np.ndarray) -> tuple[int, int]:

@@ -46,9 +46,8 @@ import itertools
 import numpy as np
 
 from o2recon_core.priors.axes import AxisFrame
-from o2recon_core.priors.box_parts import BoxParts, EmptyGrid, Silhouettes
-from o2recon_core.priors.solid_box import INSIDE_CELL_M, MIN_POINTS, BoxSettings, box_sdf
-from o2recon_core.priors.support import canonical_floor
+from o2recon_core.priors.box_parts import BoxParts, EmptyGrid, Silhouettes, template_frame
+from o2recon_core.priors.solid_box import INSIDE_CELL_M, BoxSettings, box_sdf
 from o2recon_core.views import ObjectViews
 
 #: The top band of the seen surface that must be a board, and the thickest board (metres).
@@ -172,12 +171,10 @@ def _empty_grid(views: ObjectViews, axes: np.ndarray, axis: int, face: float, wi
 def fit_chair(views: ObjectViews, surface: np.ndarray, frame: AxisFrame, settings: BoxSettings) -> Chair | None:
     """The chair the evidence supports (see the module doc) for the fused visible `surface`
     (canonical points), or None where there is no board on top, no floor or too little surface."""
-    if len(surface) < MIN_POINTS:
+    start = template_frame(views, surface, frame)
+    if start is None:
         return None
-    floor_u = canonical_floor(views)
-    if floor_u is None:
-        return None
-    axes = np.asarray(frame.axes, dtype=np.float64)
+    floor_u, axes = start
     u = surface @ axes.T
     top = float(np.percentile(u[:, 2], 99.5))
     upper = u[u[:, 2] > top - BOARD_BAND_M]

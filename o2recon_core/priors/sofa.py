@@ -42,9 +42,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from o2recon_core.priors.axes import AxisFrame
-from o2recon_core.priors.box_parts import BoxParts, EmptyGrid, Silhouettes, facing_side
-from o2recon_core.priors.solid_box import MIN_POINTS, BoxSettings, grow_face, seen_empty
-from o2recon_core.priors.support import canonical_floor
+from o2recon_core.priors.box_parts import BoxParts, EmptyGrid, Silhouettes, facing_side, template_frame
+from o2recon_core.priors.solid_box import BoxSettings, grow_face, seen_empty
 from o2recon_core.views import ObjectViews
 
 #: The fused surface's percentile taken as the block's edge (its stray voxels left out), how far
@@ -179,12 +178,10 @@ def fit_sofa(views: ObjectViews, surface: np.ndarray, normals: np.ndarray, frame
     """The upholstered seat the evidence supports (see the module doc) for the fused visible
     `surface` (canonical points) and its `normals` (`axes.fused_normals`), or None with too
     little surface, no floor, or no seat seen below a back."""
-    if len(surface) < MIN_POINTS:
+    start = template_frame(views, surface, frame)
+    if start is None:
         return None
-    floor_u = canonical_floor(views)
-    if floor_u is None:
-        return None
-    axes = np.asarray(frame.axes, dtype=np.float64)
+    floor_u, axes = start
     u, n = surface @ axes.T, normals @ axes.T
     lo, hi = np.percentile(u, EDGE_PERCENTILE, axis=0), np.percentile(u, 100 - EDGE_PERCENTILE, axis=0)
     axis, front = facing_side(views, axes, (lo + hi) / 2)

@@ -179,14 +179,13 @@ def _confident_solid(work: Path) -> tuple[str, Any] | None:
     return None
 
 
-def _solid_faces(mesh: trimesh.Trimesh, work: Path, trained: TrainedField, margin_m: float,
+def _solid_faces(mesh: trimesh.Trimesh, found: tuple[str, Any] | None, trained: TrainedField, margin_m: float,
                  reporter: Reporter) -> np.ndarray | None:
-    """(F,) bool: the faces a confident solid (`_confident_solid`) vouches for (inside it or
-    within `margin_m` outside); None when there is no such solid. Those faces stay even where no
-    training camera sees them: the far side of a cabinet is the box's, not the field's guess
-    (docs/reconstruction.md)."""
-    found = _confident_solid(work) if margin_m > 0 else None
-    if found is None or len(mesh.faces) == 0:
+    """(F,) bool: the faces the confident solid `found` (`_confident_solid`) vouches for (inside
+    it or within `margin_m` outside); None when there is no such solid or no margin. Those faces
+    stay even where no training camera sees them: the far side of a cabinet is the box's, not the
+    field's guess (docs/reconstruction.md)."""
+    if found is None or margin_m <= 0 or len(mesh.faces) == 0:
         return None
     name, solid = found
     centres = np.asarray(mesh.vertices)[np.asarray(mesh.faces)].mean(axis=1)
@@ -196,13 +195,13 @@ def _solid_faces(mesh: trimesh.Trimesh, work: Path, trained: TrainedField, margi
     return spare
 
 
-def _on_snapped_faces(vertices: np.ndarray, work: Path, trained: TrainedField, band_m: float) -> np.ndarray:
-    """(V,) bool: the world `vertices` within `band_m` of the faces of a confident solid the seen
-    surface snaps to (`SNAPPED_SOLIDS`). They are the solid's, flat already; smoothing them
-    rounded a cabinet's edges and moved its completion against gt/visible past the fidelity bound
-    (synth-001/1: 0.51 cm against TSDF's 0.31 + 0.2)."""
-    found = _confident_solid(work) if band_m > 0 else None
-    if found is None or found[0] not in SNAPPED_SOLIDS:
+def _on_snapped_faces(vertices: np.ndarray, found: tuple[str, Any] | None, trained: TrainedField,
+                      band_m: float) -> np.ndarray:
+    """(V,) bool: the world `vertices` within `band_m` of the faces of the confident solid `found`
+    where the seen surface snaps to it (`SNAPPED_SOLIDS`). They are the solid's, flat already;
+    smoothing them rounded a cabinet's edges and moved its completion against gt/visible past the
+    fidelity bound (synth-001/1: 0.51 cm against TSDF's 0.31 + 0.2)."""
+    if found is None or band_m <= 0 or found[0] not in SNAPPED_SOLIDS:
         return np.zeros(len(vertices), bool)
     canonical = (np.asarray(vertices, dtype=np.float64) - trained.center) @ trained.rotation.T
     return np.abs(found[1].sdf(canonical)) < band_m
@@ -214,14 +213,13 @@ def _on_snapped_faces(vertices: np.ndarray, work: Path, trained: TrainedField, b
 SOLID_SDF_BAND_M = 0.2
 
 
-def _solid_sdf(grid: meshlib.Grid, work: Path, trained: TrainedField, field: Callable[[], np.ndarray],
+def _solid_sdf(grid: meshlib.Grid, found: tuple[str, Any] | None, trained: TrainedField, field: Callable[[], np.ndarray],
                chunk: int = 1 << 20) -> tuple[str, np.ndarray] | None:
-    """The confident solid's name and signed distance (metres) on the world `grid`, to stand in
+    """The confident solid `found`'s name and signed distance (metres) on the world `grid`, to stand in
     for the field's (`field()`, computed only where needed); None without one. Beyond an open
     face of a box (its back, seen from the front: only a lower bound) the field may still add
     to it (the union). The field, taught by masks, left a skirt between a chair's legs and
     ripples on a cabinet's unseen sides (docs/reconstruction.md)."""
-    found = _confident_solid(work)
     if found is None:
         return None
     name, solid = found
@@ -279,7 +277,8 @@ def _extract_mesh(work: Path, out: Path, resolution: int | None, keep_unseen: bo
     grid = object_grid(trained, cfg, volume, resolution)
     reporter.progress("extract", 0, 3, message=f"marching cubes at {'x'.join(map(str, grid.shape))}, "
                                                f"{grid.voxel_size * 100:.2f} cm voxels (iteration {iteration})")
-    solid = _solid_sdf(grid, work, trained, lambda: field_volume(trained, grid, device)) if cfg.extract.solid_sdf else None
+    found = _confident_solid(work)  # priors.json, read once for the SDF, the snap and the faces it spares
+    solid = _solid_sdf(grid, found, trained, lambda: field_volume(trained, grid, device)) if cfg.extract.solid_sdf else None
     if solid is not None:
         reporter.log(f"{solid[0]}: its SDF stands in for the field's; the fused depth keeps what was seen")
     sdf = field_volume(trained, grid, device) if solid is None else solid[1]
@@ -304,14 +303,15 @@ def _extract_mesh(work: Path, out: Path, resolution: int | None, keep_unseen: bo
         if cfg.priors.flatten_seen:
             mesh = _flatten_seen(mesh, seen, views, cfg, work, reporter)
         if cfg.extract.smooth_seen_iterations > 0:
-            movable = seen & ~_on_snapped_faces(mesh.vertices, work, trained, cfg.extract.snap_seen_m)
+            snapped_to = found if solid is not None else None  # no solid SDF on the grid: nothing snapped
+            movable = seen & ~_on_snapped_faces(mesh.vertices, snapped_to, trained, cfg.extract.snap_seen_m)
             mesh = meshlib.smooth_vertices(mesh, movable, cfg.extract.smooth_seen_iterations)
             reporter.log(f"smoothed {int(movable.sum())} of the {int(seen.sum())} fused-surface vertices "
                          f"({cfg.extract.smooth_seen_iterations} Taubin steps; the completed ones and those "
                          "on a snapped solid's faces pinned)")
     mesh = meshlib.keep_largest_components(meshlib.color_vertices(mesh, colors), protected=seen)
     if not keep:
-        spare = _solid_faces(mesh, work, trained, cfg.extract.box_unseen_m, reporter)
+        spare = _solid_faces(mesh, found, trained, cfg.extract.box_unseen_m, reporter)
         mesh = meshlib.remove_unseen_faces(mesh, views.poses, views.intrinsics, spare=spare)
     mesh = label_observation(mesh, meshlib.observed_vertices(mesh, sightings(views, cfg, reporter), views.intrinsics,
                                                              observed_band_m(cfg)))
