@@ -401,11 +401,14 @@ def _fmt(value: float | None) -> str:
 
 
 def summary_line(metrics: dict) -> str:
-    """One readable line for people, e.g. for the CLI without --json."""
+    """One readable line for people, e.g. for the CLI without --json; normal consistency with its
+    two directions, since against gt/visible only the GT side judges what the sensor saw."""
     t = metrics["threshold_cm"]
+    nc = metrics.get("normal_consistency_directions")
+    ways = "" if not nc else f" (prediction -> GT {nc['pred_to_gt']:.3f}, GT -> prediction {nc['gt_to_pred']:.3f})"
     return (f"F@{t:g}cm {metrics['fscore']:.3f} (precision {metrics['precision']:.3f}, recall {metrics['recall']:.3f}), "
             f"accuracy {metrics['accuracy_cm']:.2f} cm, completion {metrics['completion_cm']:.2f} cm, "
-            f"Chamfer {metrics['chamfer_cm']:.2f} cm, normal consistency {_fmt(metrics.get('normal_consistency'))} "
+            f"Chamfer {metrics['chamfer_cm']:.2f} cm, normal consistency {_fmt(metrics.get('normal_consistency'))}{ways} "
             f"({metrics['n_pred']} predicted, {metrics['n_gt']} ground-truth points)")
 
 

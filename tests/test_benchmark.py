@@ -177,6 +177,7 @@ def test_reports_and_figure_from_a_results_set(tmp_path: Path, fake_method) -> N
     shape = results["shape"]  # every method that ran, with the shape figures
     assert set(shape["means"]) == {"fake", "v4"} and shape["categories"]["box"]["n"] == 1
     assert shape["objects"][0]["v4"]["complete_nc"] == pytest.approx(v4["complete"]["normal_consistency"])
+    assert shape["objects"][0]["v4"]["seen_nc"] == pytest.approx(v4["visible"]["normal_consistency_directions"]["gt_to_pred"])
     assert shape["means"]["v4"]["hidden_recall"]["mean"] == pytest.approx(v4["split"]["hidden_recall"])
     assert results["averages"]["v4"]["split"]["made_up_precision"] == pytest.approx(v4["split"]["made_up_precision"])
     assert v4["split"]["made_up_precision"] == 1.0  # the v4 stand-in is the box itself

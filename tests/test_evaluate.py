@@ -13,7 +13,7 @@ from scipy.spatial import cKDTree
 from o2recon_core.cli import main
 from o2recon_core.errors import O2ReconError
 from o2recon_core.evaluate import (evaluate_paths, load_points, load_samples, nearest_neighbours, sample_mesh,
-                                   sample_surface, score, score_split)
+                                   sample_surface, score, score_split, summary_line)
 
 
 @pytest.fixture(scope="module")
@@ -182,6 +182,16 @@ def test_split_tells_the_right_hidden_half_from_a_wrong_blob(half_box):
     assert wrong["made_up_share"] == pytest.approx(blob.area / (blob.area + seen.area), abs=0.02)
     assert wrong["hidden_recall"] == pytest.approx(_BAND, abs=0.01)
     assert wrong["made_up_nc"] == pytest.approx(0.5, abs=0.05)  # a sphere against flat faces: |cos| of a random direction
+
+
+def test_against_gt_visible_only_the_gt_side_of_nc_judges_the_seen_surface(half_box):
+    """A completed box is faithful to its seen half: GT -> prediction NC is ~1, while the other
+    way pairs the invented half's faces with the seen ones (|cos| ~0 across a face turn)."""
+    box, _, complete, visible = half_box
+    nc = score_split(sample_mesh(box, 30_000, np.random.default_rng(6)), complete, visible)["visible"]
+    ways = nc["normal_consistency_directions"]
+    assert ways["gt_to_pred"] > 0.98 and ways["pred_to_gt"] < ways["gt_to_pred"] - 0.15
+    assert f"GT -> prediction {ways['gt_to_pred']:.3f}" in summary_line(nc)
 
 
 def test_split_with_nothing_made_up_is_null_with_a_reason(half_box):

@@ -38,6 +38,9 @@ FIGURES: dict[str, tuple[str, tuple[str, ...]]] = {
     "complete_chamfer_cm": ("CD cm ↓", ("complete", "chamfer_cm")),
     "complete_nc": ("NC ↑", ("complete", "normal_consistency")),
     "visible_nc": ("gt/visible NC ↑", ("visible", "normal_consistency")),
+    # the GT side alone, like recall@2cm and completion: how the seen surface turns, which a
+    # completed mesh's invented back (paired with the seen front the other way) does not spoil
+    "seen_nc": ("gt/visible→mesh NC ↑", ("visible", "normal_consistency_directions", "gt_to_pred")),
     "made_up_share": ("made-up share", ("split", "made_up_share")),
     "made_up_precision": ("made-up P@5cm ↑", ("split", "made_up_precision")),
     "hidden_recall": ("hidden R@5cm ↑", ("split", "hidden_recall")),

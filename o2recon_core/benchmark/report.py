@@ -33,8 +33,8 @@ METRIC_TITLES = {"fscore": "F@5cm ↑", "accuracy_cm": "Acc ↓", "completion_cm
                  "recall_2cm": "recall@2cm ↑"}
 SPLIT_MEANS = ("made_up_share", "made_up_precision", "made_up_nc", "hidden_share", "hidden_recall", "hidden_nc")
 #: The shape figures (issue 23) of the shape section, beside Table 1's; titles from `FIGURES`.
-SHAPE_FIGURES = ("complete_f2", "complete_nc", "visible_nc", "made_up_share", "made_up_precision", "hidden_recall",
-                 "hidden_nc")
+SHAPE_FIGURES = ("complete_f2", "complete_nc", "visible_nc", "seen_nc", "made_up_share", "made_up_precision",
+                 "hidden_recall", "hidden_nc")
 ABLATION = ("v1", "v2", "v3", "v4", "full")
 #: The paper's ablation (Table 3) against complete (Scan2CAD) ground truth, 77 ScanNet objects.
 PAPER_ABLATION = {"v1": (0.502, 9.73), "v2": (0.511, 8.72), "v3": (0.553, 6.80), "v4": (0.560, 6.51),
@@ -234,7 +234,8 @@ def _shape(shape: dict) -> list[str]:
     methods = list(shape["means"])
     titles = [FIGURES[k][0] for k in SHAPE_FIGURES]
     lines = ["", "## Shape: normal consistency and the seen/hidden split", "",
-             "NC = mean |cos| between nearest-neighbour normals, both directions; made-up = mesh samples 2 cm or "
+             "NC = mean |cos| between nearest-neighbour normals, both directions (gt/visible→mesh NC: the GT side "
+             "alone, as recall and completion are); made-up = mesh samples 2 cm or "
              "more from gt/visible (share of the mesh; P@5cm = share of them within 5 cm of gt/complete); hidden = "
              "gt/complete samples 2 cm or more from gt/visible (R@5cm = share within 5 cm of the mesh; hidden NC = "
              "their |cos| to the nearest mesh normal). Against gt/complete unless named; – = not defined (nothing "
