@@ -13,7 +13,7 @@ from test_priors import TABLE, box_views
 from test_solid_box import assert_survives_json, assert_trainer_uses_template, fused_evidence
 
 from o2recon_core.config import make_config
-from o2recon_core.priors.sofa import Sofa, fit_sofa, is_sofa
+from o2recon_core.priors.sofa import REACH_GAP_M, REACH_POINTS, Sofa, _reach, fit_sofa, is_sofa
 from o2recon_core.train.prior_terms import box_settings
 
 SETTINGS = box_settings(make_config("fast"))
@@ -66,6 +66,19 @@ def test_a_sofa_seen_from_the_front_gets_its_back_and_legs() -> None:
                                          [0.0, -0.1, SEAT + 0.15]]))  # above the seat, seen empty
     sdf = sofa.sdf(probe)
     assert sdf[0] < 0 and sdf[1] > 0.03 and sdf[2] > 0.1, sdf
+
+
+def test_the_back_reaches_as_far_as_its_few_grazing_points_not_a_stray_patch_behind() -> None:
+    """A rounded back's top is seen in a sparse fringe past the bulk's 99th percentile: the rear
+    starts at that fringe's reach; a patch behind a gap (mask spill on a shelf behind) is left out,
+    and a reach of fewer than `REACH_POINTS` points is none."""
+    rng = np.random.default_rng(0)
+    bulk = rng.uniform(0.0, 0.7, 3000)
+    fringe = np.linspace(0.7, 0.85, 2 * REACH_POINTS)  # the top of the back, seen at a grazing angle
+    shelf = np.full(50, 0.85 + 2 * REACH_GAP_M + 0.1)  # beyond a gap: not the sofa
+    start = float(np.percentile(np.concatenate([bulk, fringe]), 99))
+    assert start < 0.7 and _reach(np.concatenate([bulk, fringe, shelf]), start) == fringe[-REACH_POINTS] > 0.77
+    assert _reach(np.concatenate([bulk, np.full(REACH_POINTS - 1, 0.8)]), 0.7) == 0.7
 
 
 def test_a_sofa_whose_front_is_hidden_stands_on_the_floor() -> None:

@@ -19,9 +19,11 @@ confidence, not its yaw), z up, canonical metres about ``views.center``:
   the seat reaches a side).
 - *the back*: its front face the median depth of the seen forward-facing surface above the
   seat, over the seat's width; up to the block's top, down to the base. Its rear, which no
-  camera sees, is searched (`REAR_STEP_M` steps, `BACK_RANGE_M` thick) for the best mean IoU of
-  the template's projection with the updated masks less `PULL_PER_M` per metre the back's
-  thickness strays from `BACK_M`.
+  camera sees, starts at the seen surface's rearmost reach (`_reach`: the top of the back and
+  the arms' ends are seen only at grazing angles, so a percentile of all the points falls
+  5-14 cm short of them) and is searched behind it (`REAR_STEP_M` steps, `BACK_RANGE_M` thick)
+  for the best mean IoU of the template's projection with the updated masks less `PULL_PER_M`
+  per metre it grows.
 - *the base*: from the lowest level where the strip just behind the front stops being seen
   empty (`_base_height`); under it, where that is above the floor by more than `MIN_LEGS_M`,
   four `LEG_M` legs `LEG_INSET_M` in from the corners.
@@ -69,12 +71,17 @@ MIN_ARM_M = 0.05
 MIN_ARM_RISE_M = 0.05
 #: The back's thickness (metres): what it may be (where nothing faces forward, the least). Its
 #: rear no camera sees, and a 10 cm deeper back changes the masks' IoU by less than 0.01 (a
-#: pixel of its top at 3 m): where they cannot tell, a template's IoU loses `PULL_PER_M` per
-#: metre its back strays from `BACK_M`, an upholstered back's thickness (docs/reconstruction.md:
-#: a pull to a 0.9 m deep sofa instead put the full suite's armchair's back 8 cm too deep).
+#: pixel of its top at 3 m): where they cannot tell, it stays at the seen surface's reach, since
+#: a template's IoU loses `PULL_PER_M` per metre the back grows behind it (docs/reconstruction.md:
+#: a pull to a 20 cm back instead put cushioned sofas' rears 10-15 cm short, the armchairs' 4 cm
+#: too deep).
 BACK_RANGE_M = (0.08, 0.45)
-BACK_M = 0.2
 PULL_PER_M = 0.3
+#: The seen surface's reach towards the rear: its `REACH_POINTS`-th rearmost point, the points
+#: beyond a gap of more than `REACH_GAP_M` along the depth left out (a stray patch, a mask's
+#: spill onto what stands behind).
+REACH_POINTS = 10
+REACH_GAP_M = 0.03
 #: Legs: the base this far above the floor stands on them; their side and inset (metres). The
 #: base's underside is looked for (`_base_height`) up to `MAX_LEGS_M`, in `LEGS_STEP_M` levels of
 #: a strip `LEGS_STRIP_M` deep behind the front, `LEGS_CLEAR_M` in from the sides.
@@ -120,6 +127,16 @@ def _peak(values: np.ndarray) -> float | None:
     edges = np.arange(float(values.min()), float(values.max()) + 2 * BIN_M, BIN_M)
     k = int(np.argmax(np.histogram(values, bins=edges)[0]))
     return float(np.median(values[(values >= edges[k]) & (values < edges[k + 1])]))
+
+
+def _reach(depth: np.ndarray, start: float) -> float:
+    """How far the seen points' `depth` (metres, growing towards the rear) reach beyond `start`
+    (a percentile of them): the `REACH_POINTS`-th deepest of those joined to `start` without a
+    gap of more than `REACH_GAP_M`; `start` where fewer lie beyond it."""
+    beyond = np.sort(depth[depth >= start])
+    gaps = np.flatnonzero(np.diff(beyond) > REACH_GAP_M)
+    joined = beyond[:gaps[0] + 1] if len(gaps) else beyond
+    return float(max(start, joined[-REACH_POINTS])) if len(joined) >= REACH_POINTS else start
 
 
 def _template(lo: np.ndarray, hi: np.ndarray, axis: int, front: int, seat: float, base: float,
@@ -206,7 +223,7 @@ def fit_sofa(views: ObjectViews, surface: np.ndarray, normals: np.ndarray, frame
         arms.append(None if top is None else (float(inner[k]), top))
     facing = (front * n[:, axis] >= FACING_COS) & (u[:, 2] > seat + MIN_ARM_RISE_M)
     facing &= (u[:, other] > inner[0]) & (u[:, other] < inner[1])
-    seen_rear = float(lo[axis] if front > 0 else hi[axis])
+    seen_rear = -front * _reach(-front * u[:, axis], float(-front * (lo[axis] if front > 0 else hi[axis])))
     face = float(np.median(u[facing, axis])) if facing.sum() >= MIN_FACING else None
     base = _base_height(views, axes, lo, hi, axis, front)
     silhouettes = Silhouettes(views, axes)
@@ -220,7 +237,7 @@ def fit_sofa(views: ObjectViews, surface: np.ndarray, normals: np.ndarray, frame
         block_lo[axis], block_hi[axis] = (rear, hi[axis]) if front > 0 else (lo[axis], rear)
         parts, names = _template(block_lo, block_hi, axis, front, seat, base, arms, rear + front * thickness, lo[2])
         iou = silhouettes.iou(parts)
-        score = iou - PULL_PER_M * abs(thickness - BACK_M)
+        score = iou - PULL_PER_M * grown
         if score > best_score:
             best, best_iou, best_score = (parts, names), iou, score
     if best is None:
