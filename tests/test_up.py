@@ -87,6 +87,25 @@ def test_estimate_up_finds_the_floor_and_turns_with_the_world(small_scene, turne
     assert json.loads(json.dumps(turned.to_json()))["up"] == pytest.approx(list(turned.up))
 
 
+def test_a_floor_the_first_search_misses_is_looked_for_again_with_more_trials(small_scene, monkeypatch):
+    """400 RANSAC trials can miss a floor and settle on a table's top (seed 35's desk); then the
+    search runs once more, with `RETRY_TRIALS`, before the up falls back to the cameras'."""
+    from o2recon_core.scan import up as up_module
+
+    real, calls = up_module.floor_plane, []
+
+    def first_misses(points, prior, **kw):
+        calls.append(kw.get("trials", 400))
+        return None if len(calls) == 1 else real(points, prior, **kw)
+
+    monkeypatch.setattr(up_module, "floor_plane", first_misses)
+    found = estimate_up(open_scene(small_scene))
+    assert calls == [400, up_module.RETRY_TRIALS] and found.method == "floor plane"
+    assert found.floor == pytest.approx(0.0, abs=0.02)
+    monkeypatch.setattr(up_module, "floor_plane", lambda points, prior, **kw: None)
+    assert estimate_up(open_scene(small_scene)).method == "cameras"
+
+
 def test_canonical_rotation_turns_with_the_world():
     rng = np.random.default_rng(1)
     points = rng.normal(size=(500, 3)) * [0.6, 0.2, 0.4] + [1, 2, 0.4]

@@ -30,6 +30,11 @@ from o2recon_core.scan.scene import Scene
 #: before their common perpendicular is trusted as up (`cameras_up`).
 RIGHT_AXES_SPREAD = 10.0
 _AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
+#: Where the floor search's 400 trials find no floor, it runs once more with these. A floor that
+#: holds a fifth of the points is sampled by one triple in 140, so 400 trials can miss it and
+#: take a table's top, whose least-squares normal, 2 degrees off, smears the floor's heights over
+#: several bands (a generated scene's desk: seed 35). 0.2 s.
+RETRY_TRIALS = 4000
 
 
 @dataclass(frozen=True)
@@ -178,7 +183,7 @@ def estimate_up(scene: Scene, given: np.ndarray | None = None) -> UpEstimate:
         on_floor = np.abs(points @ plane.normal - plane.height) < 0.02
         return UpEstimate(up, float(np.median(points[on_floor] @ up)), "given", 1.0)
     prior, agreement = cameras_up(np.stack([scene.poses[f] for f in scene.frame_ids]))
-    plane = floor_plane(points, prior)
+    plane = floor_plane(points, prior) or floor_plane(points, prior, trials=RETRY_TRIALS, seed=1)
     if plane is None:
         return UpEstimate(prior, None, "cameras", 0.5 * agreement)
     return UpEstimate(plane.normal, plane.height, "floor plane", min(1.0, plane.share / 0.2))
