@@ -211,3 +211,26 @@ def test_smoothing_leaves_the_vertices_on_the_snapped_boxs_faces(tmp_path) -> No
     assert not _on_snapped_faces(points, _confident_solid(tmp_path), trained, 0.0).any()  # no snap: nothing pinned
     (tmp_path / "priors" / "priors.json").write_text(json.dumps({"solid_box": {"status": "off"}}))
     assert not _on_snapped_faces(points, _confident_solid(tmp_path), trained, 0.01).any()
+
+
+@pytest.mark.parametrize("band_m, expected_m", [(0.0, 0.5), (0.04, 0.5), (0.12, 0.0)])
+def test_a_face_grows_across_a_thin_band_seen_into_at_its_edge(monkeypatch, band_m, expected_m) -> None:
+    """Just past an occluder's edge the cameras that look over it see into an open shelf, so the
+    first slabs under the fused bottom are partly seen empty; the bottom grows across that band
+    (up to `EDGE_BAND_M`) where the masks claim the slabs beyond, and not across a wider one."""
+    import types
+
+    from o2recon_core.priors import solid_box
+
+    def evidence(views, world):
+        return types.SimpleNamespace(claimed=np.ones(len(world), bool))
+
+    def seen_empty(views, world, ev=None):  # seen into from the top down to `band_m` under the bottom
+        return np.full(len(world), world[0, 2] > -band_m + 1e-9)
+
+    monkeypatch.setattr(solid_box, "evidence", evidence)
+    monkeypatch.setattr(solid_box, "seen_empty", seen_empty)
+    views = types.SimpleNamespace(canonical_to_world=lambda points: points)
+    lo, hi = np.array([-0.4, -0.2, 0.0]), np.array([0.4, 0.2, 1.0])
+    grown = solid_box.grow_face(views, np.eye(3), lo, hi, 2, -1, limit=0.5)
+    assert grown == pytest.approx(expected_m)

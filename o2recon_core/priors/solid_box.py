@@ -51,6 +51,11 @@ INSIDE_CELL_M = 0.04
 #: A grown slab must be claimed by the masks at this share, and seen empty at most at this one.
 SLAB_MIN_CLAIMED = 0.7
 SLAB_MAX_EMPTY = 0.1
+#: The fused surface's edge (its 1% percentile) lies up to a few cm inside what the views saw:
+#: where an occluder cuts an open shelf, the slabs just past it are seen into by the cameras that
+#: look over the occluder (seed 37's bookshelf: 53% seen empty 1 cm below its seen bottom, 3.5%
+#: at 6 cm). A face grows across this band of failing slabs where a slab beyond it passes.
+EDGE_BAND_M = 0.08
 #: Faces whose outward normal has a dot product with the direction to the cameras below this do
 #: not grow (the back of an object seen from the front).
 AWAY_FROM_CAMERAS = -0.3
@@ -164,16 +169,19 @@ def _face_grid(lo: np.ndarray, hi: np.ndarray, axis: int, position: float) -> np
 def grow_face(views: ObjectViews, axes: np.ndarray, lo: np.ndarray, hi: np.ndarray, axis: int, sign: int,
               limit: float) -> float:
     """How far (metres) the face (`axis`, `sign`) of the box [lo, hi] grows, at most `limit`: slab
-    by slab, while the masks claim it."""
-    grown = 0.0
-    while grown + STEP_M <= min(MAX_GROW_M, limit) + 1e-9:
-        position = (hi[axis] + grown + STEP_M) if sign > 0 else (lo[axis] - grown - STEP_M)
+    by slab, while the masks claim it, across at most `EDGE_BAND_M` of slabs that fail where one
+    beyond passes."""
+    grown, tried = 0.0, 0.0
+    while tried + STEP_M <= min(MAX_GROW_M, limit) + 1e-9:
+        tried += STEP_M
+        position = (hi[axis] + tried) if sign > 0 else (lo[axis] - tried)
         world = views.canonical_to_world(_face_grid(lo, hi, axis, position) @ axes)
         ev = evidence(views, world)
         empty = seen_empty(views, world, ev)
-        if (ev.claimed & ~empty).mean() < SLAB_MIN_CLAIMED or empty.mean() > SLAB_MAX_EMPTY:
+        if (ev.claimed & ~empty).mean() >= SLAB_MIN_CLAIMED and empty.mean() <= SLAB_MAX_EMPTY:
+            grown = tried
+        elif tried - grown >= EDGE_BAND_M - 1e-9:
             break
-        grown += STEP_M
     return grown
 
 
