@@ -136,7 +136,7 @@ def _reach(depth: np.ndarray, start: float) -> float:
     beyond = np.sort(depth[depth >= start])
     gaps = np.flatnonzero(np.diff(beyond) > REACH_GAP_M)
     joined = beyond[:gaps[0] + 1] if len(gaps) else beyond
-    return float(max(start, joined[-REACH_POINTS])) if len(joined) >= REACH_POINTS else start
+    return float(joined[-REACH_POINTS]) if len(joined) >= REACH_POINTS else start
 
 
 def _template(lo: np.ndarray, hi: np.ndarray, axis: int, front: int, seat: float, base: float,
@@ -223,7 +223,8 @@ def fit_sofa(views: ObjectViews, surface: np.ndarray, normals: np.ndarray, frame
         arms.append(None if top is None else (float(inner[k]), top))
     facing = (front * n[:, axis] >= FACING_COS) & (u[:, 2] > seat + MIN_ARM_RISE_M)
     facing &= (u[:, other] > inner[0]) & (u[:, other] < inner[1])
-    seen_rear = -front * _reach(-front * u[:, axis], float(-front * (lo[axis] if front > 0 else hi[axis])))
+    rear_depth = -front * u[:, axis]  # grows towards the rear, whichever side the front is on
+    seen_rear = -front * _reach(rear_depth, float(-front * (lo[axis] if front > 0 else hi[axis])))
     face = float(np.median(u[facing, axis])) if facing.sum() >= MIN_FACING else None
     base = _base_height(views, axes, lo, hi, axis, front)
     silhouettes = Silhouettes(views, axes)
