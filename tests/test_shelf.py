@@ -9,6 +9,7 @@ from dataclasses import replace
 from functools import lru_cache
 
 import numpy as np
+import pytest
 from test_priors import TABLE, box_views
 from test_solid_box import assert_survives_json, assert_trainer_uses_template, fused_evidence
 
@@ -100,3 +101,35 @@ def test_extraction_takes_the_confident_shelfs_sdf(tmp_path) -> None:
                                                                  "shelf": {"status": "on", **shelf.to_json()}}))
     name, sdf = _solid_sdf(grid, _confident_solid(tmp_path), trained, field)
     assert name == "shelf" and sdf.ravel()[0] < 0 and sdf.ravel()[1] > 0.08, sdf.ravel()
+
+
+def _fit_with_bottom_at(monkeypatch, height: float) -> Shelf:
+    """The shared views' shelf when the solid box's bottom stops `height` above the floor (world
+    metres), as the masks' growth does at the lowest board over a recessed plinth."""
+    import o2recon_core.priors.shelf as shelf_module
+
+    views = _fitted()[0]
+    real = shelf_module.fit_solid_box
+
+    def stopped(*args, **kwargs):
+        box = real(*args, **kwargs)
+        box.lo[2] = views.to_canonical(np.array([[0.0, 0.0, height]]))[0, 2]
+        return box
+
+    monkeypatch.setattr(shelf_module, "fit_solid_box", stopped)
+    return _fit(views)
+
+
+def test_a_bottom_stopped_at_the_lowest_board_stands_on_a_plinth(monkeypatch) -> None:
+    views = _fitted()[0]
+    shelf = _fit_with_bottom_at(monkeypatch, BOTTOM)  # 6 cm up: more than a board's reach
+    parts = np.sort(views.canonical_to_world(shelf.parts.reshape(-1, 3) @ shelf.axes).reshape(-1, 2, 3), axis=1)
+    assert parts[:, 0, 2].min() < 0.01, parts[:, 0, 2].min()  # down to the floor
+    boards = sorted(p[0, 2] for p in parts[3:3 + shelf.boards])
+    assert abs(boards[0] - BOTTOM) < 0.015 and abs(shelf.pitch_m - PITCH) < 0.01, (boards, shelf.pitch_m)
+    kick = parts[3 + shelf.boards:]
+    assert len(kick) == 1 and kick[0, 1, 2] == pytest.approx(boards[0], abs=1e-6)  # a plinth under it
+    # a bottom further up than a plinth is not grounded
+    high = _fit_with_bottom_at(monkeypatch, 0.2)
+    lowest = views.canonical_to_world(high.parts.reshape(-1, 3) @ high.axes)[:, 2].min()
+    assert lowest > 0.15, lowest

@@ -11,13 +11,16 @@ Decided per object, in that frame (`axes.fit_axis_frame`'s best yaw, z up, canon
 
 - *the carcass*: the solid box's outer extent (`solid_box.fit_solid_box`: the fused surface's
   extent, faces grown while the masks claim the slab beyond), standing on the floor
-  (`support.floor_height`) where its bottom reached within `FLOOR_REACH_M` of it, its sides,
+  (`support.floor_height`) where its bottom reached within `FLOOR_REACH_M` of it (a plinth:
+  the masks' growth stops at the lowest board over a recessed kick plate), its sides,
   front and back where `_carcass` puts them; its front is the face towards the cameras. Side
   panels `SIDE_M`, a back `BACK_M` thick, full height.
 - *the boards*: `BOARD_M` thick, evenly spaced from the lowest, `BOTTOMS_M` above the floor
   (a kick plate `KICK_RECESS_M` behind the front fills that gap), up to the top, and one flush
   with the top where the space above it was seen empty (`_top_seen`). Pitch and
-  lowest board are those whose comb best correlates (`_board_comb`) with the height histogram
+  lowest board (counted from the floor, or from where the bottom stopped when that was more
+  than `BOARD_REACH_M` above it: there it stopped at a board) are those whose comb best
+  correlates (`_board_comb`) with the height histogram
   of the seen horizontal surface inside the carcass: a board's top seen from above, its underside
   from below. The seen range's ends (`RIM_M`) are left out: where the occluder cuts the view
   the fused surface curls into a lip that is as horizontal as a board.
@@ -50,8 +53,12 @@ SIDE_M = 0.02
 BACK_M = 0.012
 BOARD_M = 0.02
 KICK_RECESS_M = 0.02
-#: A bottom this close above the floor stands on it (metres).
-FLOOR_REACH_M = 0.05
+#: A bottom this close above the floor stands on it (metres): the generator's plinths are 4-8 cm,
+#: a real bookcase's up to 10. One more than `BOARD_REACH_M` above it stopped at the lowest board,
+#: which the comb then counts from (counted from the floor, the comb put the hidden boards of
+#: seeds 5, 26 and 34 at a pitch 1 cm off).
+FLOOR_REACH_M = 0.10
+BOARD_REACH_M = 0.05
 #: The comb's search: board pitch, and the lowest board's height above the bottom (metres).
 #: A pitch's error adds up over the hidden boards: 1 mm steps.
 PITCHES_M = np.arange(0.2, 0.4505, 0.001)
@@ -99,9 +106,9 @@ class Shelf(BoxParts):
                 "comb": round(self.comb, 4)}
 
 
-def _board_comb(u: np.ndarray, normals: np.ndarray, lo: np.ndarray, hi: np.ndarray, axis: int
-                ) -> tuple[float, float, float]:
-    """(pitch, lowest board's underside above `lo`'s bottom, correlation): the evenly spaced boards
+def _board_comb(u: np.ndarray, normals: np.ndarray, lo: np.ndarray, hi: np.ndarray, axis: int,
+                anchor: float) -> tuple[float, float, float]:
+    """(pitch, lowest board's underside above `anchor`, correlation): the evenly spaced boards
     whose comb (1 inside a board, 0 between) best correlates with the height
     histogram of the seen horizontal surface inside the carcass (its panels left out), over the
     seen range less its ends (see the module doc). Correlation 0 where that cannot be told."""
@@ -118,7 +125,7 @@ def _board_comb(u: np.ndarray, normals: np.ndarray, lo: np.ndarray, hi: np.ndarr
     density -= density.mean()
     if not density.any():
         return fallback
-    above = (edges[:-1] + edges[1:]) / 2 - lo[2]  # the bins' centres above the bottom
+    above = (edges[:-1] + edges[1:]) / 2 - anchor  # the bins' centres above the anchor
     pitch, bottom = np.meshgrid(PITCHES_M, BOTTOMS_M, indexing="ij")
     comb = (np.mod(above[None, None] - bottom[..., None], pitch[..., None]) < BOARD_M).astype(np.float64)
     comb -= comb.mean(axis=-1, keepdims=True)
@@ -227,12 +234,14 @@ def fit_shelf(views: ObjectViews, surface: np.ndarray, normals: np.ndarray, fram
     axes, u = box.axes, surface @ box.axes.T
     axis, front = facing_side(views, axes, (box.lo + box.hi) / 2)
     lo, hi = _carcass(u, box.lo, box.hi, axis, front)
-    if lo[2] - floor_u <= FLOOR_REACH_M:
-        lo[2] = floor_u
     size = hi - lo
     if not (DEPTH_RANGE_M[0] <= size[axis] <= DEPTH_RANGE_M[1]) or size[1 - axis] < MIN_WIDTH_M:
         return None
-    pitch, bottom, comb = _board_comb(u, normals, lo, hi, axis)
+    anchor = float(lo[2]) if lo[2] - floor_u > BOARD_REACH_M else float(floor_u)
+    if lo[2] - floor_u <= FLOOR_REACH_M:
+        lo[2] = floor_u
+    pitch, bottom, comb = _board_comb(u, normals, lo, hi, axis, anchor)
+    bottom += anchor - float(lo[2])
     parts, boards = _template(lo, hi, axis, front, pitch, bottom, _top_seen(views, axes, lo, hi))
     shelf = Shelf(axes, parts, 0.0, Silhouettes(views, axes).iou(parts), 0.0, False, boards, pitch, comb)
     shelf.on_faces = float((np.abs(shelf.sdf(surface)) <= settings.tolerance_m).mean())
