@@ -140,3 +140,19 @@ def test_far_from_the_solid_extraction_takes_a_lower_bound_of_the_right_sign(tmp
     assert near.any() and (~near).any()
     assert np.allclose(sdf[near], exact[near], atol=1e-5)
     assert np.all(sdf[~near] > 0) and np.all(sdf[~near] <= exact[~near] + 1e-5)
+
+
+def test_a_side_seen_only_at_grazing_angles_grows_to_its_fringe_and_no_further() -> None:
+    """A rolled arm's outer face is seen in a sparse fringe past the bulk's percentile: the side
+    grows to the fringe's reach, where the masks claim the slab. The cabinet hides the right arm:
+    there the masks claim the slab past it too, and the side stays where the seen surface ends."""
+    views, full = _fitted()
+    surface, normals, frame = fused_evidence(views)
+    x = views.canonical_to_world(surface)[:, 0]
+    fringe = x < -0.84  # the left arm's outer 6 cm: a handful of grazing points left
+    keep = ~fringe | (np.random.default_rng(0).random(len(x)) < 30 / max(1, fringe.sum()))
+    sofa = fit_sofa(views, surface[keep], normals[keep], frame, SETTINGS)
+    assert np.percentile(x[keep], 1) > -0.85  # the percentile falls inside the rolled arm
+    left, right = _world_parts(views, sofa)[:, 0, 0].min(), _world_parts(views, full)[:, 1, 0].max()
+    assert sofa.confident and abs(left + 0.9) < 0.02, left
+    assert abs(right - 0.9) < 0.02, right

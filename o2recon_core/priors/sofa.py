@@ -16,7 +16,11 @@ confidence, not its yaw), z up, canonical metres about ``views.center``:
 - *the seat*: the height (`_peak`) of the seen upward surface over the block's middle
   (`MIDDLE`), and its width the extent of the seen surface at that height there: the arms are
   what lies beyond it on either side, as high as the seen upward surface over them (none where
-  the seat reaches a side).
+  the seat reaches a side). Each side then grows to the seen surface's reach past it (`_reach`:
+  a rolled arm's outer face is seen in a sparse fringe at grazing angles), as far as the masks
+  claim the slab beyond up to the arm's top (`solid_box.grow_face`, at most `MAX_SIDE_GROW_M`);
+  neither alone: behind a cabinet beside the arm the masks claim the slab past it too, and a
+  box arm's fused noise reaches 1-3 cm past its face where the view beyond is seen empty.
 - *the back*: its front face the median depth of the seen forward-facing surface above the
   seat, over the seat's width; up to the block's top, down to the base. Its rear, which no
   camera sees, starts at the seen surface's rearmost reach (`_reach`: the top of the back and
@@ -52,6 +56,9 @@ from o2recon_core.views import ObjectViews
 #: its rear may grow, and how near the floor its bottom stands on it (metres).
 EDGE_PERCENTILE = 1.0
 MAX_REAR_GROW_M = 0.6
+#: A side grows past the seen surface's edge at most this far (metres): a rolled arm's outer face
+#: is seen at grazing angles, and the percentile fell 6-10 cm inside it on the cushioned sofas.
+MAX_SIDE_GROW_M = 0.2
 REAR_STEP_M = 0.01
 FLOOR_REACH_M = 0.15
 #: The block's middle, as a share of its width, and its front part, as a share of its depth,
@@ -240,10 +247,19 @@ def fit_sofa(views: ObjectViews, surface: np.ndarray, normals: np.ndarray, frame
         iou = silhouettes.iou(parts)
         score = iou - PULL_PER_M * grown
         if score > best_score:
-            best, best_iou, best_score = (parts, names), iou, score
+            best, best_iou, best_score = (block_lo, block_hi, rear + front * thickness), iou, score
     if best is None:
         return None
-    parts, names = best
+    block_lo, block_hi, back_face = best
+    for k, side in enumerate((-1, 1)):
+        slab_lo, slab_hi = block_lo.copy(), block_hi.copy()
+        slab_lo[2], slab_hi[2] = base, seat if arms[k] is None else arms[k][1]
+        outward = side * float(block_hi[other] if side > 0 else block_lo[other])
+        reach = _reach(side * u[:, other], outward) - outward
+        grown = min(reach, grow_face(views, axes, slab_lo, slab_hi, other, side, MAX_SIDE_GROW_M))
+        (block_hi if side > 0 else block_lo)[other] += side * grown
+    parts, names = _template(block_lo, block_hi, axis, front, seat, base, arms, back_face, lo[2])
+    best_iou = silhouettes.iou(parts)
     sofa = Sofa(axes, parts, 0.0, best_iou, 0.0, False, names)
     sofa.on_faces = float((np.abs(sofa.sdf(surface)) <= settings.tolerance_m).mean())
     upholstered = parts[[name != "leg" for name in names]]
