@@ -133,3 +133,18 @@ def test_a_bottom_stopped_at_the_lowest_board_stands_on_a_plinth(monkeypatch) ->
     high = _fit_with_bottom_at(monkeypatch, 0.2)
     lowest = views.canonical_to_world(high.parts.reshape(-1, 3) @ high.axes)[:, 2].min()
     assert lowest > 0.15, lowest
+
+
+def test_a_back_panel_smeared_by_noise_at_four_metres_is_its_fullest_bin() -> None:
+    """Seen through the compartments from 3-4 m, the back panel's fused points spread over
+    several centimetres, and their extreme lies 9 cm behind it (seed 36): the solid box's face
+    search finds no peak there and takes the extreme; the shelf's takes the fullest bin."""
+    from o2recon_core.priors.shelf import BACK_SEARCH_M
+    from o2recon_core.priors.solid_box import face_extent
+
+    rng = np.random.default_rng(0)
+    panel = rng.normal(-0.17, 0.025, 8000)  # the panel's face at -0.17, the rear towards -y
+    boards = rng.uniform(-0.17, 0.15, 12000)  # the boards' tops and the books, in front of it
+    depth = np.concatenate([panel, boards])
+    assert face_extent(depth, -1) < -0.22  # the solid box's: the noise's extreme
+    assert abs(face_extent(depth, -1, BACK_SEARCH_M, 0.0) + 0.17) < 0.01

@@ -82,6 +82,12 @@ MIN_WIDTH_M = 0.3
 #: The fused surface's percentile taken as a side's or an open front's edge (its stray voxels
 #: left out: 2% at 3-4 m on the fidelity suite's two bookshelves, within 0.4 cm of their sides).
 EDGE_PERCENTILE = 2.0
+#: How far inside the fused surface's rear extent the back panel's face is searched for
+#: (`solid_box.face_extent`, its fullest bin there). Seen through the compartments at 3-4 m, the
+#: panel's points spread over several centimetres: seed 36's extent lay 9 cm behind it, and the
+#: solid box's search (10 cm, a peak twice the mean) found none and took the extent: the back
+#: 7.5 cm too deep.
+BACK_SEARCH_M = 0.12
 #: The grid the carcass's seen-empty share is judged on (metres).
 EMPTY_CELL_M = 0.02
 
@@ -140,17 +146,18 @@ def _carcass(u: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray, axis: int, f
     """The carcass's outer extent (lo, hi) along the axes: the sides and the front at the
     `EDGE_PERCENTILE` of the fused surface (an open front's board edges and a side panel's front
     edge are thin strips: the solid box's face peak there is the panel's inner face, seen through
-    the compartments); the back `BACK_M` behind the back's face (`solid_box.face_extent`: the back
-    panel seen through the compartments); top and bottom the box's."""
+    the compartments); the back `BACK_M` behind the back panel's face (`solid_box.face_extent`'s
+    fullest bin `BACK_SEARCH_M` deep: the panel seen through the compartments); top and bottom
+    the box's."""
     other = 1 - axis
     lo, hi = box_lo.copy(), box_hi.copy()
     lo[other], hi[other] = np.percentile(u[:, other], [EDGE_PERCENTILE, 100 - EDGE_PERCENTILE])
     if front > 0:
         hi[axis] = np.percentile(u[:, axis], 100 - EDGE_PERCENTILE)
-        lo[axis] = face_extent(u[:, axis], -1) - BACK_M
+        lo[axis] = face_extent(u[:, axis], -1, BACK_SEARCH_M, 0.0) - BACK_M
     else:
         lo[axis] = np.percentile(u[:, axis], EDGE_PERCENTILE)
-        hi[axis] = face_extent(u[:, axis], 1) + BACK_M
+        hi[axis] = face_extent(u[:, axis], 1, BACK_SEARCH_M, 0.0) + BACK_M
     return lo, hi
 
 

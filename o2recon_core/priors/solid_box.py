@@ -185,18 +185,19 @@ def grow_face(views: ObjectViews, axes: np.ndarray, lo: np.ndarray, hi: np.ndarr
     return grown
 
 
-def face_extent(values: np.ndarray, side: int, search_m: float = FACE_SEARCH_M) -> float:
+def face_extent(values: np.ndarray, side: int, search_m: float = FACE_SEARCH_M, min_peak: float = FACE_PEAK) -> float:
     """Where the visible surface ends along one axis, on one side (-1: low, +1: high). The extreme
     percentile lies outside a face seen head-on: fused noise and stray voxels put it 2-4 cm out,
     handles 5-7 cm (the seed-1 cabinet's drawers), fused flying pixels up to 11 cm (seed 24).
-    Where a face lies within `search_m` inside it, its position is the median of the points
-    within half a centimetre of that face's peak."""
+    Where a face lies within `search_m` inside it (a 1 cm bin holding `min_peak` times the
+    window's mean count; 0: wherever the fullest bin is), its position is the median of the
+    points within half a centimetre of that face's peak."""
     edge = float(np.percentile(values, EXTENT_PERCENTILE if side < 0 else 100 - EXTENT_PERCENTILE))
     inner = edge - side * search_m
     a, b = min(edge, inner), max(edge, inner)
     window = values[(values >= a) & (values <= b)]
     counts, edges = np.histogram(window, bins=int(round(search_m / 0.01)), range=(a, b))
-    if len(window) == 0 or counts.max() < FACE_PEAK * counts.mean():
+    if len(window) == 0 or counts.max() < min_peak * counts.mean():
         return edge
     peak = (edges[np.argmax(counts)] + edges[np.argmax(counts) + 1]) / 2
     return float(np.median(window[np.abs(window - peak) <= 0.005]))
