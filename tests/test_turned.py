@@ -111,3 +111,20 @@ def test_extraction_takes_the_confident_turned_solids_sdf(tmp_path) -> None:
                                                                  "turned": {"status": "on", **turned.to_json()}}))
     name, sdf = _solid_sdf(grid, _confident_solid(tmp_path), trained, field)
     assert name == "turned solid" and sdf.ravel()[0] < 0 and sdf.ravel()[1] > 0.05, sdf.ravel()
+
+
+def test_a_bottom_no_camera_sees_grows_down_to_the_floor() -> None:
+    """A wall in front hides the ottoman's lower 10 cm from every camera (as a pouf's rolled-in
+    bottom is hidden under its bulge): the seen side ends well above the floor, and the solid
+    grows down while the masks claim the slab below it."""
+    wall = ((-1.0, -0.5, 0.0), (1.2, -0.4, 0.38))
+    lo = np.array([CENTRE[0] - RADIUS, CENTRE[1] - RADIUS, 0.0])
+    hi = np.array([CENTRE[0] + RADIUS, CENTRE[1] + RADIUS, HEIGHT])
+    views = replace(solid_views(_hit_cylinder, lo, hi, n_views=10, width=128, height=96, arc_deg=60.0,
+                                occluders=(wall,)), label="ottoman")
+    seen = fused_surface(views, 0.01)
+    assert views.canonical_to_world(seen)[:, 2].min() > 0.08
+    turned = _fit(views)
+    assert turned is not None and turned.confident, turned.to_json()
+    bottom = views.canonical_to_world(np.array([[0, 0, turned.z[0]]]))[0, 2]
+    assert abs(bottom) < 0.01, bottom

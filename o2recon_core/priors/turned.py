@@ -14,7 +14,8 @@ frame (z up, metres about ``views.center``), and only when no box-made template 
 - *the profile*: per height bin, the radius is the side points' median distance from the axis
   (a bin of the top, where the side rolls over, the `TOP_PERCENTILE` of every point's), bins
   without enough points interpolated from their neighbours, the bottom on the floor
-  (`support.floor_height`) where it reached within `FLOOR_REACH_M` of it.
+  (`support.floor_height`) where it reached within `FLOOR_REACH_M` of it, or grown down
+  towards it while the masks claim the slab below (`_grown_bottom`: a pouf's rolled-in bottom).
 - *tests* (the solid box's thresholds, `BoxSettings`, but `priors.turned_min_on_faces`): the
   seen arc about the axis at least `MIN_ARC_DEG` (a flat face fits a huge circle over a narrow
   arc) and the radius in `RADIUS_RANGE_M`; `on_faces`, the share of the fused visible surface
@@ -36,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from o2recon_core.priors.box_parts import Silhouettes, inside_points
-from o2recon_core.priors.solid_box import INSIDE_CELL_M, MIN_POINTS, BoxSettings, hulls_iou, seen_empty
+from o2recon_core.priors.solid_box import INSIDE_CELL_M, MIN_POINTS, BoxSettings, grow_face, hulls_iou, seen_empty
 from o2recon_core.priors.support import canonical_floor
 from o2recon_core.views import ObjectViews
 
@@ -55,8 +56,10 @@ MIN_ARC_DEG = 120.0
 ARC_STEP_DEG = 10.0
 #: The radii a turned piece of furniture has (metres).
 RADIUS_RANGE_M = (0.03, 0.8)
-#: A bottom this close above the floor stands on it (metres).
+#: A bottom this close above the floor stands on it (metres); one further up grows down while the
+#: masks claim the square inside the lowest seen ring, this high (`_grown_bottom`).
 FLOOR_REACH_M = 0.05
+BOTTOM_RING_M = 0.03
 #: Points per ring of the silhouettes' slabs.
 RING_POINTS = 16
 
@@ -189,6 +192,20 @@ def _profile(u: np.ndarray, side: np.ndarray, centre: np.ndarray, lo: float, hi:
     return np.concatenate([[lo], centres, [hi]]), np.concatenate([[smooth[0]], smooth, [smooth[-1]]])
 
 
+def _grown_bottom(views: ObjectViews, side: np.ndarray, centre: np.ndarray, lo: float, floor: float) -> float:
+    """The solid's bottom where the seen side ends at `lo` more than `FLOOR_REACH_M` above the
+    `floor`: grown down (`solid_box.grow_face`) while the masks claim the square inscribed in the
+    lowest seen ring (the side points' median radius within `BOTTOM_RING_M` above `lo`), on the
+    floor where it comes within `FLOOR_REACH_M` of it. A pouf's bottom rolls in under its bulge
+    and no camera above sees it: seed 48's seen side ended 9 cm above the floor."""
+    low = side[side[:, 2] <= lo + BOTTOM_RING_M]
+    half = float(np.median(np.linalg.norm(low[:, :2] - centre, axis=1))) / np.sqrt(2.0) if len(low) else 0.0
+    box_lo = np.array([centre[0] - half, centre[1] - half, lo])
+    box_hi = np.array([centre[0] + half, centre[1] + half, lo + BOTTOM_RING_M])
+    lo -= grow_face(views, np.eye(3), box_lo, box_hi, 2, -1, lo - floor)
+    return floor if lo - floor <= FLOOR_REACH_M else lo
+
+
 def _arc_deg(side: np.ndarray, centre: np.ndarray) -> float:
     """The seen arc about the axis: `ARC_STEP_DEG` times the sectors with enough side points."""
     angles = np.degrees(np.arctan2(side[:, 1] - centre[1], side[:, 0] - centre[0])) % 360.0
@@ -237,6 +254,9 @@ def fit_turned(views: ObjectViews, surface: np.ndarray, normals: np.ndarray, set
     centre = _axis(side, _bins(side[:, 2], lo, hi, count), count, settings.tolerance_m)
     if centre is None:
         return None
+    if floor_u is not None and lo - floor_u > FLOOR_REACH_M:
+        lo = _grown_bottom(views, side, centre, lo, floor_u)
+        count = int(min(MAX_BINS, max(2, np.ceil((hi - lo) / BIN_M))))
     profile = _profile(u[body], sided[body], centre, lo, hi, count)
     if profile is None:
         return None
