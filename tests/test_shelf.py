@@ -148,3 +148,25 @@ def test_a_back_panel_smeared_by_noise_at_four_metres_is_its_fullest_bin() -> No
     depth = np.concatenate([panel, boards])
     assert face_extent(depth, -1) < -0.22  # the solid box's: the noise's extreme
     assert abs(face_extent(depth, -1, BACK_SEARCH_M, 0.0) + 0.17) < 0.01
+
+
+def test_a_top_the_frames_cut_off_ends_at_the_next_board() -> None:
+    """A 2.5 m bookcase is cut off by every frame above 2.1-2.3 m: nothing was seen above the cut,
+    and the compartment the frames saw into is closed by the comb's next board."""
+    tops = [BOTTOM + k * PITCH + 0.02 for k in range(9)]  # boards up to 2.46 m, the last the top
+    tall = ([((-0.45, -0.15, 0.0), (-0.43, 0.15, tops[-1])), ((0.43, -0.15, 0.0), (0.45, 0.15, tops[-1])),
+             ((-0.43, 0.14, 0.0), (0.43, 0.15, tops[-1]))]
+            + [((-0.43, -0.15, z - 0.02), (0.43, 0.14, z)) for z in tops])
+    views = replace(box_views(tall, n_views=10, width=160, height=120, arc_deg=60.0, occluders=(SOFA,)),
+                    label="bookshelf")
+    surface, normals, frame = fused_evidence(views)
+    seen_top = views.canonical_to_world(surface)[:, 2].max()
+    assert seen_top < tops[-1] - 0.1  # the frames cut it
+    shelf = fit_shelf(views, surface, normals, frame, SETTINGS)
+    assert shelf is not None and shelf.confident, shelf.to_json()
+    parts = np.sort(views.canonical_to_world(shelf.parts.reshape(-1, 3) @ shelf.axes).reshape(-1, 2, 3), axis=1)
+    top = parts[:, 1, 2].max()
+    next_board = min(t for t in tops if t > seen_top - 0.03)
+    assert abs(top - next_board) < 0.02, (seen_top, top, next_board)
+    boards = parts[3:3 + shelf.boards]
+    assert abs(boards[:, 1, 2].max() - top) < 1e-6  # a board closes it

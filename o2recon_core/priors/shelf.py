@@ -17,7 +17,8 @@ Decided per object, in that frame (`axes.fit_axis_frame`'s best yaw, z up, canon
   panels `SIDE_M`, a back `BACK_M` thick, full height.
 - *the boards*: `BOARD_M` thick, evenly spaced from the lowest, `BOTTOMS_M` above the floor
   (a kick plate `KICK_RECESS_M` behind the front fills that gap), up to the top, and one flush
-  with the top where the space above it was seen empty (`_top_seen`). Pitch and
+  with the top where the space above it was seen empty, or at the comb's next board where the
+  frames cut the unit (`_top`). Pitch and
   lowest board (counted from the floor, or from where the bottom stopped when that was more
   than `BOARD_REACH_M` above it: there it stopped at a board) are those whose comb best
   correlates (`_board_comb`) with the height histogram
@@ -42,6 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from o2recon_core.camera import project_to_pixels
 from o2recon_core.priors.axes import AxisFrame
 from o2recon_core.priors.box_parts import BoxParts, Silhouettes, facing_side, inside_points
 from o2recon_core.priors.solid_box import MIN_POINTS, BoxSettings, face_extent, fit_solid_box, seen_empty
@@ -74,6 +76,9 @@ HORIZONTAL_COS = 0.85
 MIN_GAP_M = 0.05
 ABOVE_M = 0.03
 MIN_TOP_EMPTY = 0.5
+#: Where the frames cut the unit, its top is the first board whose top lies at most this far
+#: below the cut (metres: the comb's boards lie up to 2 cm off the seen ones).
+CUT_TOLERANCE_M = 0.03
 #: The least comb correlation that counts as boards seen.
 MIN_COMB = 0.3
 #: The carcass's plausible depth and width (metres): narrower is a board, deeper a wardrobe.
@@ -196,17 +201,30 @@ def _template(lo: np.ndarray, hi: np.ndarray, axis: int, front: int, pitch: floa
     return np.stack(parts), boards
 
 
-def _top_seen(views: ObjectViews, axes: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
-    """Whether the space just above the carcass (`ABOVE_M`, over its inner footprint) was seen
-    empty at `MIN_TOP_EMPTY`: then its top is the unit's top, closed by a board. A top cut off
-    by every frame (the fidelity suite's two bookshelves lost 0.2-0.3 m so) is not closed: above
-    it nothing was seen."""
+def _top(views: ObjectViews, axes: np.ndarray, lo: np.ndarray, hi: np.ndarray, pitch: float, bottom: float
+         ) -> tuple[float, bool]:
+    """The carcass's top and whether a board closes it, from the space just above the seen top
+    (`ABOVE_M`, over its inner footprint): seen empty at `MIN_TOP_EMPTY`, the seen top is the
+    unit's, closed; in fewer than two of the views over at least half of it, the frames cut the
+    unit (a camera at eye height 1.5-2 m from a 1.8 m bookcase loses its top): its top is the
+    comb's first board whose top lies at most `CUT_TOLERANCE_M` below the cut, which closes the
+    compartment the frames saw into (seeds 2, 4, 6, 37, 39, 49 lost 3-34 cm so); otherwise the
+    seen top, open (something stood over it)."""
     inner_lo, inner_hi = lo.copy(), hi.copy()
     inner_lo[:2] += SIDE_M
     inner_hi[:2] -= SIDE_M
     inner_lo[2] = inner_hi[2] = hi[2] + ABOVE_M
-    above = inside_points(np.stack([inner_lo, inner_hi])[None], 0.0, EMPTY_CELL_M)
-    return float(seen_empty(views, views.canonical_to_world(above @ axes)).mean()) >= MIN_TOP_EMPTY
+    above = views.canonical_to_world(inside_points(np.stack([inner_lo, inner_hi])[None], 0.0, EMPTY_CELL_M) @ axes)
+    if float(seen_empty(views, above).mean()) >= MIN_TOP_EMPTY:
+        return float(hi[2]), True
+    frames = np.zeros(len(above), int)
+    for pose in views.poses:
+        frames[project_to_pixels(above, views.intrinsics, pose)[0]] += 1
+    if (frames >= 2).mean() >= 0.5:
+        return float(hi[2]), False
+    first = lo[2] + bottom + BOARD_M  # the lowest board's top
+    k = max(0.0, float(np.ceil((hi[2] - CUT_TOLERANCE_M - first) / pitch)))
+    return max(float(hi[2]), float(first + k * pitch)), True
 
 
 def _seen_empty(views: ObjectViews, axes: np.ndarray, parts: np.ndarray, tolerance: float) -> float:
@@ -249,7 +267,8 @@ def fit_shelf(views: ObjectViews, surface: np.ndarray, normals: np.ndarray, fram
         lo[2] = floor_u
     pitch, bottom, comb = _board_comb(u, normals, lo, hi, axis, anchor)
     bottom += anchor - float(lo[2])
-    parts, boards = _template(lo, hi, axis, front, pitch, bottom, _top_seen(views, axes, lo, hi))
+    hi[2], closed = _top(views, axes, lo, hi, pitch, bottom)
+    parts, boards = _template(lo, hi, axis, front, pitch, bottom, closed)
     shelf = Shelf(axes, parts, 0.0, Silhouettes(views, axes).iou(parts), 0.0, False, boards, pitch, comb)
     shelf.on_faces = float((np.abs(shelf.sdf(surface)) <= settings.tolerance_m).mean())
     shelf.seen_empty = _seen_empty(views, axes, parts, settings.tolerance_m)
