@@ -192,6 +192,11 @@ def _profile(u: np.ndarray, side: np.ndarray, centre: np.ndarray, lo: float, hi:
     return np.concatenate([[lo], centres, [hi]]), np.concatenate([[smooth[0]], smooth, [smooth[-1]]])
 
 
+def _bin_count(lo: float, hi: float) -> int:
+    """The profile's height bins over [lo, hi]: `BIN_M` each, 2 to `MAX_BINS` of them."""
+    return int(min(MAX_BINS, max(2, np.ceil((hi - lo) / BIN_M))))
+
+
 def _grown_bottom(views: ObjectViews, side: np.ndarray, centre: np.ndarray, lo: float, floor: float) -> float:
     """The solid's bottom where the seen side ends at `lo` more than `FLOOR_REACH_M` above the
     `floor`: grown down (`solid_box.grow_face`) while the masks claim the square inscribed in the
@@ -250,13 +255,13 @@ def fit_turned(views: ObjectViews, surface: np.ndarray, normals: np.ndarray, set
         lo = floor_u
     sided = body & (np.abs(normals[:, 2]) < SIDE_NZ)
     side = u[sided]
-    count = int(min(MAX_BINS, max(2, np.ceil((hi - lo) / BIN_M))))
+    count = _bin_count(lo, hi)
     centre = _axis(side, _bins(side[:, 2], lo, hi, count), count, settings.tolerance_m)
     if centre is None:
         return None
     if floor_u is not None and lo - floor_u > FLOOR_REACH_M:
         lo = _grown_bottom(views, side, centre, lo, floor_u)
-        count = int(min(MAX_BINS, max(2, np.ceil((hi - lo) / BIN_M))))
+        count = _bin_count(lo, hi)
     profile = _profile(u[body], sided[body], centre, lo, hi, count)
     if profile is None:
         return None
